@@ -1,0 +1,76 @@
+"""A recorded closed-loop run: named signals sampled at the controller rate, and its CSV form."""
+
+from __future__ import annotations
+
+import csv
+import io
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from umm_engine.model import INPUT_NAMES, STATE_NAMES
+
+REF_NAMES = ("p_s_ref", "theta_p1_ref", "theta_p2_ref")
+EE_NAMES = ("x_e", "y_e", "z_e")
+#: The run CSV's leading columns, in this order (SI units; inputs act over [t, t + Ts)).
+CSV_COLUMNS = ("t", *STATE_NAMES, *INPUT_NAMES, *REF_NAMES, *EE_NAMES)
+#: Columns that may follow: the disturbance alone and the controller's unsaturated output.
+EXTRA_COLUMNS = ("tau_d1", "tau_d2", "tau_p1_cmd", "tau_p2_cmd", "f_s_cmd", "v_s_cmd")
+
+
+@dataclass
+class Run:
+    """Signals of one run, one row per controller sample (Ts)."""
+
+    t: np.ndarray  #: (N,) s
+    x: np.ndarray  #: (N, 12) state at t, STATE_NAMES
+    u: np.ndarray  #: (N, 3) input acting over [t, t + Ts): saturated, disturbances included, INPUT_NAMES
+    ref: np.ndarray  #: (N, 3) [p_s_ref, theta_p1_ref, theta_p2_ref]
+    p_e: np.ndarray  #: (N, 3) end-effector position, m
+    u_cmd: np.ndarray  #: (N, 3) controller output before saturation
+    tau_d: np.ndarray  #: (N, 2) pendulum torque disturbance, N m
+    v_cmd: np.ndarray  #: (N,) stepper velocity command, m/s (NaN with a force-driven slider)
+    u_min: np.ndarray  #: (3,) saturation bounds used
+    u_max: np.ndarray  #: (3,)
+    moves: list[tuple[float, float]] = field(default_factory=list)  #: (start time s, slider target m)
+    meta: dict[str, object] = field(default_factory=dict)
+
+    def signal(self, name: str) -> np.ndarray:
+        """One named signal (a CSV column name)."""
+        table = self.columns()
+        if name not in table:
+            raise KeyError(f"signal {name!r}: allowed {list(table)}")
+        return table[name]
+
+    def columns(self) -> dict[str, np.ndarray]:
+        cols: dict[str, np.ndarray] = {"t": self.t}
+        cols.update({n: self.x[:, i] for i, n in enumerate(STATE_NAMES)})
+        cols.update({n: self.u[:, i] for i, n in enumerate(INPUT_NAMES)})
+        cols.update({n: self.ref[:, i] for i, n in enumerate(REF_NAMES)})
+        cols.update({n: self.p_e[:, i] for i, n in enumerate(EE_NAMES)})
+        cols["tau_d1"], cols["tau_d2"] = self.tau_d[:, 0], self.tau_d[:, 1]
+        cols.update({f"{n}_cmd": self.u_cmd[:, i] for i, n in enumerate(INPUT_NAMES)})
+        cols["v_s_cmd"] = self.v_cmd
+        return cols
+
+    def to_csv(self) -> str:
+        """CSV text with CSV_COLUMNS first, then EXTRA_COLUMNS."""
+        cols = self.columns()
+        names = list(CSV_COLUMNS) + list(EXTRA_COLUMNS)
+        data = np.column_stack([cols[n] for n in names])
+        buf = io.StringIO()
+        w = csv.writer(buf, lineterminator="\n")
+        w.writerow(names)
+        for row in data:
+            w.writerow([f"{v:.10g}" for v in row])
+        return buf.getvalue()
+
+
+def read_csv_columns(text: str) -> dict[str, np.ndarray]:
+    """Columns of a run or measurement CSV by name (floats)."""
+    rows = list(csv.reader(io.StringIO(text)))
+    if not rows:
+        raise ValueError("CSV is empty")
+    header, body = rows[0], rows[1:]
+    data = np.array([[float(v) for v in r] for r in body if r], dtype=float).reshape(-1, len(header))
+    return {name: data[:, i] for i, name in enumerate(header)}
