@@ -25,6 +25,7 @@ d_mass_a = _jit(_gen.d_mass_a)
 d_coriolis_dq = _jit(_gen.d_coriolis_dq)
 d_coriolis_ddq = _jit(_gen.d_coriolis_ddq)
 d_gravity_dq = _jit(_gen.d_gravity_dq)
+dynamics = _jit(_gen.dynamics)
 
 SLIDER_FORCE = 0  # slider driven by the force f_s (eq 10)
 SLIDER_KINEMATIC = 1  # slider acceleration imposed (stepper / measured position); f_s is the reaction
@@ -70,29 +71,29 @@ def _cholesky_solve(a, b, n, out):
 
 
 @_jit
-def accelerations(x, u, q_ext, mode, slider_acc, p, k, work_m, work_v, ddq):
+def accelerations(x, u, q_ext, K_ext, mode, slider_acc, p, k, work_m, work_v, ddq):
     """Generalised accelerations ddq (eq 10); returns the slider force f_s acting.
 
     mode SLIDER_FORCE: f_s = u[2]. mode SLIDER_KINEMATIC: ddp_s = slider_acc is imposed and the
     returned f_s is the force the drive must exert. q_ext are extra generalised forces (effects,
-    disturbances) added to the right-hand side.
+    disturbances) added to the right-hand side; K_ext (6x6) an extra linear stiffness, -K_ext q.
+    work_m (6x6) and work_v (5x6) are scratch space, so the hot path allocates nothing.
     """
-    q = np.empty(6)
-    dq = np.empty(6)
+    q = work_v[0]
+    dq = work_v[1]
+    h = work_v[2]
+    rhs = work_v[3]
+    m6 = work_v[4]
     for i in range(6):
         q[i] = x[2 * i]
         dq[i] = x[2 * i + 1]
-    mass_matrix(q, p, work_m)
-    coriolis(q, dq, p, work_v)
-    rhs = np.empty(6)
+    dynamics(q, dq, p, work_m, h)
+    linear_forces(q, dq, k, rhs)
     for i in range(6):
-        rhs[i] = q_ext[i] - work_v[i]
-    gravity(q, p, work_v)
-    for i in range(6):
-        rhs[i] -= work_v[i]
-    linear_forces(q, dq, k, work_v)
-    for i in range(6):
-        rhs[i] -= work_v[i]
+        acc = q_ext[i] - h[i] - rhs[i]
+        for j in range(6):
+            acc -= K_ext[i, j] * q[j]
+        rhs[i] = acc
     rhs[3] += u[0]
     rhs[4] += u[1]
     if mode == SLIDER_FORCE:
@@ -100,7 +101,6 @@ def accelerations(x, u, q_ext, mode, slider_acc, p, k, work_m, work_v, ddq):
         _cholesky_solve(work_m, rhs, 6, ddq)
         return u[2]
     # Kinematic slider: move the known acceleration to the right, solve the 5 others, then row 6.
-    m6 = np.empty(6)
     for i in range(6):
         m6[i] = work_m[5, i]
     for i in range(5):
@@ -114,9 +114,9 @@ def accelerations(x, u, q_ext, mode, slider_acc, p, k, work_m, work_v, ddq):
 
 
 @_jit
-def derivative(x, u, q_ext, mode, slider_acc, p, k, work_m, work_v, ddq, dx):
+def derivative(x, u, q_ext, K_ext, mode, slider_acc, p, k, work_m, work_v, ddq, dx):
     """dx/dt = f(x, u) of eq 12; returns the slider force acting."""
-    f = accelerations(x, u, q_ext, mode, slider_acc, p, k, work_m, work_v, ddq)
+    f = accelerations(x, u, q_ext, K_ext, mode, slider_acc, p, k, work_m, work_v, ddq)
     for i in range(6):
         dx[2 * i] = x[2 * i + 1]
         dx[2 * i + 1] = ddq[i]
@@ -135,13 +135,13 @@ def stepper_acceleration(dp_s, v_cmd, tau_v, a_max):
 
 
 @_jit
-def rk4(x, u, q_ext, mode, v_cmd, tau_v, a_max, p, k, dt, n_steps):
+def rk4(x, u, q_ext, K_ext, mode, v_cmd, tau_v, a_max, p, k, dt, n_steps):
     """Advance x in place by n_steps classical RK4 steps of dt with u held (ZOH).
 
     In SLIDER_KINEMATIC mode the stepper tracks v_cmd; returns the mean slider force over the interval.
     """
     work_m = np.empty((6, 6))
-    work_v = np.empty(6)
+    work_v = np.empty((5, 6))
     ddq = np.empty(6)
     k1 = np.empty(12)
     k2 = np.empty(12)
@@ -151,19 +151,19 @@ def rk4(x, u, q_ext, mode, v_cmd, tau_v, a_max, p, k, dt, n_steps):
     f_sum = 0.0
     for _ in range(n_steps):
         a = stepper_acceleration(x[11], v_cmd, tau_v, a_max)
-        f1 = derivative(x, u, q_ext, mode, a, p, k, work_m, work_v, ddq, k1)
+        f1 = derivative(x, u, q_ext, K_ext, mode, a, p, k, work_m, work_v, ddq, k1)
         for i in range(12):
             xs[i] = x[i] + 0.5 * dt * k1[i]
         a = stepper_acceleration(xs[11], v_cmd, tau_v, a_max)
-        f2 = derivative(xs, u, q_ext, mode, a, p, k, work_m, work_v, ddq, k2)
+        f2 = derivative(xs, u, q_ext, K_ext, mode, a, p, k, work_m, work_v, ddq, k2)
         for i in range(12):
             xs[i] = x[i] + 0.5 * dt * k2[i]
         a = stepper_acceleration(xs[11], v_cmd, tau_v, a_max)
-        f3 = derivative(xs, u, q_ext, mode, a, p, k, work_m, work_v, ddq, k3)
+        f3 = derivative(xs, u, q_ext, K_ext, mode, a, p, k, work_m, work_v, ddq, k3)
         for i in range(12):
             xs[i] = x[i] + dt * k3[i]
         a = stepper_acceleration(xs[11], v_cmd, tau_v, a_max)
-        f4 = derivative(xs, u, q_ext, mode, a, p, k, work_m, work_v, ddq, k4)
+        f4 = derivative(xs, u, q_ext, K_ext, mode, a, p, k, work_m, work_v, ddq, k4)
         for i in range(12):
             x[i] += dt / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
         f_sum += (f1 + 2.0 * f2 + 2.0 * f3 + f4) / 6.0
@@ -171,12 +171,12 @@ def rk4(x, u, q_ext, mode, v_cmd, tau_v, a_max, p, k, dt, n_steps):
 
 
 @_jit
-def jacobians(x, u, q_ext, p, k, A, B):
+def jacobians(x, u, q_ext, K_ext, p, k, A, B):
     """Analytic A = df/dx and B = df/du of eq 12 (force-driven slider), written into A (12x12), B (12x3)."""
     work_m = np.empty((6, 6))
-    work_v = np.empty(6)
+    work_v = np.empty((5, 6))
     ddq = np.empty(6)
-    accelerations(x, u, q_ext, SLIDER_FORCE, 0.0, p, k, work_m, work_v, ddq)
+    accelerations(x, u, q_ext, K_ext, SLIDER_FORCE, 0.0, p, k, work_m, work_v, ddq)
     q = np.empty(6)
     dq = np.empty(6)
     for i in range(6):
@@ -187,6 +187,7 @@ def jacobians(x, u, q_ext, p, k, A, B):
     Jq = d_mass_a(q, ddq, p, np.empty((6, 6)))
     Jq += d_coriolis_dq(q, dq, p, np.empty((6, 6)))
     Jq += d_gravity_dq(q, p, np.empty((6, 6)))
+    Jq += K_ext
     Jd = d_coriolis_ddq(q, dq, p, np.empty((6, 6)))
     Jq[0, 0] += k[0]
     Jq[1, 1] += k[1]

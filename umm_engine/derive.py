@@ -118,6 +118,28 @@ def _substitutions(d: dict[str, object], args: tuple[str, ...]) -> dict[sp.Symbo
     return subs
 
 
+def _emit_dynamics(d: dict[str, object]) -> str:
+    """M(q) and h(q, dq) = C + G in one function, sharing subexpressions (the simulator's hot path)."""
+    subs = _substitutions(d, ("q", "dq", "p"))
+    M = sp.Matrix(d["M"])
+    upper = [M[i, j] for i in range(6) for j in range(i, 6)]
+    h = list(sp.Matrix(d["C"]) + sp.Matrix(d["G"]))
+    exprs = [sp.sympify(e).xreplace(subs) for e in upper + h]
+    replacements, reduced = sp.cse(exprs, symbols=sp.numbered_symbols("t"), optimizations="basic")
+    printer = PythonCodePrinter({"fully_qualified_modules": False})
+    lines = ["def dynamics(q, dq, p, M, h):",
+             '    """M(q) and h = C(q, dq) + G(q) of eq 10 together (shared subexpressions)."""']
+    lines += [f"    {sym} = {printer.doprint(expr)}" for sym, expr in replacements]
+    pairs = [(i, j) for i in range(6) for j in range(i, 6)]
+    for (i, j), expr in zip(pairs, reduced[: len(pairs)], strict=True):
+        lines.append(f"    M[{i}, {j}] = {printer.doprint(expr)}")
+        if i != j:
+            lines.append(f"    M[{j}, {i}] = M[{i}, {j}]")
+    for i, expr in enumerate(reduced[len(pairs):]):
+        lines.append(f"    h[{i}] = {printer.doprint(expr)}")
+    return "\n".join(lines) + "\n"
+
+
 def _emit(name: str, args: tuple[str, ...], exprs: list[sp.Expr], out_shape: tuple[int, ...] | None,
           doc: str, d: dict[str, object]) -> str:
     subs = _substitutions(d, args)
@@ -151,6 +173,7 @@ def generate() -> str:
         parts.append(_emit(name, args, [d[key]], None, doc, d))
     for name, args, (key, shape), doc in _FUNCTIONS:
         parts.append(_emit(name, args, list(sp.Matrix(d[key])), shape, doc, d))
+    parts.append(_emit_dynamics(d))
     return "\n\n".join(parts)
 
 

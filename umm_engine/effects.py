@@ -22,8 +22,15 @@ class Effect:
     #: Short identifier used in reports, CSV metadata and the model lab's catalog.
     name = "none"
 
+    #: True for effects that only contribute `stiffness()`; the compiled fast path covers those.
+    stiffness_only = False
+
     def generalized_force(self, t: float, x: np.ndarray, u: np.ndarray, params: Params) -> np.ndarray | None:
         """Extra generalised force (6,) added to the right-hand side of eq 10, or None."""
+        return None
+
+    def stiffness(self, params: Params) -> np.ndarray | None:
+        """A constant linear stiffness K (6x6) adding -K q to the right-hand side (compiled), or None."""
         return None
 
     def transform_input(self, t: float, u: np.ndarray) -> np.ndarray:
@@ -33,6 +40,21 @@ class Effect:
     def transform_output(self, t: float, x: np.ndarray) -> np.ndarray:
         """State as a sensor reports it, given the true state x."""
         return x
+
+
+@dataclass(frozen=True)
+class ExtraStiffness(Effect):
+    """A constant extra stiffness on the generalised coordinates, e.g. off-centre cable couplings."""
+
+    matrix: tuple[tuple[float, ...], ...] = ((0.0,) * 6,) * 6  #: 6x6, SI units of F_K
+    name = "extra_stiffness"
+    stiffness_only = True
+
+    def stiffness(self, params: Params) -> np.ndarray:
+        K = np.asarray(self.matrix, dtype=float)
+        if K.shape != (6, 6):
+            raise ValueError(f"matrix: shape {K.shape}, must be 6x6")
+        return K
 
 
 @dataclass(frozen=True)

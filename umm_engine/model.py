@@ -49,10 +49,27 @@ class Model:
     effects: tuple[Effect, ...] = ()
     _p: np.ndarray = field(init=False, repr=False, compare=False)
     _k: np.ndarray = field(init=False, repr=False, compare=False)
+    _K_ext: np.ndarray = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "_p", self.params.vector())
         object.__setattr__(self, "_k", linear_coefficients(self.params))
+        K_ext = np.zeros((6, 6))
+        for e in self.effects:
+            K = e.stiffness(self.params)
+            if K is not None:
+                K_ext = K_ext + np.asarray(K, dtype=float)
+        object.__setattr__(self, "_K_ext", K_ext)
+
+    @property
+    def K_ext(self) -> np.ndarray:
+        """Sum of the effects' constant linear stiffness matrices (6x6), compiled into the kernels."""
+        return self._K_ext
+
+    @property
+    def compiled(self) -> bool:
+        """True when every effect is a constant linear stiffness, so the compiled kernels cover the plant."""
+        return all(e.stiffness_only for e in self.effects)
 
     @property
     def p(self) -> np.ndarray:
@@ -94,8 +111,8 @@ class Model:
         if q_ext is not None:
             ext = ext + q_ext
         dx = np.empty(12)
-        _k.derivative(x, u, ext, _k.SLIDER_FORCE, 0.0, self._p, self._k,
-                      np.empty((6, 6)), np.empty(6), np.empty(6), dx)
+        _k.derivative(x, u, ext, self._K_ext, _k.SLIDER_FORCE, 0.0, self._p, self._k,
+                      np.empty((6, 6)), np.empty((5, 6)), np.empty(6), dx)
         return dx
 
     def rhs_kinematic(self, t: float, x: np.ndarray, u: np.ndarray, slider_acc: float,
@@ -107,8 +124,8 @@ class Model:
         if q_ext is not None:
             ext = ext + q_ext
         dx = np.empty(12)
-        f = _k.derivative(x, u, ext, _k.SLIDER_KINEMATIC, float(slider_acc), self._p, self._k,
-                          np.empty((6, 6)), np.empty(6), np.empty(6), dx)
+        f = _k.derivative(x, u, ext, self._K_ext, _k.SLIDER_KINEMATIC, float(slider_acc), self._p, self._k,
+                          np.empty((6, 6)), np.empty((5, 6)), np.empty(6), dx)
         return dx, f
 
     def mass_matrix(self, q: np.ndarray) -> np.ndarray:
@@ -144,9 +161,12 @@ class Model:
         return float(_k.kinetic_energy(q, dq, self._p) + _k.potential_energy(q, self._p) + elastic)
 
     def jacobians(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Analytic A = df/dx, B = df/du (eq 13) at (x, u), slider force-driven, effects excluded."""
+        """Analytic A = df/dx, B = df/du (eq 13) at (x, u), slider force-driven.
+
+        Includes the effects' linear stiffness (K_ext) but not their nonlinear generalised forces.
+        """
         A = np.empty((12, 12))
         B = np.empty((12, 3))
         _k.jacobians(np.ascontiguousarray(x, dtype=float), np.asarray(u, dtype=float), np.zeros(6),
-                     self._p, self._k, A, B)
+                     self._K_ext, self._p, self._k, A, B)
         return A, B

@@ -1,0 +1,182 @@
+"""`umm`: the one front door — simulate scenarios, list them, analyse operating points and controllers."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+
+CONTROLLERS = ("open-loop", "mpc-i", "mpc-pi", "lqr-i")
+
+
+def _fail(message: str) -> int:
+    print(f"umm: error: {message}", file=sys.stderr)
+    return 2
+
+
+def _simulate_one(scenario, controller_name: str, preset: str, policy: str | None, settings, force: bool):
+    from umm_engine.controllers import make_controller
+    from umm_engine.simulate import run_closed_loop
+
+    nominal = scenario.nominal_model()
+    plant = scenario.plant_model()
+    ctrl = make_controller(controller_name, nominal, scenario.moves[0][1], preset=preset, policy=policy, force=force)
+    return run_closed_loop(plant, nominal, ctrl, scenario.moves, scenario.pulses, settings)
+
+
+def cmd_simulate(args: argparse.Namespace) -> int:
+    from umm_engine import scenarios
+    from umm_engine.metrics import compute_metrics
+    from umm_engine.simulate import SimSettings, SliderDrive
+
+    names = [c.strip() for c in (args.compare or args.controller).split(",") if c.strip()]
+    for n in names:
+        if n not in CONTROLLERS:
+            return _fail(f"--controller/--compare: {n!r} is not a controller; allowed {', '.join(CONTROLLERS)}")
+    try:
+        scenario = scenarios.build(args.scenario)
+        settings = SimSettings(duration=args.duration or scenario.duration, slider=SliderDrive(mode=args.slider),
+                               noise_scale=args.noise, seed=args.seed)
+    except ValueError as exc:
+        return _fail(str(exc))
+    out = Path(args.out)
+    runs, report = {}, {}
+    for i, name in enumerate(names, start=1):
+        if not args.json:
+            print(f"[{i}/{len(names)}] {scenario.name}: {name} ({args.preset}) ...", file=sys.stderr, flush=True)
+        try:
+            run = _simulate_one(scenario, name, args.preset, args.policy, settings, args.force)
+        except (ValueError, RuntimeError) as exc:
+            return _fail(f"{name}: {exc}")
+        runs[name] = run
+        path = out if len(names) == 1 else out.with_name(f"{out.stem}-{name}{out.suffix or '.csv'}")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(run.to_csv())
+        report[name] = {"csv": str(path), **compute_metrics(run)}
+    if args.plot:
+        from umm_cli.plots import plot_runs
+
+        plot_runs(runs, args.plot, f"{scenario.name}: {scenario.description} [preset {args.preset}]")
+    if args.json:
+        doc = report[names[0]] if len(names) == 1 else report
+        print(json.dumps({"scenario": scenario.name, "preset": args.preset, **doc} if len(names) == 1
+                         else {"scenario": scenario.name, "preset": args.preset, "runs": doc}, indent=2))
+    else:
+        from umm_engine.metrics import metrics_summary
+
+        for name, doc in report.items():
+            print(f"== {name}: {doc['csv']}")
+            print(metrics_summary(doc))
+        if args.plot:
+            print(f"plot: {args.plot}")
+    return 0
+
+
+def cmd_scenarios(args: argparse.Namespace) -> int:
+    from umm_engine import scenarios
+
+    rows = []
+    for name in scenarios.names():
+        s = scenarios.build(name)
+        rows.append({"name": name, "description": s.description, "duration": s.duration,
+                     "moves": [list(m) for m in s.moves],
+                     "pulses": [{"t_start": p.t_start, "duration": p.duration, "torque": p.torque,
+                                 "pendulum": p.pendulum} for p in s.pulses],
+                     "load_mass": s.plant.load_mass, "p_mx": s.plant.p_mx, "p_my": s.plant.p_my})
+    if args.json:
+        print(json.dumps(rows, indent=2))
+    else:
+        for r in rows:
+            print(f"{r['name']:22s} {r['description']}")
+    return 0
+
+
+def cmd_analyze(args: argparse.Namespace) -> int:
+    from umm_engine import equilibrium
+    from umm_engine.linearize import linearize, modes, stability
+    from umm_engine.model import Model
+    from umm_engine.params import table1
+
+    model = Model(table1())
+    policy = args.policy or "least-tilt"
+    try:
+        eq = equilibrium.solve(model, args.ps_ref, policy)
+    except ValueError as exc:
+        return _fail(str(exc))
+    lin = linearize(model, eq.x_r, eq.u_r)
+    doc: dict[str, object] = {
+        **eq.as_dict(), "A": lin.A.tolist(), "B": lin.B.tolist(), "C": lin.C.tolist(),
+        "open_loop_stability": stability(lin), "modes": [m.as_dict() for m in modes(lin, model)],
+    }
+    if args.controller:
+        from umm_engine.controllers import analyze_controller
+
+        try:
+            doc["controller"] = analyze_controller(args.controller, model, args.ps_ref, preset=args.preset,
+                                                   policy=args.policy)
+        except ValueError as exc:
+            return _fail(str(exc))
+        doc["spectral_radius"] = doc["controller"]["spectral_radius"]
+        doc["stable"] = doc["controller"]["stable"]
+    if args.json:
+        print(json.dumps(doc, indent=2))
+    else:
+        print(f"p_sr = {eq.p_sr} m, policy {eq.policy.value}: {equilibrium.POLICY_DOC[eq.policy]}")
+        print(f"  theta_r = {math.degrees(eq.theta_r):.3f} deg, alpha_r = {math.degrees(eq.alpha_r):.4f} deg, "
+              f"u_r = {[round(v, 5) for v in eq.u_r]}, residual {eq.residual:.1e}")
+        print(f"  open loop: {doc['open_loop_stability']}")
+        for m in modes(lin, model):
+            print(f"    {m.frequency_hz:8.3f} Hz  zeta {m.damping_ratio:7.3f}  {', '.join(m.states)}")
+        if args.controller:
+            c = doc["controller"]
+            print(f"  {args.controller} ({args.preset}): spectral radius {c['spectral_radius']:.6f} -> "
+                  f"{'stable' if c['stable'] else 'UNSTABLE'}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="umm", description="UMM Operator: model, simulate and control the UMM.")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    sim = sub.add_parser("simulate", help="run a scenario in closed loop; write CSV, PNG and metrics",
+                         description="Run a scenario (see `umm scenarios`) under a controller on the exact model.")
+    sim.add_argument("--scenario", required=True, help="scenario name, e.g. paper-4.1")
+    sim.add_argument("--controller", default="mpc-i", help=f"one of {', '.join(CONTROLLERS)} (default mpc-i)")
+    sim.add_argument("--compare", help="comma-separated controllers run on the same scenario into one figure")
+    sim.add_argument("--preset", default="ours", help="gain preset: ours (default), paper-sim, paper-exp")
+    sim.add_argument("--policy", help="equilibrium policy: paper, least-tilt, plumb (default: the preset's)")
+    sim.add_argument("--duration", type=float, help="seconds (default: the scenario's)")
+    sim.add_argument("--slider", default="force", choices=("force", "stepper"), help="slider drive (default force)")
+    sim.add_argument("--noise", type=float, default=0.0, help="measurement noise scale (0 = off, 1 = typical)")
+    sim.add_argument("--seed", type=int, default=0, help="noise seed")
+    sim.add_argument("--force", action="store_true", help="run a gain set even if its closed loop is unstable")
+    sim.add_argument("--out", required=True, help="run CSV path (with --compare: one file per controller)")
+    sim.add_argument("--plot", help="PNG path for the figure")
+    sim.add_argument("--json", action="store_true", help="print the metrics as one JSON object")
+    sim.set_defaults(func=cmd_simulate)
+
+    sc = sub.add_parser("scenarios", help="list the scenarios", description="List the simulation scenarios.")
+    sc.add_argument("--json", action="store_true", help="print as JSON")
+    sc.set_defaults(func=cmd_scenarios)
+
+    an = sub.add_parser("analyze", help="equilibrium, linearisation, modes and controller stability",
+                        description="Solve the equilibrium at a slider reference, linearise (A, B), list the modes "
+                                    "and, with --controller, the augmented closed-loop spectral radius.")
+    an.add_argument("--ps-ref", type=float, required=True, help="slider reference p_sr, m (|p_sr| <= 0.295)")
+    an.add_argument("--policy", help="paper, least-tilt (default), plumb")
+    an.add_argument("--controller", help=f"one of {', '.join(CONTROLLERS)}")
+    an.add_argument("--preset", default="ours", help="gain preset (default ours)")
+    an.add_argument("--json", action="store_true", help="print as JSON")
+    an.set_defaults(func=cmd_analyze)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    return args.func(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
