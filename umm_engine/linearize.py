@@ -21,6 +21,7 @@ class LinearModel:
     x_r: np.ndarray
     u_r: np.ndarray
     dt: float = 0.0  #: 0 for continuous time, else the sampling period in s
+    state_names: tuple[str, ...] = STATE_NAMES  #: names of the states, (q, dq) pairs interleaved
 
     def ss(self) -> control.StateSpace:
         """As a python-control state-space system."""
@@ -33,14 +34,16 @@ class LinearModel:
         if not dt > 0:
             raise ValueError(f"dt = {dt!r}: must be > 0")
         d = control.sample_system(self.ss(), dt, method="zoh")
-        return LinearModel(np.asarray(d.A), np.asarray(d.B), np.asarray(d.C), self.x_r, self.u_r, dt)
+        return LinearModel(np.asarray(d.A), np.asarray(d.B), np.asarray(d.C), self.x_r, self.u_r, dt,
+                           self.state_names)
 
     def reduced(self, states: slice | list[int], inputs: slice | list[int]) -> LinearModel:
         """The sub-model on some states and inputs (e.g. the 10 platform/pendulum states of eq 25b)."""
         A = self.A[np.ix_(_idx(states, 12), _idx(states, 12))]
         B = self.B[np.ix_(_idx(states, 12), _idx(inputs, 3))]
         C = self.C[:, _idx(states, 12)]
-        return LinearModel(A, B, C, self.x_r[_idx(states, 12)], self.u_r[_idx(inputs, 3)], self.dt)
+        names = tuple(self.state_names[i] for i in _idx(states, 12))
+        return LinearModel(A, B, C, self.x_r[_idx(states, 12)], self.u_r[_idx(inputs, 3)], self.dt, names)
 
 
 def _idx(sel: slice | list[int], n: int) -> list[int]:
@@ -59,7 +62,7 @@ class Mode:
 
     eigenvalue: complex
     frequency_hz: float  #: natural frequency |lambda| / 2 pi
-    damping_ratio: float  #: -Re(lambda) / |lambda| (1 for a real pole, 0 for an undamped/zero pole)
+    damping_ratio: float  #: -Re(lambda) / |lambda| (+-1 for a real pole; 1 for a pole at 0)
     states: tuple[str, ...]  #: the coordinates that move most, largest first
 
     def as_dict(self) -> dict[str, object]:
@@ -71,24 +74,27 @@ def modes(lin: LinearModel, model: Model | None = None, top: int = 2) -> list[Mo
     """Continuous-time modes of A: natural frequency, damping ratio and the coordinates that move.
 
     Participation is the eigenvector's position part weighted by sqrt(M_ii) at x_r when a model is
-    given (each coordinate's share of the mode's kinetic energy), else unweighted.
+    given for the full 12-state model (each coordinate's share of the mode's kinetic energy), else
+    unweighted. A complex pair is reported once (its member with Im > 0); repeated modes all appear.
     """
     if lin.dt:
         raise ValueError("modes: pass the continuous-time model")
     lam, V = np.linalg.eig(lin.A)
-    weights = np.ones(6) if model is None else np.sqrt(np.diag(model.mass_matrix(lin.x_r[0::2])))
+    n_q = lin.A.shape[0] // 2
+    weights = np.ones(n_q)
+    if model is not None and n_q == 6:
+        weights = np.sqrt(np.diag(model.mass_matrix(lin.x_r[0::2])))
+    positions = lin.state_names[0::2]
     out: list[Mode] = []
-    seen: list[complex] = []
-    for i in np.argsort(np.abs(lam)):
+    for i in np.argsort(np.abs(lam), kind="stable"):
         ev = complex(lam[i])
-        if ev.imag < -1e-9 or any(abs(ev - s) < 1e-9 for s in seen):
+        if ev.imag < 0 and abs(ev.imag) > 1e-12 * max(1.0, abs(ev)):
             continue
-        seen.append(ev)
         wn = abs(ev)
         zeta = 1.0 if wn < 1e-12 else -ev.real / wn
         amp = np.abs(V[0::2, i]) * weights
         order = np.argsort(-amp)
-        names = tuple(STATE_NAMES[2 * j] for j in order[:top] if amp[j] > 1e-3 * amp.max())
+        names = tuple(positions[j] for j in order[:top] if amp[j] > 1e-3 * amp.max())
         out.append(Mode(ev, wn / (2 * math.pi), float(zeta), names))
     return out
 

@@ -145,8 +145,9 @@ class Model:
         return _k.linear_forces(np.asarray(q, dtype=float), np.zeros(6), self._k, np.empty(6))
 
     def static_force(self, q: np.ndarray) -> np.ndarray:
-        """G(q) + F_K(q): what the inputs must balance at rest (eq 15-20)."""
-        return self.gravity(q) + self.elastic(q)
+        """G(q) + F_K(q) (+ the effects' linear stiffness): what the inputs must balance at rest (eq 15-20)."""
+        q = np.asarray(q, dtype=float)
+        return self.gravity(q) + self.elastic(q) + self._K_ext @ q
 
     def end_effector(self, x: np.ndarray) -> np.ndarray:
         """End-effector position p_e = [x_e, y_e, z_e] (eq 3c)."""

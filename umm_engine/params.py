@@ -53,10 +53,14 @@ class Params:
     g: float  #: gravity, m/s^2
 
     def __post_init__(self) -> None:
+        for name, n in _TUPLE_LENGTHS.items():
+            value = getattr(self, name)
+            if not isinstance(value, tuple) or len(value) != n:
+                raise ParameterError(f"parameter {name!r} = {value!r}: must be a list of {n} numbers")
         for f in fields(self):
             value = getattr(self, f.name)
             for v in value if isinstance(value, tuple) else (value,):
-                if not isinstance(v, (int, float)) or not math.isfinite(v):
+                if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
                     raise ParameterError(f"parameter {f.name!r} = {value!r}: must be a finite number")
         positive = ("l_fl", "l_fh", "l_bl", "l_bw", "l_bh", "m_m", "m_p", "I_m", "I_p", "I_s",
                     "slider_mass", "travel", "g")
@@ -114,12 +118,14 @@ class Params:
         return out
 
 
+_TUPLE_LENGTHS = {"I_m": 3, "I_s": 3, "r_p01": 3, "r_p02": 3, "r_pc0": 3, "r_s0": 3, "m_p": 2, "I_p": 2}
+
+
 def _coerce(name: str, value: object) -> object:
     if isinstance(value, list):
-        try:
-            return tuple(float(v) for v in value)
-        except (TypeError, ValueError):
-            raise ParameterError(f"parameter {name!r} = {value!r}: must be a list of numbers") from None
+        if any(isinstance(v, bool) or not isinstance(v, (int, float)) for v in value):
+            raise ParameterError(f"parameter {name!r} = {value!r}: must be a list of numbers")
+        return tuple(float(v) for v in value)
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise ParameterError(f"parameter {name!r} = {value!r}: must be a number")
     return float(value)
@@ -137,6 +143,8 @@ def load_params(path: str | Path | None = None) -> Params:
         if not isinstance(section, dict):
             raise ParameterError("parameter file: every value must sit in a [section]")
         for key, value in section.items():
+            if key in flat:
+                raise ParameterError(f"parameter {key!r} is given twice in the parameter file")
             flat[key] = _coerce(key, value)
     names = {f.name for f in fields(Params)}
     unknown = sorted(set(flat) - names)
@@ -145,11 +153,6 @@ def load_params(path: str | Path | None = None) -> Params:
         raise ParameterError(f"unknown parameter(s) {unknown}; allowed: {sorted(names)}")
     if missing:
         raise ParameterError(f"missing parameter(s) {missing}")
-    for name in ("I_m", "I_s", "r_p01", "r_p02", "r_pc0", "r_s0", "m_p", "I_p"):
-        expected = 2 if name in ("m_p", "I_p") else 3
-        value = flat[name]
-        if not isinstance(value, tuple) or len(value) != expected:
-            raise ParameterError(f"parameter {name!r} = {value!r}: must be a list of {expected} numbers")
     return Params(**flat)  # type: ignore[arg-type]
 
 

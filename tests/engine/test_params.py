@@ -217,10 +217,6 @@ def test_wrong_list_length_in_toml_raises(tmp_path, toml_text: str, key: str, to
     assert key in msg and ("3 numbers" in msg or "2 numbers" in msg), msg
 
 
-@pytest.mark.xfail(strict=True, raises=(KeyError, ValueError),
-                   reason="ENGINE BUG: Params.__post_init__ does not check tuple lengths; a wrong-length "
-                          "I_m/m_p passed to Params(...) or Params.replace is accepted and fails later "
-                          "in Params.vector() with KeyError/ValueError instead of ParameterError")
 @pytest.mark.parametrize(("field", "value"), [("I_m", (0.1, 0.2)), ("m_p", (0.64,))])
 def test_wrong_list_length_in_constructor_raises(params: Params, field: str, value: tuple) -> None:
     try:

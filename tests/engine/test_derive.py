@@ -1,0 +1,243 @@
+"""The symbolic derivation, the generated code and the compiled kernels agree (umm_engine/derive.py)."""
+
+from __future__ import annotations
+
+import zlib
+
+import numpy as np
+import pytest
+
+sp = pytest.importorskip("sympy")
+
+from umm_engine import _generated as gen  # noqa: E402
+from umm_engine import _kernels as kern  # noqa: E402
+from umm_engine import derive  # noqa: E402
+from umm_engine.model import Model, linear_coefficients  # noqa: E402
+from umm_engine.params import table1  # noqa: E402
+
+N_SAMPLES = 8
+
+
+@pytest.fixture(scope="module")
+def sym() -> dict:
+    return derive.derive()  # cached; ~8 s
+
+
+def _random_case(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """A random state, a random vector a and random (not Table 1) parameters, every entry nonzero."""
+    q = np.concatenate([rng.uniform(-0.1, 0.1, 1), rng.uniform(-np.pi, np.pi, 4), rng.uniform(-0.3, 0.3, 1)])
+    dq = rng.uniform(-3.0, 3.0, 6)
+    a = rng.uniform(-5.0, 5.0, 6)
+    p = table1().vector() * rng.uniform(0.5, 1.5, len(gen.PARAM_NAMES))
+    # Table 1 has zero offsets (z_p0k, x_pc0, z_pc0, x_s0, z_s0, p_mx, p_my); make them generic.
+    for name in ("r_p01_z", "r_p02_z", "r_pc0_x", "r_pc0_z", "r_s0_x", "r_s0_z", "p_mx", "p_my"):
+        p[gen.PARAM_NAMES.index(name)] = rng.uniform(-0.1, 0.1)
+    return q, dq, a, p
+
+
+@pytest.fixture(scope="module")
+def lambdified(sym: dict) -> dict:
+    args = [*sym["q"], *sym["dq"], *sym["a"], *(sym["P"][n] for n in derive.PARAM_NAMES)]
+    keys = ("kinetic", "potential", "M", "C", "G", "p_e", "dMa_dq", "dC_dq", "dC_ddq", "dG_dq")
+    return {k: sp.lambdify(args, sym[k], modules="numpy", cse=True) for k in keys}
+
+
+def _lam(lambdified: dict, key: str, q, dq, a, p) -> np.ndarray:
+    return np.asarray(lambdified[key](*q, *dq, *a, *p), dtype=float)
+
+
+def test_symbolic_model_parameter_names_match_generated() -> None:
+    assert derive.PARAM_NAMES == gen.PARAM_NAMES
+    assert derive.Q_NAMES == gen.Q_NAMES
+
+
+def test_symbolic_mass_matrix_is_hessian_of_kinetic_energy(sym: dict) -> None:
+    """KE is exactly quadratic in dq: KE == 1/2 dq' M dq symbolically (checked at a random point)."""
+    rng = np.random.default_rng(7)
+    q, dq, _, p = _random_case(rng)
+    subs = dict(zip(sym["q"], q, strict=True)) | dict(zip(sym["dq"], dq, strict=True))
+    subs |= {sym["P"][n]: v for n, v in zip(derive.PARAM_NAMES, p, strict=True)}
+    ke = float(sym["kinetic"].xreplace(subs))
+    M = np.array(sym["M"].xreplace(subs), dtype=float)
+    assert ke == pytest.approx(0.5 * dq @ M @ dq, rel=1e-12)
+
+
+def test_committed_generated_file_equals_generate() -> None:
+    """_generated.py is exactly what `python -m umm_engine.derive` writes (slow: ~20 s)."""
+    assert derive.generated_path().read_text() == derive.generate()
+
+
+@pytest.mark.parametrize(
+    ("name", "key", "args"),
+    [
+        ("kinetic_energy", "kinetic", ("q", "dq", "p")),
+        ("potential_energy", "potential", ("q", "p")),
+        ("mass_matrix", "M", ("q", "p")),
+        ("coriolis", "C", ("q", "dq", "p")),
+        ("gravity", "G", ("q", "p")),
+        ("end_effector", "p_e", ("q", "p")),
+        ("d_mass_a", "dMa_dq", ("q", "a", "p")),
+        ("d_coriolis_dq", "dC_dq", ("q", "dq", "p")),
+        ("d_coriolis_ddq", "dC_ddq", ("q", "dq", "p")),
+        ("d_gravity_dq", "dG_dq", ("q", "p")),
+    ],
+)
+def test_generated_function_matches_sympy(lambdified: dict, name: str, key: str, args: tuple) -> None:
+    rng = np.random.default_rng(zlib.crc32(name.encode()))
+    fn = getattr(gen, name)
+    for _ in range(N_SAMPLES):
+        q, dq, a, p = _random_case(rng)
+        values = {"q": q, "dq": dq, "a": a, "p": p}
+        want = _lam(lambdified, key, q, dq, a, p)
+        call = [values[n] for n in args]
+        if want.ndim == 0:
+            got = np.asarray(fn(*call))
+        else:
+            shape = want.shape if want.shape[-1] != 1 else (want.shape[0],)
+            want = want.reshape(shape)
+            got = fn(*call, np.full(shape, np.nan))
+        scale = max(np.max(np.abs(want)), 1e-300)
+        err = np.max(np.abs(got - want)) / scale
+        assert err < 1e-12, f"{name}: relative error {err:.2e}"
+
+
+# ---------------------------------------------------------------- compiled kernels vs .py_func
+
+
+_GEN_KERNELS = [
+    ("kinetic_energy", ("q", "dq", "p"), None),
+    ("potential_energy", ("q", "p"), None),
+    ("mass_matrix", ("q", "p"), (6, 6)),
+    ("coriolis", ("q", "dq", "p"), (6,)),
+    ("gravity", ("q", "p"), (6,)),
+    ("end_effector", ("q", "p"), (3,)),
+    ("d_mass_a", ("q", "a", "p"), (6, 6)),
+    ("d_coriolis_dq", ("q", "dq", "p"), (6, 6)),
+    ("d_coriolis_ddq", ("q", "dq", "p"), (6, 6)),
+    ("d_gravity_dq", ("q", "p"), (6, 6)),
+]
+
+
+@pytest.mark.parametrize(("name", "args", "shape"), _GEN_KERNELS)
+def test_generated_kernel_jit_matches_py_func(name: str, args: tuple, shape: tuple | None) -> None:
+    rng = np.random.default_rng(11)
+    kernel = getattr(kern, name)
+    for _ in range(N_SAMPLES):
+        q, dq, a, p = _random_case(rng)
+        values = {"q": q, "dq": dq, "a": a, "p": p}
+        call = [values[n] for n in args]
+        if shape is None:
+            got, want = kernel(*call), kernel.py_func(*call)
+        else:
+            got, want = kernel(*call, np.empty(shape)), kernel.py_func(*call, np.empty(shape))
+        np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12 * np.max(np.abs(want)))
+
+
+def _random_state(rng: np.random.Generator) -> np.ndarray:
+    q, dq, _, _ = _random_case(rng)
+    x = np.empty(12)
+    x[0::2], x[1::2] = q, dq
+    return x
+
+
+@pytest.fixture(scope="module")
+def model() -> Model:
+    return Model(table1())
+
+
+@pytest.mark.parametrize("jit", [True, False])
+def test_dynamics_matches_mass_matrix_coriolis_gravity(jit: bool) -> None:
+    """The fused hot-path function `dynamics` gives M and h = C + G exactly as the separate ones."""
+    fn = kern.dynamics if jit else kern.dynamics.py_func
+    rng = np.random.default_rng(12)
+    for _ in range(N_SAMPLES):
+        q, dq, _, p = _random_case(rng)
+        M, h = np.full((6, 6), np.nan), np.full(6, np.nan)
+        fn(q, dq, p, M, h)
+        M_ref = gen.mass_matrix(q, p, np.empty((6, 6)))
+        h_ref = gen.coriolis(q, dq, p, np.empty(6)) + gen.gravity(q, p, np.empty(6))
+        np.testing.assert_allclose(M, M_ref, rtol=1e-12, atol=1e-13 * np.abs(M_ref).max())
+        np.testing.assert_allclose(h, h_ref, rtol=1e-11, atol=1e-12 * np.abs(h_ref).max())
+        assert np.array_equal(M, M.T)
+
+
+def test_linear_forces_jit_matches_py_func(model: Model) -> None:
+    rng = np.random.default_rng(3)
+    for _ in range(N_SAMPLES):
+        q, dq = rng.normal(size=6), rng.normal(size=6)
+        np.testing.assert_allclose(kern.linear_forces(q, dq, model.k, np.empty(6)),
+                                   kern.linear_forces.py_func(q, dq, model.k, np.empty(6)), rtol=1e-14)
+
+
+def test_cholesky_solve_jit_matches_py_func_and_numpy() -> None:
+    rng = np.random.default_rng(4)
+    for n in (5, 6):
+        L = rng.normal(size=(n, n))
+        a = L @ L.T + n * np.eye(n)
+        b = rng.normal(size=n)
+        got = kern._cholesky_solve(a.copy(), b, n, np.empty(n))
+        ref = kern._cholesky_solve.py_func(a.copy(), b, n, np.empty(n))
+        np.testing.assert_allclose(got, ref, rtol=1e-12)
+        np.testing.assert_allclose(got, np.linalg.solve(a, b), rtol=1e-10)
+
+
+@pytest.mark.parametrize("mode", [kern.SLIDER_FORCE, kern.SLIDER_KINEMATIC])
+def test_derivative_jit_matches_py_func(model: Model, mode: int) -> None:
+    rng = np.random.default_rng(5 + mode)
+    K_ext = np.zeros((6, 6))
+    for _ in range(N_SAMPLES):
+        x = _random_state(rng)
+        u = rng.uniform(-3, 3, 3)
+        q_ext = rng.uniform(-1, 1, 6)
+        acc = rng.uniform(-2, 2)
+        outs = []
+        for fn in (kern.derivative, kern.derivative.py_func):
+            dx = np.empty(12)
+            f = fn(x, u, q_ext, K_ext, mode, acc, model.p, model.k,
+                   np.empty((6, 6)), np.empty((5, 6)), np.empty(6), dx)
+            outs.append((dx, f))
+        np.testing.assert_allclose(outs[0][0], outs[1][0], rtol=1e-11, atol=1e-11)
+        assert outs[0][1] == pytest.approx(outs[1][1], rel=1e-11, abs=1e-11)
+
+
+def test_jacobians_jit_matches_py_func(model: Model) -> None:
+    rng = np.random.default_rng(6)
+    for _ in range(N_SAMPLES):
+        x = _random_state(rng)
+        u = rng.uniform(-3, 3, 3)
+        res = []
+        for fn in (kern.jacobians, kern.jacobians.py_func):
+            A, B = np.empty((12, 12)), np.empty((12, 3))
+            fn(x, u, np.zeros(6), np.zeros((6, 6)), model.p, model.k, A, B)
+            res.append((A, B))
+        np.testing.assert_allclose(res[0][0], res[1][0], rtol=1e-10, atol=1e-10 * np.abs(res[1][0]).max())
+        np.testing.assert_allclose(res[0][1], res[1][1], rtol=1e-10, atol=1e-12)
+
+
+@pytest.mark.parametrize("mode", [kern.SLIDER_FORCE, kern.SLIDER_KINEMATIC])
+def test_rk4_jit_matches_py_func(model: Model, mode: int) -> None:
+    rng = np.random.default_rng(8)
+    x0 = _random_state(rng) * 0.1
+    u = np.array([0.2, -0.1, 1.0])
+    out = []
+    for fn in (kern.rk4, kern.rk4.py_func):
+        x = x0.copy()
+        f = fn(x, u, np.zeros(6), np.zeros((6, 6)), mode, 0.1, 0.05, 2.0, model.p, model.k, 1e-3, 20)
+        out.append((x, f))
+    np.testing.assert_allclose(out[0][0], out[1][0], rtol=1e-11, atol=1e-12)
+    assert out[0][1] == pytest.approx(out[1][1], rel=1e-10, abs=1e-12)
+
+
+def test_stepper_acceleration_jit_matches_py_func() -> None:
+    for args in [(0.0, 0.3, 0.05, 2.0), (0.3, 0.0, 0.05, 2.0), (0.1, 0.12, 0.05, 2.0)]:
+        assert kern.stepper_acceleration(*args) == kern.stepper_acceleration.py_func(*args)
+    assert kern.stepper_acceleration(0.0, 0.3, 0.05, 2.0) == 2.0  # saturates at a_max
+    assert kern.stepper_acceleration(0.3, 0.0, 0.05, 2.0) == -2.0
+    assert kern.stepper_acceleration(0.1, 0.12, 0.05, 2.0) == pytest.approx(0.4)  # (v_cmd - v)/tau
+
+
+def test_linear_coefficients_order(model: Model) -> None:
+    p = model.params
+    np.testing.assert_array_equal(
+        linear_coefficients(p),
+        [p.K_z, p.K_a, p.K_b, p.K_za, p.B_z, p.B_a, p.B_b, p.B_p, p.B_s + p.mu_fs * p.m_s * p.g])
