@@ -22,6 +22,8 @@ def _simulate_one(scenario, controller_name: str, preset: str, policy: str | Non
 
     nominal = scenario.nominal_model()
     plant = scenario.plant_model()
+    if controller_name == "open-loop":
+        policy = None  # passive pendulums: only the plumb equilibrium exists
     ctrl = make_controller(controller_name, nominal, scenario.moves[0][1], preset=preset, policy=policy, force=force)
     return run_closed_loop(plant, nominal, ctrl, scenario.moves, scenario.pulses, settings)
 

@@ -9,14 +9,14 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from enum import Enum
+from enum import StrEnum
 
 import numpy as np
 
 from umm_engine.model import Model
 
 
-class Policy(str, Enum):
+class Policy(StrEnum):
     """How the pendulum reference angle is chosen for a slider position."""
 
     #: The paper's printed result: theta = asin(-m_s p_sr / (2 m_p g y_pc0)) -> -30.45 deg at -0.15 m.

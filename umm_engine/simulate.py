@@ -72,15 +72,24 @@ class SimSettings:
 
     @property
     def n_samples(self) -> int:
-        return int(round(self.duration / self.Ts))
+        return round(self.duration / self.Ts)
 
     @property
     def substeps(self) -> int:
-        return int(round(self.Ts / self.dt))
+        return round(self.Ts / self.dt)
 
 
 class SimulationDiverged(RuntimeError):
-    """The plant state became non-finite (an unstable loop run with force=True)."""
+    """The plant left the physical envelope (non-finite state, or the slider past its travel).
+
+    Seen with unstable gain sets run with force=True: saturation keeps the inputs bounded, so the
+    symptom is usually the slider running off its rail rather than a numerical blow-up.
+    """
+
+
+#: How far past |p_s| = travel the slider may go before a run is stopped, m (the rail's end stops).
+TRAVEL_MARGIN = 0.01
+_OK, _NONFINITE, _OFF_TRAVEL = 0, 1, 2
 
 
 def disturbance_table(pulses: tuple[Pulse, ...], n: int, Ts: float) -> np.ndarray:
@@ -107,9 +116,9 @@ def _stack(laws: list[AffineLaw]) -> tuple[np.ndarray, ...]:
 
 @numba.njit(cache=True, nogil=True)
 def _fast_loop(x0, law_index, x_r, u_r, r, Kx, Kz, Ke, u_min, u_max, anti_windup, dist, noise,
-               mode, tau_v, a_max, v_max, drive_a, drive_b, p, k, K_ext, dt, n_sub,
+               mode, tau_v, a_max, v_max, drive_a, drive_b, p, k, K_ext, dt, n_sub, p_s_limit,
                out_x, out_u, out_cmd, out_v, out_ref):
-    """The closed loop of `_generic_loop`, compiled; returns the number of samples completed."""
+    """The closed loop of `_generic_loop`, compiled; returns (samples completed, status)."""
     n = law_index.shape[0]
     x = x0.copy()
     z = np.zeros(3)
@@ -162,8 +171,10 @@ def _fast_loop(x0, law_index, x_r, u_r, r, Kx, Kz, Ke, u_min, u_max, anti_windup
         out_ref[s, 2] = r[j, 1]
         for i in range(12):
             if not np.isfinite(x[i]):
-                return s + 1
-    return n
+                return s + 1, _NONFINITE
+        if abs(x[10]) > p_s_limit:
+            return s + 1, _OFF_TRAVEL
+    return n, _OK
 
 
 def _drive_coefficients(nominal: Model, settings: SimSettings) -> tuple[float, float]:
@@ -207,16 +218,19 @@ def run_closed_loop(plant: Model, nominal: Model, controller, moves: tuple[tuple
     out_cmd = np.zeros((n, 3))
     out_v = np.full(n, np.nan)
     out_ref = np.zeros((n, 3))
+    p_s_limit = plant.params.travel + TRAVEL_MARGIN
     if use_fast:
-        done = _fast_loop(x0, law_index, *_stack(laws), settings.anti_windup, dist, noise, mode,
-                          settings.slider.tau_v, settings.slider.a_max, settings.slider.v_max, drive_a, drive_b,
-                          plant.p, plant.k, plant.K_ext, settings.dt, settings.substeps,
-                          out_x, out_u, out_cmd, out_v, out_ref)
+        done, status = _fast_loop(x0, law_index, *_stack(laws), settings.anti_windup, dist, noise, mode,
+                                  settings.slider.tau_v, settings.slider.a_max, settings.slider.v_max, drive_a,
+                                  drive_b, plant.p, plant.k, plant.K_ext, settings.dt, settings.substeps, p_s_limit,
+                                  out_x, out_u, out_cmd, out_v, out_ref)
     else:
-        done = _generic_loop(plant, controller, moves, law_index, x0, dist, noise, mode, settings,
-                             drive_a, drive_b, out_x, out_u, out_cmd, out_v, out_ref)
-    if done < n or not np.all(np.isfinite(out_x)):
-        raise SimulationDiverged(f"the plant state diverged at t = {t[done - 1]:.2f} s")
+        done, status = _generic_loop(plant, controller, moves, law_index, x0, dist, noise, mode, settings,
+                                     drive_a, drive_b, p_s_limit, out_x, out_u, out_cmd, out_v, out_ref)
+    if status == _NONFINITE:
+        raise SimulationDiverged(f"the plant state became non-finite at t = {t[done - 1]:.2f} s")
+    if status == _OFF_TRAVEL:
+        raise SimulationDiverged(f"the slider left its travel (|p_s| > {p_s_limit:.3f} m) at t = {t[done - 1]:.2f} s")
     p_e = np.array([plant.end_effector(x) for x in out_x])
     u_min, u_max = laws[0].u_min.copy(), laws[0].u_max.copy()
     return Run(t=t, x=out_x, u=out_u, ref=out_ref, p_e=p_e, u_cmd=out_cmd, tau_d=dist, v_cmd=out_v,
@@ -226,7 +240,7 @@ def run_closed_loop(plant: Model, nominal: Model, controller, moves: tuple[tuple
 
 
 def _generic_loop(plant: Model, controller, moves, law_index, x0, dist, noise, mode, settings,
-                  drive_a, drive_b, out_x, out_u, out_cmd, out_v, out_ref) -> int:
+                  drive_a, drive_b, p_s_limit, out_x, out_u, out_cmd, out_v, out_ref) -> tuple[int, int]:
     """Reference path: `controller.step()` each sample, the plant (with any effects) by RK4."""
     x = x0.copy()
     current = 0
@@ -252,8 +266,10 @@ def _generic_loop(plant: Model, controller, moves, law_index, x0, dist, noise, m
         law = controller.law
         out_ref[s] = (law.r[2], law.r[0], law.r[1])
         if not np.all(np.isfinite(x)):
-            return s + 1
-    return len(law_index)
+            return s + 1, _NONFINITE
+        if abs(x[10]) > p_s_limit:
+            return s + 1, _OFF_TRAVEL
+    return len(law_index), _OK
 
 
 def _rk4_python(plant: Model, t: float, x: np.ndarray, u: np.ndarray, dt: float, mode: int,

@@ -1,0 +1,84 @@
+"""The `umm` command, run as a real subprocess the way users and scripts run it."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from umm_engine.run import CSV_COLUMNS, read_csv_columns
+
+
+def _umm(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
+    exe = shutil.which("umm", path=str(Path(sys.executable).parent))
+    cmd = [exe] if exe else [sys.executable, "-m", "umm_cli.main"]
+    return subprocess.run([*cmd, *args], capture_output=True, text=True, timeout=300, cwd=cwd)
+
+
+@pytest.mark.parametrize("command", [[], ["simulate"], ["scenarios"], ["analyze"]])
+def test_every_command_has_help(command: list[str]) -> None:
+    res = _umm(*command, "--help")
+    assert res.returncode == 0, res.stderr
+    assert "usage: umm" in res.stdout
+
+
+def test_scenarios_lists_all_paper_scenarios() -> None:
+    res = _umm("scenarios", "--json")
+    assert res.returncode == 0, res.stderr
+    names = [s["name"] for s in json.loads(res.stdout)]
+    assert names == ["paper-4.1", "paper-4.3-load2", "paper-4.3-pos1", "paper-4.3-pos2",
+                     "paper-4.3-load2-pos1", "paper-4.3-load2-pos2", "pick-place"]
+
+
+def test_simulate_writes_csv_plot_and_json_metrics(tmp_path: Path) -> None:
+    out, png = tmp_path / "run.csv", tmp_path / "run.png"
+    res = _umm("simulate", "--scenario", "paper-4.1", "--controller", "mpc-i", "--duration", "2",
+               "--out", str(out), "--plot", str(png), "--json")
+    assert res.returncode == 0, res.stderr
+    doc = json.loads(res.stdout)
+    assert doc["scenario"] == "paper-4.1" and "iae" in doc and "moves" in doc
+    cols = read_csv_columns(out.read_text())
+    assert tuple(cols)[: len(CSV_COLUMNS)] == CSV_COLUMNS and len(cols["t"]) == 200
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 20_000
+
+
+def test_compare_runs_each_controller_into_one_figure(tmp_path: Path) -> None:
+    res = _umm("simulate", "--scenario", "paper-4.1", "--compare", "open-loop,mpc-i,mpc-pi", "--duration", "1",
+               "--out", str(tmp_path / "cmp.csv"), "--plot", str(tmp_path / "cmp.png"), "--json")
+    assert res.returncode == 0, res.stderr
+    doc = json.loads(res.stdout)
+    assert set(doc["runs"]) == {"open-loop", "mpc-i", "mpc-pi"}
+    for name in doc["runs"]:
+        assert (tmp_path / f"cmp-{name}.csv").exists()
+    assert (tmp_path / "cmp.png").exists()
+
+
+def test_analyze_prints_equilibrium_matrices_modes_and_stability() -> None:
+    res = _umm("analyze", "--ps-ref", "-0.15", "--policy", "paper", "--controller", "mpc-i", "--preset", "ours",
+               "--json")
+    assert res.returncode == 0, res.stderr
+    doc = json.loads(res.stdout)
+    for key in ("x_r", "u_r", "alpha_r", "theta_r", "A", "B", "modes", "spectral_radius", "stable"):
+        assert key in doc, key
+    assert abs(doc["theta_r_deg"] + 30.45) < 0.01
+    assert len(doc["A"]) == 12 and len(doc["A"][0]) == 12 and len(doc["B"][0]) == 3
+    assert doc["stable"] is True and doc["spectral_radius"] < 1
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["analyze", "--ps-ref", "0.4"], "p_sr"),
+    (["analyze", "--ps-ref", "0.1", "--policy", "tallest"], "policy"),
+    (["simulate", "--scenario", "paper-4.1", "--controller", "pid", "--out", "x.csv"], "controller"),
+    (["simulate", "--scenario", "nope", "--out", "x.csv"], "scenario"),
+    (["simulate", "--scenario", "paper-4.1", "--duration", "-3", "--out", "x.csv"], "duration"),
+    (["simulate", "--scenario", "paper-4.1", "--preset", "fastest", "--out", "x.csv"], "preset"),
+])
+def test_bad_input_is_a_clear_error(args: list[str], needle: str, tmp_path: Path) -> None:
+    res = _umm(*args, cwd=tmp_path)
+    assert res.returncode == 2
+    assert needle in res.stderr and "Traceback" not in res.stderr
+    assert not (tmp_path / "x.csv").exists()
