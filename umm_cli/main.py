@@ -127,7 +127,7 @@ def cmd_analyze(args: argparse.Namespace) -> int:
     else:
         print(f"p_sr = {eq.p_sr} m, policy {eq.policy.value}: {equilibrium.POLICY_DOC[eq.policy]}")
         print(f"  theta_r = {math.degrees(eq.theta_r):.3f} deg, alpha_r = {math.degrees(eq.alpha_r):.4f} deg, "
-              f"u_r = {[round(v, 5) for v in eq.u_r]}, residual {eq.residual:.1e}")
+              f"u_r = {[round(float(v), 5) for v in eq.u_r]}, residual {eq.residual:.1e}")
         print(f"  open loop: {doc['open_loop_stability']}")
         for m in modes(lin, model):
             print(f"    {m.frequency_hz:8.3f} Hz  zeta {m.damping_ratio:7.3f}  {', '.join(m.states)}")
