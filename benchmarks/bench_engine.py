@@ -50,9 +50,12 @@ def main() -> None:
     import numba
 
     @numba.njit
-    def _rhs_loop(n):
+    def _loop(n, x, u, zeros6, K0, p, k, wm, wv, ddq, dx):
         for _ in range(n):
-            K.derivative(x, u, zeros6, K0, 0, 0.0, model.p, model.k, wm, wv, ddq, dx)
+            K.derivative(x, u, zeros6, K0, 0, 0.0, p, k, wm, wv, ddq, dx)
+
+    def _rhs_loop(n):
+        _loop(n, x, u, zeros6, K0, model.p, model.k, wm, wv, ddq, dx)
 
     figures: dict[str, object] = {
         "machine": f"{platform.node()} {platform.machine()} {platform.processor() or ''} cpus={os.cpu_count()}",
