@@ -1,0 +1,208 @@
+"""PNG figures of the model lab: model vs measurement, the ledger's falling error, the diagnosis.
+
+All three draw with matplotlib's Agg backend (no display needed), create the target's directory and
+return the path written. Lengths are drawn in mm and angles in degrees (the data are in m and rad).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from umm_engine.compare import CHANNEL_UNITS, CompareReport
+
+_DISPLAY = {"m": (1e3, "mm"), "rad": (180.0 / math.pi, "deg"), "m/s": (1e3, "mm/s")}
+
+
+def _pyplot() -> Any:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _display(channel: str) -> tuple[float, str]:
+    """Scale from SI to the drawn unit, and that unit's name."""
+    unit = CHANNEL_UNITS.get(channel, "")
+    return _DISPLAY.get(unit, (1.0, unit))
+
+
+def _save(fig: Any, path: str | Path, plt: Any) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def plot_compare(t: np.ndarray, measured: Mapping[str, np.ndarray], predicted: Mapping[str, np.ndarray],
+                 report: CompareReport, path: str | Path, title: str = "") -> Path:
+    """One row per channel of the report: measured vs model, residual (worst windows shaded), residual PSD.
+
+    The PSD panel marks the model's modes (dotted grey lines, `report.modes_hz`) and the residual's
+    peak (red triangle) with the nearest mode's distance in the legend.
+    """
+    plt = _pyplot()
+    t = np.asarray(t, dtype=float)
+    names = [k for k in report.channels if k in measured and k in predicted]
+    if not names:
+        raise ValueError(f"plot_compare: no channel of the report {list(report.channels)} in the data")
+    fig, axes = plt.subplots(len(names), 3, figsize=(16, 2.5 * len(names) + 1.2), squeeze=False,
+                             gridspec_kw={"width_ratios": [2.2, 2.2, 1.3]})
+    for row, name in zip(axes, names, strict=True):
+        ch = report.channels[name]
+        scale, unit = _display(name)
+        y = np.asarray(measured[name], dtype=float) * scale
+        yh = np.asarray(predicted[name], dtype=float) * scale
+        ax = row[0]
+        ax.plot(t, y, color="k", lw=0.9, label="measured")
+        ax.plot(t, yh, color="C1", lw=0.9, alpha=0.9, label="model")
+        ax.set_ylabel(f"{name} [{unit}]" if unit else name)
+        ax.set_title(f"{name}: fit {ch.fit_percent:.1f} %, NRMSE {ch.nrmse:.3f}", fontsize=9)
+        ax.legend(loc="upper right", fontsize=7)
+        ax = row[1]
+        ax.plot(t, y - yh, color="C3", lw=0.7)
+        for i, w in enumerate(report.windows):
+            ax.axvspan(w.start_s, w.end_s, color="C0", alpha=0.12 if w.channel != name else 0.25, lw=0,
+                       label="worst windows" if i == 0 else None)
+        ax.axhline(0, color="grey", lw=0.5)
+        ax.set_ylabel(f"residual [{unit}]" if unit else "residual")
+        ax.set_title(f"residual y - y_hat: RMS {ch.rms * scale:.3g}, peak {ch.peak * scale:.3g} {unit}; "
+                     f"{ch.whiteness.verdict.split(';')[0]}", fontsize=9)
+        if report.windows:
+            ax.legend(loc="upper right", fontsize=7)
+        ax = row[2]
+        s = ch.spectrum
+        f, p = np.asarray(s.freqs), np.asarray(s.psd) * scale**2
+        keep = f > 0
+        if np.any(p[keep] > 0):
+            ax.semilogy(f[keep], p[keep], color="C3", lw=0.8)
+        else:
+            ax.plot(f[keep], p[keep], color="C3", lw=0.8)
+        for i, m in enumerate(report.modes_hz):
+            ax.axvline(m, color="grey", ls=":", lw=1.0, label="model modes" if i == 0 else None)
+        if math.isfinite(s.peak_hz):
+            pk = float(np.interp(s.peak_hz, f, p))
+            label = f"peak {s.peak_hz:.2f} Hz"
+            if s.nearest_mode_hz is not None and s.mode_distance_percent is not None:
+                label += f" (mode {s.nearest_mode_hz:.2f} Hz, {s.mode_distance_percent:.0f} % off)"
+            ax.plot([s.peak_hz], [pk], "v", color="red", ms=6, label=label)
+        ax.set_xlim(0, min(float(f[-1]) if f.size else 1.0, max(15.0, 1.5 * max(report.modes_hz, default=0.0))))
+        ax.set_ylabel(f"PSD [{unit}²/Hz]" if unit else "PSD [1/Hz]")
+        ax.set_title("residual spectrum (Welch)", fontsize=9)
+        ax.legend(loc="upper right", fontsize=7)
+    for ax in axes.flat:
+        ax.grid(alpha=0.3)
+    axes[-1, 0].set_xlabel("t [s]")
+    axes[-1, 1].set_xlabel("t [s]")
+    axes[-1, 2].set_xlabel("f [Hz]")
+    head = f"mean NRMSE {report.mean_nrmse:.4f} (fit {report.mean_fit_percent:.1f} %)"
+    fig.suptitle(f"{title}   {head}" if title else f"Model vs measurement: {head}")
+    fig.tight_layout()
+    return _save(fig, path, plt)
+
+
+def _entry(e: object) -> dict[str, Any]:
+    d = e.as_dict() if hasattr(e, "as_dict") else dict(e)  # type: ignore[call-overload]
+    if "channel_nrmse" not in d:
+        d["channel_nrmse"] = {k: 1.0 - v / 100.0 for k, v in (d.get("fit_percent") or {}).items() if v is not None}
+    return d
+
+
+def plot_ledger(history: Sequence[object], path: str | Path, title: str = "",
+                noise_floor: float | None = None) -> Path:
+    """The error falling version by version: mean NRMSE (thick) and each channel's (thin), log scale.
+
+    history: `Ledger.history(dataset)` entries (or their `as_dict()`), in order. Each tick names the
+    version and the effects it added to its parent. noise_floor: an NRMSE to draw as a dashed line.
+    """
+    plt = _pyplot()
+    entries = [_entry(e) for e in history]
+    fig, ax = plt.subplots(figsize=(max(6.0, 1.3 * len(entries) + 3), 4.8))
+    if not entries:
+        ax.text(0.5, 0.5, "no evaluations in the ledger yet", ha="center", va="center", transform=ax.transAxes)
+        ax.set_axis_off()
+        fig.suptitle(title or "Model ledger")
+        return _save(fig, path, plt)
+    x = np.arange(len(entries))
+    channels: list[str] = []
+    for e in entries:
+        channels += [k for k in e["channel_nrmse"] if k not in channels]
+    values = [v for e in entries for v in [e.get("nrmse"), *e["channel_nrmse"].values()]
+              if isinstance(v, int | float) and math.isfinite(v)]
+    log = bool(values) and min(values) > 0
+    for i, ch in enumerate(channels):
+        y = [e["channel_nrmse"].get(ch, math.nan) for e in entries]
+        y = [v if isinstance(v, int | float) else math.nan for v in y]
+        ax.plot(x, y, "o-", color=f"C{i % 10}", lw=1.0, ms=4, alpha=0.8, label=ch)
+    mean = [e.get("nrmse") if isinstance(e.get("nrmse"), int | float) else math.nan for e in entries]
+    ax.plot(x, mean, "s-", color="k", lw=2.4, ms=6, label="mean")
+    for xi, m in zip(x, mean, strict=True):
+        if math.isfinite(m):
+            ax.annotate(f"{m:.3g}", (xi, m), textcoords="offset points", xytext=(0, 7), ha="center", fontsize=8)
+    if noise_floor is not None and noise_floor > 0:
+        ax.axhline(noise_floor, color="grey", ls="--", lw=1.0, label=f"noise floor {noise_floor:.3g}")
+    effects = {e["version"]: list(e.get("effects") or []) for e in entries}
+    labels = []
+    for e in entries:
+        before = effects.get(e.get("parent"), []) if e.get("parent") in effects else []
+        added = [n for n in e.get("effects") or [] if n not in before]
+        labels.append(e["version"] + "".join(f"\n+{n}" for n in added))
+    ax.set_xticks(x, labels, fontsize=8)
+    if log:
+        ax.set_yscale("log")
+    ax.set_xlabel("model version (+ effects added to its parent)")
+    ax.set_ylabel("NRMSE ||y - y_hat|| / ||y - mean(y)|| [-]")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(loc="best", fontsize=8)
+    ax.set_title(title or "Model ledger: error version by version")
+    fig.tight_layout()
+    return _save(fig, path, plt)
+
+
+def plot_diagnosis(candidates: Sequence[Mapping[str, Any]], path: str | Path, title: str = "",
+                   baseline_nrmse: float | None = None) -> Path:
+    """Bar chart of each candidate effect's NRMSE improvement over the baseline, best at the top.
+
+    candidates: dicts {effect, nrmse, improvement_percent, significant}. The baseline is the 0 % line;
+    significant candidates are green, the others grey; each bar carries its NRMSE.
+    """
+    plt = _pyplot()
+    from matplotlib.patches import Patch
+
+    rows = sorted(candidates, key=lambda c: -(c.get("improvement_percent") or -math.inf))
+    fig, ax = plt.subplots(figsize=(9, max(2.5, 0.45 * len(rows) + 1.6)))
+    if not rows:
+        ax.text(0.5, 0.5, "no candidates", ha="center", va="center", transform=ax.transAxes)
+        ax.set_axis_off()
+        fig.suptitle(title or "Diagnosis")
+        return _save(fig, path, plt)
+    imp = [float(c.get("improvement_percent") or 0.0) for c in rows]
+    y = np.arange(len(rows))[::-1]  # best at the top
+    colors = ["C2" if c.get("significant") else "0.65" for c in rows]
+    ax.barh(y, imp, color=colors, edgecolor="k", lw=0.5)
+    ax.set_yticks(y, [str(c.get("effect")) for c in rows], fontsize=9)
+    lo, hi = min(0.0, *imp), max(0.0, *imp)
+    span = (hi - lo) or 1.0
+    for yi, v, c in zip(y, imp, rows, strict=True):
+        nr = c.get("nrmse")
+        text = f"{v:.1f} %" + (f"  (NRMSE {nr:.3g})" if isinstance(nr, int | float) else "")
+        ax.text(v + (0.01 * span if v >= 0 else -0.01 * span), yi, text, va="center",
+                ha="left" if v >= 0 else "right", fontsize=8)
+    ax.set_xlim(lo - 0.05 * span - (0.35 * span if lo < 0 else 0), hi + 0.35 * span)
+    base = "baseline" + (f" (NRMSE {baseline_nrmse:.3g})" if baseline_nrmse is not None else "")
+    ax.axvline(0.0, color="k", lw=1.2)
+    handles = [Patch(color="C2", label="significant"), Patch(color="0.65", label="not significant"),
+               plt.Line2D([], [], color="k", lw=1.2, label=base)]
+    ax.legend(handles=handles, loc="lower right", fontsize=8)
+    ax.set_xlabel("NRMSE improvement over the baseline [%]")
+    ax.grid(alpha=0.3, axis="x")
+    ax.set_title(title or "Diagnosis: which effect explains the residual")
+    fig.tight_layout()
+    return _save(fig, path, plt)
