@@ -172,6 +172,10 @@ def build_parser() -> argparse.ArgumentParser:
     an.add_argument("--preset", default="ours", help="gain preset (default ours)")
     an.add_argument("--json", action="store_true", help="print as JSON")
     an.set_defaults(func=cmd_analyze)
+
+    from umm_cli.lab import add_parsers
+
+    add_parsers(sub)
     return parser
 
 

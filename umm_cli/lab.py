@@ -1,0 +1,234 @@
+"""`umm compare | diagnose | fit | ledger | synth`: the model lab on the command line."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+
+def _fail(message: str) -> int:
+    print(f"umm: error: {message}", file=sys.stderr)
+    return 2
+
+
+def _progress(args: argparse.Namespace):
+    if getattr(args, "json", False):
+        return None
+    start = time.perf_counter()
+    return lambda text: print(f"  {time.perf_counter() - start:6.1f} s  {text}", file=sys.stderr, flush=True)
+
+
+def _ledger(args: argparse.Namespace, data: Path):
+    from umm_engine.ledger import Ledger, default_ledger_path
+
+    return Ledger(Path(args.ledger) if args.ledger else default_ledger_path(data))
+
+
+def _model(args: argparse.Namespace, meas, data: Path):
+    """The LabModel of --model VERSION (default: base) for this measurement, and the version id."""
+    from umm_engine.catalog import ActiveEffect, LabModel
+
+    version_id = args.model or "base"
+    if version_id == "base" and not args.ledger:
+        return LabModel.for_measurement(meas), "base"
+    version = _ledger(args, data).get(version_id)
+    effects = [ActiveEffect(e.name, dict(e.params)) for e in version.effects]
+    return LabModel.for_measurement(meas, effects=effects), version.id
+
+
+def _load(path: str):
+    from umm_engine.measurement import load_measurement
+
+    return load_measurement(path)
+
+
+def cmd_compare(args: argparse.Namespace) -> int:
+    from umm_engine.diagnose import _baseline_report
+    from umm_engine.replay import replay
+
+    try:
+        meas = _load(args.data)
+        model, vid = _model(args, meas, Path(args.data))
+        rep = replay(meas, model, horizon=args.horizon)
+    except ValueError as exc:
+        return _fail(str(exc))
+    report = _baseline_report(meas, rep.outputs)
+    if args.plot:
+        from umm_cli.lab_plots import plot_compare
+
+        plot_compare(meas.t, {c: meas.columns[c] for c in meas.output_channels}, rep.outputs, report, args.plot,
+                     title=f"{Path(args.data).name}: model {vid}" + (f", {args.horizon}-step" if args.horizon else ""))
+    if args.json:
+        print(json.dumps({"data": args.data, "model": vid, "horizon": args.horizon, **report.as_dict()}, indent=2))
+    else:
+        print(f"{args.data}: model {vid}, {'free run' if not args.horizon else f'{args.horizon}-step prediction'}")
+        print(report.summary())
+        if args.plot:
+            print(f"plot: {args.plot}")
+    return 0
+
+
+def cmd_diagnose(args: argparse.Namespace) -> int:
+    from umm_engine.diagnose import diagnose
+
+    try:
+        meas = _load(args.data)
+        model, vid = _model(args, meas, Path(args.data))
+    except ValueError as exc:
+        return _fail(str(exc))
+    with ThreadPoolExecutor(max_workers=args.workers) as pool:
+        result = diagnose(meas, model, progress=_progress(args), map_fn=pool.map)
+    doc = {"data": args.data, "model": vid, **result.as_dict()}
+    if args.plot:
+        from umm_cli.lab_plots import plot_diagnosis
+
+        plot_diagnosis([c.as_dict() for c in result.candidates], args.plot,
+                       title=f"{Path(args.data).name}: what each effect explains (model {vid})",
+                       baseline_nrmse=result.baseline_nrmse)
+    if args.json:
+        print(json.dumps(doc, indent=2))
+        return 0
+    print(f"{args.data}: model {vid}, baseline NRMSE {result.baseline_nrmse:.4f} "
+          f"(fit {', '.join(f'{c} {v:.2f} %' for c, v in result.baseline_fit_percent.items())})")
+    for c in result.candidates:
+        mark = "*" if c.significant else " "
+        print(f" {mark} {c.effect:26s} held-out {c.improvement_percent:+7.2f} %  {c.params}")
+    print(f"verdict: {result.message}")
+    if result.candidates and result.candidates[0].significant:
+        print(f"evidence: {result.candidates[0].explanation}")
+    if args.plot:
+        print(f"plot: {args.plot}")
+    return 0
+
+
+def cmd_fit(args: argparse.Namespace) -> int:
+    from umm_engine.fitting import fit_effects
+    from umm_engine.replay import replay
+
+    data = Path(args.data)
+    try:
+        meas = _load(args.data)
+        model, vid = _model(args, meas, data)
+        ledger = _ledger(args, data)
+        result = fit_effects(meas, model, args.effect, progress=_progress(args))
+    except ValueError as exc:
+        return _fail(str(exc))
+    from umm_engine.diagnose import _baseline_report
+
+    params = {e.name: dict(e.values) for e in result.model.effects}
+    unc = {name: dict(result.uncertainty.get(name, {})) for name in params}
+    report = _baseline_report(meas, replay(meas, result.model).outputs)
+    version = ledger.add_version(vid, [e.name for e in result.model.effects], params, unc,
+                                 {data: report}, notes=f"umm fit --effect {' --effect '.join(args.effect)}")
+    before = _baseline_report(meas, replay(meas, model).outputs)
+    ledger.evaluate(vid, data, before)
+    doc = {"version": version.id, "parent": vid, "effects": [e.name for e in result.model.effects],
+           "params": params, "uncertainty": unc, "nrmse_before": before.mean_nrmse,
+           "nrmse_after": report.mean_nrmse, "fit_percent": report.fit_percent, "ledger": str(ledger.path)}
+    if args.json:
+        print(json.dumps(doc, indent=2))
+    else:
+        print(f"{version.id} (from {vid}) in {ledger.path}: NRMSE {before.mean_nrmse:.4f} -> {report.mean_nrmse:.4f}")
+        for name, values in params.items():
+            for p, v in values.items():
+                print(f"  {name}.{p} = {v:.6g} +- {unc.get(name, {}).get(p, float('nan')):.2g}")
+    return 0
+
+
+def cmd_ledger(args: argparse.Namespace) -> int:
+    from umm_engine.ledger import Ledger, LedgerError
+
+    if not args.ledger and not args.data:
+        return _fail("give the data file (the ledger lives beside it) or --ledger PATH")
+    try:
+        ledger = Ledger(Path(args.ledger)) if args.ledger else _ledger(args, Path(args.data))
+        history = ledger.history(Path(args.data)) if args.data else []
+    except (LedgerError, ValueError) as exc:
+        return _fail(str(exc))
+    if args.plot:
+        from umm_cli.lab_plots import plot_ledger
+
+        plot_ledger(history, args.plot, title=f"model ledger {ledger.path.name}"
+                    + (f" on {Path(args.data).name}" if args.data else ""))
+    if args.json:
+        print(json.dumps({"ledger": str(ledger.path), "versions": [v.as_dict() for v in ledger.versions()],
+                          "history": [h.as_dict() for h in history]}, indent=2))
+        return 0
+    for v in ledger.versions():
+        print(f"{v.id:6s} parent {v.parent or '-':6s} {v.created}  {', '.join(v.effect_names) or '(Table 1)'}")
+    for h in history:
+        print(f"  {h.as_dict()['version']:6s} NRMSE {h.nrmse:.4f}")
+    if args.plot:
+        print(f"plot: {args.plot}")
+    return 0
+
+
+def cmd_synth(args: argparse.Namespace) -> int:
+    from umm_engine.excitation import Excitation
+    from umm_engine.synth import parse_effect, sidecar, synthesize, to_csv
+
+    try:
+        effects = [parse_effect(text) for text in args.effect]
+        meas, _ = synthesize(effects, Excitation(duration=args.duration), seed=args.seed)
+    except ValueError as exc:
+        return _fail(str(exc))
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(to_csv(meas))
+    out.with_suffix(".meta.json").write_text(json.dumps(sidecar(meas), indent=2))
+    if args.json:
+        print(json.dumps({"out": str(out), "samples": meas.n, "duration": args.duration, "seed": args.seed}))
+    else:
+        print(f"wrote {out} ({meas.n} samples) and {out.with_suffix('.meta.json').name}")
+    return 0
+
+
+def add_parsers(sub) -> None:
+    def common(p, model: bool = True) -> None:
+        p.add_argument("data", help="measurement CSV (a .meta.json sidecar beside it is read)")
+        if model:
+            p.add_argument("--model", help="ledger version to start from (default: base, the Table 1 model)")
+        p.add_argument("--ledger", help="ledger file (default: umm-ledger.sqlite beside the data)")
+        p.add_argument("--json", action="store_true", help="print one JSON object")
+
+    p = sub.add_parser("compare", help="how far the model is from a measurement, and where",
+                       description="Replay the measured inputs through the model; fit %, residual analysis.")
+    common(p)
+    p.add_argument("--horizon", type=int, help="K-step-ahead prediction instead of a free run")
+    p.add_argument("--plot", help="PNG: measured vs model, residuals, residual spectrum")
+    p.set_defaults(func=cmd_compare)
+
+    p = sub.add_parser("diagnose", help="which physical effect is missing",
+                       description="Fit every catalog effect, rank them on held-out data, give a verdict.")
+    common(p)
+    p.add_argument("--plot", help="PNG: what each candidate explains")
+    p.add_argument("--workers", type=int, default=2, help="candidates fitted in parallel (default 2)")
+    p.set_defaults(func=cmd_diagnose)
+
+    p = sub.add_parser("fit", help="fit effects and record a new model version in the ledger",
+                       description="Fit the named effects on top of --model and record the result in the ledger.")
+    common(p)
+    p.add_argument("--effect", action="append", required=True, help="catalog effect name (repeatable)")
+    p.set_defaults(func=cmd_fit)
+
+    p = sub.add_parser("ledger", help="the model versions and how the error fell",
+                       description="List the ledger's versions; with a data file, the error on it per version.")
+    p.add_argument("data", nargs="?", help="measurement CSV whose history to show")
+    p.add_argument("--ledger", help="ledger file (default: beside the data)")
+    p.add_argument("--plot", help="PNG: the error falling version by version")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=cmd_ledger)
+
+    p = sub.add_parser("synth", help="write a measurement file from the simulator with hidden effects",
+                       description="Simulate a validation experiment (impulses, multisine, slider moves) with "
+                                   "hidden effects, sensor noise and encoder quantisation.")
+    p.add_argument("--effect", action="append", default=[], help="NAME:param=value,... (repeatable)")
+    p.add_argument("--seed", type=int, default=0, help="excitation and noise seed")
+    p.add_argument("--duration", type=float, default=30.0, help="seconds (default 30)")
+    p.add_argument("--out", required=True, help="CSV path (the sidecar goes beside it)")
+    p.add_argument("--json", action="store_true", help="print a JSON summary")
+    p.set_defaults(func=cmd_synth)

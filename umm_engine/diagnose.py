@@ -1,0 +1,187 @@
+"""Which physical effect is missing: fit every catalog candidate, rank by what it explains, give a verdict.
+
+For each candidate visible in the measurement's slider mode the effect's parameters are fitted by output
+error (`fitting.fit_effects`) on the first part of the record and judged on the held-out rest, so an
+effect that only fits noise gains nothing. A candidate is *significant* when both
+- on the held-out segment it lowers the mean NRMSE by at least `min_improvement_percent`, and
+- on the fit segment its information criterion beats the baseline: N_eff ln(SSR / SSR_0) + k ln(N_eff) <
+  -`min_bic_gain`, with N_eff the effective sample size of the autocorrelated 100 Hz residual (not N,
+  which would reward over-fitting).
+Verdict: the best significant candidate is the missing effect; with none, the model "explains the data to
+within the noise" when the baseline residual is white on every channel, else the error is "unexplained"
+and the channel with the largest non-white residual and its spectral peak are named.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from umm_engine.catalog import CATALOG, LabModel
+from umm_engine.compare import CompareReport, compare_signals
+from umm_engine.fitting import FitResult, channel_scales, effective_n, fit_effects, residual_vector
+from umm_engine.measurement import Measurement
+from umm_engine.replay import Replayer
+
+
+@dataclass(frozen=True)
+class DiagnoseSettings:
+    """How candidates are fitted and judged."""
+
+    holdout_fraction: float = 0.3  #: last share of the record kept for judging, -
+    min_improvement_percent: float = 5.0  #: held-out mean-NRMSE improvement needed, %
+    min_bic_gain: float = 10.0  #: information-criterion gain needed on the fit segment, -
+    max_nfev: int = 30  #: least-squares evaluations per candidate
+
+    def __post_init__(self) -> None:
+        if not 0.05 <= self.holdout_fraction <= 0.6:
+            raise ValueError(f"holdout_fraction = {self.holdout_fraction!r}: allowed [0.05, 0.6]")
+
+
+@dataclass(frozen=True)
+class Candidate:
+    """One fitted candidate effect and the evidence for it."""
+
+    effect: str
+    params: dict[str, float]
+    uncertainty: dict[str, float]
+    nrmse: float  #: mean NRMSE over the whole record with the effect added
+    holdout_nrmse: float  #: mean NRMSE on the held-out segment
+    improvement_percent: float  #: held-out improvement over the baseline, %
+    bic_gain: float  #: baseline minus candidate information criterion on the fit segment
+    significant: bool
+    explanation: str
+    fit_percent: dict[str, float]
+
+    def as_dict(self) -> dict[str, object]:
+        return {"effect": self.effect, "params": self.params, "uncertainty": self.uncertainty,
+                "nrmse": self.nrmse, "holdout_nrmse": self.holdout_nrmse,
+                "improvement_percent": self.improvement_percent, "bic_gain": self.bic_gain,
+                "significant": self.significant, "explanation": self.explanation, "fit_percent": self.fit_percent}
+
+
+@dataclass(frozen=True)
+class Diagnosis:
+    baseline_nrmse: float
+    baseline_fit_percent: dict[str, float]
+    baseline_report: CompareReport
+    candidates: tuple[Candidate, ...]  #: best first
+    missing_effect: str | None
+    unexplained: dict[str, float | str] | None
+    message: str
+
+    def as_dict(self) -> dict[str, object]:
+        return {"baseline": {"nrmse": self.baseline_nrmse, "fit_percent": self.baseline_fit_percent,
+                             "whiteness": {c: r.whiteness.verdict for c, r in self.baseline_report.channels.items()}},
+                "candidates": [c.as_dict() for c in self.candidates],
+                "verdict": {"missing_effect": self.missing_effect, "unexplained": self.unexplained,
+                            "message": self.message}}
+
+
+def _split(meas: Measurement, fraction: float) -> tuple[Measurement, slice]:
+    """The fitting part (first 1 - fraction of the record) and the held-out rows."""
+    n_fit = int(round(meas.n * (1.0 - fraction)))
+    return meas.slice(0, n_fit), slice(n_fit, meas.n)
+
+
+def _segment_nrmse(meas: Measurement, outputs: dict[str, np.ndarray], rows: slice) -> float:
+    vals = []
+    for c in meas.output_channels:
+        y = meas.columns[c][rows]
+        den = np.linalg.norm(y - y.mean()) or 1.0
+        vals.append(np.linalg.norm(y - outputs[c][rows]) / den)
+    return float(np.mean(vals))
+
+
+def _bic_gain(r0: np.ndarray, r1: np.ndarray, k: int, n_channels: int) -> float:
+    n_eff = sum(effective_n(p) for p in np.split(r0, n_channels))
+    ssr0, ssr1 = float(r0 @ r0), float(r1 @ r1)
+    if ssr1 <= 0:
+        return math.inf
+    return -(n_eff * math.log(ssr1 / ssr0) + k * math.log(max(n_eff, 2.0)))
+
+
+def _explain(effect: str, fit: FitResult, improvement: float, significant: bool, base_fit: dict[str, float]) -> str:
+    spec = CATALOG[effect]
+    gains = {c: fit.fit_percent[c] - base_fit[c] for c in fit.fit_percent}
+    best = max(gains, key=gains.get)
+    values = ", ".join(f"{p} = {v:.4g} {spec.param(p).unit}" for p, v in fit.params.get(effect, {}).items())
+    verdict = "explains a significant part of the error" if significant else "does not explain the error beyond noise"
+    return (f"{effect} ({values}) {verdict}: held-out error {improvement:+.1f} %, largest gain on {best} "
+            f"({base_fit[best]:.2f} % -> {fit.fit_percent[best]:.2f} % fit). Signature: {spec.signature}.")
+
+
+def _baseline_report(meas: Measurement, outputs: dict[str, np.ndarray]) -> CompareReport:
+    from umm_engine.linearize import linearize, modes
+    from umm_engine.model import Model
+
+    inputs = {k: meas.columns[k] for k in ("tau_p1", "tau_p2", "p_s", "f_s") if k in meas.columns}
+    try:
+        model = Model(LabModel.for_measurement(meas).params())
+        x_r = np.zeros(12)
+        hz = [m.frequency_hz for m in modes(linearize(model, x_r, np.zeros(3)), model) if m.frequency_hz > 0.2]
+    except ValueError:
+        hz = []
+    return compare_signals(meas.t, {c: meas.columns[c] for c in meas.output_channels}, outputs, inputs,
+                           modes_hz=hz)
+
+
+def diagnose(meas: Measurement, base: LabModel | None = None, candidates: Sequence[str] | None = None,
+             settings: DiagnoseSettings | None = None, progress: Callable[[str], None] | None = None,
+             map_fn: Callable[[Callable, Iterable], Iterable] = map) -> Diagnosis:
+    """Fit each candidate effect on top of `base` and say which one (if any) is missing.
+
+    map_fn lets a caller fit candidates in parallel (the engine itself starts no threads).
+    """
+    settings = settings or DiagnoseSettings()
+    base = base or LabModel.for_measurement(meas)
+    present = {e.name for e in base.effects}
+    names = [n for n in (candidates or list(CATALOG)) if n not in present and CATALOG[n].visible(meas.slider_mode)]
+    full = Replayer(meas)
+    rep0 = full.run(base)
+    fit_meas, hold = _split(meas, settings.holdout_fraction)
+    fit_rep = Replayer(fit_meas)
+    scales = channel_scales(fit_meas)
+    n_ch = len(meas.output_channels)
+    r0 = residual_vector(fit_meas, fit_rep, base, scales)
+    base_hold = _segment_nrmse(meas, rep0.outputs, hold)
+    base_fit = rep0.fit_percent(meas)
+
+    def one(item: tuple[int, str]) -> Candidate:
+        i, name = item
+        if progress:
+            progress(f"[{i + 1}/{len(names)}] fitting {name}")
+        fit = fit_effects(fit_meas, base, [name], replayer=fit_rep, max_nfev=settings.max_nfev)
+        rep = full.run(fit.model)
+        hold_nrmse = _segment_nrmse(meas, rep.outputs, hold)
+        improvement = 100.0 * (1.0 - hold_nrmse / base_hold) if base_hold > 0 else 0.0
+        r1 = residual_vector(fit_meas, fit_rep, fit.model, scales)
+        gain = _bic_gain(r0, r1, len(CATALOG[name].params), n_ch)
+        significant = improvement >= settings.min_improvement_percent and gain > settings.min_bic_gain
+        whole = rep.fit_percent(meas)
+        return Candidate(name, fit.params.get(name, {}), fit.uncertainty.get(name, {}), rep.nrmse(meas),
+                         hold_nrmse, improvement, gain, significant,
+                         _explain(name, FitResult(fit.model, fit.params, fit.uncertainty, fit.nrmse_before,
+                                                  fit.nrmse_after, whole, fit.n_eval),
+                                  improvement, significant, base_fit), whole)
+
+    found = sorted(map_fn(one, list(enumerate(names))), key=lambda c: (not c.significant, -c.improvement_percent))
+    report = _baseline_report(meas, rep0.outputs)
+    best = found[0] if found and found[0].significant else None
+    unexplained = None
+    if best is not None:
+        message = f"missing effect: {best.effect} (held-out error down {best.improvement_percent:.1f} %)"
+    elif all(ch.whiteness.white for ch in report.channels.values()):
+        message = "the model explains the data to within the noise: the residual is white on every channel"
+    else:
+        bad = [ch for ch in report.channels.values() if not ch.whiteness.white]
+        worst = max(bad, key=lambda ch: ch.nrmse)
+        unexplained = {"channel": worst.name, "frequency_hz": float(worst.spectrum.peak_hz),
+                       "nrmse": float(worst.nrmse)}
+        message = (f"unexplained error: no catalog effect explains it; it sits on {worst.name} at "
+                   f"{worst.spectrum.peak_hz:.2f} Hz (fit {worst.fit_percent:.2f} %)")
+    return Diagnosis(rep0.nrmse(meas), base_fit, report, tuple(found),
+                     best.effect if best else None, unexplained, message)
