@@ -83,7 +83,7 @@ class Diagnosis:
 
 def _split(meas: Measurement, fraction: float) -> tuple[Measurement, slice]:
     """The fitting part (first 1 - fraction of the record) and the held-out rows."""
-    n_fit = int(round(meas.n * (1.0 - fraction)))
+    n_fit = round(meas.n * (1.0 - fraction))
     return meas.slice(0, n_fit), slice(n_fit, meas.n)
 
 
@@ -127,6 +127,39 @@ def _baseline_report(meas: Measurement, outputs: dict[str, np.ndarray]) -> Compa
         hz = []
     return compare_signals(meas.t, {c: meas.columns[c] for c in meas.output_channels}, outputs, inputs,
                            modes_hz=hz)
+
+
+def _resonance(meas: Measurement, residual: np.ndarray, psd_peak_hz: float) -> tuple[float, str]:
+    """Frequency of the unexplained dynamics: the peak of the input -> residual frequency response.
+
+    A residual driven by the inputs peaks in its spectrum where the input has power (a multisine line
+    near the resonance); dividing by the input's spectrum (H1 = S_ue / S_uu) and keeping frequencies where
+    the coherence shows a real input-output relation puts the peak at the mode itself.
+    """
+    from scipy.signal import coherence, csd, welch
+
+    fs = 1.0 / meas.Ts
+    nper = min(len(residual), round(10.0 * fs))
+    best = (0.0, math.nan, "")
+    for name in ("tau_p1", "tau_p2"):
+        u = meas.columns.get(name)
+        if u is None or np.std(u) == 0:
+            continue
+        f, Puu = welch(u, fs=fs, nperseg=nper)
+        _, Pue = csd(u, residual, fs=fs, nperseg=nper)
+        _, Coh = coherence(u, residual, fs=fs, nperseg=nper)
+        H = np.abs(Pue) / np.maximum(Puu, 1e-30)
+        ok = (f > 0.3) & (f < 0.45 * fs) & (Coh > 0.5) & (Puu > 1e-2 * Puu.max())
+        if not np.any(ok):
+            continue
+        i = np.flatnonzero(ok)[np.argmax(H[ok])]
+        band = (f > 0.3) & (f < 0.45 * fs)
+        score = float(np.mean(Coh[band]))  # the input that drives the residual is coherent with it broadly
+        if score > best[0]:
+            best = (score, float(f[i]), f"peak of the {name} -> residual response")
+    if best[1] == best[1]:
+        return best[1], best[2]
+    return float(psd_peak_hz), "peak of the residual spectrum"
 
 
 def diagnose(meas: Measurement, base: LabModel | None = None, candidates: Sequence[str] | None = None,
@@ -179,9 +212,9 @@ def diagnose(meas: Measurement, base: LabModel | None = None, candidates: Sequen
     else:
         bad = [ch for ch in report.channels.values() if not ch.whiteness.white]
         worst = max(bad, key=lambda ch: ch.nrmse)
-        unexplained = {"channel": worst.name, "frequency_hz": float(worst.spectrum.peak_hz),
-                       "nrmse": float(worst.nrmse)}
+        hz, source = _resonance(meas, meas.columns[worst.name] - rep0.outputs[worst.name], worst.spectrum.peak_hz)
+        unexplained = {"channel": worst.name, "frequency_hz": hz, "nrmse": float(worst.nrmse), "source": source}
         message = (f"unexplained error: no catalog effect explains it; it sits on {worst.name} at "
-                   f"{worst.spectrum.peak_hz:.2f} Hz (fit {worst.fit_percent:.2f} %)")
+                   f"{hz:.2f} Hz ({source}; fit {worst.fit_percent:.2f} %)")
     return Diagnosis(rep0.nrmse(meas), base_fit, report, tuple(found),
                      best.effect if best else None, unexplained, message)

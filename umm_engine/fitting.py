@@ -19,6 +19,12 @@ from umm_engine.catalog import ActiveEffect, LabModel, lookup
 from umm_engine.measurement import Measurement
 from umm_engine.replay import Replayer
 
+#: Parameters whose cost is not convex from the typical start: a mode-frequency scale drifts the model
+#: out of phase with the data over a long record (a beat), so local search from a wrong start stops in a
+#: side minimum. They are seeded by a coordinate scan: (low, high, points) of the parameter's value.
+SCANNED = {("stiffness_scale", "scale_z"): (0.75, 1.25, 21), ("stiffness_scale", "scale_alpha"): (0.75, 1.25, 21),
+           ("stiffness_scale", "scale_beta"): (0.75, 1.25, 21)}
+
 
 @dataclass(frozen=True)
 class FitResult:
@@ -75,10 +81,33 @@ def effective_n(residual: np.ndarray, max_lag: int = 200) -> float:
     return n / (1.0 + 2.0 * total)
 
 
+def _scan_seed(start: np.ndarray, params: list, residual: Callable[[np.ndarray], np.ndarray]) -> np.ndarray:
+    """Coordinate scan over the SCANNED parameters from `start`; returns the best point found."""
+    best = start.copy()
+    todo = [j for j, (name, spec) in enumerate(params) if (name, spec.name) in SCANNED]
+    if not todo:
+        return best
+    best_cost = float(np.sum(residual(best) ** 2))
+    for j in todo:
+        name, spec = params[j]
+        lo, hi, n = SCANNED[(name, spec.name)]
+        for v in np.linspace(max(lo, spec.lower), min(hi, spec.upper), n):
+            trial = best.copy()
+            trial[j] = v
+            cost = float(np.sum(residual(trial) ** 2))
+            if cost < best_cost:
+                best, best_cost = trial, cost
+    return best
+
+
 def fit_effects(meas: Measurement, base: LabModel, effects: Sequence[str | ActiveEffect],
                 replayer: Replayer | None = None, max_nfev: int = 40,
-                progress: Callable[[str], None] | None = None) -> FitResult:
-    """Fit the parameters of `effects` (added to `base`, starting from their typical values) to `meas`."""
+                progress: Callable[[str], None] | None = None, refit_existing: bool = True) -> FitResult:
+    """Fit the parameters of `effects` (added to `base`, starting from their typical values) to `meas`.
+
+    refit_existing: also refine the effects `base` already has (from their current values), so an effect
+    fitted earlier without the one now added loses the bias it had taken on.
+    """
     replayer = replayer or Replayer(meas)
     scales = channel_scales(meas)
     model = base
@@ -89,6 +118,8 @@ def fit_effects(meas: Measurement, base: LabModel, effects: Sequence[str | Activ
             model = model.with_effect(e, **lookup(e).typical_values())
     free = model.free_parameters()
     fitted_names = {e if isinstance(e, str) else e.name for e in effects}
+    if refit_existing:
+        fitted_names |= {e.name for e in base.effects}
     index = [i for i, (name, _) in enumerate(free) if name in fitted_names]
     theta0 = model.vector()
     lower = np.array([free[i][1].lower for i in index])
@@ -108,6 +139,7 @@ def fit_effects(meas: Measurement, base: LabModel, effects: Sequence[str | Activ
         return residual_vector(meas, replayer, model_at(theta), scales)
 
     r_base = residual_vector(meas, replayer, base, scales)
+    start = _scan_seed(start, [free[i] for i in index], residual)
     sol = least_squares(residual, start, bounds=(lower, upper), x_scale=typical, method="trf",
                         max_nfev=max_nfev, diff_step=1e-3)
     fitted = model_at(sol.x)

@@ -1,0 +1,66 @@
+"""Model-lab speed: one replay of a 30 s, 100 Hz record and `diagnose` with the full catalog on it.
+
+Run: python benchmarks/bench_lab.py [--repeat N] [--workers W] [--json]
+Prints medians of repeated runs and the machine. Not a test: nothing here asserts.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import time
+from concurrent.futures import ThreadPoolExecutor
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeat", type=int, default=3, help="repetitions of diagnose (median reported)")
+    parser.add_argument("--workers", type=int, default=2, help="candidates fitted in parallel")
+    parser.add_argument("--json", action="store_true", help="print the figures as JSON")
+    args = parser.parse_args()
+
+    from umm_engine.catalog import ActiveEffect
+    from umm_engine.diagnose import diagnose
+    from umm_engine.excitation import Excitation
+    from umm_engine.replay import Replayer
+    from umm_engine.synth import synthesize
+
+    meas, _ = synthesize([ActiveEffect("pendulum_coulomb_friction", {"torque": 0.01})], Excitation(duration=30.0),
+                         seed=1)
+    rp = Replayer(meas)
+    from umm_engine.catalog import LabModel
+
+    model = LabModel.for_measurement(meas)
+    rp.run(model)
+    replays = []
+    for _ in range(15):
+        t0 = time.perf_counter()
+        rp.run(model)
+        replays.append(time.perf_counter() - t0)
+    walls, verdict = [], None
+    for _ in range(args.repeat):
+        t0 = time.perf_counter()
+        with ThreadPoolExecutor(max_workers=args.workers) as pool:
+            verdict = diagnose(meas, map_fn=pool.map).missing_effect
+        walls.append(time.perf_counter() - t0)
+    figures = {
+        "machine": f"{platform.node()} {platform.machine()} cpus={os.cpu_count()}",
+        "python": platform.python_version(),
+        "record_s": 30.0,
+        "replay_30s_ms": statistics.median(replays) * 1e3,
+        "diagnose_30s_wall_s": statistics.median(walls),
+        "diagnose_workers": args.workers,
+        "diagnose_verdict": verdict,
+    }
+    if args.json:
+        print(json.dumps(figures, indent=2))
+        return
+    for key, value in figures.items():
+        print(f"{key:24s} {value:.3f}" if isinstance(value, float) else f"{key:24s} {value}")
+
+
+if __name__ == "__main__":
+    main()
