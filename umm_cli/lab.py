@@ -43,7 +43,10 @@ def _model(args: argparse.Namespace, meas, data: Path):
 def _load(path: str):
     from umm_engine.measurement import load_measurement
 
-    return load_measurement(path)
+    try:
+        return load_measurement(path)
+    except OSError as exc:
+        raise ValueError(f"{path}: cannot read the measurement file ({exc.strerror or exc})") from None
 
 
 def cmd_compare(args: argparse.Namespace) -> int:

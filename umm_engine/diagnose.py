@@ -34,7 +34,7 @@ class DiagnoseSettings:
     holdout_fraction: float = 0.3  #: last share of the record kept for judging, -
     min_improvement_percent: float = 5.0  #: held-out mean-NRMSE improvement needed, %
     min_bic_gain: float = 10.0  #: information-criterion gain needed on the fit segment, -
-    max_nfev: int = 30  #: least-squares evaluations per candidate
+    max_nfev: int = 12  #: least-squares evaluations per candidate (ranking; `umm fit` fits fully)
 
     def __post_init__(self) -> None:
         if not 0.05 <= self.holdout_fraction <= 0.6:
@@ -179,7 +179,7 @@ def diagnose(meas: Measurement, base: LabModel | None = None, candidates: Sequen
     fit_rep = Replayer(fit_meas)
     scales = channel_scales(fit_meas)
     n_ch = len(meas.output_channels)
-    r0 = residual_vector(fit_meas, fit_rep, base, scales)
+    r0 = residual_vector(fit_meas, fit_rep, base, scales, rep0.x0)
     base_hold = _segment_nrmse(meas, rep0.outputs, hold)
     base_fit = rep0.fit_percent(meas)
 
@@ -187,11 +187,12 @@ def diagnose(meas: Measurement, base: LabModel | None = None, candidates: Sequen
         i, name = item
         if progress:
             progress(f"[{i + 1}/{len(names)}] fitting {name}")
-        fit = fit_effects(fit_meas, base, [name], replayer=fit_rep, max_nfev=settings.max_nfev)
-        rep = full.run(fit.model)
+        fit = fit_effects(fit_meas, base, [name], replayer=fit_rep, max_nfev=settings.max_nfev,
+                          refit_existing=False, x0=rep0.x0)
+        rep = full.run(fit.model, x0=rep0.x0)
         hold_nrmse = _segment_nrmse(meas, rep.outputs, hold)
         improvement = 100.0 * (1.0 - hold_nrmse / base_hold) if base_hold > 0 else 0.0
-        r1 = residual_vector(fit_meas, fit_rep, fit.model, scales)
+        r1 = residual_vector(fit_meas, fit_rep, fit.model, scales, rep0.x0)
         gain = _bic_gain(r0, r1, len(CATALOG[name].params), n_ch)
         significant = improvement >= settings.min_improvement_percent and gain > settings.min_bic_gain
         whole = rep.fit_percent(meas)

@@ -19,11 +19,11 @@ from umm_engine.catalog import ActiveEffect, LabModel, lookup
 from umm_engine.measurement import Measurement
 from umm_engine.replay import Replayer
 
-#: Parameters whose cost is not convex from the typical start: a mode-frequency scale drifts the model
-#: out of phase with the data over a long record (a beat), so local search from a wrong start stops in a
-#: side minimum. They are seeded by a coordinate scan: (low, high, points) of the parameter's value.
-SCANNED = {("stiffness_scale", "scale_z"): (0.75, 1.25, 21), ("stiffness_scale", "scale_alpha"): (0.75, 1.25, 21),
-           ("stiffness_scale", "scale_beta"): (0.75, 1.25, 21)}
+#: Mode-frequency scales: their cost is not convex from a wrong start (over a long record the model drifts
+#: out of phase with the data, a beat, and local search stops in a side minimum). They are seeded from
+#: the spectra instead: the channel's resonance in the data vs in the model gives scale = (f_data/f_model)^2.
+SPECTRAL = {("stiffness_scale", "scale_z"): "p_mz", ("stiffness_scale", "scale_alpha"): "alpha_m",
+            ("stiffness_scale", "scale_beta"): "beta_m"}
 
 
 @dataclass(frozen=True)
@@ -53,9 +53,10 @@ def channel_scales(meas: Measurement) -> dict[str, float]:
     return out
 
 
-def residual_vector(meas: Measurement, replayer: Replayer, model: LabModel, scales: dict[str, float]) -> np.ndarray:
-    """Scaled output error of `model` on `meas`, all channels stacked."""
-    rep = replayer.run(model)
+def residual_vector(meas: Measurement, replayer: Replayer, model: LabModel, scales: dict[str, float],
+                    x0: np.ndarray | str = "fit") -> np.ndarray:
+    """Scaled output error of `model` on `meas`, all channels stacked (x0 as `Replayer.run` takes it)."""
+    rep = replayer.run(model, x0=x0)
     return np.concatenate([(meas.columns[c] - rep.outputs[c]) / scales[c] for c in meas.output_channels])
 
 
@@ -81,19 +82,71 @@ def effective_n(residual: np.ndarray, max_lag: int = 200) -> float:
     return n / (1.0 + 2.0 * total)
 
 
-def _scan_seed(start: np.ndarray, params: list, residual: Callable[[np.ndarray], np.ndarray]) -> np.ndarray:
-    """Coordinate scan over the SCANNED parameters from `start`; returns the best point found."""
-    best = start.copy()
-    todo = [j for j, (name, spec) in enumerate(params) if (name, spec.name) in SCANNED]
+def _peak(y: np.ndarray, fs: float, lo: float, hi: float) -> float:
+    """Frequency of the largest spectral peak of y in [lo, hi] Hz (Hann periodogram, parabolic refinement)."""
+    n = len(y)
+    nfft = 8 * n
+    spec = np.abs(np.fft.rfft((y - y.mean()) * np.hanning(n), nfft)) ** 2
+    f = np.fft.rfftfreq(nfft, 1.0 / fs)
+    band = np.flatnonzero((f >= lo) & (f <= hi))
+    if band.size < 3:
+        return float("nan")
+    i = band[np.argmax(spec[band])]
+    if 0 < i < len(spec) - 1:
+        a, b, c = np.log(spec[i - 1 : i + 2] + 1e-300)
+        den = a - 2 * b + c
+        shift = 0.5 * (a - c) / den if den != 0 else 0.0
+        return float(f[i] + shift * (f[1] - f[0]))
+    return float(f[i])
+
+
+def _modal_frequency(model: LabModel, channel: str) -> float:
+    """The linearised model's natural frequency of the mode that moves `channel` most, Hz."""
+    from umm_engine.linearize import linearize, modes
+    from umm_engine.model import Model
+
+    m = Model(model.params())
+    found = [md for md in modes(linearize(m, np.zeros(12), np.zeros(3)), m)
+             if md.states and md.states[0] == channel and md.damping_ratio < 0.5]
+    return max(found, key=lambda md: md.frequency_hz).frequency_hz if found else float("nan")
+
+
+def _spectral_seed(meas: Measurement, replayer: Replayer, model: LabModel, start: np.ndarray,
+                   params: list) -> np.ndarray:
+    """Seed the SPECTRAL scales from the data's and the model's resonance frequencies."""
+    seed = start.copy()
+    todo = [j for j, (name, spec) in enumerate(params) if (name, spec.name) in SPECTRAL]
     if not todo:
-        return best
-    best_cost = float(np.sum(residual(best) ** 2))
+        return seed
+    rep = replayer.run(model)
+    fs = 1.0 / meas.Ts
     for j in todo:
         name, spec = params[j]
-        lo, hi, n = SCANNED[(name, spec.name)]
-        for v in np.linspace(max(lo, spec.lower), min(hi, spec.upper), n):
+        channel = SPECTRAL[(name, spec.name)]
+        f_lin = _modal_frequency(model, channel)
+        if not f_lin == f_lin:
+            continue
+        f_model = _peak(rep.outputs[channel], fs, 0.8 * f_lin, 1.25 * f_lin)
+        f_data = _peak(meas.columns[channel], fs, 0.7 * f_model, 1.4 * f_model)
+        if f_model == f_model and f_data == f_data:
+            current = model.value(name, spec.name)
+            seed[j] = float(np.clip(current * (f_data / f_model) ** 2, spec.lower, spec.upper))
+    return seed
+
+
+def _scan(start: np.ndarray, params: list, residual: Callable[[np.ndarray], np.ndarray],
+          span: float = 0.25, points: int = 21) -> np.ndarray:
+    """Coordinate scan of the SPECTRAL scales over start x (1 +- span): the spectral seed can be fooled
+    (mode frequencies move with the slider), the scan finds the basin the least-squares search needs."""
+    best = start.copy()
+    best_cost = float(np.sum(residual(best) ** 2))
+    for j, (name, spec) in enumerate(params):
+        if (name, spec.name) not in SPECTRAL:
+            continue
+        centre = best[j]
+        for v in np.linspace(centre * (1 - span), centre * (1 + span), points):
             trial = best.copy()
-            trial[j] = v
+            trial[j] = float(np.clip(v, spec.lower, spec.upper))
             cost = float(np.sum(residual(trial) ** 2))
             if cost < best_cost:
                 best, best_cost = trial, cost
@@ -102,11 +155,14 @@ def _scan_seed(start: np.ndarray, params: list, residual: Callable[[np.ndarray],
 
 def fit_effects(meas: Measurement, base: LabModel, effects: Sequence[str | ActiveEffect],
                 replayer: Replayer | None = None, max_nfev: int = 40,
-                progress: Callable[[str], None] | None = None, refit_existing: bool = True) -> FitResult:
+                progress: Callable[[str], None] | None = None, refit_existing: bool = True,
+                x0: np.ndarray | str = "fit") -> FitResult:
     """Fit the parameters of `effects` (added to `base`, starting from their typical values) to `meas`.
 
     refit_existing: also refine the effects `base` already has (from their current values), so an effect
-    fitted earlier without the one now added loses the bias it had taken on.
+    fitted earlier without the one now added loses the bias it had taken on. x0: the initial state
+    ("fit": estimated for every trial model; an array: held, which halves the cost of each replay and
+    makes output offsets exactly linear, so sensor biases on measured channels are solved in closed form).
     """
     replayer = replayer or Replayer(meas)
     scales = channel_scales(meas)
@@ -136,31 +192,59 @@ def fit_effects(meas: Measurement, base: LabModel, effects: Sequence[str | Activ
 
     def residual(theta: np.ndarray) -> np.ndarray:
         count["n"] += 1
-        return residual_vector(meas, replayer, model_at(theta), scales)
+        return residual_vector(meas, replayer, model_at(theta), scales, x0)
 
-    r_base = residual_vector(meas, replayer, base, scales)
-    start = _scan_seed(start, [free[i] for i in index], residual)
-    sol = least_squares(residual, start, bounds=(lower, upper), x_scale=typical, method="trf",
-                        max_nfev=max_nfev, diff_step=1e-3)
-    fitted = model_at(sol.x)
-    r = sol.fun
+    r_base = residual_vector(meas, replayer, base, scales, x0)
+    for j, i in enumerate(index):
+        name, spec = free[i]
+        if name == "sensor_bias" and spec.name in meas.output_channels and model.value(name, spec.name) == spec.typical:
+            # An additive output offset: the least-squares value is the mean residual (closed form seed).
+            c = meas.output_channels.index(spec.name)
+            part = np.split(r_base, len(meas.output_channels))[c] * scales[spec.name]
+            start[j] = float(np.clip(part.mean(), spec.lower, spec.upper))
+        elif name == "sensor_bias" and spec.name not in meas.output_channels:
+            start[j] = float(np.clip(spec.off, spec.lower, spec.upper))
+    closed = [j for j, i in enumerate(index) if not isinstance(x0, str) and free[i][0] == "sensor_bias"
+              and free[i][1].name in meas.output_channels]
+    j_index = list(index)
+    if closed:
+        # With x0 held the offsets are exactly linear: keep their closed-form values, fit the rest.
+        theta0 = theta0.copy()
+        theta0[[index[j] for j in closed]] = start[closed]
+        keep = [j for j in range(len(index)) if j not in closed]
+        index, lower, upper, typical, start = ([index[j] for j in keep], lower[keep], upper[keep], typical[keep],
+                                               start[keep])
+    if any((free[i][0], free[i][1].name) in SPECTRAL for i in index):
+        at_off = model_at(np.array([free[i][1].off if (free[i][0], free[i][1].name) in SPECTRAL else start[j]
+                                    for j, i in enumerate(index)]))
+        start = _spectral_seed(meas, replayer, at_off, at_off.vector()[index], [free[i] for i in index])
+        start = _scan(start, [free[i] for i in index], residual)
+    if index:
+        sol = least_squares(residual, start, bounds=(lower, upper), x_scale=typical, method="trf",
+                            max_nfev=max_nfev, diff_step=1e-3)
+        x_fit, r, jac = sol.x, sol.fun, sol.jac
+    else:
+        x_fit, r, jac = start, residual(start), np.zeros((len(r_base), 0))
+    fitted = model_at(x_fit)
     dof = max(len(r) - len(index), 1)
     sigma2 = float(r @ r) / dof
     n_eff = min(effective_n(p) for p in np.split(r, n_ch)) * n_ch
     inflation = len(r) / max(n_eff, 1.0)
     try:
-        cov = np.linalg.inv(sol.jac.T @ sol.jac) * sigma2 * inflation
-        std = np.sqrt(np.maximum(np.diag(cov), 0.0))
+        std = np.sqrt(np.maximum(np.diag(np.linalg.inv(jac.T @ jac) * sigma2 * inflation), 0.0))
     except np.linalg.LinAlgError:
         std = np.full(len(index), np.nan)
-    params: dict[str, dict[str, float]] = {}
-    unc: dict[str, dict[str, float]] = {}
+    params = {name: dict(fitted.effect(name).values) for name in fitted_names}
+    unc: dict[str, dict[str, float]] = {name: {p: float("nan") for p in params[name]} for name in params}
     for j, i in enumerate(index):
         name, spec = free[i]
-        params.setdefault(name, {})[spec.name] = float(sol.x[j])
-        unc.setdefault(name, {})[spec.name] = float(std[j])
+        unc[name][spec.name] = float(std[j])
+    for j in closed:
+        name, spec = free[j_index[j]]
+        part = np.split(r, n_ch)[meas.output_channels.index(spec.name)] * scales[spec.name]
+        unc[name][spec.name] = float(np.std(part) / np.sqrt(max(effective_n(part), 1.0)))
     if progress:
         progress(f"fitted {sorted(fitted_names)} in {count['n']} replays")
-    rep = replayer.run(fitted)
+    rep = replayer.run(fitted, x0=x0)
     return FitResult(fitted, params, unc, nrmse_of(r_base, n_ch), nrmse_of(r, n_ch),
                      rep.fit_percent(meas), count["n"] + 2)

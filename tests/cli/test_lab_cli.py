@@ -1,0 +1,85 @@
+"""The model lab from the command line: synth -> compare -> diagnose -> fit -> ledger, as a user runs it."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+
+def _umm(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
+    exe = shutil.which("umm", path=str(Path(sys.executable).parent))
+    cmd = [exe] if exe else [sys.executable, "-m", "umm_cli.main"]
+    return subprocess.run([*cmd, *args], capture_output=True, text=True, timeout=600, cwd=cwd)
+
+
+@pytest.mark.parametrize("command", ["compare", "diagnose", "fit", "ledger", "synth"])
+def test_lab_commands_have_help(command: str) -> None:
+    res = _umm(command, "--help")
+    assert res.returncode == 0 and "usage: umm" in res.stdout, res.stderr
+
+
+def test_walkthrough_finds_the_hidden_effect_and_the_error_falls(tmp_path: Path) -> None:
+    data = tmp_path / "rig.csv"
+    res = _umm("synth", "--effect", "pendulum_coulomb_friction:torque=0.015", "--seed", "4", "--duration", "20",
+               "--out", str(data))
+    assert res.returncode == 0, res.stderr
+    text = data.read_text() + data.with_suffix(".meta.json").read_text()
+    assert "coulomb" not in text and "friction" not in text  # nothing names the effect
+    digest = hashlib.sha256(data.read_bytes()).hexdigest()
+
+    res = _umm("compare", str(data), "--json", "--plot", str(tmp_path / "cmp.png"))
+    assert res.returncode == 0, res.stderr
+    before = json.loads(res.stdout)
+    assert before["mean_nrmse"] > 0.2 and (tmp_path / "cmp.png").stat().st_size > 20_000
+
+    res = _umm("diagnose", str(data), "--json", "--plot", str(tmp_path / "diag.png"))
+    assert res.returncode == 0, res.stderr
+    diag = json.loads(res.stdout)
+    assert diag["verdict"]["missing_effect"] == "pendulum_coulomb_friction"
+    assert diag["candidates"][0]["effect"] == "pendulum_coulomb_friction" and diag["candidates"][0]["significant"]
+    assert set(diag["baseline"]) >= {"nrmse", "fit_percent"}
+
+    res = _umm("fit", str(data), "--effect", "pendulum_coulomb_friction", "--json")
+    assert res.returncode == 0, res.stderr
+    fit = json.loads(res.stdout)
+    assert fit["version"] == "v1" and fit["effects"] == ["pendulum_coulomb_friction"]
+    assert abs(fit["params"]["pendulum_coulomb_friction"]["torque"] - 0.015) < 0.0015
+    assert fit["nrmse_after"] < 0.1 * fit["nrmse_before"]
+
+    res = _umm("diagnose", str(data), "--model", "v1", "--json")
+    assert res.returncode == 0, res.stderr
+    assert json.loads(res.stdout)["verdict"]["missing_effect"] is None
+
+    res = _umm("ledger", str(data), "--json", "--plot", str(tmp_path / "ledger.png"))
+    assert res.returncode == 0, res.stderr
+    ledger = json.loads(res.stdout)
+    assert [v["id"] for v in ledger["versions"]] == ["base", "v1"]
+    nrmse = [h["nrmse"] for h in ledger["history"]]
+    assert len(nrmse) == 2 and nrmse[1] < nrmse[0]
+    assert (tmp_path / "umm-ledger.sqlite").exists() and (tmp_path / "ledger.png").exists()
+    assert hashlib.sha256(data.read_bytes()).hexdigest() == digest  # the user's file is never modified
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["compare", "missing.csv"], "missing.csv"),
+    (["synth", "--effect", "warp_drive:power=1", "--out", "x.csv"], "warp_drive"),
+    (["synth", "--effect", "pendulum_coulomb_friction:torque=-1", "--out", "x.csv"], "torque"),
+    (["fit", "x.csv", "--effect", "pendulum_coulomb_friction"], "x.csv"),
+])
+def test_lab_bad_input_is_a_clear_error(args: list[str], needle: str, tmp_path: Path) -> None:
+    res = _umm(*args, cwd=tmp_path)
+    assert res.returncode == 2, (res.returncode, res.stderr)
+    assert needle in res.stderr and "Traceback" not in res.stderr
+
+
+def test_bad_model_version_names_the_existing_ones(tmp_path: Path) -> None:
+    data = tmp_path / "d.csv"
+    assert _umm("synth", "--duration", "5", "--out", str(data)).returncode == 0
+    res = _umm("compare", str(data), "--model", "v9")
+    assert res.returncode == 2 and "v9" in res.stderr and "base" in res.stderr, res.stderr
