@@ -40,8 +40,22 @@ def _model(args: argparse.Namespace, meas, data: Path):
     return LabModel.for_measurement(meas, effects=effects), version.id
 
 
-def _load(path: str):
+def _user_effects(args: argparse.Namespace) -> None:
+    """Import --effects-module files: their @custom_effect functions register themselves by name."""
+    import importlib.util
+
+    for i, path in enumerate(getattr(args, "effects_module", None) or []):
+        spec = importlib.util.spec_from_file_location(f"umm_user_effects_{i}", path)
+        if spec is None or spec.loader is None or not Path(path).exists():
+            raise ValueError(f"--effects-module {path!r}: not a readable Python file")
+        spec.loader.exec_module(importlib.util.module_from_spec(spec))
+
+
+def _load(path: str, args: argparse.Namespace | None = None):
     from umm_engine.measurement import load_measurement
+
+    if args is not None:
+        _user_effects(args)
 
     try:
         return load_measurement(path)
@@ -54,7 +68,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
     from umm_engine.replay import replay
 
     try:
-        meas = _load(args.data)
+        meas = _load(args.data, args)
         model, vid = _model(args, meas, Path(args.data))
         rep = replay(meas, model, horizon=args.horizon)
     except ValueError as exc:
@@ -79,7 +93,7 @@ def cmd_diagnose(args: argparse.Namespace) -> int:
     from umm_engine.diagnose import diagnose
 
     try:
-        meas = _load(args.data)
+        meas = _load(args.data, args)
         model, vid = _model(args, meas, Path(args.data))
     except ValueError as exc:
         return _fail(str(exc))
@@ -114,7 +128,7 @@ def cmd_fit(args: argparse.Namespace) -> int:
 
     data = Path(args.data)
     try:
-        meas = _load(args.data)
+        meas = _load(args.data, args)
         model, vid = _model(args, meas, data)
         ledger = _ledger(args, data)
         result = fit_effects(meas, model, args.effect, progress=_progress(args))
@@ -197,6 +211,8 @@ def add_parsers(sub) -> None:
             p.add_argument("--model", help="ledger version to start from (default: base, the Table 1 model)")
         p.add_argument("--ledger", help="ledger file (default: umm-ledger.sqlite beside the data)")
         p.add_argument("--json", action="store_true", help="print one JSON object")
+        p.add_argument("--effects-module", action="append", metavar="FILE.py",
+                       help="Python file defining your own effects with @custom_effect (repeatable)")
 
     p = sub.add_parser("compare", help="how far the model is from a measurement, and where",
                        description="Replay the measured inputs through the model; fit %, residual analysis.")

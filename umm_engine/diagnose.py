@@ -35,6 +35,8 @@ class DiagnoseSettings:
     min_improvement_percent: float = 5.0  #: held-out mean-NRMSE improvement needed, %
     min_bic_gain: float = 10.0  #: information-criterion gain needed on the fit segment, -
     max_nfev: int = 12  #: least-squares evaluations per candidate (ranking; `umm fit` fits fully)
+    #: A non-white residual counts as unexplained only when its RMS exceeds the noise level this many times.
+    noise_ratio: float = 1.5
 
     def __post_init__(self) -> None:
         if not 0.05 <= self.holdout_fraction <= 0.6:
@@ -129,6 +131,22 @@ def _baseline_report(meas: Measurement, outputs: dict[str, np.ndarray]) -> Compa
                            modes_hz=hz)
 
 
+def _noise_ratio(residual: np.ndarray, Ts: float) -> float:
+    """RMS of the residual over the RMS of its white sensor-noise part.
+
+    The noise level is read off the residual's spectrum above 30 Hz, where no mode of the machine lives
+    (its fastest is the 8-10 Hz beta mode): white noise has the same density there as everywhere.
+    """
+    from scipy.signal import welch
+
+    fs = 1.0 / Ts
+    f, P = welch(residual - residual.mean(), fs=fs, nperseg=min(len(residual), 256))
+    band = f >= min(30.0, 0.6 * fs / 2)
+    noise_var = float(np.median(P[band])) * fs / 2 if np.any(band) else 0.0
+    var = float(np.var(residual))
+    return math.inf if noise_var <= 0 else math.sqrt(var / noise_var)
+
+
 def _resonance(meas: Measurement, residual: np.ndarray, psd_peak_hz: float) -> tuple[float, str]:
     """Frequency of the unexplained dynamics: the peak of the input -> residual frequency response.
 
@@ -208,10 +226,11 @@ def diagnose(meas: Measurement, base: LabModel | None = None, candidates: Sequen
     unexplained = None
     if best is not None:
         message = f"missing effect: {best.effect} (held-out error down {best.improvement_percent:.1f} %)"
-    elif all(ch.whiteness.white for ch in report.channels.values()):
-        message = "the model explains the data to within the noise: the residual is white on every channel"
+    elif not (bad := [ch for ch in report.channels.values() if not ch.whiteness.white and
+                      _noise_ratio(meas.columns[ch.name] - rep0.outputs[ch.name], meas.Ts) > settings.noise_ratio]):
+        message = ("the model explains the data to within the noise: on every channel the residual is white or "
+                   f"within {settings.noise_ratio:g}x of the sensor-noise level")
     else:
-        bad = [ch for ch in report.channels.values() if not ch.whiteness.white]
         worst = max(bad, key=lambda ch: ch.nrmse)
         hz, source = _resonance(meas, meas.columns[worst.name] - rep0.outputs[worst.name], worst.spectrum.peak_hz)
         unexplained = {"channel": worst.name, "frequency_hz": hz, "nrmse": float(worst.nrmse), "source": source}

@@ -97,7 +97,7 @@ def test_two_effects_found_one_after_the_other() -> None:
 
 
 def test_effect_outside_the_catalog_is_reported_unexplained() -> None:
-    mode = ExtraMode(channel="alpha_m", frequency_hz=3.1, damping_ratio=0.02, gain=0.004)
+    mode = ExtraMode(channel="alpha_m", frequency_hz=3.1, damping_ratio=0.02, gain=0.01)  # alpha_m fit 99 -> 96.5 %
     meas, _ = synthesize([], EXC, seed=9, extra_modes=[mode])
     result = diagnose(meas)
     assert result.missing_effect is None, result.message
