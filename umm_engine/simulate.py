@@ -231,7 +231,7 @@ def run_closed_loop(plant: Model, nominal: Model, controller, moves: tuple[tuple
         raise SimulationDiverged(f"the plant state became non-finite at t = {t[done - 1]:.2f} s")
     if status == _OFF_TRAVEL:
         raise SimulationDiverged(f"the slider left its travel (|p_s| > {p_s_limit:.3f} m) at t = {t[done - 1]:.2f} s")
-    p_e = np.array([plant.end_effector(x) for x in out_x])
+    p_e = _k.end_effector_path(out_x, plant.p, np.empty((n, 3)))  # = plant.end_effector(x) per sample
     u_min, u_max = laws[0].u_min.copy(), laws[0].u_max.copy()
     return Run(t=t, x=out_x, u=out_u, ref=out_ref, p_e=p_e, u_cmd=out_cmd, tau_d=dist, v_cmd=out_v,
                u_min=u_min, u_max=u_max, moves=[(float(a), float(b)) for a, b in moves],

@@ -145,20 +145,81 @@ def model() -> Model:
     return Model(table1())
 
 
-@pytest.mark.parametrize("jit", [True, False])
-def test_dynamics_matches_mass_matrix_coriolis_gravity(jit: bool) -> None:
-    """The fused hot-path function `dynamics` gives M and h = C + G exactly as the separate ones."""
-    fn = kern.dynamics if jit else kern.dynamics.py_func
-    rng = np.random.default_rng(12)
-    for _ in range(N_SAMPLES):
-        q, dq, _, p = _random_case(rng)
-        M, h = np.full((6, 6), np.nan), np.full(6, np.nan)
+def _dynamics_both(fn, q: np.ndarray, dq: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(M, h) from `dynamics(q, dq, p, M, h)` or from `dynamics_state(x, p, M) -> h`."""
+    M, h = np.full((6, 6), np.nan), np.full(6, np.nan)
+    if fn.__name__ == "dynamics_state":
+        x = np.empty(12)
+        x[0::2], x[1::2] = q, dq
+        h[:] = fn(x, p, M)
+    else:
         fn(q, dq, p, M, h)
+    return M, h
+
+
+_DYNAMICS = [(name, jit) for name in ("dynamics", "dynamics_state") for jit in (True, False)]
+
+
+@pytest.mark.parametrize(("name", "jit"), _DYNAMICS)
+def test_dynamics_matches_mass_matrix_coriolis_gravity(name: str, jit: bool) -> None:
+    """The hot path (`dynamics`, `dynamics_state`: projected Newton-Euler form, derive_structured) gives
+    M and h = C + G of the expanded Lagrangian functions to 1e-12 of their size, at generic parameters
+    and states far from the operating point: angles up to +-20 rad, rates up to +-20 rad/s."""
+    fn = getattr(kern, name) if jit else getattr(kern, name).py_func
+    rng = np.random.default_rng(12)
+    for n in range(4 * N_SAMPLES):
+        q, dq, _, p = _random_case(rng)
+        if n % 2:
+            q[1:5] = rng.uniform(-20.0, 20.0, 4)
+            dq = rng.uniform(-20.0, 20.0, 6)
+        M, h = _dynamics_both(fn, q, dq, p)
         M_ref = gen.mass_matrix(q, p, np.empty((6, 6)))
         h_ref = gen.coriolis(q, dq, p, np.empty(6)) + gen.gravity(q, p, np.empty(6))
-        np.testing.assert_allclose(M, M_ref, rtol=1e-12, atol=1e-13 * np.abs(M_ref).max())
-        np.testing.assert_allclose(h, h_ref, rtol=1e-11, atol=1e-12 * np.abs(h_ref).max())
+        assert np.max(np.abs(M - M_ref)) <= 1e-12 * np.max(np.abs(M_ref))
+        assert np.max(np.abs(h - h_ref)) <= 1e-12 * np.max(np.abs(h_ref))
         assert np.array_equal(M, M.T)
+        # the pendulums and the slider do not couple with one another: exact zeros (`_spd_solve_arrow` relies on it)
+        assert M[3, 4] == M[3, 5] == M[4, 5] == 0.0
+
+
+def test_dynamics_matches_sympy_lagrangian(lambdified: dict) -> None:
+    """`dynamics` and `dynamics_state` against the lambdified sympy M and C + G of `derive()` (Lagrange)."""
+    rng = np.random.default_rng(13)
+    for _ in range(N_SAMPLES):
+        q, dq, a, p = _random_case(rng)
+        M_ref = _lam(lambdified, "M", q, dq, a, p)
+        h_ref = (_lam(lambdified, "C", q, dq, a, p) + _lam(lambdified, "G", q, dq, a, p)).reshape(6)
+        for fn in (gen.dynamics, gen.dynamics_state):
+            M, h = _dynamics_both(fn, q, dq, p)
+            assert np.max(np.abs(M - M_ref)) <= 1e-12 * np.max(np.abs(M_ref)), fn.__name__
+            assert np.max(np.abs(h - h_ref)) <= 1e-12 * np.max(np.abs(h_ref)), fn.__name__
+
+
+@pytest.mark.parametrize("name", ["dynamics", "dynamics_state"])
+def test_dynamics_jit_matches_py_func(name: str) -> None:
+    kernel = getattr(kern, name)
+    rng = np.random.default_rng(15)
+    for _ in range(N_SAMPLES):
+        q, dq, _, p = _random_case(rng)
+        M1, h1 = _dynamics_both(kernel, q, dq, p)
+        M2, h2 = _dynamics_both(kernel.py_func, q, dq, p)
+        np.testing.assert_allclose(M1, M2, rtol=1e-12, atol=1e-12 * np.abs(M2).max())
+        np.testing.assert_allclose(h1, h2, rtol=1e-12, atol=1e-12 * np.abs(h2).max())
+
+
+def test_dynamics_state_is_dynamics_at_the_state() -> None:
+    rng = np.random.default_rng(14)
+    for _ in range(N_SAMPLES):
+        q, dq, _, p = _random_case(rng)
+        M1, h1 = _dynamics_both(kern.dynamics, q, dq, p)
+        M2, h2 = _dynamics_both(kern.dynamics_state, q, dq, p)
+        np.testing.assert_allclose(M2, M1, rtol=1e-14, atol=1e-15 * np.abs(M1).max())
+        np.testing.assert_allclose(h2, h1, rtol=1e-13, atol=1e-14 * np.abs(h1).max())
+
+
+def test_symbolic_mass_matrix_pendulum_slider_block_is_diagonal(sym: dict) -> None:
+    """M[3:, 3:] is diagonal in the Lagrangian derivation too (the structure the fast solver uses)."""
+    assert sym["M"][3, 4] == 0 and sym["M"][3, 5] == 0 and sym["M"][4, 5] == 0
 
 
 def test_linear_forces_jit_matches_py_func(model: Model) -> None:
@@ -167,6 +228,36 @@ def test_linear_forces_jit_matches_py_func(model: Model) -> None:
         q, dq = rng.normal(size=6), rng.normal(size=6)
         np.testing.assert_allclose(kern.linear_forces(q, dq, model.k, np.empty(6)),
                                    kern.linear_forces.py_func(q, dq, model.k, np.empty(6)), rtol=1e-14)
+
+
+@pytest.mark.parametrize("n", [5, 6])
+def test_spd_solve_arrow_matches_numpy_and_py_func(n: int) -> None:
+    """The arrow-structure solver (M[3:, 3:] diagonal) on M(q) of random states, and in place (out = b)."""
+    rng = np.random.default_rng(40 + n)
+    for _ in range(N_SAMPLES):
+        q, dq, _, p = _random_case(rng)
+        M, _ = _dynamics_both(kern.dynamics, q, dq, p)
+        M0 = M.copy()
+        b = rng.normal(size=6)
+        want = np.linalg.solve(M[:n, :n], b[:n])
+        for fn in (kern._spd_solve_arrow, kern._spd_solve_arrow.py_func):
+            out = np.full(6, np.nan)
+            fn(M, b, n, out)
+            np.testing.assert_allclose(out[:n], want, rtol=1e-10, atol=1e-12 * np.abs(want).max())
+            inplace = b.copy()
+            fn(M, inplace, n, inplace)
+            np.testing.assert_allclose(inplace[:n], want, rtol=1e-10, atol=1e-12 * np.abs(want).max())
+            assert np.array_equal(M, M0)  # M is not overwritten
+    # a generic SPD matrix with that structure, badly scaled like M (kg next to kg m^2)
+    L = rng.normal(size=(6, 6))
+    A = L @ L.T + 6 * np.eye(6)
+    A[3:, 3:] = np.diag(np.diag(A)[3:] + 10.0)
+    S = np.diag([10.0, 1.0, 0.1, 0.01, 0.01, 1.0])
+    A = S @ A @ S
+    b = rng.normal(size=6)
+    out = np.empty(6)
+    kern._spd_solve_arrow(A, b, n, out)
+    np.testing.assert_allclose(A[:n, :n] @ out[:n], b[:n], rtol=1e-12, atol=1e-13)
 
 
 def test_cholesky_solve_jit_matches_py_func_and_numpy() -> None:
@@ -214,18 +305,64 @@ def test_jacobians_jit_matches_py_func(model: Model) -> None:
         np.testing.assert_allclose(res[0][1], res[1][1], rtol=1e-10, atol=1e-12)
 
 
+def _rk4_textbook(x, u, mode, v_cmd, tau_v, a_max, p, k, dt, n_steps):
+    """Classical RK4 written out stage by stage, calling `derivative` (the reference for `rk4`)."""
+    x = x.copy()
+    q_ext, K_ext = np.zeros(6), np.zeros((6, 6))
+    f_sum = 0.0
+
+    def f(xx):
+        dx = np.empty(12)
+        a = kern.stepper_acceleration(xx[11], v_cmd, tau_v, a_max)
+        force = kern.derivative(xx, u, q_ext, K_ext, mode, a, p, k, np.empty((6, 6)), np.empty((5, 6)),
+                                np.empty(6), dx)
+        return dx, force
+
+    for _ in range(n_steps):
+        k1, f1 = f(x)
+        k2, f2 = f(x + 0.5 * dt * k1)
+        k3, f3 = f(x + 0.5 * dt * k2)
+        k4, f4 = f(x + dt * k3)
+        x = x + dt / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+        f_sum += (f1 + 2.0 * f2 + 2.0 * f3 + f4) / 6.0
+    return x, f_sum / n_steps
+
+
 @pytest.mark.parametrize("mode", [kern.SLIDER_FORCE, kern.SLIDER_KINEMATIC])
 def test_rk4_jit_matches_py_func(model: Model, mode: int) -> None:
+    """`rk4` (compiled, one stage call site, per-mode specialisation) against its Python form and
+    against RK4 written out stage by stage."""
     rng = np.random.default_rng(8)
     x0 = _random_state(rng) * 0.1
     u = np.array([0.2, -0.1, 1.0])
     out = []
-    for fn in (kern.rk4, kern.rk4.py_func):
+    for fn in (kern.rk4, kern.rk4.py_func, kern._rk4_steps.py_func):
         x = x0.copy()
         f = fn(x, u, np.zeros(6), np.zeros((6, 6)), mode, 0.1, 0.05, 2.0, model.p, model.k, 1e-3, 20)
         out.append((x, f))
-    np.testing.assert_allclose(out[0][0], out[1][0], rtol=1e-11, atol=1e-12)
-    assert out[0][1] == pytest.approx(out[1][1], rel=1e-10, abs=1e-12)
+    out.append(_rk4_textbook(x0, u, mode, 0.1, 0.05, 2.0, model.p, model.k, 1e-3, 20))
+    for x, f in out[1:]:
+        np.testing.assert_allclose(out[0][0], x, rtol=1e-11, atol=1e-12)
+        assert out[0][1] == pytest.approx(f, rel=1e-10, abs=1e-12)
+
+
+def test_rk4_propagates_nan() -> None:
+    """A non-finite state stays non-finite through the compiled step (the simulator's divergence check)."""
+    model = Model(table1())
+    for mode in (kern.SLIDER_FORCE, kern.SLIDER_KINEMATIC):
+        for bad in (np.nan, np.inf):
+            x = np.zeros(12)
+            x[3] = bad
+            kern.rk4(x, np.zeros(3), np.zeros(6), np.zeros((6, 6)), mode, 0.0, 0.05, 2.0, model.p, model.k,
+                     1e-3, 2)
+            assert not np.all(np.isfinite(x))
+
+
+def test_end_effector_path_matches_end_effector(model: Model) -> None:
+    rng = np.random.default_rng(9)
+    X = np.array([_random_state(rng) for _ in range(N_SAMPLES)])
+    got = kern.end_effector_path(X, model.p, np.empty((len(X), 3)))
+    np.testing.assert_array_equal(got, [model.end_effector(x) for x in X])
 
 
 def test_stepper_acceleration_jit_matches_py_func() -> None:
