@@ -190,7 +190,7 @@ def cmd_synth(args: argparse.Namespace) -> int:
 
     try:
         effects = [parse_effect(text) for text in args.effect]
-        meas, _ = synthesize(effects, Excitation(duration=args.duration), seed=args.seed)
+        meas, _ = synthesize(effects, Excitation(duration=args.duration), seed=args.seed, slider_mode=args.slider)
     except ValueError as exc:
         return _fail(str(exc))
     out = Path(args.out)
@@ -248,6 +248,8 @@ def add_parsers(sub) -> None:
     p.add_argument("--effect", action="append", default=[], help="NAME:param=value,... (repeatable)")
     p.add_argument("--seed", type=int, default=0, help="excitation and noise seed")
     p.add_argument("--duration", type=float, default=30.0, help="seconds (default 30)")
+    p.add_argument("--slider", default="kinematic", choices=("kinematic", "force"),
+                   help="kinematic: p_s imposed, as the rig's stepper (default); force: f_s recorded as the input")
     p.add_argument("--out", required=True, help="CSV path (the sidecar goes beside it)")
     p.add_argument("--json", action="store_true", help="print a JSON summary")
     p.set_defaults(func=cmd_synth)

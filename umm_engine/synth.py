@@ -75,8 +75,16 @@ def parse_effect(text: str) -> ActiveEffect:
 
 def synthesize(effects: Sequence[ActiveEffect] = (), excitation: Excitation | None = None, seed: int = 0,
                noise: Noise | None = None, base: Params | None = None,
-               extra_modes: Sequence[ExtraMode] = ()) -> tuple[Measurement, dict[str, float]]:
-    """A measurement of the model with `effects` (and `extra_modes`); also the per-channel noise std used."""
+               extra_modes: Sequence[ExtraMode] = (), slider_mode: str = "kinematic",
+               ) -> tuple[Measurement, dict[str, float]]:
+    """A measurement of the model with `effects` (and `extra_modes`); also the per-channel noise std used.
+
+    slider_mode "kinematic": the rig's stepper, p_s imposed. "force": the slider is driven by the force
+    the nominal model needs to follow the same moves (eq 10's f_s input, recorded as `f_s`); p_s becomes
+    a measured output, so effects on the slider (slider_coulomb_friction) show.
+    """
+    if slider_mode not in ("kinematic", "force"):
+        raise ValueError(f"slider_mode = {slider_mode!r}: allowed 'kinematic', 'force'")
     excitation = excitation or Excitation()
     noise = noise or Noise()
     base = base or table1()
@@ -89,29 +97,38 @@ def synthesize(effects: Sequence[ActiveEffect] = (), excitation: Excitation | No
     truth = LabModel.for_measurement(blank, base, tuple(effects))
     x0 = np.zeros(12)
     x0[10] = inputs["p_s"][0]
+    outputs = OUTPUTS
+    if slider_mode == "force":
+        drive = replay(blank, LabModel.for_measurement(blank, base), x0=x0).f_s
+        cols["f_s"] = np.nan_to_num(drive)
+        blank = measurement_from_arrays(t, cols, slider_mode="force", load_mass_kg=base.load_mass,
+                                        p_mx=base.p_mx, p_my=base.p_my)
+        outputs = (*OUTPUTS, "p_s")
     rep = replay(blank, truth, x0=x0)
-    out = {c: np.array(rep.outputs[c], dtype=float) for c in OUTPUTS}
+    out = {c: np.array(rep.outputs[c], dtype=float) for c in outputs}
     for mode in extra_modes:
         out[mode.channel] = out[mode.channel] + mode.response(t, inputs[mode.source])
     rng = np.random.default_rng(seed + 7919)
     stds = {}
-    for c in OUTPUTS:
+    for c in OUTPUTS:  # p_s (force mode) is an encoder: quantised below, no extra noise
         stds[c] = noise.relative_std * float(np.std(out[c]))
         out[c] = out[c] + rng.normal(0.0, stds[c], len(t)) if stds[c] > 0 else out[c]
-    p_s = inputs["p_s"].copy()
+    p_s = out.pop("p_s") if slider_mode == "force" else inputs["p_s"].copy()
     if noise.quantise:
         for c in ("theta_p1", "theta_p2"):
             out[c] = np.round(out[c] / ENCODER_RAD) * ENCODER_RAD
         p_s = np.round(p_s / SLIDER_STEP_M) * SLIDER_STEP_M
     data = {"tau_p1": inputs["tau_p1"], "tau_p2": inputs["tau_p2"], "p_s": p_s, **out}
-    meas = measurement_from_arrays(t, data, slider_mode="kinematic", load_mass_kg=base.load_mass,
+    if slider_mode == "force":
+        data["f_s"] = cols["f_s"]
+    meas = measurement_from_arrays(t, data, slider_mode=slider_mode, load_mass_kg=base.load_mass,
                                    p_mx=base.p_mx, p_my=base.p_my)
     return meas, stds
 
 
 def to_csv(meas: Measurement) -> str:
     """Measurement CSV text: t, inputs, outputs (10 significant digits)."""
-    names = ["t", "tau_p1", "tau_p2", "p_s", *OUTPUTS]
+    names = ["t", "tau_p1", "tau_p2", "p_s", *OUTPUTS] + (["f_s"] if "f_s" in meas.columns else [])
     rows = [",".join(names)]
     data = np.column_stack([meas.t] + [meas.columns[n] for n in names[1:]])
     rows += [",".join(f"{v:.10g}" for v in row) for row in data]

@@ -39,10 +39,11 @@ MAGNITUDES = {
 }
 
 
-def _noise_floor(effects, seed: int) -> float:
+def _noise_floor(effects, seed: int, slider_mode: str = "kinematic") -> float:
     """Mean NRMSE of the measurement against its own noise-free truth."""
-    noisy, _ = synthesize(effects, EXC, seed=seed)
-    clean, _ = synthesize(effects, EXC, seed=seed, noise=Noise(relative_std=0.0, quantise=False))
+    noisy, _ = synthesize(effects, EXC, seed=seed, slider_mode=slider_mode)
+    clean, _ = synthesize(effects, EXC, seed=seed, noise=Noise(relative_std=0.0, quantise=False),
+                          slider_mode=slider_mode)
     vals = []
     for c in noisy.output_channels:
         y = noisy.columns[c]
@@ -71,6 +72,18 @@ def test_hidden_effect_is_named_fitted_and_closes_the_gap(effect: str) -> None:
     _close(best.params, MAGNITUDES[effect], truth.spec.off_values())
     fitted = fit_effects(meas, LabModel.for_measurement(meas), [effect])
     assert fitted.nrmse_after <= 1.5 * _noise_floor([truth], 11), (fitted.nrmse_after, _noise_floor([truth], 11))
+
+
+def test_slider_friction_is_found_with_a_force_driven_slider() -> None:
+    # Only visible when f_s is the input (a kinematic, imposed slider hides it): 1 N against ~3 N of drive force.
+    truth = ActiveEffect("slider_coulomb_friction", {"force": 1.0})
+    meas, _ = synthesize([truth], EXC, seed=12, slider_mode="force")
+    assert meas.slider_mode == "force" and "p_s" in meas.output_channels
+    result = diagnose(meas)
+    assert result.missing_effect == "slider_coulomb_friction", result.message
+    assert abs(result.candidates[0].params["force"] - 1.0) <= 0.25
+    fitted = fit_effects(meas, LabModel.for_measurement(meas), ["slider_coulomb_friction"])
+    assert fitted.nrmse_after <= 1.5 * _noise_floor([truth], 12, "force")
 
 
 @pytest.mark.parametrize("seed", range(5))
