@@ -236,7 +236,7 @@ def run_closed_loop(plant: Model, nominal: Model, controller, moves: tuple[tuple
     return Run(t=t, x=out_x, u=out_u, ref=out_ref, p_e=p_e, u_cmd=out_cmd, tau_d=dist, v_cmd=out_v,
                u_min=u_min, u_max=u_max, moves=[(float(a), float(b)) for a, b in moves],
                meta={"Ts": settings.Ts, "dt": settings.dt, "slider": settings.slider.mode,
-                     "noise_scale": settings.noise_scale, "compiled": bool(use_fast)})
+                     "noise_scale": settings.noise_scale, "compiled": bool(use_fast), "params": plant.params})
 
 
 def _generic_loop(plant: Model, controller, moves, law_index, x0, dist, noise, mode, settings,
