@@ -64,7 +64,7 @@ def _load(path: str, args: argparse.Namespace | None = None):
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
-    from umm_engine.diagnose import _baseline_report
+    from umm_engine.diagnose import measurement_report
     from umm_engine.replay import replay
 
     try:
@@ -73,7 +73,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
         rep = replay(meas, model, horizon=args.horizon)
     except ValueError as exc:
         return _fail(str(exc))
-    report = _baseline_report(meas, rep.outputs)
+    report = measurement_report(meas, rep.outputs)
     if args.plot:
         from umm_cli.lab_plots import plot_compare
 
@@ -134,14 +134,14 @@ def cmd_fit(args: argparse.Namespace) -> int:
         result = fit_effects(meas, model, args.effect, progress=_progress(args))
     except ValueError as exc:
         return _fail(str(exc))
-    from umm_engine.diagnose import _baseline_report
+    from umm_engine.diagnose import measurement_report
 
     params = {e.name: dict(e.values) for e in result.model.effects}
     unc = {name: dict(result.uncertainty.get(name, {})) for name in params}
-    report = _baseline_report(meas, replay(meas, result.model).outputs)
+    report = measurement_report(meas, replay(meas, result.model).outputs)
     version = ledger.add_version(vid, [e.name for e in result.model.effects], params, unc,
                                  {data: report}, notes=f"umm fit --effect {' --effect '.join(args.effect)}")
-    before = _baseline_report(meas, replay(meas, model).outputs)
+    before = measurement_report(meas, replay(meas, model).outputs)
     ledger.evaluate(vid, data, before)
     doc = {"version": version.id, "parent": vid, "effects": [e.name for e in result.model.effects],
            "params": params, "uncertainty": unc, "nrmse_before": before.mean_nrmse,

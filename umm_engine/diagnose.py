@@ -116,7 +116,8 @@ def _explain(effect: str, fit: FitResult, improvement: float, significant: bool,
             f"({base_fit[best]:.2f} % -> {fit.fit_percent[best]:.2f} % fit). Signature: {spec.signature}.")
 
 
-def _baseline_report(meas: Measurement, outputs: dict[str, np.ndarray]) -> CompareReport:
+def measurement_report(meas: Measurement, outputs: dict[str, np.ndarray]) -> CompareReport:
+    """`compare_signals` of a measurement against model outputs, with the nominal model's modes (Hz) to match."""
     from umm_engine.linearize import linearize, modes
     from umm_engine.model import Model
 
@@ -221,7 +222,7 @@ def diagnose(meas: Measurement, base: LabModel | None = None, candidates: Sequen
                                   improvement, significant, base_fit), whole)
 
     found = sorted(map_fn(one, list(enumerate(names))), key=lambda c: (not c.significant, -c.improvement_percent))
-    report = _baseline_report(meas, rep0.outputs)
+    report = measurement_report(meas, rep0.outputs)
     best = found[0] if found and found[0].significant else None
     unexplained = None
     if best is not None:

@@ -171,19 +171,17 @@ def _advance(x, s, u, mode, spl, fp, p, k, K_ext, h, n_sub, wm, wv, ddq, feff, q
 
 
 @numba.njit(cache=True, nogil=True)
+def _scratch():
+    """Work arrays of `_advance`: M (6x6), kernel scratch (5x6), ddq, F_eff, q_ext, four RK4 stages, stage state."""
+    return (np.empty((6, 6)), np.empty((5, 6)), np.empty(6), np.empty(6), np.empty(6),
+            np.empty(12), np.empty(12), np.empty(12), np.empty(12), np.empty(12))
+
+
+@numba.njit(cache=True, nogil=True)
 def _run_free(x0, u, mode, spl, fp, p, k, K_ext, h, n_sub, out_x, out_f):
     """Free run over all samples; returns the number of samples with a finite state."""
     n = u.shape[0]
-    wm = np.empty((6, 6))
-    wv = np.empty((5, 6))
-    ddq = np.empty(6)
-    feff = np.empty(6)
-    qext = np.empty(6)
-    k1 = np.empty(12)
-    k2 = np.empty(12)
-    k3 = np.empty(12)
-    k4 = np.empty(12)
-    xs = np.empty(12)
+    wm, wv, ddq, feff, qext, k1, k2, k3, k4, xs = _scratch()
     x = x0.copy()
     for s in range(n):
         for j in range(12):
@@ -203,16 +201,7 @@ def _run_free(x0, u, mode, spl, fp, p, k, K_ext, h, n_sub, out_x, out_f):
 def _run_horizon(X0, K, u, mode, spl, fp, p, k, K_ext, h, n_sub, out_x):
     """K-step-ahead prediction: out_x[j] = state after K samples from X0[j - K] (j < K: from X0[0], j steps)."""
     n = u.shape[0]
-    wm = np.empty((6, 6))
-    wv = np.empty((5, 6))
-    ddq = np.empty(6)
-    feff = np.empty(6)
-    qext = np.empty(6)
-    k1 = np.empty(12)
-    k2 = np.empty(12)
-    k3 = np.empty(12)
-    k4 = np.empty(12)
-    xs = np.empty(12)
+    wm, wv, ddq, feff, qext, k1, k2, k3, k4, xs = _scratch()
     x = X0[0].copy()
     for j in range(min(K + 1, n)):
         for i in range(12):
@@ -235,16 +224,7 @@ def _run_observer(x0, u, Y, out_idx, L, mode, spl, fp, p, k, K_ext, h, n_sub, ou
     """Fixed-gain observer: at each sample x += L (y - x[out_idx]), store, then advance the nonlinear model."""
     n = u.shape[0]
     ny = out_idx.shape[0]
-    wm = np.empty((6, 6))
-    wv = np.empty((5, 6))
-    ddq = np.empty(6)
-    feff = np.empty(6)
-    qext = np.empty(6)
-    k1 = np.empty(12)
-    k2 = np.empty(12)
-    k3 = np.empty(12)
-    k4 = np.empty(12)
-    xs = np.empty(12)
+    wm, wv, ddq, feff, qext, k1, k2, k3, k4, xs = _scratch()
     innov = np.empty(ny)
     x = x0.copy()
     for s in range(n):
