@@ -174,8 +174,10 @@ def build_parser() -> argparse.ArgumentParser:
     an.set_defaults(func=cmd_analyze)
 
     from umm_cli.lab import add_parsers
+    from umm_cli.serve import add_parser as add_serve
 
     add_parsers(sub)
+    add_serve(sub)
     return parser
 
 

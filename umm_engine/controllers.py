@@ -53,7 +53,8 @@ class Design:
         return self.spectral_radius < 1.0
 
 
-def _resolve_preset(name: str, preset: str | Preset) -> Preset:
+def resolve_preset(name: str, preset: str | Preset) -> Preset:
+    """The preset object for a controller name and a preset name (or object), checked against each other."""
     if name not in CONTROLLER_NAMES:
         raise ValueError(f"controller = {name!r}: allowed {list(CONTROLLER_NAMES)}")
     if isinstance(preset, str):
@@ -65,7 +66,8 @@ def _resolve_preset(name: str, preset: str | Preset) -> Preset:
     return preset
 
 
-def _resolve_policy(name: str, preset: Preset, policy: str | Policy | None) -> Policy:
+def resolve_policy(name: str, preset: Preset, policy: str | Policy | None) -> Policy:
+    """The equilibrium policy to design at: the given one or the preset's default (open loop: plumb only)."""
     chosen = preset.policy if policy is None else policy
     try:
         chosen = Policy(chosen)
@@ -77,18 +79,23 @@ def _resolve_policy(name: str, preset: Preset, policy: str | Policy | None) -> P
     return chosen
 
 
+def _terminal(preset: MPCIPreset | MPCPIPreset, reading: Reading) -> str | np.ndarray:
+    """The terminal weight: the preset's explicit diagonal P if it has one, else the reading's rule."""
+    return reading.terminal if preset.P is None else np.diag(np.asarray(preset.P, dtype=float))
+
+
 def _law(name: str, preset: Preset, lin: LinearModel, eq: Equilibrium,
          reading: Reading | None) -> tuple[AffineLaw, MPCDesign | None]:
     """The AffineLaw of a preset at one operating point (lin: continuous linearisation at eq)."""
     if isinstance(preset, MPCIPreset):
         rd = reading or preset.reading
         return mpc_i_law(lin, eq, np.diag(preset.Q), np.diag(preset.R), np.array(preset.K_fbi),
-                         np.array(preset.u_max), terminal=rd.terminal, fbi_on=rd.fbi_on,
+                         np.array(preset.u_max), terminal=_terminal(preset, rd), fbi_on=rd.fbi_on,
                          integrator=rd.integrator, Np=preset.Np, Nc=preset.Nc, dT=preset.dT, Ts=preset.Ts)
     if isinstance(preset, MPCPIPreset):
         rd = reading or preset.reading
         return mpc_pi_law(lin, eq, np.diag(preset.Q), np.diag(preset.R), np.array(preset.K_fbi), preset.K_pi,
-                          np.array(preset.u_max), terminal=rd.terminal, fbi_on=rd.fbi_on,
+                          np.array(preset.u_max), terminal=_terminal(preset, rd), fbi_on=rd.fbi_on,
                           integrator=rd.integrator, pi_integral=rd.pi_integral, Np=preset.Np, Nc=preset.Nc,
                           dT=preset.dT, Ts=preset.Ts)
     if isinstance(preset, OpenLoopPreset):
@@ -98,14 +105,16 @@ def _law(name: str, preset: Preset, lin: LinearModel, eq: Equilibrium,
                      np.array(preset.u_max), Ts=preset.Ts), None
 
 
-def _design(name: str, pre: Preset, eq: Equilibrium, lin: LinearModel, reading: Reading | None) -> Design:
+def design_from(name: str, pre: Preset, eq: Equilibrium, lin: LinearModel, reading: Reading | None = None) -> Design:
+    """Design `name` with preset `pre` at a solved operating point (eq, its continuous linearisation lin)."""
     law, mpc = _law(name, pre, lin, eq, reading)
     lin_Ts = lin.discretize(law.Ts)
     return Design(p_sr=eq.p_sr, equilibrium=eq, law=law, spectral_radius=law.spectral_radius(lin_Ts.A, lin_Ts.B),
                   mpc=mpc)
 
 
-def _operating_point(model: Model, p_sr: float, policy: Policy) -> tuple[Equilibrium, LinearModel]:
+def operating_point(model: Model, p_sr: float, policy: Policy) -> tuple[Equilibrium, LinearModel]:
+    """The exact equilibrium at p_sr and the continuous linearisation there."""
     eq = _eq.solve(model, p_sr, policy)
     return eq, linearize(model, eq.x_r, eq.u_r)
 
@@ -113,9 +122,9 @@ def _operating_point(model: Model, p_sr: float, policy: Policy) -> tuple[Equilib
 def design(name: str, model: Model, p_sr: float, *, preset: str | Preset = "ours",
            policy: str | Policy | None = None, reading: Reading | None = None) -> Design:
     """Design controller `name` at slider reference p_sr (m) and judge it (no refusal here)."""
-    pre = _resolve_preset(name, preset)
-    eq, lin = _operating_point(model, p_sr, _resolve_policy(name, pre, policy))
-    return _design(name, pre, eq, lin, reading)
+    pre = resolve_preset(name, preset)
+    eq, lin = operating_point(model, p_sr, resolve_policy(name, pre, policy))
+    return design_from(name, pre, eq, lin, reading)
 
 
 class ScheduledController:
@@ -130,8 +139,8 @@ class ScheduledController:
                  anti_windup: bool = True) -> None:
         self.name = name
         self.model = model
-        self.preset = _resolve_preset(name, preset)
-        self.policy = _resolve_policy(name, self.preset, policy)
+        self.preset = resolve_preset(name, preset)
+        self.policy = resolve_policy(name, self.preset, policy)
         self.reading = reading
         self.force = bool(force)
         self._cache: dict[float, Design] = {}
@@ -221,7 +230,8 @@ def travel_grid(model: Model, points: int = 25) -> np.ndarray:
     return np.linspace(-t, t, points)
 
 
-def _slowest(law: AffineLaw, lin_Ts: LinearModel, top: int) -> list[dict[str, float]]:
+def slowest_modes(law: AffineLaw, lin_Ts: LinearModel, top: int) -> list[dict[str, float]]:
+    """The `top` closed-loop eigenvalues of largest modulus (one per conjugate pair), with time constant and Hz."""
     lam = np.linalg.eigvals(law.closed_loop(lin_Ts.A, lin_Ts.B))
     out = []
     for v in sorted(lam, key=lambda z: -abs(z)):
@@ -244,7 +254,7 @@ def analyze_controller(name: str, model: Model, p_sr: float, *, preset: str | Pr
     With travel_points > 0 also the spectral radius of a design at each of that many slider references.
     Never refuses: an unstable design is reported with stable = False.
     """
-    pre = _resolve_preset(name, preset)
+    pre = resolve_preset(name, preset)
     d = design(name, model, p_sr, preset=pre, policy=policy, reading=reading)
     law = d.law
     lin_Ts = linearize(model, d.equilibrium.x_r, d.equilibrium.u_r).discretize(law.Ts)
@@ -253,7 +263,7 @@ def analyze_controller(name: str, model: Model, p_sr: float, *, preset: str | Pr
         "controller": name, "preset": pre.name, "source": pre.source, "policy": d.equilibrium.policy.value,
         "reading": None if rd is None or name == "lqr-i" else rd.label(), "p_sr": d.p_sr,
         "spectral_radius": d.spectral_radius, "stable": d.stable,
-        "slowest_modes": _slowest(law, lin_Ts, 6),
+        "slowest_modes": slowest_modes(law, lin_Ts, 6),
         "equilibrium": d.equilibrium.as_dict(),
         "gains": {"Kx": law.Kx.tolist(), "Kz": law.Kz.tolist(), "Ke": law.Ke.tolist(), "Ts": law.Ts},
         "u_min": law.u_min.tolist(), "u_max": law.u_max.tolist(),
@@ -297,7 +307,7 @@ def readings_table(model: Model | None = None, p_sr: float = PAPER_P_SR, points:
 
     def op(p: float, policy: Policy) -> tuple[Equilibrium, LinearModel]:
         if (p, policy) not in ops:
-            ops[(p, policy)] = _operating_point(model, p, policy)
+            ops[(p, policy)] = operating_point(model, p, policy)
         return ops[(p, policy)]
 
     rows: list[dict[str, object]] = []
@@ -307,11 +317,11 @@ def readings_table(model: Model | None = None, p_sr: float = PAPER_P_SR, points:
                 pre = get_preset(name, pname)
             except ValueError:
                 continue
-            pol = _resolve_policy(name, pre, None)
+            pol = resolve_policy(name, pre, None)
             readings = _readings_for(pre) if pname != "ours" else [getattr(pre, "reading", None)]
             for rd in readings:
-                here = _design(name, pre, *op(p_sr, pol), rd)
-                across = [_design(name, pre, *op(float(p), pol), rd).spectral_radius for p in grid]
+                here = design_from(name, pre, *op(p_sr, pol), rd)
+                across = [design_from(name, pre, *op(float(p), pol), rd).spectral_radius for p in grid]
                 rows.append({
                     "controller": name, "preset": pname, "policy": pol.value,
                     "reading": rd, "chosen": rd is None or rd == getattr(pre, "reading", None),
@@ -341,13 +351,13 @@ def policy_table(model: Model | None = None, p_sr: float = PAPER_P_SR, points: i
             for pol in ([Policy.PLUMB] if name == "open-loop" else list(Policy)):
                 here = design(name, model, p_sr, preset=pre, policy=pol)
                 lin_Ts = linearize(model, here.equilibrium.x_r, here.equilibrium.u_r).discretize(here.law.Ts)
-                tau = _slowest(here.law, lin_Ts, 1)[0]["time_constant_s"]
+                tau = slowest_modes(here.law, lin_Ts, 1)[0]["time_constant_s"]
                 across = [design(name, model, float(p), preset=pre, policy=pol).spectral_radius
                           for p in travel_grid(model, points)]
                 rows.append({"controller": name, "preset": pname, "policy": pol.value, "rho": here.spectral_radius,
                              "tau_s": tau, "rho_travel_max": max(across),
                              "n_stable": sum(r < 1.0 for r in across), "n_points": len(across),
-                             "default": pol is _resolve_policy(name, pre, None)})
+                             "default": pol is resolve_policy(name, pre, None)})
     return rows
 
 
@@ -368,7 +378,7 @@ def slider_mode_facts(model: Model | None = None, p_sr: float = PAPER_P_SR) -> d
         from umm_engine.params import table1
 
         model = Model(table1())
-    eq, lin = _operating_point(model, p_sr, Policy.PAPER)
+    eq, lin = operating_point(model, p_sr, Policy.PAPER)
     lam = np.linalg.eigvals(lin.A)
     unstable = lam[np.argmax(lam.real)]
     pre = get_preset("mpc-i", "paper-sim")
@@ -377,7 +387,7 @@ def slider_mode_facts(model: Model | None = None, p_sr: float = PAPER_P_SR) -> d
     for dt_name, dt in (("dT", pre.dT), ("Ts", pre.Ts)):
         out[f"max_abs_eig_{dt_name}"] = float(np.max(np.abs(np.linalg.eigvals(lin.discretize(dt).A))))
     for terminal in ("Q", "lyapunov", "lyapunov-T"):
-        d = _design("mpc-i", pre, eq, lin, replace(pre.reading, terminal=terminal))
+        d = design_from("mpc-i", pre, eq, lin, replace(pre.reading, terminal=terminal))
         out[f"P_min_eig_{terminal}"] = d.mpc.P_min_eig
         out[f"H_min_eig_{terminal}"] = d.mpc.H_min_eig
     reduced = lin.reduced(list(range(10)), [0, 1]).discretize(pre.dT)

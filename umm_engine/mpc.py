@@ -57,10 +57,11 @@ def prediction_matrices(A: np.ndarray, B: np.ndarray, Np: int, Nc: int | None = 
     return F, Phi
 
 
-def terminal_weight(kind: str, A: np.ndarray, Q: np.ndarray, B: np.ndarray | None = None,
+def terminal_weight(kind: str | np.ndarray, A: np.ndarray, Q: np.ndarray, B: np.ndarray | None = None,
                     R: np.ndarray | None = None) -> np.ndarray:
     """Terminal weight P of eq 21a on the Delta_T prediction model.
 
+    - an array: that P (n x n, symmetric PSD as eq 21b asks; e.g. a tuned diagonal).
     - "Q": P = Q (Tables 2-3 print this as an option for MPC-I and as the choice for the experiments).
     - "lyapunov": A P A' - P = -Q, the equation exactly as Table 2 prints it (`control.dlyap(A, Q)` solves
       A X A' - X + Q = 0). Its solution is P = sum_k A^k Q A'^k: positive semidefinite only when A is stable.
@@ -72,6 +73,13 @@ def terminal_weight(kind: str, A: np.ndarray, Q: np.ndarray, B: np.ndarray | Non
     The 12-state model has the free slider mode (one real eigenvalue of A slightly above 1), so both Lyapunov
     solutions exist (no eigenvalue pair multiplies to 1) but are indefinite; eq 21b asks P = P' >= 0.
     """
+    if isinstance(kind, np.ndarray):
+        P = np.asarray(kind, dtype=float)
+        if P.shape != np.shape(Q) or not np.all(np.isfinite(P)) or not np.allclose(P, P.T):
+            raise MPCDesignError(f"terminal weight P: must be a finite symmetric {np.shape(Q)} matrix")
+        if np.min(np.linalg.eigvalsh(P)) < 0:
+            raise MPCDesignError("terminal weight P must be positive semidefinite (eq 21b)")
+        return P.copy()
     if kind == "Q":
         return np.array(Q, dtype=float)
     if kind in ("lyapunov", "lyapunov-T"):
@@ -98,7 +106,7 @@ class MPCDesign:
 
     K: np.ndarray  #: K_mpc (m x n): u* = K (x - x_r)
     P: np.ndarray  #: terminal weight used (n x n)
-    terminal: str  #: how P was obtained (see `terminal_weight`)
+    terminal: str  #: how P was obtained (see `terminal_weight`; "explicit": given by the caller)
     P_min_eig: float  #: smallest eigenvalue of P (< 0: indefinite, violates eq 21b)
     H_min_eig: float  #: smallest eigenvalue of the QP Hessian Phi' Qbar Phi + Rbar (> 0: u* is a minimum)
 
@@ -126,7 +134,7 @@ def mpc_gain(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, P: np.n
     return gain[:m], h_min
 
 
-def design_mpc(lin_dT: LinearModel, Q: np.ndarray, R: np.ndarray, terminal: str, Np: int = 5,
+def design_mpc(lin_dT: LinearModel, Q: np.ndarray, R: np.ndarray, terminal: str | np.ndarray, Np: int = 5,
                Nc: int | None = None) -> MPCDesign:
     """MPC gain on the Delta_T-discrete prediction model `lin_dT` (eq 21b or 25b)."""
     if not lin_dT.dt:
@@ -142,7 +150,8 @@ def design_mpc(lin_dT: LinearModel, Q: np.ndarray, R: np.ndarray, terminal: str,
         raise MPCDesignError("R must be positive definite (eq 21b)")
     P = terminal_weight(terminal, lin_dT.A, Q, lin_dT.B, R)
     K, h_min = mpc_gain(lin_dT.A, lin_dT.B, Q, R, P, Np, Nc)
-    return MPCDesign(K=K, P=P, terminal=terminal, P_min_eig=float(np.min(np.linalg.eigvalsh(P))), H_min_eig=h_min)
+    label = "explicit" if isinstance(terminal, np.ndarray) else terminal
+    return MPCDesign(K=K, P=P, terminal=label, P_min_eig=float(np.min(np.linalg.eigvalsh(P))), H_min_eig=h_min)
 
 
 def _bounds(u_max: tuple[float, ...] | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -165,7 +174,7 @@ def fbi_gains(K_fbi: np.ndarray, fbi_on: str, integrator: str, Ts: float) -> tup
 
 
 def mpc_i_law(lin: LinearModel, eq: Equilibrium, Q: np.ndarray, R: np.ndarray, K_fbi: np.ndarray,
-              u_max: np.ndarray, *, terminal: str, fbi_on: str, integrator: str, Np: int = 5,
+              u_max: np.ndarray, *, terminal: str | np.ndarray, fbi_on: str, integrator: str, Np: int = 5,
               Nc: int | None = None, dT: float = 0.02, Ts: float = 0.01) -> tuple[AffineLaw, MPCDesign]:
     """MPC with integral action (eq 24): all three inputs from the MPC on the 12 states, plus K_fbi.
 
@@ -180,7 +189,8 @@ def mpc_i_law(lin: LinearModel, eq: Equilibrium, Q: np.ndarray, R: np.ndarray, K
 
 
 def mpc_pi_law(lin: LinearModel, eq: Equilibrium, Q: np.ndarray, R: np.ndarray, K_fbi: np.ndarray,
-               K_pi: tuple[float, float], u_max: np.ndarray, *, terminal: str, fbi_on: str, integrator: str,
+               K_pi: tuple[float, float], u_max: np.ndarray, *, terminal: str | np.ndarray, fbi_on: str,
+               integrator: str,
                pi_integral: str, Np: int = 5, Nc: int | None = None, dT: float = 0.02,
                Ts: float = 0.01) -> tuple[AffineLaw, MPCDesign]:
     """MPC+PI with integral action (eqs 25-27).

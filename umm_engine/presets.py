@@ -59,6 +59,7 @@ class MPCIPreset:
     dT: float = 0.02  #: prediction-model step Delta_T, s
     Ts: float = 0.01  #: controller sample time, s
     notes: str = ""
+    P: tuple[float, ...] | None = None  #: explicit terminal-weight diagonal (12); None: per `reading.terminal`
 
 
 @dataclass(frozen=True)
@@ -79,6 +80,7 @@ class MPCPIPreset:
     dT: float = 0.02
     Ts: float = 0.01
     notes: str = ""
+    P: tuple[float, ...] | None = None  #: explicit terminal-weight diagonal (10); None: per `reading.terminal`
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,104 @@
+"""The FastAPI application of `umm serve`: the service's lifespan, error shapes, routes and the front page."""
+
+from __future__ import annotations
+
+import math
+import sys
+from contextlib import asynccontextmanager
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import HTMLResponse, JSONResponse
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from server.api import add_telemetry, make_router
+from server.lab import LabService
+from server.lab_api import make_lab_router
+from server.security import Security, load_token
+from server.service import Service, ServiceConfig, ServiceError
+
+API_PREFIX = "/api/v1"
+
+
+def _where(loc: tuple | list) -> str:
+    """pydantic location ('body', 'moves', 0, 'target_ps') -> 'moves[0].target_ps'."""
+    out = ""
+    for part in loc:
+        if part in ("body", "query", "path", "header"):
+            continue
+        out += f"[{part}]" if isinstance(part, int) else (f".{part}" if out else str(part))
+    return out or "body"
+
+
+def _validation_body(exc: RequestValidationError) -> dict:
+    errors = []
+    for e in exc.errors():
+        field = _where(e.get("loc", ()))
+        value = e.get("input")
+        msg = e.get("msg", "invalid")
+        plain = isinstance(value, (int, str, bool)) or (isinstance(value, float) and math.isfinite(value))
+        errors.append({"field": field, "value": value if plain else (repr(value) if isinstance(value, float) else None),
+                       "message": f"{field} = {value!r}: {msg}" if not isinstance(value, (dict, list)) else
+                       f"{field}: {msg}", "type": e.get("type")})
+    first = errors[0] if errors else {"field": "body", "message": "invalid request"}
+    return {"detail": {"field": first["field"], "message": first["message"], "errors": errors}}
+
+
+def create_app(config: ServiceConfig, token: str | None = None) -> FastAPI:
+    """The app; the engine loop starts with the app's lifespan and stops with it."""
+    if token is None:
+        token, generated = load_token(config.data_dir)
+        if generated:
+            print(f"umm serve: generated a new API token in {config.data_dir / 'token'}: {token}", file=sys.stderr,
+                  flush=True)
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        service = Service(config)
+        lab = LabService(config.data_dir)
+        app.state.service, app.state.lab = service, lab
+        service.start()
+        try:
+            yield
+        finally:
+            service.close()
+            lab.close()
+
+    app = FastAPI(title="UMM Operator", version="0.1.0", lifespan=lifespan,
+                  description="The underactuated mobile manipulator, live: pick-and-place jobs, tuning, runs, "
+                              "model lab. State changes need `Authorization: Bearer <token>` (and `X-UMM-Lease` "
+                              "while a control lease is held).")
+    app.state.security = Security(token)
+    app.state.config = config
+    if config.cors_origins:
+        from fastapi.middleware.cors import CORSMiddleware
+
+        app.add_middleware(CORSMiddleware, allow_origins=list(config.cors_origins), allow_methods=["*"],
+                           allow_headers=["*"])
+
+    @app.exception_handler(ServiceError)
+    async def _service_error(request: Request, exc: ServiceError) -> JSONResponse:
+        return JSONResponse(exc.body(), status_code=exc.status)
+
+    @app.exception_handler(RequestValidationError)
+    async def _validation(request: Request, exc: RequestValidationError) -> JSONResponse:
+        return JSONResponse(_validation_body(exc), status_code=422)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+        detail = exc.detail if isinstance(exc.detail, dict) else {"field": None, "message": str(exc.detail)}
+        return JSONResponse({"detail": detail}, status_code=exc.status_code, headers=exc.headers)
+
+    router = make_router()
+    add_telemetry(router)
+    app.include_router(router, prefix=API_PREFIX)
+    app.include_router(make_lab_router(), prefix=API_PREFIX)
+
+    @app.get("/", response_class=HTMLResponse, include_in_schema=False)
+    async def front(request: Request) -> str:
+        console = getattr(request.app.state, "console_url", None)
+        link = f'<li><a href="{console}">3D console</a></li>' if console else ""
+        return (f"<!doctype html><title>UMM Operator</title><h1>UMM Operator</h1><ul>{link}"
+                f'<li><a href="/docs">API (OpenAPI)</a></li><li><a href="{API_PREFIX}/status">status</a></li></ul>')
+
+    return app

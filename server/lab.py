@@ -1,0 +1,424 @@
+"""The model lab as a service: stored datasets, the model ledger, and compare / diagnose / fit as background tasks.
+
+Layout in the data dir: `datasets/<id>.csv` + `<id>.meta.json` (the engine's sidecar) + `<id>.record.json`
+(what the API lists; written last, atomically, so it is the commit point of an upload), `ledger.sqlite`
+(umm_engine.ledger: one transaction per write), `tasks/` (server.tasks). Every engine call runs in a worker
+process (a light one checks uploads, another runs the tasks), never in the server's process; what the
+tasks return mirrors the CLI's `--json` (umm_cli/lab.py), fit records its version in the ledger as `umm fit`.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import re
+import shutil
+import threading
+import uuid
+from collections.abc import Callable, Mapping
+from pathlib import Path
+
+from server.tasks import (
+    JobError,
+    QueueFull,
+    TaskRecord,
+    TaskRunner,
+    TaskStateError,
+    WorkerProcess,
+    atomic_write,
+    now_iso,
+)
+
+MAX_UPLOAD_BYTES = 50 * 2**20
+#: Points per channel in a compare result's series (every k-th sample).
+SERIES_POINTS = 2000
+VALIDATE_TIMEOUT_S = 120.0
+META_FIELDS = ("slider_mode", "load_mass_kg", "p_mx", "p_my", "notes")
+Progress = Callable[[float | None, str], None]
+
+
+class LabError(Exception):
+    """A request the lab refuses: HTTP status, the field at fault and a message saying what is allowed."""
+
+    def __init__(self, status: int, field: str, message: str, headers: dict[str, str] | None = None) -> None:
+        super().__init__(message)
+        self.status, self.field, self.message, self.headers = status, field, message, headers
+
+
+class LabService:
+    """Datasets, ledger and lab tasks under one data dir; thread-safe, as HTTP handlers run in several threads."""
+
+    def __init__(self, data_dir: Path, max_queued: int = 8) -> None:
+        from umm_engine.ledger import Ledger
+
+        self.data_dir = Path(data_dir)
+        self._ds_dir = self.data_dir / "datasets"
+        self._ds_dir.mkdir(parents=True, exist_ok=True)
+        self._lock = threading.Lock()
+        self._datasets = self._load_datasets()
+        self._ledger = Ledger(self.data_dir / "ledger.sqlite")
+        self._validator = WorkerProcess("umm-lab-check", nice=5)
+        self._tasks = TaskRunner(self.data_dir / "tasks", WorkerProcess("umm-lab-worker", nice=10), max_queued)
+
+    def close(self) -> None:
+        """Stop the workers (a running task is marked interrupted)."""
+        self._tasks.close()
+        self._validator.stop(polite=True)
+
+    # ----------------------------------------------------------------------------------------- datasets
+    def add_dataset(self, body: bytes, name: str | None = None, meta: Mapping[str, object] | None = None) -> dict:
+        """Check an uploaded CSV with the engine's reader and store it; LabError (nothing stored) if refused."""
+        if len(body) > MAX_UPLOAD_BYTES:
+            raise LabError(413, "body", f"the upload has {len(body)} bytes; at most {MAX_UPLOAD_BYTES} allowed")
+        if not body.strip():
+            raise LabError(422, "body", "the body is empty; send the measurement CSV (Content-Type: text/csv)")
+        side = {k: v for k, v in dict(meta or {}).items() if k in META_FIELDS and v is not None}
+        ds_id = f"d{uuid.uuid4().hex[:12]}"
+        label = name or "the uploaded CSV"
+        staging = self._ds_dir / f".staging-{ds_id}"
+        staging.mkdir()
+        try:
+            csv_tmp = staging / "upload.csv"
+            _write_synced(csv_tmp, body)
+            _write_synced(staging / "upload.meta.json", json.dumps(side).encode())
+            try:
+                summary = self._validator.call(_job_validate, {"path": str(csv_tmp)}, VALIDATE_TIMEOUT_S)
+            except (JobError, TimeoutError) as exc:
+                raise LabError(422, "body", f"{label}: could not be checked ({exc})") from None
+            assert isinstance(summary, dict)
+            if "refused" in summary:
+                text = str(summary["message"]).replace(str(csv_tmp), label).replace("upload.meta.json", "query")
+                raise LabError(422, str(summary["refused"]), text)
+            record = {"id": ds_id, "name": name or f"{ds_id}.csv", "created_at": now_iso(),
+                      "sha256": hashlib.sha256(body).hexdigest(), "size_bytes": len(body), **summary}
+            os.replace(csv_tmp, self._ds_dir / f"{ds_id}.csv")
+            os.replace(staging / "upload.meta.json", self._ds_dir / f"{ds_id}.meta.json")
+            atomic_write(self._ds_dir / f"{ds_id}.record.json", json.dumps(record, allow_nan=False).encode())
+        finally:
+            shutil.rmtree(staging, ignore_errors=True)
+        with self._lock:
+            self._datasets[ds_id] = record
+        return dict(record)
+
+    def datasets(self) -> list[dict]:
+        """Every stored dataset, oldest first."""
+        with self._lock:
+            return sorted((dict(r) for r in self._datasets.values()), key=lambda r: r["created_at"])
+
+    def dataset(self, dataset_id: str) -> dict:
+        """One dataset record; LabError 404 if unknown."""
+        with self._lock:
+            record = self._datasets.get(dataset_id)
+        if record is None:
+            raise LabError(404, "dataset_id", f"no dataset {dataset_id!r}; GET /datasets lists them")
+        return dict(record)
+
+    def dataset_file(self, dataset_id: str) -> Path:
+        """The stored CSV of a dataset."""
+        return self._ds_dir / f"{self.dataset(dataset_id)['id']}.csv"
+
+    def delete_dataset(self, dataset_id: str) -> dict:
+        """Remove a dataset (its ledger evaluations stay); 409 while a task uses it."""
+        record = self.dataset(dataset_id)
+        busy = self._tasks.active_for(record["id"])
+        if busy:
+            raise LabError(409, "dataset_id", f"dataset {dataset_id} is in use by task(s) {busy}; "
+                                              "wait for them or cancel them first")
+        with self._lock:
+            self._datasets.pop(record["id"], None)
+            (self._ds_dir / f"{record['id']}.record.json").unlink(missing_ok=True)
+            for suffix in (".csv", ".meta.json"):
+                (self._ds_dir / f"{record['id']}{suffix}").unlink(missing_ok=True)
+        return record
+
+    # -------------------------------------------------------------------------------------------- tasks
+    def compare(self, dataset_id: str, model: str = "base", horizon: int | None = None) -> TaskRecord:
+        """Queue a compare of the dataset against a model version (free run, or `horizon`-step prediction)."""
+        record = self.dataset(dataset_id)
+        if horizon is not None and not 1 <= horizon < record["n_samples"]:
+            raise LabError(422, "horizon", f"horizon = {horizon}: allowed 1 .. {record['n_samples'] - 1} samples "
+                                           "(the record's length), or null for a free run")
+        vid, effects = self._model(model)
+        args = {**self._job_args(record, vid, effects), "horizon": horizon}
+        return self._submit("compare", record, {"model": vid, "horizon": horizon}, _job_compare, args)
+
+    def diagnose(self, dataset_id: str, model: str = "base", candidates: list[str] | None = None) -> TaskRecord:
+        """Queue a diagnosis: which catalog effect (of `candidates`, default all) is missing from the model."""
+        record = self.dataset(dataset_id)
+        if candidates is not None:
+            _check_effects(candidates, "candidates", record["slider_mode"])
+        vid, effects = self._model(model)
+        args = {**self._job_args(record, vid, effects), "candidates": candidates}
+        return self._submit("diagnose", record, {"model": vid, "candidates": candidates}, _job_diagnose, args)
+
+    def fit(self, dataset_id: str, effects: list[str], model: str = "base") -> TaskRecord:
+        """Queue a fit of `effects` on top of a model; when done, the new version is in the ledger (as `umm fit`)."""
+        from umm_engine.ledger import DatasetKey
+
+        record = self.dataset(dataset_id)
+        _check_effects(effects, "effects", record["slider_mode"])
+        vid, active = self._model(model)
+        args = {**self._job_args(record, vid, active), "fit": list(effects)}
+        key = DatasetKey(str(self.dataset_file(record["id"]).resolve()), record["sha256"])
+
+        def finish(payload: object) -> bytes:
+            assert isinstance(payload, dict)
+            version = self._ledger.add_version(
+                vid, payload["effects"], payload["params"], payload["uncertainty"], {key: payload["after"]},
+                notes=f"service fit on dataset {record['id']} ({record['name']}): effects {', '.join(effects)}")
+            self._ledger.evaluate(vid, key, payload["before"])
+            doc = {"version": version.id, "parent": vid, "dataset": record["id"],
+                   **{k: payload[k] for k in ("effects", "params", "uncertainty", "nrmse_before", "nrmse_after",
+                                              "fit_percent")}}
+            return _dumps(doc)
+
+        return self._submit("fit", record, {"model": vid, "effects": list(effects)}, _job_fit, args, finish)
+
+    def tasks(self) -> list[TaskRecord]:
+        return self._tasks.records()
+
+    def task(self, task_id: str) -> TaskRecord:
+        """One task; LabError 404 if unknown."""
+        try:
+            return self._tasks.get(task_id)
+        except KeyError:
+            raise LabError(404, "task_id", f"no task {task_id!r}; GET /tasks lists them") from None
+
+    def task_result(self, task_id: str) -> bytes | None:
+        """The result JSON of a finished task (None if it has none)."""
+        return self._tasks.result_bytes(self.task(task_id).id)
+
+    def cancel_task(self, task_id: str) -> TaskRecord:
+        """Cancel a queued or running task (the worker is stopped); 409 if it has finished."""
+        try:
+            return self._tasks.cancel(self.task(task_id).id)
+        except TaskStateError as exc:
+            raise LabError(409, "task_id", str(exc)) from None
+
+    # ------------------------------------------------------------------------------------------- ledger
+    def ledger(self, dataset_id: str | None = None) -> dict:
+        """Versions with their evaluations in creation order, and with a dataset how its error fell (`umm ledger`)."""
+        from umm_engine.ledger import DatasetKey
+
+        record = self.dataset(dataset_id) if dataset_id is not None else None
+        by_sha = {r["sha256"]: r["id"] for r in self.datasets()}
+        versions = []
+        for v in self._ledger.versions():
+            doc = v.as_dict()
+            for ev in doc["evaluations"]:
+                ev["dataset_id"] = by_sha.get(ev["sha256"])
+            versions.append(doc)
+        history = []
+        if record is not None:
+            key = DatasetKey(str(self.dataset_file(record["id"]).resolve()), record["sha256"])
+            history = [h.as_dict() for h in self._ledger.history(key)]
+        return _plain({"versions": versions, "history": history})
+
+    @staticmethod
+    def effects() -> list[dict]:
+        """The effect catalog: name, meaning, parameters with units and bounds, where it is visible."""
+        from umm_engine.catalog import CATALOG
+
+        return _plain([spec.as_dict() for spec in CATALOG.values()])
+
+    # ------------------------------------------------------------------------------------------ private
+    def _load_datasets(self) -> dict[str, dict]:
+        for stale in self._ds_dir.glob(".staging-*"):
+            shutil.rmtree(stale, ignore_errors=True)
+        records = {}
+        for path in self._ds_dir.glob("*.record.json"):
+            try:
+                record = json.loads(path.read_text())
+                records[record["id"]] = record
+            except (OSError, ValueError, KeyError, TypeError):
+                continue
+        for path in self._ds_dir.glob("*.csv"):  # stored but never committed (killed mid-upload): not a dataset
+            if path.stem not in records:
+                path.unlink(missing_ok=True)
+                path.with_suffix(".meta.json").unlink(missing_ok=True)
+        return records
+
+    def _model(self, model: str) -> tuple[str, list[list]]:
+        """(version id, [[effect, params], ...]) of a ledger version; 422 naming the existing ones if none."""
+        from umm_engine.catalog import CATALOG
+        from umm_engine.ledger import LedgerError
+
+        try:
+            version = self._ledger.get(model)
+        except LedgerError:
+            raise LabError(422, "model", f"model = {model!r}: no such version; allowed: "
+                                         f"{', '.join(self._ledger.ids())} ('base' is the Table 1 model)") from None
+        user = [e.name for e in version.effects if e.name not in CATALOG]
+        if user:
+            raise LabError(422, "model", f"model {version.id} uses user effects {user}, which the service cannot "
+                                         "load (catalog effects only); use the CLI with --effects-module")
+        return version.id, [[e.name, dict(e.params)] for e in version.effects]
+
+    def _job_args(self, record: dict, vid: str, effects: list[list]) -> dict:
+        return {"path": str(self.dataset_file(record["id"])), "dataset_id": record["id"], "model": vid,
+                "effects": effects}
+
+    def _submit(self, kind: str, record: dict, params: dict, func: Callable, args: dict,
+                finish: Callable[[object], bytes] | None = None) -> TaskRecord:
+        try:
+            return self._tasks.submit(kind, record["id"], params, func, args, finish)
+        except QueueFull as exc:
+            raise LabError(429, "tasks", str(exc), headers={"Retry-After": "10"}) from None
+
+
+def _check_effects(names: list[str], field: str, slider_mode: str) -> None:
+    """422 naming the allowed effects if a name is unknown, repeated or invisible in the record's slider mode."""
+    from umm_engine.catalog import CATALOG
+
+    for name in names:
+        if name not in CATALOG:
+            raise LabError(422, field, f"{field}: effect {name!r} is unknown; allowed: {', '.join(CATALOG)}")
+        if not CATALOG[name].visible(slider_mode):
+            raise LabError(422, field, f"{field}: effect {name!r} cannot show in a {slider_mode} record (it needs "
+                                       f"slider_mode {' or '.join(CATALOG[name].visible_in)})")
+    if len(set(names)) != len(names):
+        raise LabError(422, field, f"{field}: {names} names an effect twice; give each once")
+
+
+def _write_synced(path: Path, data: bytes) -> None:
+    with open(path, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def _plain(x: object) -> object:
+    """JSON types only: numpy to lists and floats, non-finite floats to None."""
+    if isinstance(x, Mapping):
+        return {str(k): _plain(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_plain(v) for v in x]
+    if hasattr(x, "tolist") and callable(x.tolist):
+        return _plain(x.tolist())
+    if isinstance(x, float):
+        return x if math.isfinite(x) else None
+    return x
+
+
+def _dumps(doc: object) -> bytes:
+    return json.dumps(_plain(doc), allow_nan=False, separators=(",", ":")).encode()
+
+
+# ----------------------------------------------------------------------------- jobs (run in a worker process)
+
+
+def _job_validate(args: dict, progress: Progress) -> dict:
+    """Read a CSV (+ sidecar) with the engine's reader; summary, or {"refused": field, "message": ...}."""
+    from umm_engine.catalog import LabModel
+    from umm_engine.measurement import load_measurement
+
+    try:
+        meas = load_measurement(args["path"])
+    except ValueError as exc:
+        text = str(exc)
+        field = next((k for k in META_FIELDS if re.search(rf"\b{k} = ", text)), "body")
+        return {"refused": field if "upload.meta.json" in text else "body", "message": text}
+    try:
+        LabModel.for_measurement(meas)  # the stated load and position must give a valid model
+    except ValueError as exc:
+        field = next((k for k in META_FIELDS if str(exc).startswith(k)), "query")
+        return {"refused": field, "message": str(exc) if field != "query" else f"the stated load or position: {exc}"}
+    return {"n_samples": meas.n, "duration_s": meas.duration, "Ts": meas.Ts, "t_start": float(meas.t[0]),
+            "slider_mode": meas.slider_mode, "load_mass_kg": meas.load_mass_kg, "p_mx": meas.p_mx,
+            "p_my": meas.p_my, "notes": meas.notes, "channels": list(meas.columns),
+            "output_channels": list(meas.output_channels), "input_channels": list(meas.input_channels),
+            "gaps": [{"first_sample": g0, "length": n, "column": c} for g0, n, c in meas.gaps]}
+
+
+def _measurement_and_model(args: dict, progress: Progress):
+    from umm_engine.catalog import ActiveEffect, LabModel
+    from umm_engine.measurement import load_measurement
+
+    progress(0.0, f"loading dataset {args['dataset_id']} and model {args['model']}")
+    meas = load_measurement(args["path"])
+    effects = [ActiveEffect(name, values) for name, values in args["effects"]]
+    return meas, LabModel.for_measurement(meas, effects=effects)
+
+
+def _series(meas, outputs: Mapping) -> dict:
+    """Measured, model and residual per output channel, every k-th sample (<= SERIES_POINTS), 6 digits."""
+    import numpy as np
+
+    from umm_engine.measurement import UNITS
+
+    k = max(1, math.ceil(meas.n / SERIES_POINTS))
+
+    def digits(y):
+        peak = float(np.nanmax(np.abs(y))) if np.any(np.isfinite(y)) else 0.0
+        return np.round(y, 6 - math.floor(math.log10(peak))) if peak > 0 and math.isfinite(peak) else y
+
+    channels = {}
+    for c in meas.output_channels:
+        y, y_hat = meas.columns[c][::k], np.asarray(outputs[c])[::k]
+        channels[c] = {"unit": UNITS[c], "measured": digits(y), "model": digits(y_hat), "residual": digits(y - y_hat)}
+    return {"decimation": k, "t": np.round(meas.t[::k], 6), "channels": channels}
+
+
+def _job_compare(args: dict, progress: Progress) -> bytes:
+    from umm_engine.diagnose import measurement_report
+    from umm_engine.replay import replay
+
+    meas, model = _measurement_and_model(args, progress)
+    what = f"{args['horizon']}-step prediction" if args["horizon"] else "free run"
+    progress(0.1, f"replaying the measured inputs through model {args['model']} ({what})")
+    rep = replay(meas, model, horizon=args["horizon"])
+    progress(0.6, "residual analysis")
+    report = measurement_report(meas, rep.outputs)
+    progress(0.95, "writing the report")
+    return _dumps({"dataset": args["dataset_id"], "model": args["model"], "horizon": args["horizon"],
+                   **report.as_dict(), "series": _series(meas, rep.outputs)})
+
+
+def _job_diagnose(args: dict, progress: Progress) -> bytes:
+    from umm_engine.diagnose import diagnose
+
+    meas, model = _measurement_and_model(args, progress)
+    progress(0.02, "replaying the base model")
+
+    def step(text: str) -> None:
+        m = re.match(r"\[(\d+)/(\d+)\]", text)
+        progress(0.05 + 0.9 * (int(m[1]) - 1) / int(m[2]) if m else None, text)
+
+    result = diagnose(meas, model, candidates=args["candidates"], progress=step, map_fn=map)
+    progress(0.97, "judging the candidates")
+    return _dumps({"dataset": args["dataset_id"], "model": args["model"], **result.as_dict()})
+
+
+def _job_fit(args: dict, progress: Progress) -> dict:
+    """Fit as `umm fit` does; the payload goes back to the server, which records the version in the ledger."""
+    import time
+
+    from umm_engine.diagnose import measurement_report
+    from umm_engine.fitting import fit_effects
+    from umm_engine.replay import Replayer, replay
+
+    meas, model = _measurement_and_model(args, progress)
+    n_free = 1 + sum(len(e[1]) for e in args["effects"]) + len(args["fit"])
+    state = {"n": 0, "sent": 0.0}
+
+    class _Counting(Replayer):
+        """The fit's replayer, counting replays to report progress (at most 5 messages a second)."""
+
+        def run(self, *a, **kw):
+            state["n"] += 1
+            if time.monotonic() - state["sent"] > 0.2:
+                state["sent"] = time.monotonic()
+                progress(min(0.85, 0.05 + 0.8 * state["n"] / (40 * n_free)), f"fitting: {state['n']} replays")
+            return super().run(*a, **kw)
+
+    result = fit_effects(meas, model, args["fit"], replayer=_Counting(meas), progress=lambda t: progress(0.86, t))
+    params = {e.name: dict(e.values) for e in result.model.effects}
+    unc = {name: dict(result.uncertainty.get(name, {})) for name in params}
+    progress(0.9, "evaluating the fitted and the starting model")
+    after = measurement_report(meas, replay(meas, result.model).outputs)
+    before = measurement_report(meas, replay(meas, model).outputs)
+    return {"effects": [e.name for e in result.model.effects], "params": params, "uncertainty": unc,
+            "after": after.metrics(), "before": before.metrics(), "nrmse_before": before.mean_nrmse,
+            "nrmse_after": after.mean_nrmse, "fit_percent": after.fit_percent}

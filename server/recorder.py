@@ -1,0 +1,143 @@
+"""The recorder thread: turns the loop's events into job and run records and appends run samples to disk.
+
+It reads the loop's outbox (events with the ring's sequence number at which they happened) and, at least every
+`FLUSH_S`, copies the running job's new samples from the ring to its run CSV and fsyncs it. When a job ends it
+writes the last samples, computes the run's metrics (`umm_engine.metrics.compute_metrics`) and closes the run.
+"""
+
+from __future__ import annotations
+
+import os
+import queue
+import threading
+import time
+from dataclasses import dataclass, field
+
+from server.loop import EngineLoop
+from server.store import FLUSH_S, Store, format_rows
+from umm_engine.metrics import compute_metrics
+from umm_engine.params import Params
+from umm_engine.run import read_csv_columns, run_from_columns
+
+_TERMINAL = {"job_done": "done", "job_failed": "failed", "job_cancelled": "cancelled"}
+
+
+@dataclass
+class _Active:
+    run_id: str
+    job_id: str
+    start_seq: int
+    t0: float
+    written: int  #: next sequence number to write
+    moves: list[tuple[float, float]] = field(default_factory=list)
+    file: object = None
+
+
+class Recorder:
+    """Consumes `loop.outbox`; owns all writes of jobs' progress and runs' samples."""
+
+    def __init__(self, loop: EngineLoop, store: Store, params: Params) -> None:
+        self.loop = loop
+        self.store = store
+        self.params = params
+        self.active: _Active | None = None
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.errors = 0
+
+    def start(self) -> None:
+        self._thread = threading.Thread(target=self._run, name="umm-recorder", daemon=True)
+        self._thread.start()
+
+    def stop(self, timeout: float = 5.0) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout)
+
+    def _run(self) -> None:
+        last_flush = time.monotonic()
+        while not self._stop.is_set():
+            try:
+                item = self.loop.outbox.get(timeout=FLUSH_S / 2)
+            except queue.Empty:
+                item = None
+            try:
+                if item is not None:
+                    self._event(*item)
+                if time.monotonic() - last_flush >= FLUSH_S:
+                    self._flush()
+                    last_flush = time.monotonic()
+            except Exception as exc:  # the recorder must outlive one bad write; count and go on
+                self.errors += 1
+                self.loop.alarm = f"recorder: {type(exc).__name__}: {exc}"
+        self._drain_on_stop()
+
+    def _drain_on_stop(self) -> None:
+        while True:
+            try:
+                self._event(*self.loop.outbox.get_nowait())
+            except queue.Empty:
+                break
+        if self.active is not None:  # shutting down mid-job: keep what was recorded, mark it interrupted
+            self._flush()
+            self._close("interrupted", None, self.loop.ring.seq)
+
+    # ---------------------------------------------------------------------------------------- events
+    def _event(self, kind: str, seq: int, payload: dict) -> None:
+        if kind == "job_started":
+            self._begin(payload["job_id"], seq, payload["t"], payload["controller"])
+        elif kind == "job_dropped":
+            self.store.update_job(payload["job_id"], status="cancelled", finished_at=time.time(),
+                                  error=payload["reason"])
+        elif kind in ("move_started", "move_arrived", "move_done"):
+            ev = payload["event"]
+            if kind == "move_started" and self.active is not None:
+                target = self._job_moves(ev.job_id)[ev.move_index]["target_ps"]
+                self.active.moves.append((ev.t - self.active.t0, float(target)))
+            if payload["reports"] is not None:
+                self.store.update_job(ev.job_id, reports=payload["reports"])
+        elif kind in _TERMINAL:
+            ev = payload["event"]
+            status = _TERMINAL[kind]
+            self.store.update_job(ev.job_id, status=status, finished_at=time.time(),
+                                  reports=payload["reports"] or [], error=ev.reason)
+            if self.active is not None and self.active.job_id == ev.job_id:
+                self._flush(stop=seq)
+                self._close(status, payload["reports"], seq)
+
+    def _job_moves(self, job_id: str) -> list[dict]:
+        job = self.store.job(job_id)
+        return job["moves"] if job else []
+
+    def _begin(self, job_id: str, seq: int, t: float, controller: dict) -> None:
+        moves = self._job_moves(job_id)
+        bounds = controller.get("bounds", {})
+        rid = self.store.new_run(job_id, controller, moves, bounds)
+        self.store.update_job(job_id, status="running", started_at=time.time(), run_id=rid)
+        self.active = _Active(rid, job_id, seq, t, seq, file=self.store.run_path(rid).open("a"))
+
+    def _flush(self, stop: int | None = None) -> None:
+        a = self.active
+        if a is None:
+            return
+        rows = self.loop.ring.since(a.written, stop)
+        if len(rows) == 0:
+            return
+        rows[:, 0] -= a.t0
+        a.file.write(format_rows(rows))
+        a.file.flush()
+        os.fsync(a.file.fileno())
+        a.written += len(rows)
+
+    def _close(self, status: str, reports: list[dict] | None, seq: int) -> None:
+        a = self.active
+        self.active = None
+        a.file.close()
+        metrics: dict | None
+        try:
+            cols = read_csv_columns(self.store.run_path(a.run_id).read_text())
+            run = run_from_columns(cols, moves=a.moves or None)
+            metrics = {"moves": reports, "run": compute_metrics(run, params=self.params)}
+        except Exception as exc:  # a very short (cancelled) run may have no metrics: say why
+            metrics = {"moves": reports, "run": None, "error": f"{type(exc).__name__}: {exc}"}
+        self.store.finish_run(a.run_id, status, a.written - a.start_seq, metrics)

@@ -1,0 +1,260 @@
+"""The operator service: the engine loop, its controller and tuning, jobs and runs, behind one object.
+
+HTTP handlers (api.py) call these methods; every refusal is a `ServiceError` (status, field, message) so the
+API can answer 4xx with the field named. Schedules are built and judged here, in the caller's thread, and only
+a checked schedule reaches the loop, so a refused change leaves the running controller untouched.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from server.loop import CancelJob, Disturbance, EngineLoop, SetSchedule, Stop
+from server.recorder import Recorder
+from server.rig import SimRig
+from server.store import SIGNALS, Store
+from umm_engine.equilibrium import EquilibriumError, Policy
+from umm_engine.model import Model
+from umm_engine.mpc import MPCDesignError
+from umm_engine.params import Params, table1
+from umm_engine.presets import get_preset
+from umm_engine.schedule import GainSchedule, OperatingPoints, build_schedule, operating_points
+from umm_engine.supervisor import Move, Supervisor
+from umm_engine.tuning import accepted_fields, apply_tuning, tuning_of
+
+#: Where the simulated rig starts, and where the slider rests after a restart: the middle of the rail, m.
+HOME_P_S = 0.0
+MAX_QUEUED_JOBS = 100
+
+
+class ServiceError(Exception):
+    """A refused request: HTTP status, the field at fault, a message, and any details (e.g. unstable modes)."""
+
+    def __init__(self, status: int, field: str, message: str, **extra: object) -> None:
+        super().__init__(message)
+        self.status, self.field, self.message, self.extra = status, field, message, extra
+
+    def body(self) -> dict[str, object]:
+        return {"detail": {"field": self.field, "message": self.message, **self.extra}}
+
+
+@dataclass(frozen=True)
+class ServiceConfig:
+    """How `umm serve` runs (settings; the token is resolved separately)."""
+
+    data_dir: Path
+    host: str = "127.0.0.1"
+    port: int = 8000
+    backend: str = "sim"  #: "sim" (embedded simulator) or "zenoh" (the bridge, issue 6)
+    controller: str = "mpc-pi"
+    preset: str = "ours"
+    noise_scale: float = 1.0  #: simulator sensor noise, x the engine's default standard deviations
+    guard_reads: bool = False  #: reads need the token too
+    cors_origins: tuple[str, ...] = ()
+    Ts: float = 0.01
+
+
+def _clean(v: object) -> object:
+    """JSON-safe: non-finite floats become None."""
+    if isinstance(v, float):
+        return v if math.isfinite(v) else None
+    if isinstance(v, dict):
+        return {k: _clean(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_clean(x) for x in v]
+    return v
+
+
+class Service:
+    """Owns the loop, the recorder, the store and the controller configuration."""
+
+    def __init__(self, config: ServiceConfig, params: Params | None = None) -> None:
+        if config.backend != "sim":
+            raise ServiceError(422, "backend", f"backend = {config.backend!r}: only 'sim' is available in this "
+                               "build (the Zenoh bridge is issue 6)")
+        self.config = config
+        self.params = params or table1()
+        self.model = Model(self.params)
+        self.store = Store(config.data_dir)
+        self.recovered = self.store.recover()
+        self._ops: dict[Policy, OperatingPoints] = {}
+        self._lock = threading.Lock()  # one controller change at a time
+        schedule = self._schedule(config.controller, get_preset(config.controller, config.preset), None)
+        if not schedule.stable:
+            raise ServiceError(422, "controller", f"{config.controller}/{config.preset} is not stable across "
+                               "the travel")
+        self.schedule = schedule
+        x0 = schedule.law_at(HOME_P_S)["x_r"]
+        self.rig = SimRig(self.model, x0, noise_scale=config.noise_scale)
+        self.supervisor = Supervisor(schedule, self.model, HOME_P_S)
+        self.loop = EngineLoop(self.rig, self.supervisor, self._info(schedule), Ts=config.Ts)
+        self.recorder = Recorder(self.loop, self.store, self.params)
+        self.started_at = time.time()
+
+    def start(self) -> None:
+        self.recorder.start()
+        self.loop.start()
+
+    def close(self) -> None:
+        self.loop.stop()
+        self.recorder.stop()
+
+    # ---------------------------------------------------------------------------------- controller
+    def _schedule(self, name: str, preset, policy: str | None) -> GainSchedule:
+        try:
+            pol = Policy(policy or preset.policy)
+            if pol not in self._ops:
+                self._ops[pol] = operating_points(self.model, pol)
+            return build_schedule(name, self.model, preset, pol, ops=self._ops[pol])
+        except (EquilibriumError, MPCDesignError, ValueError) as exc:
+            raise ServiceError(409, "tuning", f"ill-posed: {exc}") from None
+
+    def _info(self, s: GainSchedule) -> dict[str, object]:
+        return _clean({"name": s.name, "preset": s.preset.name, "policy": s.policy.value,
+                       "max_spectral_radius": s.max_spectral_radius, "stable": s.stable,
+                       "grid_points": len(s.p), "source": s.preset.source,
+                       "bounds": {"u_min": s.u_min[0].tolist(), "u_max": s.u_max[0].tolist()}})
+
+    def controller(self) -> dict[str, object]:
+        return {**self._info(self.schedule), "tunable": list(accepted_fields(self.schedule.preset))}
+
+    def _judge(self, s: GainSchedule) -> dict[str, object]:
+        report = {"stable": s.stable, "max_spectral_radius": s.max_spectral_radius,
+                  "spectral_radius": _clean(s.rho.tolist()), "p_sr": s.p.tolist()}
+        if not s.stable:
+            bad = s.unstable_points()
+            raise ServiceError(409, "tuning", f"refused: the closed loop is unstable at {len(bad)} of {len(s.p)} "
+                               f"slider positions (max spectral radius {s.max_spectral_radius:.6f} >= 1); the "
+                               "running controller is unchanged", unstable=_clean(bad),
+                               max_spectral_radius=s.max_spectral_radius)
+        return report
+
+    def _apply(self, s: GainSchedule) -> None:
+        cmd = SetSchedule(s, self._info(s))
+        self.loop.submit(cmd)
+        if not cmd.done.wait(2.0):
+            raise ServiceError(503, "loop", "the engine loop did not take the change within 2 s")
+        self.schedule = s
+
+    def set_controller(self, name: str, preset: str, policy: str | None) -> dict[str, object]:
+        try:
+            pre = get_preset(name, preset)
+        except ValueError as exc:
+            raise ServiceError(422, "preset", str(exc)) from None
+        with self._lock:
+            s = self._schedule(name, pre, policy)
+            self._judge(s)
+            self._apply(s)
+        return self.controller()
+
+    def tuning(self) -> dict[str, object]:
+        s = self.schedule
+        return {"controller": s.name, "preset": s.preset.name, "values": tuning_of(s.preset),
+                "fields": list(accepted_fields(s.preset)), "max_spectral_radius": s.max_spectral_radius}
+
+    def tune(self, changes: dict[str, object], dry_run: bool = False) -> dict[str, object]:
+        """Check a change over the whole travel; apply it (bumplessly) unless dry_run or refused."""
+        if not changes:
+            raise ServiceError(422, "body", "no field to change; tunable: "
+                               f"{list(accepted_fields(self.schedule.preset))}")
+        with self._lock:
+            current = self.schedule
+            try:
+                pre = apply_tuning(current.preset, changes)
+            except ValueError as exc:
+                field = str(exc).split(" ", 1)[0].split("[", 1)[0].rstrip(":")
+                raise ServiceError(422, field, str(exc)) from None
+            s = self._schedule(current.name, pre, current.policy.value)
+            report = self._judge(s)
+            if not dry_run:
+                self._apply(s)
+        return {"applied": not dry_run, "check": report, "values": tuning_of(pre)}
+
+    # ---------------------------------------------------------------------------------- jobs
+    def submit_job(self, moves: list[dict], name: str | None) -> dict:
+        parsed = []
+        for i, m in enumerate(moves):
+            mv = Move(float(m["target_ps"]), float(m["dwell_s"]), float(m["max_speed"]))
+            try:
+                mv.check(self.params.travel, f"moves[{i}]")
+            except ValueError as exc:
+                raise ServiceError(422, f"moves[{i}]", str(exc)) from None
+            parsed.append(mv)
+        if len(self.loop.queued_ids()) >= MAX_QUEUED_JOBS:
+            raise ServiceError(429, "moves", f"{MAX_QUEUED_JOBS} jobs are queued already; wait or cancel some")
+        job = self.store.new_job(name, moves, self._info(self.schedule))
+        self.loop.enqueue_job(job["id"], tuple(parsed))
+        return job
+
+    def job(self, jid: str) -> dict:
+        job = self.store.job(jid)
+        if job is None:
+            raise ServiceError(404, "job_id", f"job {jid!r} not found")
+        sup = self.supervisor
+        live = sup.job
+        if live is not None and live.job_id == jid:
+            job["status"] = "running"
+            job["reports"] = [r.as_dict() for r in live.reports]
+            job["move_index"] = live.index
+        return _clean(job)
+
+    def cancel_job(self, jid: str) -> dict:
+        job = self.job(jid)
+        if job["status"] in ("done", "failed", "cancelled"):
+            raise ServiceError(409, "job_id", f"job {jid!r} has already ended ({job['status']})")
+        if self.loop.dequeue_job(jid):
+            self.store.update_job(jid, status="cancelled", finished_at=time.time(), error="cancelled before start")
+        else:
+            self.loop.submit(CancelJob(jid))
+            deadline = time.monotonic() + 2.0
+            while time.monotonic() < deadline and self.store.job(jid)["status"] not in ("cancelled", "done",
+                                                                                          "failed"):
+                time.sleep(0.02)
+        return self.job(jid)
+
+    def stop(self) -> dict:
+        cmd = Stop()
+        self.loop.submit(cmd)
+        if not cmd.done.wait(2.0):
+            raise ServiceError(503, "loop", "the engine loop did not stop within 2 s")
+        return {"stopped": True, "hold_p_s": self.supervisor.p_ref if self.supervisor._traj is None
+                else self.supervisor._traj.p1}
+
+    def disturb(self, pendulum: int, torque: float, duration_s: float) -> dict:
+        if not self.rig.supports_disturbance:
+            raise ServiceError(409, "backend", f"backend {self.rig.name!r}: disturbances are simulator-only")
+        self.loop.submit(Disturbance(pendulum, torque, duration_s))
+        return {"pendulum": pendulum, "torque": torque, "duration_s": duration_s, "at_t": self.loop.t}
+
+    # ---------------------------------------------------------------------------------- reads
+    def state(self) -> dict[str, object]:
+        got = self.loop.ring.latest()
+        if got is None:
+            raise ServiceError(503, "state", "no sample yet: the loop is starting")
+        seq, row = got
+        return _clean({"seq": seq, **{n: float(v) for n, v in zip(SIGNALS, row, strict=True)}})
+
+    def status(self) -> dict[str, object]:
+        sup = self.supervisor
+        job = None
+        if sup.job is not None:
+            job = {"id": sup.job.job_id, "move_index": sup.job.index, "moves": len(sup.job.moves),
+                   "phase": sup.job.reports[sup.job.index].status}
+        return _clean({
+            "backend": self.rig.name, "controller": self.loop.controller, "job": job,
+            "queued_jobs": self.loop.queued_ids(), "t": self.loop.t,
+            "loop": {"running": self.loop.running, **self.loop.stats.summary()},
+            "alarm": self.loop.alarm, "recorder_errors": self.recorder.errors,
+            "lease": None, "console_url": None, "uptime_s": time.time() - self.started_at,
+            "recovered_after_restart": self.recovered,
+        })
+
+    def run(self, rid: str) -> dict:
+        r = self.store.run(rid)
+        if r is None:
+            raise ServiceError(404, "run_id", f"run {rid!r} not found")
+        return _clean(r)

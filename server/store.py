@@ -1,0 +1,165 @@
+"""What the service keeps on disk: jobs and runs in SQLite (WAL), each run's samples in an append-only CSV.
+
+Layout of the data dir: `umm.sqlite` (tables jobs, runs), `runs/<run_id>.csv` (the engine's run CSV format,
+`umm_engine.run.CSV_COLUMNS` then `EXTRA_COLUMNS`, t from the run's start). The recorder appends and fsyncs a
+run file at least every `FLUSH_S`, so a kill -9 loses at most that much. On open, jobs and runs left running
+by a crash are marked interrupted: the restarted server never resumes motion on its own.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sqlite3
+import threading
+import time
+from contextlib import contextmanager
+from pathlib import Path
+
+import numpy as np
+
+from umm_engine.run import CSV_COLUMNS, EXTRA_COLUMNS
+
+#: Signals of a sample, in run-CSV column order (the same names in JSON, telemetry and plots).
+SIGNALS = (*CSV_COLUMNS, *EXTRA_COLUMNS)
+#: Longest time between two fsyncs of a recording run file, s.
+FLUSH_S = 0.25
+_SCHEMA = """
+CREATE TABLE IF NOT EXISTS jobs (
+    id TEXT PRIMARY KEY, seq INTEGER, status TEXT, name TEXT, moves TEXT, reports TEXT, created_at REAL,
+    started_at REAL, finished_at REAL, run_id TEXT, error TEXT, controller TEXT);
+CREATE TABLE IF NOT EXISTS runs (
+    id TEXT PRIMARY KEY, seq INTEGER, job_id TEXT, status TEXT, created_at REAL, finished_at REAL,
+    controller TEXT, moves TEXT, samples INTEGER, metrics TEXT, bounds TEXT);
+"""
+
+
+class Store:
+    """Jobs and runs in one SQLite file; each call opens its own connection (safe from any thread)."""
+
+    def __init__(self, data_dir: Path) -> None:
+        self.data_dir = Path(data_dir)
+        self.runs_dir = self.data_dir / "runs"
+        self.runs_dir.mkdir(parents=True, exist_ok=True)
+        self.path = self.data_dir / "umm.sqlite"
+        self._lock = threading.Lock()
+        with self._db() as con:
+            con.execute("PRAGMA journal_mode=WAL")
+            con.executescript(_SCHEMA)
+
+    @contextmanager
+    def _db(self):
+        con = sqlite3.connect(self.path, timeout=10.0)
+        con.row_factory = sqlite3.Row
+        try:
+            with con:
+                yield con
+        finally:
+            con.close()
+
+    def recover(self) -> dict[str, int]:
+        """After a restart: running or queued jobs -> failed, recording runs -> interrupted (samples counted)."""
+        now = time.time()
+        with self._db() as con:
+            jobs = con.execute("UPDATE jobs SET status='failed', finished_at=?, error='interrupted by a server "
+                               "restart' WHERE status IN ('queued', 'running')", (now,)).rowcount
+            rows = con.execute("SELECT id FROM runs WHERE status='recording'").fetchall()
+            for r in rows:
+                n = self._count_rows(self.run_path(r["id"]))
+                con.execute("UPDATE runs SET status='interrupted', finished_at=?, samples=? WHERE id=?",
+                            (now, n, r["id"]))
+        return {"jobs": jobs, "runs": len(rows)}
+
+    def _count_rows(self, path: Path) -> int:
+        if not path.exists():
+            return 0
+        with path.open("rb") as f:
+            lines = f.read().split(b"\n")
+        complete = [ln for ln in lines[1:-1] if ln]  # the last piece may be a torn line
+        return len(complete)
+
+    # ----------------------------------------------------------------------------------------- jobs
+    def _next_seq(self, con: sqlite3.Connection, table: str) -> int:
+        return int(con.execute(f"SELECT COALESCE(MAX(seq), 0) + 1 FROM {table}").fetchone()[0])
+
+    def new_job(self, name: str | None, moves: list[dict], controller: dict) -> dict:
+        with self._lock, self._db() as con:
+            seq = self._next_seq(con, "jobs")
+            jid = f"job-{seq:05d}"
+            con.execute("INSERT INTO jobs (id, seq, status, name, moves, reports, created_at, controller) "
+                        "VALUES (?, ?, 'queued', ?, ?, '[]', ?, ?)",
+                        (jid, seq, name, json.dumps(moves), time.time(), json.dumps(controller)))
+        return self.job(jid)
+
+    def update_job(self, jid: str, **fields: object) -> None:
+        cols = []
+        vals: list[object] = []
+        for k, v in fields.items():
+            cols.append(f"{k}=?")
+            vals.append(json.dumps(v) if k in ("reports", "moves", "controller") else v)
+        with self._db() as con:
+            con.execute(f"UPDATE jobs SET {', '.join(cols)} WHERE id=?", (*vals, jid))
+
+    def job(self, jid: str) -> dict | None:
+        with self._db() as con:
+            r = con.execute("SELECT * FROM jobs WHERE id=?", (jid,)).fetchone()
+        return None if r is None else _job_dict(r)
+
+    def jobs(self, limit: int = 100, offset: int = 0) -> list[dict]:
+        with self._db() as con:
+            rows = con.execute("SELECT * FROM jobs ORDER BY seq DESC LIMIT ? OFFSET ?", (limit, offset)).fetchall()
+        return [_job_dict(r) for r in rows]
+
+    # ----------------------------------------------------------------------------------------- runs
+    def run_path(self, rid: str) -> Path:
+        return self.runs_dir / f"{rid}.csv"
+
+    def new_run(self, job_id: str, controller: dict, moves: list[dict], bounds: dict) -> str:
+        with self._lock, self._db() as con:
+            seq = self._next_seq(con, "runs")
+            rid = f"run-{seq:05d}"
+            with self.run_path(rid).open("w") as f:
+                f.write(",".join(SIGNALS) + "\n")
+                f.flush()
+                os.fsync(f.fileno())
+            con.execute("INSERT INTO runs (id, seq, job_id, status, created_at, controller, moves, samples, bounds) "
+                        "VALUES (?, ?, ?, 'recording', ?, ?, ?, 0, ?)",
+                        (rid, seq, job_id, time.time(), json.dumps(controller), json.dumps(moves),
+                         json.dumps(bounds)))
+        return rid
+
+    def finish_run(self, rid: str, status: str, samples: int, metrics: dict | None) -> None:
+        with self._db() as con:
+            con.execute("UPDATE runs SET status=?, finished_at=?, samples=?, metrics=? WHERE id=?",
+                        (status, time.time(), samples, json.dumps(metrics), rid))
+
+    def run(self, rid: str) -> dict | None:
+        with self._db() as con:
+            r = con.execute("SELECT * FROM runs WHERE id=?", (rid,)).fetchone()
+        return None if r is None else _run_dict(r)
+
+    def runs(self, limit: int = 100, offset: int = 0) -> list[dict]:
+        with self._db() as con:
+            rows = con.execute("SELECT * FROM runs ORDER BY seq DESC LIMIT ? OFFSET ?", (limit, offset)).fetchall()
+        return [_run_dict(r) for r in rows]
+
+
+def _job_dict(r: sqlite3.Row) -> dict:
+    d = dict(r)
+    d.pop("seq", None)
+    for k in ("moves", "reports", "controller"):
+        d[k] = json.loads(d[k]) if d[k] else ([] if k != "controller" else None)
+    return d
+
+
+def _run_dict(r: sqlite3.Row) -> dict:
+    d = dict(r)
+    d.pop("seq", None)
+    for k in ("moves", "metrics", "controller", "bounds"):
+        d[k] = json.loads(d[k]) if d[k] else None
+    return d
+
+
+def format_rows(rows: np.ndarray) -> str:
+    """CSV lines of sample rows (the run CSV's number format)."""
+    return "".join(",".join(f"{v:.10g}" for v in row) + "\n" for row in rows)

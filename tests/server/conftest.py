@@ -1,0 +1,106 @@
+"""A real `umm serve` in a subprocess on a free loopback port, with its own data dir and token."""
+
+from __future__ import annotations
+
+import os
+import secrets
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+import pytest
+
+START_TIMEOUT_S = 60.0
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class LiveServer:
+    """`umm serve` as users start it; `.url`, `.token`, `.headers`, `.data_dir`; restart() is a kill -9."""
+
+    def __init__(self, data_dir: Path, *extra: str, token: str | None = None) -> None:
+        self.data_dir = data_dir
+        self.extra = extra
+        self.token = token or secrets.token_urlsafe(16)
+        self.port = free_port()
+        self.url = f"http://127.0.0.1:{self.port}"
+        self.api = f"{self.url}/api/v1"
+        self.headers = {"Authorization": f"Bearer {self.token}"}
+        self.proc: subprocess.Popen | None = None
+        self.log = data_dir.parent / f"serve-{self.port}.log"
+
+    def start(self) -> None:
+        exe = shutil.which("umm", path=str(Path(sys.executable).parent))
+        cmd = [exe] if exe else [sys.executable, "-m", "umm_cli.main"]
+        env = {**os.environ, "UMM_TOKEN": self.token}
+        log = self.log.open("ab")
+        self.proc = subprocess.Popen([*cmd, "serve", "--host", "127.0.0.1", "--port", str(self.port),
+                                      "--data-dir", str(self.data_dir), *self.extra],
+                                     stdout=log, stderr=subprocess.STDOUT, env=env)
+        deadline = time.monotonic() + START_TIMEOUT_S
+        while time.monotonic() < deadline:
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"umm serve exited with {self.proc.returncode}: {self.log.read_text()[-3000:]}")
+            try:
+                if httpx.get(f"{self.api}/status", timeout=1.0).status_code == 200:
+                    return
+            except httpx.HTTPError:
+                pass
+            time.sleep(0.1)
+        raise RuntimeError(f"umm serve did not answer within {START_TIMEOUT_S} s: {self.log.read_text()[-3000:]}")
+
+    def kill9(self) -> None:
+        assert self.proc is not None
+        self.proc.send_signal(signal.SIGKILL)
+        self.proc.wait(10)
+
+    def restart(self) -> None:
+        """kill -9, then start again on the same port and data dir."""
+        self.kill9()
+        self.start()
+
+    def terminate(self, timeout: float = 15.0) -> float:
+        """SIGTERM and wait; returns how long the exit took, s."""
+        if self.proc is None or self.proc.poll() is not None:
+            return 0.0
+        t0 = time.monotonic()
+        self.proc.send_signal(signal.SIGTERM)
+        try:
+            self.proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait(5)
+            raise
+        return time.monotonic() - t0
+
+
+@pytest.fixture
+def live_server(tmp_path: Path):
+    srv = LiveServer(tmp_path / "data")
+    srv.start()
+    try:
+        yield srv
+    finally:
+        if srv.proc is not None and srv.proc.poll() is None:
+            srv.terminate()
+
+
+@pytest.fixture(scope="module")
+def shared_server(tmp_path_factory: pytest.TempPathFactory):
+    """One server for a module's read-mostly tests (starting one costs a few seconds)."""
+    srv = LiveServer(tmp_path_factory.mktemp("shared") / "data")
+    srv.start()
+    try:
+        yield srv
+    finally:
+        if srv.proc.poll() is None:
+            srv.terminate()

@@ -1,0 +1,58 @@
+"""`umm serve`: the live operator service (FastAPI + the real-time engine loop) on the embedded simulator."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+
+def add_parser(sub) -> None:
+    sv = sub.add_parser("serve", help="run the live service: engine loop, REST API, telemetry",
+                        description="Run the engine loop in real time (Ts = 0.01 s) on the embedded simulator and "
+                                    "serve pick-and-place jobs, tuning, runs and the model lab under /api/v1 "
+                                    "(OpenAPI at /docs). State changes need the token: UMM_TOKEN, else the file "
+                                    "DATA_DIR/token (generated and printed on first start).")
+    sv.add_argument("--host", default="127.0.0.1", help="bind address (default 127.0.0.1: loopback only)")
+    sv.add_argument("--port", type=int, default=8000, help="TCP port (default 8000)")
+    sv.add_argument("--backend", default="sim", choices=("sim", "zenoh"), help="rig: sim (default) or zenoh")
+    sv.add_argument("--data-dir", default="umm-data", help="runs, datasets, ledger, token (default ./umm-data)")
+    sv.add_argument("--controller", default="mpc-pi", help="controller at start (default mpc-pi)")
+    sv.add_argument("--preset", default="ours", help="preset at start (default ours)")
+    sv.add_argument("--noise", type=float, default=1.0, help="simulator sensor-noise scale (0 = off, default 1)")
+    sv.add_argument("--guard-reads", action="store_true", help="reads need the token too")
+    sv.add_argument("--cors-origin", action="append", default=[], help="allow this browser origin (repeatable)")
+    sv.add_argument("--log-level", default="warning", help="uvicorn log level (default warning)")
+    sv.set_defaults(func=cmd_serve)
+
+
+def cmd_serve(args: argparse.Namespace) -> int:
+    import uvicorn
+
+    from server.app import create_app
+    from server.service import ServiceConfig, ServiceError
+
+    # The loop thread needs the GIL within ~1 ms of waking, whatever the HTTP threads do (default: 5 ms).
+    sys.setswitchinterval(0.001)
+    if args.backend != "sim":
+        print("umm serve: error: backend = 'zenoh': the Zenoh bridge is not in this build yet (issue 6); "
+              "use --backend sim", file=sys.stderr)
+        return 2
+    if not 0 < args.port < 65536:
+        print(f"umm serve: error: --port {args.port}: must be in 1..65535", file=sys.stderr)
+        return 2
+    if args.noise < 0:
+        print(f"umm serve: error: --noise {args.noise}: must be >= 0", file=sys.stderr)
+        return 2
+    config = ServiceConfig(data_dir=Path(args.data_dir), host=args.host, port=args.port, backend=args.backend,
+                           controller=args.controller, preset=args.preset, noise_scale=args.noise,
+                           guard_reads=args.guard_reads, cors_origins=tuple(args.cors_origin))
+    try:
+        app = create_app(config)
+    except ServiceError as exc:
+        print(f"umm serve: error: {exc.message}", file=sys.stderr)
+        return 2
+    print(f"umm serve: http://{args.host}:{args.port}/  (API /api/v1, docs /docs, data {config.data_dir})",
+          file=sys.stderr, flush=True)
+    uvicorn.run(app, host=args.host, port=args.port, log_level=args.log_level, ws="websockets-sansio")
+    return 0

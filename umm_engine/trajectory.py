@@ -1,0 +1,76 @@
+"""Slider reference trajectories: quintic (minimum-jerk) moves with speed and acceleration limits.
+
+The paper's moves are steps (Sec. 4.1), which saturate the slider force and kick the platform. A pick-and-place
+move instead follows the quintic p(t) from (p0, v0, a0) to (p1, 0, 0) in time T, the minimum-jerk profile when
+v0 = a0 = 0: peak speed 1.875 |d| / T and peak acceleration 5.7735 |d| / T^2, so T is the shortest time that
+keeps both within the move's limits.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+#: Peak |v| and |a| of the rest-to-rest minimum-jerk profile per unit distance, in units of 1/T and 1/T^2.
+_PEAK_V = 1.875
+_PEAK_A = 10.0 / math.sqrt(3.0)
+#: Shortest move, s (a sub-millimetre correction still takes a few samples).
+MIN_DURATION = 0.05
+
+
+@dataclass(frozen=True)
+class Quintic:
+    """p(t0 + s) = sum c_i s^i for 0 <= s <= T; held at p1 after T, at p0 before t0."""
+
+    t0: float  #: start time, s
+    T: float  #: duration, s
+    p0: float  #: start position, m
+    p1: float  #: end position, m (reached at rest)
+    c: tuple[float, float, float, float, float, float]  #: polynomial coefficients in s = t - t0
+
+    @property
+    def t_end(self) -> float:
+        return self.t0 + self.T
+
+    def sample(self, t: float) -> tuple[float, float, float]:
+        """(position m, velocity m/s, acceleration m/s^2) at time t."""
+        s = min(max(t - self.t0, 0.0), self.T)
+        if t >= self.t_end:
+            return self.p1, 0.0, 0.0
+        c0, c1, c2, c3, c4, c5 = self.c
+        p = c0 + s * (c1 + s * (c2 + s * (c3 + s * (c4 + s * c5))))
+        v = c1 + s * (2 * c2 + s * (3 * c3 + s * (4 * c4 + s * 5 * c5)))
+        a = 2 * c2 + s * (6 * c3 + s * (12 * c4 + s * 20 * c5))
+        return p, v, a
+
+
+def quintic(t0: float, T: float, p0: float, p1: float, v0: float = 0.0, a0: float = 0.0) -> Quintic:
+    """The quintic from (p0, v0, a0) at t0 to (p1, 0, 0) at t0 + T."""
+    if not (math.isfinite(T) and T > 0):
+        raise ValueError(f"T = {T!r} s: must be > 0")
+    d = p1 - p0
+    c3 = (20 * d - (12 * v0) * T - 3 * a0 * T * T) / (2 * T ** 3)
+    c4 = (-30 * d + (16 * v0) * T + 3 * a0 * T * T) / (2 * T ** 4)
+    c5 = (12 * d - (6 * v0) * T - a0 * T * T) / (2 * T ** 5)
+    return Quintic(t0=t0, T=T, p0=p0, p1=p1, c=(p0, v0, a0 / 2, c3, c4, c5))
+
+
+def move_duration(distance: float, max_speed: float, max_accel: float) -> float:
+    """Shortest rest-to-rest minimum-jerk duration over |distance| m within the speed and acceleration limits."""
+    if not (max_speed > 0 and max_accel > 0):
+        raise ValueError(f"max_speed = {max_speed!r} m/s, max_accel = {max_accel!r} m/s^2: both must be > 0")
+    d = abs(distance)
+    return max(MIN_DURATION, _PEAK_V * d / max_speed, math.sqrt(_PEAK_A * d / max_accel))
+
+
+def plan_move(t0: float, p0: float, p1: float, max_speed: float, max_accel: float,
+              v0: float = 0.0, a0: float = 0.0) -> Quintic:
+    """A move from the current reference (p0, v0, a0) to p1 at rest within the limits (rest-to-rest sizing)."""
+    return quintic(t0, move_duration(p1 - p0, max_speed, max_accel), p0, p1, v0, a0)
+
+
+def plan_stop(t0: float, p0: float, v0: float, a0: float, max_accel: float, lo: float, hi: float) -> Quintic:
+    """A smooth stop from a moving reference: come to rest about v0 T / 2 further on, inside [lo, hi]."""
+    T = max(MIN_DURATION * 4, 2.0 * abs(v0) / max_accel)
+    p1 = min(max(p0 + v0 * T / 2.0, lo), hi)
+    return quintic(t0, T, p0, p1, v0, a0)
