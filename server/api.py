@@ -56,10 +56,14 @@ def make_router() -> APIRouter:
 
     @r.get("/jobs", summary="Jobs, newest first")
     async def get_jobs(request: Request, limit: int = Query(100, ge=1, le=1000),
-                       offset: int = Query(0, ge=0)) -> list[dict]:
+                       offset: int = Query(0, ge=0, le=10**9)) -> list[dict]:
         svc = _svc(request)
-        jobs = await run_in_threadpool(svc.store.jobs, limit, offset)
-        return [svc.job(j["id"]) if j["status"] in ("queued", "running") else j for j in jobs]
+
+        def listing() -> list[dict]:
+            jobs = svc.store.jobs(limit, offset)
+            return [svc.job(j["id"]) if j["status"] in ("queued", "running") else j for j in jobs]
+
+        return await run_in_threadpool(listing)
 
     @r.get("/jobs/{job_id}", summary="One job with its per-move metrics")
     async def get_job(request: Request, job_id: str) -> dict:
@@ -98,7 +102,7 @@ def make_router() -> APIRouter:
     # ------------------------------------------------------------------------------------- runs
     @r.get("/runs", summary="Recorded runs (one per job), newest first")
     async def get_runs(request: Request, limit: int = Query(100, ge=1, le=1000),
-                       offset: int = Query(0, ge=0)) -> list[dict]:
+                       offset: int = Query(0, ge=0, le=10**9)) -> list[dict]:
         return await run_in_threadpool(_svc(request).store.runs, limit, offset)
 
     @r.get("/runs/{run_id}", summary="One run with its metrics")

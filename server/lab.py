@@ -28,7 +28,10 @@ from server.tasks import (
     TaskStateError,
     WorkerProcess,
     atomic_write,
+    json_bytes,
     now_iso,
+    plain_json,
+    write_synced,
 )
 
 MAX_UPLOAD_BYTES = 50 * 2**20
@@ -68,11 +71,12 @@ class LabService:
         self._validator.stop(polite=True)
 
     # ----------------------------------------------------------------------------------------- datasets
-    def add_dataset(self, body: bytes, name: str | None = None, meta: Mapping[str, object] | None = None) -> dict:
+    def add_dataset(self, body: bytes | bytearray, name: str | None = None,
+                    meta: Mapping[str, object] | None = None) -> dict:
         """Check an uploaded CSV with the engine's reader and store it; LabError (nothing stored) if refused."""
         if len(body) > MAX_UPLOAD_BYTES:
             raise LabError(413, "body", f"the upload has {len(body)} bytes; at most {MAX_UPLOAD_BYTES} allowed")
-        if not body.strip():
+        if not body or body.isspace():
             raise LabError(422, "body", "the body is empty; send the measurement CSV (Content-Type: text/csv)")
         side = {k: v for k, v in dict(meta or {}).items() if k in META_FIELDS and v is not None}
         ds_id = f"d{uuid.uuid4().hex[:12]}"
@@ -81,8 +85,8 @@ class LabService:
         staging.mkdir()
         try:
             csv_tmp = staging / "upload.csv"
-            _write_synced(csv_tmp, body)
-            _write_synced(staging / "upload.meta.json", json.dumps(side).encode())
+            write_synced(csv_tmp, body)
+            write_synced(staging / "upload.meta.json", json.dumps(side).encode())
             try:
                 summary = self._validator.call(_job_validate, {"path": str(csv_tmp)}, VALIDATE_TIMEOUT_S)
             except (JobError, TimeoutError) as exc:
@@ -172,11 +176,12 @@ class LabService:
             doc = {"version": version.id, "parent": vid, "dataset": record["id"],
                    **{k: payload[k] for k in ("effects", "params", "uncertainty", "nrmse_before", "nrmse_after",
                                               "fit_percent")}}
-            return _dumps(doc)
+            return json_bytes(doc)
 
         return self._submit("fit", record, {"model": vid, "effects": list(effects)}, _job_fit, args, finish)
 
     def tasks(self) -> list[TaskRecord]:
+        """Every lab task, in creation order."""
         return self._tasks.records()
 
     def task(self, task_id: str) -> TaskRecord:
@@ -214,19 +219,21 @@ class LabService:
         if record is not None:
             key = DatasetKey(str(self.dataset_file(record["id"]).resolve()), record["sha256"])
             history = [h.as_dict() for h in self._ledger.history(key)]
-        return _plain({"versions": versions, "history": history})
+        return plain_json({"versions": versions, "history": history})
 
     @staticmethod
     def effects() -> list[dict]:
         """The effect catalog: name, meaning, parameters with units and bounds, where it is visible."""
         from umm_engine.catalog import CATALOG
 
-        return _plain([spec.as_dict() for spec in CATALOG.values()])
+        return plain_json([spec.as_dict() for spec in CATALOG.values()])
 
     # ------------------------------------------------------------------------------------------ private
     def _load_datasets(self) -> dict[str, dict]:
         for stale in self._ds_dir.glob(".staging-*"):
             shutil.rmtree(stale, ignore_errors=True)
+        for tmp in self._ds_dir.glob(".*.tmp"):
+            tmp.unlink(missing_ok=True)
         records = {}
         for path in self._ds_dir.glob("*.record.json"):
             try:
@@ -280,30 +287,6 @@ def _check_effects(names: list[str], field: str, slider_mode: str) -> None:
                                        f"slider_mode {' or '.join(CATALOG[name].visible_in)})")
     if len(set(names)) != len(names):
         raise LabError(422, field, f"{field}: {names} names an effect twice; give each once")
-
-
-def _write_synced(path: Path, data: bytes) -> None:
-    with open(path, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-
-
-def _plain(x: object) -> object:
-    """JSON types only: numpy to lists and floats, non-finite floats to None."""
-    if isinstance(x, Mapping):
-        return {str(k): _plain(v) for k, v in x.items()}
-    if isinstance(x, list | tuple):
-        return [_plain(v) for v in x]
-    if hasattr(x, "tolist") and callable(x.tolist):
-        return _plain(x.tolist())
-    if isinstance(x, float):
-        return x if math.isfinite(x) else None
-    return x
-
-
-def _dumps(doc: object) -> bytes:
-    return json.dumps(_plain(doc), allow_nan=False, separators=(",", ":")).encode()
 
 
 # ----------------------------------------------------------------------------- jobs (run in a worker process)
@@ -372,7 +355,7 @@ def _job_compare(args: dict, progress: Progress) -> bytes:
     progress(0.6, "residual analysis")
     report = measurement_report(meas, rep.outputs)
     progress(0.95, "writing the report")
-    return _dumps({"dataset": args["dataset_id"], "model": args["model"], "horizon": args["horizon"],
+    return json_bytes({"dataset": args["dataset_id"], "model": args["model"], "horizon": args["horizon"],
                    **report.as_dict(), "series": _series(meas, rep.outputs)})
 
 
@@ -388,7 +371,7 @@ def _job_diagnose(args: dict, progress: Progress) -> bytes:
 
     result = diagnose(meas, model, candidates=args["candidates"], progress=step, map_fn=map)
     progress(0.97, "judging the candidates")
-    return _dumps({"dataset": args["dataset_id"], "model": args["model"], **result.as_dict()})
+    return json_bytes({"dataset": args["dataset_id"], "model": args["model"], **result.as_dict()})
 
 
 def _job_fit(args: dict, progress: Progress) -> dict:

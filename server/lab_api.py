@@ -18,8 +18,11 @@ from pydantic import BaseModel, ConfigDict, Field
 from server.lab import MAX_UPLOAD_BYTES, LabError, LabService
 from server.security import require_write
 from server.tasks import TaskRecord
+from umm_engine.catalog import CATALOG
 
 _CSV_TYPES = ("text/csv", "text/plain", "application/csv", "application/octet-stream")
+#: A catalog effect's name (GET /effects describes them); unknown names get a 422 listing the allowed ones.
+EffectName = Literal[tuple(CATALOG)]  # type: ignore[valid-type]
 _VERSION = Field("base", min_length=1, max_length=64,
                  description="model version to start from: 'base' (Table 1) or a ledger id such as 'v2'")
 
@@ -66,20 +69,20 @@ class DatasetOut(BaseModel):
 class CompareIn(BaseModel):
     model_config = ConfigDict(extra="forbid")
     model: str = _VERSION
-    horizon: int | None = Field(None, ge=1, le=1_000_000,
-                                description="K-step-ahead prediction, samples; null: free run from the initial state")
+    horizon: int | None = Field(None, ge=1, le=1000, description="K-step-ahead prediction, samples (its cost grows "
+                                "with K x the record's length); null: free run from the initial state")
 
 
 class DiagnoseIn(BaseModel):
     model_config = ConfigDict(extra="forbid")
     model: str = _VERSION
-    candidates: list[Annotated[str, Field(max_length=64)]] | None = Field(
+    candidates: list[EffectName] | None = Field(
         None, min_length=1, max_length=32, description="catalog effects to try (GET /effects); null: all")
 
 
 class FitIn(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    effects: list[Annotated[str, Field(max_length=64)]] = Field(
+    effects: list[EffectName] = Field(
         min_length=1, max_length=32, description="catalog effects to fit on top of the model (GET /effects)")
     model: str = _VERSION
 
@@ -191,7 +194,7 @@ def make_lab_router() -> APIRouter:
                 raise too_big
         meta = {"slider_mode": slider_mode, "load_mass_kg": load_mass_kg, "p_mx": p_mx, "p_my": p_my, "notes": notes}
         try:
-            record = await run_in_threadpool(_lab(request).add_dataset, bytes(body), name, meta)
+            record = await run_in_threadpool(_lab(request).add_dataset, body, name, meta)
         except LabError as exc:
             raise _http(exc) from None
         return DatasetOut(**record)

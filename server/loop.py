@@ -9,6 +9,7 @@ deque, and disk writes happen in the recorder thread. Each tick's step time and 
 from __future__ import annotations
 
 import math
+import os
 import queue
 import threading
 import time
@@ -24,6 +25,8 @@ from umm_engine.simulate import SimulationDiverged
 from umm_engine.supervisor import Event, Move, Supervisor
 
 N_SIGNALS = len(SIGNALS)
+#: SCHED_FIFO priority of the loop thread when the OS allows it (1-99; kernel threads sit around 50).
+REALTIME_PRIORITY = 20
 _COL = {name: i for i, name in enumerate(SIGNALS)}
 
 
@@ -120,7 +123,7 @@ class EngineLoop:
     """Runs `supervisor` on `rig` every Ts in its own thread; `submit()` commands from any thread."""
 
     def __init__(self, rig, supervisor: Supervisor, controller_info: dict, Ts: float = 0.01,
-                 ring: SampleRing | None = None) -> None:
+                 ring: SampleRing | None = None, realtime: bool = True) -> None:
         self.rig = rig
         self.sup = supervisor
         self.Ts = Ts
@@ -140,6 +143,8 @@ class EngineLoop:
         self._pe = np.zeros(3)
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
+        self.want_realtime = realtime
+        self.scheduling = "normal"  #: what the OS granted the loop thread
 
     # ------------------------------------------------------------------------------------ lifecycle
     def start(self) -> None:
@@ -183,7 +188,17 @@ class EngineLoop:
             return [j for j, _ in self.jobs]
 
     # ------------------------------------------------------------------------------------ the loop
+    def _realtime(self) -> None:
+        """Ask Linux for real-time (SCHED_FIFO) scheduling of this thread; without privilege, stay as we are."""
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(REALTIME_PRIORITY))
+            self.scheduling = f"SCHED_FIFO priority {REALTIME_PRIORITY}"
+        except (AttributeError, OSError, PermissionError) as exc:
+            self.scheduling = f"normal ({type(exc).__name__}: real-time scheduling not permitted)"
+
     def _run(self) -> None:
+        if self.want_realtime:
+            self._realtime()
         period = self.Ts
         next_t = time.perf_counter()
         while not self._stop.is_set():

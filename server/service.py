@@ -247,7 +247,7 @@ class Service:
         return _clean({
             "backend": self.rig.name, "controller": self.loop.controller, "job": job,
             "queued_jobs": self.loop.queued_ids(), "t": self.loop.t,
-            "loop": {"running": self.loop.running, **self.loop.stats.summary()},
+            "loop": {"running": self.loop.running, "scheduling": self.loop.scheduling, **self.loop.stats.summary()},
             "alarm": self.loop.alarm, "recorder_errors": self.recorder.errors,
             "lease": None, "console_url": None, "uptime_s": time.time() - self.started_at,
             "recovered_after_restart": self.recovered,

@@ -17,6 +17,7 @@ from __future__ import annotations
 import contextlib
 import datetime as _dt
 import json
+import math
 import multiprocessing
 import os
 import queue
@@ -25,7 +26,7 @@ import threading
 import time
 import uuid
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -63,14 +64,37 @@ def now_iso() -> str:
     return _dt.datetime.now(_dt.UTC).isoformat(timespec="milliseconds")
 
 
-def atomic_write(path: Path, data: bytes) -> None:
-    """Write a whole file or nothing: tmp beside it, fsync, os.replace."""
-    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
-    with open(tmp, "wb") as f:
+def write_synced(path: Path, data: bytes | bytearray) -> None:
+    """Write a file and fsync it (durable before it is renamed into place)."""
+    with open(path, "wb") as f:
         f.write(data)
         f.flush()
         os.fsync(f.fileno())
+
+
+def atomic_write(path: Path, data: bytes | bytearray) -> None:
+    """Write a whole file or nothing: tmp beside it, fsync, os.replace."""
+    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
+    write_synced(tmp, data)
     os.replace(tmp, path)
+
+
+def plain_json(x: object) -> object:
+    """JSON types only: numpy to lists and floats, non-finite floats to None (strict JSON has no NaN)."""
+    if isinstance(x, Mapping):
+        return {str(k): plain_json(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [plain_json(v) for v in x]
+    if hasattr(x, "tolist") and callable(x.tolist):
+        return plain_json(x.tolist())
+    if isinstance(x, float):
+        return x if math.isfinite(x) else None
+    return x
+
+
+def json_bytes(doc: object) -> bytes:
+    """Compact strict JSON of `doc` (after plain_json)."""
+    return json.dumps(plain_json(doc), allow_nan=False, separators=(",", ":")).encode()
 
 
 @dataclass
@@ -356,40 +380,37 @@ class TaskRunner:
             msg = self._worker.receive(0.1)
             with self._lock:
                 task = self._tasks[task_id]
-                if task.status != "running" or self._stopping:  # cancelled (or shutting down): stop the job
-                    self._worker.stop()
-                    return
-                if msg is None:
-                    if not self._worker.alive:
-                        code = self._worker.exitcode
-                        self._worker.stop()
-                        self._finish(task, "failed", error=f"the lab worker process died (exit code {code})")
+                stop = task.status != "running" or self._stopping  # cancelled, or shutting down
+                died = msg is None and not stop and not self._worker.alive
+                if died:
+                    self._finish(task, "failed", error=f"the lab worker process died (exit code "
+                                                       f"{self._worker.exitcode})")
+                if msg is not None and not stop and msg[1] == task_id:
+                    if msg[0] == "progress":
+                        if msg[2] is not None:
+                            task.progress = max(0.0, min(1.0, float(msg[2])))
+                        task.message = str(msg[3])
+                        if time.monotonic() - last_write >= PERSIST_EVERY_S:
+                            self._persist(task)
+                            last_write = time.monotonic()
+                    elif msg[0] == "failed":
+                        self._finish(task, "failed", error=msg[2])
                         return
-                    continue
-                if msg[1] != task_id:
-                    continue
-                if msg[0] == "progress":
-                    if msg[2] is not None:
-                        task.progress = max(0.0, min(1.0, float(msg[2])))
-                    task.message = str(msg[3])
-                    if time.monotonic() - last_write >= PERSIST_EVERY_S:
-                        self._persist(task)
-                        last_write = time.monotonic()
-                    continue
-                if msg[0] == "failed":
-                    self._finish(task, "failed", error=msg[2])
-                    return
-            # done: the payload becomes the result file outside the lock (finish may write the ledger)
-            try:
-                data = finish(msg[2]) if finish is not None else msg[2]
-            except ValueError as exc:
-                with self._lock:
-                    self._finish(task, "failed", error=str(exc))
+                    else:
+                        break  # done
+            if stop or died:
+                self._worker.stop()  # outside the lock: it may take a second
                 return
+        # The payload becomes the result file outside the lock (finish may write the ledger).
+        try:
+            data = finish(msg[2]) if finish is not None else msg[2]
+        except ValueError as exc:
             with self._lock:
-                if task.status != "running":
-                    return
+                if task.status == "running":
+                    self._finish(task, "failed", error=str(exc))
+            return
+        with self._lock:
+            if task.status == "running":
                 atomic_write(self._dir / f"{task_id}.result.json", data)
                 task.has_result = True
                 self._finish(task, "done", message="done")
-            return

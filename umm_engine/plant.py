@@ -7,6 +7,8 @@ The compiled path allocates nothing per step; a plant with non-compiled effects 
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from umm_engine import _kernels as _k
@@ -33,6 +35,7 @@ class SimPlant:
         self._rng = np.random.default_rng(self.settings.seed)
         self._mode = 0 if self.settings.slider.mode == "force" else 1
         self._limit = model.params.travel + TRAVEL_MARGIN
+        self._substeps = self.settings.substeps
 
     def measure(self) -> np.ndarray:
         """The state as measured now (a view reused on the next call: copy it to keep it)."""
@@ -57,7 +60,7 @@ class SimPlant:
         self._u[2] = u[2]
         if self.model.compiled:
             f = _k.rk4(self.x, self._u, self._q_ext, self.model.K_ext, self._mode, v_cmd, s.slider.tau_v,
-                       s.slider.a_max, self.model.p, self.model.k, s.dt, s.substeps)
+                       s.slider.a_max, self.model.p, self.model.k, s.dt, self._substeps)
         else:
             f_sum = 0.0
             for i in range(s.substeps):
@@ -67,7 +70,7 @@ class SimPlant:
             f = f_sum / s.substeps
         self.t += s.Ts
         self.f_s = float(f)
-        if not np.all(np.isfinite(self.x)):
+        if not math.isfinite(self.x.sum()):  # one NaN or inf anywhere makes the sum non-finite
             raise SimulationDiverged(f"the plant state became non-finite at t = {self.t:.2f} s")
         if abs(self.x[10]) > self._limit:
             raise SimulationDiverged(f"the slider left its travel (|p_s| > {self._limit:.3f} m) at t = {self.t:.2f} s")

@@ -19,7 +19,7 @@ def _umm(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
     return subprocess.run([*cmd, *args], capture_output=True, text=True, timeout=300, cwd=cwd)
 
 
-@pytest.mark.parametrize("command", [[], ["simulate"], ["scenarios"], ["analyze"]])
+@pytest.mark.parametrize("command", [[], ["simulate"], ["scenarios"], ["analyze"], ["serve"]])
 def test_every_command_has_help(command: list[str]) -> None:
     res = _umm(*command, "--help")
     assert res.returncode == 0, res.stderr
