@@ -153,6 +153,8 @@ def add_telemetry(r: APIRouter) -> None:
         period = 1.0 / rate
         last = -1
         sent = 0
+        loop = asyncio.get_running_loop()
+        due = loop.time()
         try:
             while True:
                 got = ring.latest()
@@ -165,7 +167,8 @@ def add_telemetry(r: APIRouter) -> None:
                                                                                               strict=True)})
                     await asyncio.wait_for(ws.send_json(frame), timeout=5.0)
                     sent += 1
-                await asyncio.sleep(period)
+                due = max(due + period, loop.time() - period)  # a fixed cadence; no burst after a stall
+                await asyncio.sleep(max(0.0, due - loop.time()))
         except (TimeoutError, WebSocketDisconnect, RuntimeError):
             pass
         except ServiceError:

@@ -223,7 +223,7 @@ class EngineLoop:
         """One control period (public so tests and benchmarks can drive the loop without the clock)."""
         t = self.k * self.Ts
         self._apply_commands(t)
-        if not self.sup.busy and self.current_job is None:
+        if not self.sup.busy and self.current_job is None and not self.sup.moving:
             self._start_next(t)
         meas = self.rig.measure()
         u = self.sup.step(t, meas)
@@ -316,7 +316,7 @@ class EngineLoop:
                 for j in dropped:
                     self.outbox.put(("job_dropped", self.ring.seq, {"job_id": j, "reason": "stopped"}))
                 self._pulses.clear()
-                self.sup.hold(t, float(self.rig.measure()[10]))
+                self.sup.hold(t)
                 self._handle(self.sup.pop_events())
                 cmd.done.set()
             elif isinstance(cmd, Disturbance):

@@ -112,7 +112,7 @@ class Security:
         if lease is None:
             raise HTTPException(404, detail={"field": "lease_id", "message": f"lease {lease_id!r} is not held "
                                              "(released or expired)"})
-        if not hmac.compare_digest(lease.lease_id, lease_id):
+        if not hmac.compare_digest(lease.lease_id.encode(), lease_id.encode()):
             raise self._busy(lease)
         return lease
 

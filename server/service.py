@@ -221,8 +221,7 @@ class Service:
         self.loop.submit(cmd)
         if not cmd.done.wait(2.0):
             raise ServiceError(503, "loop", "the engine loop did not stop within 2 s")
-        return {"stopped": True, "hold_p_s": self.supervisor.p_ref if self.supervisor._traj is None
-                else self.supervisor._traj.p1}
+        return {"stopped": True, "hold_p_s": self.supervisor.rest_position}
 
     def disturb(self, pendulum: int, torque: float, duration_s: float) -> dict:
         if not self.rig.supports_disturbance:

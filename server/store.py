@@ -35,7 +35,7 @@ CREATE TABLE IF NOT EXISTS runs (
 
 
 class Store:
-    """Jobs and runs in one SQLite file; each call opens its own connection (safe from any thread)."""
+    """Jobs and runs in one SQLite file; one connection per thread (safe from any thread)."""
 
     def __init__(self, data_dir: Path) -> None:
         self.data_dir = Path(data_dir)
@@ -43,19 +43,23 @@ class Store:
         self.runs_dir.mkdir(parents=True, exist_ok=True)
         self.path = self.data_dir / "umm.sqlite"
         self._lock = threading.Lock()
+        self._local = threading.local()
         with self._db() as con:
             con.execute("PRAGMA journal_mode=WAL")
             con.executescript(_SCHEMA)
 
     @contextmanager
     def _db(self):
-        con = sqlite3.connect(self.path, timeout=10.0)
-        con.row_factory = sqlite3.Row
-        try:
-            with con:
-                yield con
-        finally:
-            con.close()
+        """This thread's connection, in one transaction. WAL with synchronous=NORMAL: a commit survives a crash
+        of the process (kill -9), only an OS crash may lose the last ones; and a commit costs no fsync."""
+        con = getattr(self._local, "con", None)
+        if con is None:
+            con = sqlite3.connect(self.path, timeout=10.0, check_same_thread=False)
+            con.row_factory = sqlite3.Row
+            con.execute("PRAGMA synchronous=NORMAL")
+            self._local.con = con
+        with con:
+            yield con
 
     def recover(self) -> dict[str, int]:
         """After a restart: running or queued jobs -> failed, recording runs -> interrupted (samples counted)."""

@@ -178,6 +178,8 @@ class Supervisor:
         self.schedule = schedule
         self.Ts = schedule.Ts
         self.travel = model.params.travel
+        if not (math.isfinite(p0) and abs(p0) <= self.travel):
+            raise ValueError(f"p0 = {p0!r} m: must be within +-{self.travel} m (slider travel)")
         self._pending: GainSchedule | None = None
         self.p_ref, self.v_ref, self.a_ref = float(p0), 0.0, 0.0
         self._traj: Quintic | None = None
@@ -212,7 +214,8 @@ class Supervisor:
             m.check(self.travel, f"moves[{i}]")
         reports = [MoveReport(i, m.target_ps, m.dwell_s, m.max_speed) for i, m in enumerate(moves)]
         self.job = _Job(job_id, tuple(moves), reports)
-        self._begin_move(t)
+        if self._traj is None:  # else the first move starts once the reference has come to rest (step())
+            self._begin_move(t)
 
     def cancel(self, t: float, reason: str = "cancelled") -> None:
         """End the running job (if any) and come to rest smoothly where the reference is."""
@@ -227,11 +230,10 @@ class Supervisor:
         self._traj = plan_stop(t, self.p_ref, self.v_ref, self.a_ref, self.settings.max_accel, -self.travel,
                                self.travel)
 
-    def hold(self, t: float, p_s: float) -> None:
-        """Safe stop: cancel, then hold the slider where it is (pendulums regulate to their equilibrium)."""
+    def hold(self, t: float) -> None:
+        """Safe stop: cancel the job, bring the reference to rest within the acceleration limit and hold it
+        there (the pendulums regulate to their equilibrium at that slider position)."""
         self.cancel(t, "stopped")
-        p = min(max(float(p_s), -self.travel), self.travel)
-        self._traj = plan_move(t, self.p_ref, p, 0.3, self.settings.max_accel, self.v_ref, self.a_ref)
 
     def pop_events(self) -> list[Event]:
         out, self.events = self.events, []
@@ -241,6 +243,16 @@ class Supervisor:
     def busy(self) -> bool:
         return self.job is not None
 
+    @property
+    def rest_position(self) -> float:
+        """Where the slider reference comes to rest: the current trajectory's end, or the reference itself, m."""
+        return self.p_ref if self._traj is None else self._traj.p1
+
+    @property
+    def moving(self) -> bool:
+        """The slider reference is still following a trajectory."""
+        return self._traj is not None
+
     # ------------------------------------------------------------------------------------------ the loop
     def step(self, t: float, meas: np.ndarray) -> np.ndarray:
         """The input [tau_p1, tau_p2, f_s] for measured state `meas` (12,) at loop time t (s), held over Ts.
@@ -249,9 +261,13 @@ class Supervisor:
         unsaturated output, operating point and output reference.
         """
         if self._traj is not None:
-            self.p_ref, self.v_ref, self.a_ref = self._traj.sample(t)
+            p, self.v_ref, self.a_ref = self._traj.sample(t)
+            self.p_ref = min(max(p, -self.travel), self.travel)  # a safety net: plans stay inside already
             if t >= self._traj.t_end:
                 self._traj = None
+        job = self.job
+        if job is not None and job.traj is None and self._traj is None:
+            self._begin_move(t)  # a job queued while the reference was still stopping
         ff = self._m_s * self.a_ref + self._c * self.v_ref if self.settings.feedforward else 0.0
         if self._pending is not None:
             self._switch(meas, ff)
@@ -260,7 +276,7 @@ class Supervisor:
              s.u_max, self.raw, self.u, self.x_r, self.r, self._kz)
         _integrate(self.z, meas, self.r, self.raw, self.u, self._kz, self.anti_windup)
         self.b *= self._fade
-        if self.job is not None:
+        if self.job is not None and self.job.traj is not None:
             self._judge(t, meas)
         return self.u
 

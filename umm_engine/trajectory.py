@@ -8,8 +8,11 @@ keeps both within the move's limits.
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass
+
+import numpy as np
 
 #: Peak |v| and |a| of the rest-to-rest minimum-jerk profile per unit distance, in units of 1/T and 1/T^2.
 _PEAK_V = 1.875
@@ -48,6 +51,9 @@ def quintic(t0: float, T: float, p0: float, p1: float, v0: float = 0.0, a0: floa
     """The quintic from (p0, v0, a0) at t0 to (p1, 0, 0) at t0 + T."""
     if not (math.isfinite(T) and T > 0):
         raise ValueError(f"T = {T!r} s: must be > 0")
+    for name, v in (("t0", t0), ("p0", p0), ("p1", p1), ("v0", v0), ("a0", a0)):
+        if not math.isfinite(v):
+            raise ValueError(f"{name} = {v!r}: must be a finite number")
     d = p1 - p0
     c3 = (20 * d - (12 * v0) * T - 3 * a0 * T * T) / (2 * T ** 3)
     c4 = (-30 * d + (16 * v0) * T + 3 * a0 * T * T) / (2 * T ** 4)
@@ -59,6 +65,8 @@ def move_duration(distance: float, max_speed: float, max_accel: float) -> float:
     """Shortest rest-to-rest minimum-jerk duration over |distance| m within the speed and acceleration limits."""
     if not (max_speed > 0 and max_accel > 0):
         raise ValueError(f"max_speed = {max_speed!r} m/s, max_accel = {max_accel!r} m/s^2: both must be > 0")
+    if not math.isfinite(distance):
+        raise ValueError(f"distance = {distance!r} m: must be finite (p0 and p1 finite)")
     d = abs(distance)
     return max(MIN_DURATION, _PEAK_V * d / max_speed, math.sqrt(_PEAK_A * d / max_accel))
 
@@ -70,7 +78,39 @@ def plan_move(t0: float, p0: float, p1: float, max_speed: float, max_accel: floa
 
 
 def plan_stop(t0: float, p0: float, v0: float, a0: float, max_accel: float, lo: float, hi: float) -> Quintic:
-    """A smooth stop from a moving reference: come to rest about v0 T / 2 further on, inside [lo, hi]."""
+    """A smooth stop from a moving reference: come to rest v0 T / 2 further on (T = 2 |v0| / max_accel).
+
+    Near the end of [lo, hi] the stop ends there instead, with the gentlest duration whose curve neither leaves
+    [lo, hi] nor reverses (decelerating harder than max_accel rather than leaving the travel).
+    """
+    if not (math.isfinite(max_accel) and max_accel > 0):
+        raise ValueError(f"max_accel = {max_accel!r} m/s^2: must be > 0")
     T = max(MIN_DURATION * 4, 2.0 * abs(v0) / max_accel)
-    p1 = min(max(p0 + v0 * T / 2.0, lo), hi)
-    return quintic(t0, T, p0, p1, v0, a0)
+    p1 = p0 + v0 * T / 2.0
+    if lo <= p1 <= hi or v0 == 0.0:
+        return quintic(t0, T, p0, min(max(p1, lo), hi), v0, a0)
+    p1 = min(max(p1, lo), hi)
+    base = max(abs(p1 - p0), 1e-6) / abs(v0)
+    best = None
+    candidates = np.unique(np.concatenate([np.linspace(0.2, 2.5, 47) * base, np.geomspace(0.002, 2.0, 80)]))
+    for T in candidates[::-1]:  # gentlest (longest) first
+        q = quintic(t0, float(T), p0, p1, v0, a0)
+        if _monotone(q, v0):  # p runs from p0 to p1 without turning back, so it stays inside [lo, hi]
+            return q
+        best = q
+    return best
+
+
+def _monotone(q: Quintic, direction: float) -> bool:
+    """The velocity keeps the sign of `direction` on (0, T): checked at the velocity's real roots, exactly."""
+    c = q.c
+    dv = np.array([5 * c[5], 4 * c[4], 3 * c[3], 2 * c[2], c[1]])  # highest power first
+    roots = np.roots(dv) if np.any(dv[:-1]) else np.array([])
+    cuts = sorted(r.real for r in roots if abs(r.imag) < 1e-9 and 0.0 < r.real < q.T)
+    points = [0.0, *cuts, q.T]
+    for a, b in itertools.pairwise(points):
+        s = 0.5 * (a + b)
+        v = q.sample(q.t0 + s)[1]
+        if v * direction < 0:
+            return False
+    return True

@@ -58,7 +58,7 @@ def _vector(name: str, value: object, n: int, *, positive: bool = False) -> tupl
         raise ValueError(f"{name} = {value!r}: must be a list of {n} numbers ({FIELDS[name]})")
     vals = list(value)  # type: ignore[arg-type]
     if len(vals) != n:
-        raise ValueError(f"{name}: got {len(vals)} values, need {n} ({FIELDS[name]})")
+        raise ValueError(f"{name} = {vals!r}: got {len(vals)} values, need {n} ({FIELDS[name]})")
     out = []
     for i, v in enumerate(vals):
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
@@ -105,6 +105,9 @@ def apply_tuning(preset: Preset, changes: Mapping[str, object]) -> Preset:
                 if a > lim:
                     raise ValueError(f"u_max[{i}] = {a!r}: at most {lim} (the rig's limit)")
             if isinstance(preset, OpenLoopPreset):
+                if um[0] or um[1]:
+                    raise ValueError(f"u_max = {list(um)!r}: the open loop applies no pendulum torque, so "
+                                     "u_max[0] and u_max[1] must be 0")
                 if um[2] <= 0:
                     raise ValueError(f"u_max[2] = {um[2]!r}: must be > 0 (the slider force bound, N)")
                 new["f_max"] = um[2]
