@@ -54,7 +54,7 @@ def _free_port() -> int:
 
 
 class Server:
-    """`umm serve` in a subprocess, as users start it (the few lines of tests/server/conftest.py's LiveServer)."""
+    """`umm serve` in a subprocess, as users start it (the few lines of tests/conftest.py's LiveServer)."""
 
     def __init__(self, root: Path) -> None:
         self.token = secrets.token_urlsafe(16)

@@ -1,4 +1,4 @@
-"""A real `umm serve` in a subprocess on a free loopback port, with its own data dir and token."""
+"""Shared fixtures: a real `umm serve` in a subprocess on a free loopback port, with its own data dir and token."""
 
 from __future__ import annotations
 
@@ -27,7 +27,7 @@ def free_port() -> int:
 class LiveServer:
     """`umm serve` as users start it; `.url`, `.token`, `.headers`, `.data_dir`; restart() is a kill -9."""
 
-    def __init__(self, data_dir: Path, *extra: str, token: str | None = None) -> None:
+    def __init__(self, data_dir: Path, *extra: str, token: str | None = None, ready_path: str = "/api/v1/status") -> None:
         self.data_dir = data_dir
         self.extra = extra
         self.token = token or secrets.token_urlsafe(16)
