@@ -27,7 +27,7 @@ def free_port() -> int:
 class LiveServer:
     """`umm serve` as users start it; `.url`, `.token`, `.headers`, `.data_dir`; restart() is a kill -9."""
 
-    def __init__(self, data_dir: Path, *extra: str, token: str | None = None, ready_path: str = "/api/v1/status") -> None:
+    def __init__(self, data_dir: Path, *extra: str, token: str | None = None) -> None:
         self.data_dir = data_dir
         self.extra = extra
         self.token = token or secrets.token_urlsafe(16)
