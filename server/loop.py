@@ -242,6 +242,8 @@ class EngineLoop:
         self.k += 1
 
     def _write_row(self, t, meas, u, td1, td2, f_s) -> None:
+        """One sample in SIGNALS order: the rig's true state when it knows it (the simulator), else the
+        measurement; the input that acted (disturbance included), references, end effector, raw command."""
         row = self._row
         x = self.rig.x if hasattr(self.rig, "x") else meas
         row[0] = t

@@ -6,7 +6,11 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from umm_engine.params import table1
 from umm_engine.presets import CONTROLLER_NAMES, PRESET_NAMES
+
+#: The slider travel of the rig's parameters (Table 1), m; the service checks moves against its plant again.
+TRAVEL = table1().travel
 
 _STRICT = ConfigDict(extra="forbid", allow_inf_nan=False)
 ControllerName = Literal[CONTROLLER_NAMES]  # type: ignore[valid-type]
@@ -18,7 +22,7 @@ class MoveIn(BaseModel):
     """One pick-and-place move."""
 
     model_config = _STRICT
-    target_ps: float = Field(description="slider target, m (within the travel +-0.295 m)", ge=-0.295, le=0.295)
+    target_ps: float = Field(description=f"slider target, m (within the travel +-{TRAVEL} m)", ge=-TRAVEL, le=TRAVEL)
     dwell_s: float = Field(0.0, description="wait after arrival, s", ge=0.0, le=3600.0)
     max_speed: float = Field(0.3, description="reference speed limit, m/s", gt=0.0, le=0.3)
 
