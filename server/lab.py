@@ -11,15 +11,15 @@ from __future__ import annotations
 
 import hashlib
 import json
-import math
 import os
-import re
 import shutil
 import threading
 import uuid
 from collections.abc import Callable, Mapping
 from pathlib import Path
 
+from server import lab_jobs
+from server.lab_jobs import META_FIELDS
 from server.tasks import (
     JobError,
     QueueFull,
@@ -35,10 +35,7 @@ from server.tasks import (
 )
 
 MAX_UPLOAD_BYTES = 50 * 2**20
-#: Points per channel in a compare result's series (every k-th sample).
-SERIES_POINTS = 2000
 VALIDATE_TIMEOUT_S = 120.0
-META_FIELDS = ("slider_mode", "load_mass_kg", "p_mx", "p_my", "notes")
 Progress = Callable[[float | None, str], None]
 
 
@@ -88,7 +85,7 @@ class LabService:
             write_synced(csv_tmp, body)
             write_synced(staging / "upload.meta.json", json.dumps(side).encode())
             try:
-                summary = self._validator.call(_job_validate, {"path": str(csv_tmp)}, VALIDATE_TIMEOUT_S)
+                summary = self._validator.call(lab_jobs.run_validate, {"path": str(csv_tmp)}, VALIDATE_TIMEOUT_S)
             except (JobError, TimeoutError) as exc:
                 raise LabError(422, "body", f"{label}: could not be checked ({exc})") from None
             assert isinstance(summary, dict)
@@ -146,7 +143,7 @@ class LabService:
                                            "(the record's length), or null for a free run")
         vid, effects = self._model(model)
         args = {**self._job_args(record, vid, effects), "horizon": horizon}
-        return self._submit("compare", record, {"model": vid, "horizon": horizon}, _job_compare, args)
+        return self._submit("compare", record, {"model": vid, "horizon": horizon}, lab_jobs.run_compare, args)
 
     def diagnose(self, dataset_id: str, model: str = "base", candidates: list[str] | None = None) -> TaskRecord:
         """Queue a diagnosis: which catalog effect (of `candidates`, default all) is missing from the model."""
@@ -155,7 +152,7 @@ class LabService:
             _check_effects(candidates, "candidates", record["slider_mode"])
         vid, effects = self._model(model)
         args = {**self._job_args(record, vid, effects), "candidates": candidates}
-        return self._submit("diagnose", record, {"model": vid, "candidates": candidates}, _job_diagnose, args)
+        return self._submit("diagnose", record, {"model": vid, "candidates": candidates}, lab_jobs.run_diagnose, args)
 
     def fit(self, dataset_id: str, effects: list[str], model: str = "base") -> TaskRecord:
         """Queue a fit of `effects` on top of a model; when done, the new version is in the ledger (as `umm fit`)."""
@@ -178,7 +175,7 @@ class LabService:
                                               "fit_percent")}}
             return json_bytes(doc)
 
-        return self._submit("fit", record, {"model": vid, "effects": list(effects)}, _job_fit, args, finish)
+        return self._submit("fit", record, {"model": vid, "effects": list(effects)}, lab_jobs.run_fit, args, finish)
 
     def tasks(self) -> list[TaskRecord]:
         """Every lab task, in creation order."""
@@ -287,121 +284,3 @@ def _check_effects(names: list[str], field: str, slider_mode: str) -> None:
                                        f"slider_mode {' or '.join(CATALOG[name].visible_in)})")
     if len(set(names)) != len(names):
         raise LabError(422, field, f"{field}: {names} names an effect twice; give each once")
-
-
-# ----------------------------------------------------------------------------- jobs (run in a worker process)
-
-
-def _job_validate(args: dict, progress: Progress) -> dict:
-    """Read a CSV (+ sidecar) with the engine's reader; summary, or {"refused": field, "message": ...}."""
-    from umm_engine.catalog import LabModel
-    from umm_engine.measurement import load_measurement
-
-    try:
-        meas = load_measurement(args["path"])
-    except ValueError as exc:
-        text = str(exc)
-        field = next((k for k in META_FIELDS if re.search(rf"\b{k} = ", text)), "body")
-        return {"refused": field if "upload.meta.json" in text else "body", "message": text}
-    try:
-        LabModel.for_measurement(meas)  # the stated load and position must give a valid model
-    except ValueError as exc:
-        field = next((k for k in META_FIELDS if str(exc).startswith(k)), "query")
-        return {"refused": field, "message": str(exc) if field != "query" else f"the stated load or position: {exc}"}
-    return {"n_samples": meas.n, "duration_s": meas.duration, "Ts": meas.Ts, "t_start": float(meas.t[0]),
-            "slider_mode": meas.slider_mode, "load_mass_kg": meas.load_mass_kg, "p_mx": meas.p_mx,
-            "p_my": meas.p_my, "notes": meas.notes, "channels": list(meas.columns),
-            "output_channels": list(meas.output_channels), "input_channels": list(meas.input_channels),
-            "gaps": [{"first_sample": g0, "length": n, "column": c} for g0, n, c in meas.gaps]}
-
-
-def _measurement_and_model(args: dict, progress: Progress):
-    from umm_engine.catalog import ActiveEffect, LabModel
-    from umm_engine.measurement import load_measurement
-
-    progress(0.0, f"loading dataset {args['dataset_id']} and model {args['model']}")
-    meas = load_measurement(args["path"])
-    effects = [ActiveEffect(name, values) for name, values in args["effects"]]
-    return meas, LabModel.for_measurement(meas, effects=effects)
-
-
-def _series(meas, outputs: Mapping) -> dict:
-    """Measured, model and residual per output channel, every k-th sample (<= SERIES_POINTS), 6 digits."""
-    import numpy as np
-
-    from umm_engine.measurement import UNITS
-
-    k = max(1, math.ceil(meas.n / SERIES_POINTS))
-
-    def digits(y):
-        peak = float(np.nanmax(np.abs(y))) if np.any(np.isfinite(y)) else 0.0
-        return np.round(y, 6 - math.floor(math.log10(peak))) if peak > 0 and math.isfinite(peak) else y
-
-    channels = {}
-    for c in meas.output_channels:
-        y, y_hat = meas.columns[c][::k], np.asarray(outputs[c])[::k]
-        channels[c] = {"unit": UNITS[c], "measured": digits(y), "model": digits(y_hat), "residual": digits(y - y_hat)}
-    return {"decimation": k, "t": np.round(meas.t[::k], 6), "channels": channels}
-
-
-def _job_compare(args: dict, progress: Progress) -> bytes:
-    from umm_engine.diagnose import measurement_report
-    from umm_engine.replay import replay
-
-    meas, model = _measurement_and_model(args, progress)
-    what = f"{args['horizon']}-step prediction" if args["horizon"] else "free run"
-    progress(0.1, f"replaying the measured inputs through model {args['model']} ({what})")
-    rep = replay(meas, model, horizon=args["horizon"])
-    progress(0.6, "residual analysis")
-    report = measurement_report(meas, rep.outputs)
-    progress(0.95, "writing the report")
-    return json_bytes({"dataset": args["dataset_id"], "model": args["model"], "horizon": args["horizon"],
-                   **report.as_dict(), "series": _series(meas, rep.outputs)})
-
-
-def _job_diagnose(args: dict, progress: Progress) -> bytes:
-    from umm_engine.diagnose import diagnose
-
-    meas, model = _measurement_and_model(args, progress)
-    progress(0.02, "replaying the base model")
-
-    def step(text: str) -> None:
-        m = re.match(r"\[(\d+)/(\d+)\]", text)
-        progress(0.05 + 0.9 * (int(m[1]) - 1) / int(m[2]) if m else None, text)
-
-    result = diagnose(meas, model, candidates=args["candidates"], progress=step, map_fn=map)
-    progress(0.97, "judging the candidates")
-    return json_bytes({"dataset": args["dataset_id"], "model": args["model"], **result.as_dict()})
-
-
-def _job_fit(args: dict, progress: Progress) -> dict:
-    """Fit as `umm fit` does; the payload goes back to the server, which records the version in the ledger."""
-    import time
-
-    from umm_engine.diagnose import measurement_report
-    from umm_engine.fitting import fit_effects
-    from umm_engine.replay import Replayer, replay
-
-    meas, model = _measurement_and_model(args, progress)
-    n_free = 1 + sum(len(e[1]) for e in args["effects"]) + len(args["fit"])
-    state = {"n": 0, "sent": 0.0}
-
-    class _Counting(Replayer):
-        """The fit's replayer, counting replays to report progress (at most 5 messages a second)."""
-
-        def run(self, *a, **kw):
-            state["n"] += 1
-            if time.monotonic() - state["sent"] > 0.2:
-                state["sent"] = time.monotonic()
-                progress(min(0.85, 0.05 + 0.8 * state["n"] / (40 * n_free)), f"fitting: {state['n']} replays")
-            return super().run(*a, **kw)
-
-    result = fit_effects(meas, model, args["fit"], replayer=_Counting(meas), progress=lambda t: progress(0.86, t))
-    params = {e.name: dict(e.values) for e in result.model.effects}
-    unc = {name: dict(result.uncertainty.get(name, {})) for name in params}
-    progress(0.9, "evaluating the fitted and the starting model")
-    after = measurement_report(meas, replay(meas, result.model).outputs)
-    before = measurement_report(meas, replay(meas, model).outputs)
-    return {"effects": [e.name for e in result.model.effects], "params": params, "uncertainty": unc,
-            "after": after.metrics(), "before": before.metrics(), "nrmse_before": before.mean_nrmse,
-            "nrmse_after": after.mean_nrmse, "fit_percent": after.fit_percent}
