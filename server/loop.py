@@ -145,6 +145,9 @@ class EngineLoop:
         self._thread: threading.Thread | None = None
         self.want_realtime = realtime
         self.scheduling = "normal"  #: what the OS granted the loop thread
+        self._paced = bool(getattr(rig, "paced", False))  #: a networked rig (Zenoh): ticks follow its frames
+        self._rig_lost = False
+        self._anchored = 0  #: the rig connection the controller was last re-anchored on
 
     # ------------------------------------------------------------------------------------ lifecycle
     def start(self) -> None:
@@ -199,6 +202,9 @@ class EngineLoop:
     def _run(self) -> None:
         if self.want_realtime:
             self._realtime()
+        if self._paced:
+            self._run_paced()
+            return
         period = self.Ts
         next_t = time.perf_counter()
         while not self._stop.is_set():
@@ -219,13 +225,58 @@ class EngineLoop:
                 self.stats.misses += behind
                 self.stats.skipped += behind
 
+    def _run_paced(self) -> None:
+        """The loop on a networked rig: each tick starts when its sensor frame arrives (`rig.wait`), or at the
+        nominal time plus a grace when none came (the rig then predicts); a miss is a command that left later
+        than `rig.cfg.deadline_s` after its frame."""
+        period = self.Ts
+        grace, budget = self.rig.cfg.frame_grace_s, self.rig.cfg.deadline_s
+        next_t = time.perf_counter() + period
+        while not self._stop.is_set():
+            rx = self.rig.wait(next_t + grace)
+            start = time.perf_counter()
+            self.tick()
+            end = time.perf_counter()
+            self.stats.record(end - start, max(0.0, start - (rx if rx is not None else next_t)))
+            if rx is not None and end - rx > budget:
+                self.stats.misses += 1
+            next_t = (rx if rx is not None else next_t) + period
+            if end > next_t + period:
+                next_t = end
+
+    def _watch_rig(self, t: float, meas: np.ndarray) -> None:
+        """A networked rig lost -> stop jobs, alarm; back -> clear the alarm, re-anchor at the measured p_s."""
+        lost = self.rig.lost
+        if lost and not self._rig_lost:
+            self._rig_lost = True
+            self.alarm = self.rig.alarm
+            with self.jobs_lock:
+                dropped = [j for j, _ in self.jobs]
+                self.jobs.clear()
+            for j in dropped:
+                self.outbox.put(("job_dropped", self.ring.seq, {"job_id": j, "reason": self.alarm}))
+            if self.sup.busy:
+                self.sup.cancel(t, self.alarm or "bridge lost")
+                self._handle(self.sup.pop_events())
+        elif not lost and (self._rig_lost or self.rig.connections != self._anchored):
+            self._rig_lost = False
+            self._anchored = self.rig.connections
+            if self.alarm is not None and self.alarm.startswith("bridge "):
+                self.alarm = None
+            if self.sup.busy:
+                self.sup.cancel(t, "bridge reconnected")
+                self._handle(self.sup.pop_events())
+            self.sup.reanchor(float(meas[10]))  # the rig stood in its safe state: hold where it is
+
     def tick(self) -> None:
         """One control period (public so tests and benchmarks can drive the loop without the clock)."""
         t = self.k * self.Ts
         self._apply_commands(t)
-        if not self.sup.busy and self.current_job is None and not self.sup.moving:
+        if not self.sup.busy and self.current_job is None and not self.sup.moving and not self._rig_lost:
             self._start_next(t)
         meas = self.rig.measure()
+        if self._paced:
+            self._watch_rig(t, meas)
         u = self.sup.step(t, meas)
         td1 = td2 = 0.0
         if self._pulses:

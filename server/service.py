@@ -50,6 +50,9 @@ class ServiceConfig:
     host: str = "127.0.0.1"
     port: int = 8000
     backend: str = "sim"  #: "sim" (embedded simulator) or "zenoh" (the bridge, issue 6)
+    robot: str | None = None  #: zenoh: the robot id (umm/<robot>/...)
+    connect: tuple[str, ...] = ()  #: zenoh: endpoints to connect to, e.g. tcp/127.0.0.1:7447
+    listen: tuple[str, ...] = ()  #: zenoh: endpoints to listen on
     controller: str = "mpc-pi"
     preset: str = "ours"
     noise_scale: float = 1.0  #: simulator sensor noise, x the engine's default standard deviations
@@ -73,9 +76,10 @@ class Service:
     """Owns the loop, the recorder, the store and the controller configuration."""
 
     def __init__(self, config: ServiceConfig, params: Params | None = None) -> None:
-        if config.backend != "sim":
-            raise ServiceError(422, "backend", f"backend = {config.backend!r}: only 'sim' is available in this "
-                               "build (the Zenoh bridge is issue 6)")
+        if config.backend not in ("sim", "zenoh"):
+            raise ServiceError(422, "backend", f"backend = {config.backend!r}: allowed 'sim', 'zenoh'")
+        if config.backend == "zenoh" and not config.robot:
+            raise ServiceError(422, "robot", "backend 'zenoh' needs a robot id (--robot)")
         self.config = config
         self.params = params or table1()
         self.model = Model(self.params)
@@ -89,7 +93,16 @@ class Service:
                                "the travel")
         self.schedule = schedule
         x0 = schedule.law_at(HOME_P_S)["x_r"]
-        self.rig = SimRig(self.model, x0, noise_scale=config.noise_scale)
+        if config.backend == "zenoh":
+            from server.zenoh_rig import ZenohRig, ZenohRigConfig
+
+            try:
+                self.rig = ZenohRig(self.model, ZenohRigConfig(config.robot, config.connect, config.listen),
+                                    Ts=config.Ts, policy=schedule.policy.value)
+            except ValueError as exc:
+                raise ServiceError(422, "robot", str(exc)) from None
+        else:
+            self.rig = SimRig(self.model, x0, noise_scale=config.noise_scale)
         self.supervisor = Supervisor(schedule, self.model, HOME_P_S)
         self.loop = EngineLoop(self.rig, self.supervisor, self._info(schedule), Ts=config.Ts)
         self.recorder = Recorder(self.loop, self.store, self.params)
@@ -102,6 +115,8 @@ class Service:
     def close(self) -> None:
         self.loop.stop()
         self.recorder.stop()
+        if hasattr(self.rig, "close"):
+            self.rig.close()
 
     # ---------------------------------------------------------------------------------- controller
     def _schedule(self, name: str, preset, policy: str | None) -> GainSchedule:
@@ -249,6 +264,7 @@ class Service:
             "loop": {"running": self.loop.running, "scheduling": self.loop.scheduling, **self.loop.stats.summary()},
             "alarm": self.loop.alarm, "recorder_errors": self.recorder.errors,
             "lease": None, "console_url": None, "uptime_s": time.time() - self.started_at,
+            "bridge": self.rig.bridge_status() if hasattr(self.rig, "bridge_status") else None,
             "recovered_after_restart": self.recovered,
         })
 

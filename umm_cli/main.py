@@ -173,11 +173,13 @@ def build_parser() -> argparse.ArgumentParser:
     an.add_argument("--json", action="store_true", help="print as JSON")
     an.set_defaults(func=cmd_analyze)
 
+    from umm_cli.bridge import add_parser as add_bridge
     from umm_cli.lab import add_parsers
     from umm_cli.serve import add_parser as add_serve
 
     add_parsers(sub)
     add_serve(sub)
+    add_bridge(sub)
     return parser
 
 

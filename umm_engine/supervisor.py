@@ -235,6 +235,17 @@ class Supervisor:
         there (the pendulums regulate to their equilibrium at that slider position)."""
         self.cancel(t, "stopped")
 
+    def reanchor(self, p_s: float) -> None:
+        """Restart from rest at slider position p_s (m; clamped to the travel), integrators and offset cleared:
+        after the rig stood in its safe state without us (a lost and returned bridge), hold where it is."""
+        if self.job is not None:
+            raise RuntimeError(f"job {self.job.job_id!r} is running: cancel it first")
+        self.p_ref = float(min(max(p_s, -self.travel), self.travel))
+        self.v_ref = self.a_ref = 0.0
+        self._traj = None
+        self.z[:] = 0.0
+        self.b[:] = 0.0
+
     def pop_events(self) -> list[Event]:
         out, self.events = self.events, []
         return out

@@ -1,0 +1,200 @@
+"""The rig emulator: the exact nonlinear model in real time with the sensors and actuators the rig has.
+
+- the platform IMU at its mounting point (`umm_engine.imu`: specific force incl. gravity's projection, body
+  rates), with noise, constant bias, quantisation and full scale;
+- encoders: pendulum angles 2 pi / 2^17 rad, slider 10 um;
+- the slider as a velocity-mode stepper (`SliderDrive(mode="stepper")`: first-order tracking, a_max), speed
+  limit v_max; pendulum servo torque limits +-tau_max;
+- optionally hidden effects from the model lab's catalog (`umm_engine.catalog`): parameter effects
+  (payload_mass_error, stiffness_scale) and the cable coupling change the plant, force-type and user effects
+  add generalised forces at every RK4 stage, input effects (torque_gain_error, actuator_lag, input_delay)
+  act on the commands at the rig's sample rate, sensor_bias offsets the encoders it names.
+
+`sample()` reads the sensors at the current instant (the acceleration under the input acting now);
+`advance(tau_p1, tau_p2, v_cmd, safe_after_s)` integrates one Ts (RK4 at 1 ms), switching to the safe state
+(torques 0, stepper velocity 0) `safe_after_s` into the period when the watchdog says so. No threads, no I/O:
+the bridge process owns the clock and the network.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from hardware_bridge.protocol import ST_EMULATED, ST_SAFE, ST_SPEED_LIMIT, ST_TORQUE_LIMIT, SensorFrame
+from umm_engine import _kernels as _k
+from umm_engine.catalog import LabModel
+from umm_engine.effects import Effect, ExtraStiffness
+from umm_engine.imu import EncoderModel, ImuModel
+from umm_engine.model import Model
+from umm_engine.params import Params, table1
+from umm_engine.simulate import TRAVEL_MARGIN, SliderDrive, _rk4_python
+
+
+@dataclass(frozen=True)
+class EmulatorSettings:
+    """How the emulated rig behaves (SI units)."""
+
+    Ts: float = 0.01  #: rig sample period, s
+    dt: float = 0.001  #: RK4 step, s
+    slider: SliderDrive = field(default_factory=lambda: SliderDrive(mode="stepper"))
+    tau_max: float = 3.0  #: pendulum servo torque limit, N m
+    imu: ImuModel = field(default_factory=ImuModel)
+    encoders: EncoderModel = field(default_factory=EncoderModel)
+    noise: bool = True  #: sensor noise on (bias and quantisation stay)
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.slider.mode != "stepper":
+            raise ValueError("emulator: the rig's slider is a velocity-mode stepper (SliderDrive(mode='stepper'))")
+        if not (self.tau_max > 0 and self.Ts > 0 and 0 < self.dt <= self.Ts):
+            raise ValueError("emulator: tau_max, Ts and dt must be > 0, dt <= Ts")
+
+
+class _LabForces(Effect):
+    """The catalog's force-type and user effects as a plant effect (catalog F_eff is LEFT-hand side: minus)."""
+
+    name = "lab_forces"
+
+    def __init__(self, lab: LabModel) -> None:
+        self.lab = lab
+
+    def generalized_force(self, t: float, x: np.ndarray, u: np.ndarray, params: Params) -> np.ndarray:
+        return -self.lab.generalized_force(t, x, u)
+
+
+def _has_forces(lab: LabModel) -> bool:
+    return bool(np.any(lab.force_vector()[:6] != 0.0)) or bool(lab.custom_effects)
+
+
+def plant_of(lab: LabModel | None) -> Model:
+    """The emulator's plant: Table 1 (or the lab model's parameters), coupling and force-type effects."""
+    if lab is None:
+        return Model(table1())
+    effects: list[Effect] = []
+    if lab.coupling:
+        K = lab.K_ext()
+        effects.append(ExtraStiffness(tuple(tuple(float(v) for v in row) for row in K)))
+    if _has_forces(lab):
+        effects.append(_LabForces(lab))
+    return Model(lab.params(), tuple(effects))
+
+
+class RigEmulator:
+    """The emulated rig, one sample period at a time (see the module docstring)."""
+
+    def __init__(self, x0: np.ndarray, settings: EmulatorSettings | None = None, lab: LabModel | None = None) -> None:
+        self.s = settings or EmulatorSettings()
+        self.lab = lab
+        self.model = plant_of(lab)
+        self.x = np.array(x0, dtype=float)
+        if self.x.shape != (12,) or not np.all(np.isfinite(self.x)):
+            raise ValueError("x0: need 12 finite states")
+        self.t = 0.0
+        self.rng = np.random.default_rng(self.s.seed) if self.s.noise else None
+        self._u = np.zeros(3)  #: acting input [tau_p1, tau_p2, unused] (the stepper imposes p_s)
+        self._v = 0.0  #: acting stepper velocity command, m/s
+        self._q_ext = np.zeros(6)
+        self._n_sub = round(self.s.Ts / self.s.dt)
+        self.safe = True  #: in the safe state (until the first valid command)
+        self.status = ST_EMULATED | ST_SAFE
+        self.f_s = 0.0  #: the slider force the stepper exerted over the last period (mean), N
+        self.faults = 0  #: times the emulated rig left its envelope and was reset to rest
+        # input effects at the sample rate
+        lab_ = lab
+        self._gain = lab_.value("torque_gain_error", "gain") if lab_ else 1.0
+        self._lag_tau = lab_.value("actuator_lag", "tau") if lab_ else 0.0
+        delay = lab_.value("input_delay", "delay") if lab_ else 0.0
+        self._delay_n = delay / self.s.Ts
+        self._fifo: deque[tuple[float, float, float]] = deque([(0.0, 0.0, 0.0)] * (int(self._delay_n) + 2),
+                                                              maxlen=int(self._delay_n) + 2)
+        self._lagged = np.zeros(2)
+        self._bias = lab_.bias() if lab_ else {}
+
+    # ------------------------------------------------------------------------------------ sensors
+    def accelerations(self) -> np.ndarray:
+        """ddq (6,) now, under the acting input."""
+        acc = _k.stepper_acceleration(self.x[11], self._v, self.s.slider.tau_v, self.s.slider.a_max)
+        dx, _ = self.model.rhs_kinematic(self.t, self.x, self._u, acc)
+        return dx[1::2]
+
+    def sample(self, seq: int = 0, epoch: int = 0) -> SensorFrame:
+        """The sensors now, as a sensor frame."""
+        x = self.x
+        acc, gyro = self.s.imu.measure(x, self.accelerations(), self.rng)
+        th1 = x[6] + self._bias.get("theta_p1", 0.0)
+        th2 = x[8] + self._bias.get("theta_p2", 0.0)
+        p_s = x[10] + self._bias.get("p_s", 0.0)
+        th1, th2, p_s = self.s.encoders.measure(th1, th2, p_s)
+        return SensorFrame(seq, self.t, th1, th2, p_s, tuple(float(a) for a in acc), tuple(float(g) for g in gyro),
+                           self.status, epoch)
+
+    # ------------------------------------------------------------------------------------ actuators
+    def _shape(self, tau1: float, tau2: float, v: float) -> tuple[float, float, float]:
+        """Input effects at the sample rate: delay (interpolated), lag, gain."""
+        if self._delay_n > 0:
+            self._fifo.append((tau1, tau2, v))
+            n = int(self._delay_n)
+            w = self._delay_n - n
+            a, b = self._fifo[-1 - n], self._fifo[-2 - n]
+            tau1, tau2, v = ((1 - w) * a[i] + w * b[i] for i in range(3))
+        if self._lag_tau > 0:
+            c = 1.0 - math.exp(-self.s.Ts / self._lag_tau)
+            self._lagged += c * (np.array([tau1, tau2]) - self._lagged)
+            tau1, tau2 = float(self._lagged[0]), float(self._lagged[1])
+        return self._gain * tau1, self._gain * tau2, v
+
+    def advance(self, tau1: float, tau2: float, v_cmd: float, safe_after_s: float | None = None) -> None:
+        """Integrate one Ts under the command (limited), safe state from `safe_after_s` into the period on.
+
+        safe_after_s = 0: safe for the whole period; None: never.
+        """
+        s = self.s
+        status = ST_EMULATED
+        lim = s.tau_max
+        if abs(tau1) > lim or abs(tau2) > lim:
+            status |= ST_TORQUE_LIMIT
+        if abs(v_cmd) > s.slider.v_max:
+            status |= ST_SPEED_LIMIT
+        tau1, tau2 = min(max(tau1, -lim), lim), min(max(tau2, -lim), lim)
+        v_cmd = min(max(v_cmd, -s.slider.v_max), s.slider.v_max)
+        n_cmd = self._n_sub if safe_after_s is None else min(self._n_sub, max(0, math.ceil(safe_after_s / s.dt
+                                                                                             - 1e-9)))
+        a1, a2, av = self._shape(tau1, tau2, v_cmd)
+        f_sum = 0.0
+        if n_cmd > 0:
+            f_sum += self._integrate(a1, a2, av, n_cmd) * n_cmd
+        if n_cmd < self._n_sub:
+            f_sum += self._integrate(0.0, 0.0, 0.0, self._n_sub - n_cmd) * (self._n_sub - n_cmd)
+            status |= ST_SAFE
+        self.safe = bool(status & ST_SAFE)
+        self.status = status
+        self.f_s = f_sum / self._n_sub
+        self.t += s.Ts
+        if not (np.all(np.isfinite(self.x)) and abs(self.x[10]) <= self.model.params.travel + TRAVEL_MARGIN):
+            self._fault()
+
+    def _integrate(self, tau1: float, tau2: float, v: float, n: int) -> float:
+        self._u[0], self._u[1], self._u[2] = tau1, tau2, 0.0
+        self._v = v
+        d = self.s.slider
+        if self.model.compiled:
+            return float(_k.rk4(self.x, self._u, self._q_ext, self.model.K_ext, _k.SLIDER_KINEMATIC, v, d.tau_v,
+                                d.a_max, self.model.p, self.model.k, self.s.dt, n))
+        f = 0.0
+        for i in range(n):
+            self.x, fi = _rk4_python(self.model, self.t + i * self.s.dt, self.x, self._u, self.s.dt, 1, v, d)
+            f += fi
+        return f / n
+
+    def _fault(self) -> None:
+        """Left the envelope (end stop): the rig stops where it is, at rest (a real rig would trip)."""
+        self.faults += 1
+        x = np.nan_to_num(self.x)
+        x[10] = float(np.clip(x[10], -self.model.params.travel, self.model.params.travel))
+        x[1::2] = 0.0
+        self.x = x
+        self._v = 0.0
