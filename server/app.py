@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 import math
 import sys
 from contextlib import asynccontextmanager
@@ -44,8 +45,8 @@ def _validation_body(exc: RequestValidationError) -> dict:
     return {"detail": {"field": first["field"], "message": first["message"], "errors": errors}}
 
 
-def create_app(config: ServiceConfig, token: str | None = None) -> FastAPI:
-    """The app; the engine loop starts with the app's lifespan and stops with it."""
+def create_app(config: ServiceConfig, token: str | None = None, console_port: int = 0) -> FastAPI:
+    """The app; the engine loop (and with `console_port` the 3D console, web/) starts with its lifespan."""
     if token is None:
         token, generated = load_token(config.data_dir)
         if generated:
@@ -57,10 +58,24 @@ def create_app(config: ServiceConfig, token: str | None = None) -> FastAPI:
         service = Service(config)
         lab = LabService(config.data_dir)
         app.state.service, app.state.lab = service, lab
+        console = None
+        if console_port:  # built before the loop starts: importing viser and building the scene hold the GIL
+            from web.console import Console
+
+            console = Console(service, app.state.security, lab, host=config.host, port=console_port)
+            console.start()
+            app.state.console_url = console.url
+            if console.url != f"http://{config.host}:{console_port}/":
+                print(f"umm serve: console port {console_port} is busy; the console is at {console.url}",
+                      file=sys.stderr, flush=True)
+        gc.collect()  # what start-up built lives on: keep it out of later full collections (100 ms pauses)
+        gc.freeze()
         service.start()
         try:
             yield
         finally:
+            if console is not None:
+                console.stop()
             service.close()
             lab.close()
 

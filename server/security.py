@@ -74,6 +74,10 @@ class Security:
         scheme, _, value = auth.partition(" ")
         return scheme.lower() == "bearer" and hmac.compare_digest(value.strip().encode(), self._token)
 
+    def token_matches(self, token: str) -> bool:
+        """The token check for in-process callers (the console), which have no HTTP request."""
+        return hmac.compare_digest(token.strip().encode(), self._token)
+
     def require_token(self, request: HTTPConnection) -> None:
         if not self.token_ok(request):
             raise HTTPException(401, detail={"field": "Authorization", "message":
@@ -135,6 +139,17 @@ class Security:
                 return
             given = request.headers.get(LEASE_HEADER, "")
             if not hmac.compare_digest(given.encode(), lease.lease_id.encode()):
+                raise self._busy(lease)
+
+    def check(self, token: str, lease_id: str | None) -> None:
+        """`require_write` for in-process callers (the console): 401 unless the token matches, then 409 if a
+        lease is held under another id (no lease held: the token suffices)."""
+        if not self.token_matches(token):
+            raise HTTPException(401, detail={"field": "token", "message": "state changes need the service token "
+                                             "(UMM_TOKEN, or the token file in the data dir)"})
+        with self._lock:
+            lease = self._live()
+            if lease is not None and not hmac.compare_digest((lease_id or "").encode(), lease.lease_id.encode()):
                 raise self._busy(lease)
 
 

@@ -16,12 +16,18 @@ def add_parser(sub) -> None:
     sv.add_argument("--host", default="127.0.0.1", help="bind address (default 127.0.0.1: loopback only)")
     sv.add_argument("--port", type=int, default=8000, help="TCP port (default 8000)")
     sv.add_argument("--backend", default="sim", choices=("sim", "zenoh"), help="rig: sim (default) or zenoh")
+    sv.add_argument("--robot", help="zenoh: the robot id the bridge serves (umm bridge --robot ID)")
+    sv.add_argument("--connect", action="append", default=[], help="zenoh: endpoint to connect to, e.g. "
+                    "tcp/127.0.0.1:7447 (repeatable)")
+    sv.add_argument("--listen", action="append", default=[], help="zenoh: endpoint to listen on (repeatable)")
     sv.add_argument("--data-dir", default="umm-data", help="runs, datasets, ledger, token (default ./umm-data)")
     sv.add_argument("--controller", default="mpc-pi", help="controller at start (default mpc-pi)")
     sv.add_argument("--preset", default="ours", help="preset at start (default ours)")
     sv.add_argument("--noise", type=float, default=1.0, help="simulator sensor-noise scale (0 = off, default 1)")
     sv.add_argument("--guard-reads", action="store_true", help="reads need the token too")
     sv.add_argument("--cors-origin", action="append", default=[], help="allow this browser origin (repeatable)")
+    sv.add_argument("--console-port", type=int, default=8080,
+                    help="port of the browser console (3D view, plots, operating, lab; default 8080, 0 = none)")
     sv.add_argument("--log-level", default="warning", help="uvicorn log level (default warning)")
     sv.set_defaults(func=cmd_serve)
 
@@ -34,25 +40,32 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
     # The loop thread needs the GIL within ~1 ms of waking, whatever the HTTP threads do (default: 5 ms).
     sys.setswitchinterval(0.001)
-    if args.backend != "sim":
-        print("umm serve: error: backend = 'zenoh': the Zenoh bridge is not in this build yet (issue 6); "
-              "use --backend sim", file=sys.stderr)
+    if args.backend == "zenoh" and not args.robot:
+        print("umm serve: error: --backend zenoh needs --robot ID", file=sys.stderr)
         return 2
     if not 0 < args.port < 65536:
         print(f"umm serve: error: --port {args.port}: must be in 1..65535", file=sys.stderr)
+        return 2
+    if not 0 <= args.console_port < 65536 or args.console_port == args.port:
+        print(f"umm serve: error: --console-port {args.console_port}: must be in 1..65535 (0 = no console) and "
+              "differ from --port", file=sys.stderr)
         return 2
     if args.noise < 0:
         print(f"umm serve: error: --noise {args.noise}: must be >= 0", file=sys.stderr)
         return 2
     config = ServiceConfig(data_dir=Path(args.data_dir), host=args.host, port=args.port, backend=args.backend,
                            controller=args.controller, preset=args.preset, noise_scale=args.noise,
-                           guard_reads=args.guard_reads, cors_origins=tuple(args.cors_origin))
+                           guard_reads=args.guard_reads, cors_origins=tuple(args.cors_origin),
+                           robot=args.robot, connect=tuple(args.connect), listen=tuple(args.listen))
     try:
-        app = create_app(config)
+        app = create_app(config, console_port=args.console_port)
     except ServiceError as exc:
         print(f"umm serve: error: {exc.message}", file=sys.stderr)
         return 2
     print(f"umm serve: http://{args.host}:{args.port}/  (API /api/v1, docs /docs, data {config.data_dir})",
           file=sys.stderr, flush=True)
+    if args.console_port:
+        print(f"umm serve: console http://{args.host}:{args.console_port}/  (3D view, live plots, operate, lab)",
+              file=sys.stderr, flush=True)
     uvicorn.run(app, host=args.host, port=args.port, log_level=args.log_level, ws="websockets-sansio")
     return 0
