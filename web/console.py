@@ -58,7 +58,8 @@ class _Browser:
 
 
 class Console:
-    """The console of one service; start() it after the service, stop() it before."""
+    """The console of one service: start() it before the service's loop starts (building it holds the GIL for
+    a while), stop() it before the service closes."""
 
     def __init__(self, service: Service, security: Security, lab: LabService, host: str = "127.0.0.1",
                  port: int = 8080, pose_hz: float = POSE_HZ) -> None:
@@ -72,7 +73,8 @@ class Console:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.frames = 0  #: scene frames sent
-        self.frame_ms_max = 0.0
+        self.frame_ms_max = 0.0  #: the longest console frame, ms (diagnostics)
+        self.scheduling = "normal"  #: what the OS granted the console thread
 
     @property
     def url(self) -> str:
@@ -86,7 +88,6 @@ class Console:
             self.server = viser.ViserServer(host=self.host, port=self.requested_port, label="UMM Operator",
                                             verbose=False)
         self._build()
-        self.scheduling = "normal"
         self.server.get_event_loop().call_soon_threadsafe(boost)  # viser's thread: it serialises every frame
         self.server.on_client_connect(self._connect)
         self.server.on_client_disconnect(self._disconnect)

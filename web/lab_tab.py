@@ -233,11 +233,13 @@ class LabControls:
         gui = client.gui
         with tab, gui.add_folder("Dataset and model", order=25):
             self.mode = gui.add_dropdown("slider mode", ("kinematic", "force"), initial_value="kinematic",
-                                         hint="kinematic: the stepper, p_s imposed (the rig); force: f_s drives it")
-            self.load = gui.add_number("load mass (kg)", 1.343, min=0.0, max=1000.0, step=0.001)
-            self.upload = gui.add_upload_button("Upload measurement CSV", icon=viser.Icon.UPLOAD, mime_type=".csv")
-            self.effect = gui.add_dropdown("effect", ("(diagnose first)",))
-            self.add = gui.add_button("Add effect and refit", icon=viser.Icon.PLUS)
+                                         hint="kinematic: the stepper, p_s imposed (the rig); force: f_s drives it",
+                                         disabled=True)
+            self.load = gui.add_number("load mass (kg)", 1.343, min=0.0, max=1000.0, step=0.001, disabled=True)
+            self.upload = gui.add_upload_button("Upload measurement CSV", icon=viser.Icon.UPLOAD, mime_type=".csv",
+                                                disabled=True)
+            self.effect = gui.add_dropdown("effect", ("(diagnose first)",), disabled=True)
+            self.add = gui.add_button("Add effect and refit", icon=viser.Icon.PLUS, disabled=True)
             self.note = gui.add_markdown("")
         self.upload.on_upload(lambda _: self._upload())
         self.add.on_click(lambda _: self._add())

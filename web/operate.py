@@ -100,27 +100,28 @@ class OperatePanel:
                 self.release = gui.add_button("Release control", icon=viser.Icon.LOCK, disabled=True)
                 self.lock_note = gui.add_markdown("*Locked: viewing only. Enter the token and take control.*")
             with gui.add_folder("Pick and place", order=11):
-                self.targets = gui.add_text("targets p_s (m)", "0.2, -0.15",
+                self.targets = gui.add_text("targets p_s (m)", "0.2, -0.15", disabled=True,
                                             hint="one or more slider targets, comma-separated, within +-0.295 m")
-                self.dwell = gui.add_number("dwell (s)", 0.5, min=0.0, max=3600.0, step=0.1)
-                self.speed = gui.add_number("max speed (m/s)", 0.3, min=0.01, max=0.3, step=0.01)
-                self.go = gui.add_button("Go", icon=viser.Icon.PLAYER_PLAY, color="green")
-                self.stop = gui.add_button("Stop", icon=viser.Icon.PLAYER_STOP, color="red")
+                self.dwell = gui.add_number("dwell (s)", 0.5, min=0.0, max=3600.0, step=0.1, disabled=True)
+                self.speed = gui.add_number("max speed (m/s)", 0.3, min=0.01, max=0.3, step=0.01, disabled=True)
+                self.go = gui.add_button("Go", icon=viser.Icon.PLAYER_PLAY, color="green", disabled=True)
+                self.stop = gui.add_button("Stop", icon=viser.Icon.PLAYER_STOP, color="red", disabled=True)
             with gui.add_folder("Disturbance", order=12):
-                self.pendulum = gui.add_dropdown("pendulum", ("1", "2"), initial_value="1")
-                self.torque = gui.add_number("torque (N m)", 0.5, min=-3.0, max=3.0, step=0.05)
-                self.duration = gui.add_number("duration (s)", 0.1, min=0.01, max=5.0, step=0.01)
-                self.pulse = gui.add_button("Pulse", icon=viser.Icon.BOLT)
+                self.pendulum = gui.add_dropdown("pendulum", ("1", "2"), initial_value="1", disabled=True)
+                self.torque = gui.add_number("torque (N m)", 0.5, min=-3.0, max=3.0, step=0.05, disabled=True)
+                self.duration = gui.add_number("duration (s)", 0.1, min=0.01, max=5.0, step=0.01, disabled=True)
+                self.pulse = gui.add_button("Pulse", icon=viser.Icon.BOLT, disabled=True)
             with gui.add_folder("Controller", order=13):
                 info = service.controller()
-                self.ctrl = gui.add_dropdown("controller", CONTROLLER_NAMES, initial_value=str(info["name"]))
+                self.ctrl = gui.add_dropdown("controller", CONTROLLER_NAMES, initial_value=str(info["name"]),
+                                             disabled=True)
                 self.preset = gui.add_dropdown("preset", _presets(str(info["name"]), str(info["preset"])),
-                                               initial_value=str(info["preset"]))
-                self.switch = gui.add_button("Switch controller", icon=viser.Icon.SWITCH_HORIZONTAL)
+                                               initial_value=str(info["preset"]), disabled=True)
+                self.switch = gui.add_button("Switch controller", icon=viser.Icon.SWITCH_HORIZONTAL, disabled=True)
             with gui.add_folder("Tuning", order=14):
                 self.tuning_note = gui.add_markdown("")
-                self.fields = {f: gui.add_text(f, "", visible=False) for f in TUNABLE}
-                self.check = gui.add_button("Check stability", icon=viser.Icon.CHECKLIST)
+                self.fields = {f: gui.add_text(f, "", visible=False, disabled=True) for f in TUNABLE}
+                self.check = gui.add_button("Check stability", icon=viser.Icon.CHECKLIST, disabled=True)
                 self.apply = gui.add_button("Apply", icon=viser.Icon.CHECK, disabled=True)
                 self.check_note = gui.add_markdown("")
             self.result = gui.add_markdown("", order=15)

@@ -22,6 +22,7 @@ import os
 import re
 import shutil
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import httpx
@@ -254,6 +255,67 @@ def test_without_the_token_every_control_is_disabled(page, console: LiveServer, 
     sync_api.expect(page.get_by_text(re.compile("Upload refused: locked"))).to_be_visible()
     assert httpx.get(f"{console.api}/datasets").json() == []
     shoot(page, "console-locked.png", artifacts)
+
+
+def _viser_frames(raw: bytes) -> list[dict]:
+    """The messages of one viser frame (sizes, zstd-compressed msgpack, binary buffers)."""
+    import msgspec
+    import zstandard
+
+    size, comp = int.from_bytes(raw[:8], "little"), int.from_bytes(raw[8:16], "little")
+    return msgspec.msgpack.decode(zstandard.ZstdDecompressor().decompress(raw[16:16 + comp],
+                                                                           max_output_size=size))["messages"]
+
+
+def test_a_scripted_viewer_cannot_press_disabled_buttons(console: LiveServer) -> None:
+    """Viser leaves `disabled` to the browser: a client that sends the click of a disabled button anyway
+    (here a bare WebSocket client speaking viser's protocol) is refused by the console's own lease check."""
+    import asyncio
+
+    import msgspec
+    import viser
+    import websockets
+
+    _no_lease(console)
+    jobs_before = len(httpx.get(f"{console.api}/jobs").json())
+    camera = msgspec.msgpack.encode({"type": "ViewerCameraMessage", "wxyz": [1.0, 0, 0, 0], "position": [1.0, 0.5, 1.5],
+                                     "fov": 0.9, "near": 0.01, "far": 100.0, "image_height": 800, "image_width": 1280,
+                                     "look_at": [0.0, 0, 0], "up_direction": [0.0, 1, 0]})
+
+    async def scenario() -> list[str]:
+        url = console.console_url.replace("http://", "ws://")
+        async with websockets.connect(url, subprotocols=[f"viser-v{viser.__version__}"], max_size=None,
+                                      proxy=None) as ws:
+            await ws.send(camera)
+            buttons: dict[str, str] = {}
+            deadline = time.monotonic() + 20.0
+            # the Lab tab's button comes last: by then the Operate panel's clicks are wired
+            while "Add effect and refit" not in buttons and time.monotonic() < deadline:
+                for m in _viser_frames(await asyncio.wait_for(ws.recv(), 10.0)):
+                    if m.get("type") == "GuiButtonMessage":
+                        buttons[m["props"]["label"]] = m["uuid"]
+                        assert m["props"]["disabled"] or m["props"]["label"] == "Take control", m["props"]
+            said: list[str] = []
+            for label, what in (("Go", "pick-and-place"), ("Pulse", "disturbance"), ("Stop", "stop")):
+                # one at a time: viser sends only the latest content of a markdown
+                await ws.send(msgspec.msgpack.encode({"type": "GuiUpdateMessage", "uuid": buttons[label],
+                                                      "updates": {"value": True}}))
+                end = time.monotonic() + 5.0
+                while time.monotonic() < end and not any(t.startswith(f"**{what} refused") for t in said):
+                    try:
+                        msgs = _viser_frames(await asyncio.wait_for(ws.recv(), 1.0))
+                    except TimeoutError:
+                        continue
+                    said += [str(m["updates"]["_markdown"]) for m in msgs if m.get("type") == "GuiUpdateMessage"
+                             and "refused" in str(m.get("updates", {}).get("_markdown", ""))]
+            return said
+
+    with ThreadPoolExecutor(1) as pool:  # Playwright's sync API runs its own event loop in this thread
+        said = pool.submit(lambda: asyncio.run(scenario())).result(timeout=60)
+    assert [t.split(" refused")[0] for t in said if "refused:** locked" in t] == ["**pick-and-place", "**disturbance",
+                                                                                   "**stop"], said
+    assert len(httpx.get(f"{console.api}/jobs").json()) == jobs_before
+    assert httpx.get(f"{console.api}/state").json()["tau_d1"] == 0.0  # no disturbance pulse either
 
 
 def test_pick_and_place_from_the_console_moves_the_slider(page, browser, console: LiveServer,
