@@ -309,6 +309,7 @@ def make_backend(cfg: BridgeConfig) -> Backend:
     if cfg.backend == "emulator":
         return EmulatorBackend(cfg.effects, cfg.seed, cfg.noise)
     if cfg.backend == "twincat":
-        raise ValueError("backend 'twincat': the ADS backend (pyads, TOML symbol map) is not in this build yet; "
-                         "use --backend emulator")
+        from hardware_bridge.twincat import TwinCATBackend, TwinCATSettings
+
+        return TwinCATBackend(TwinCATSettings.from_extra(cfg.extra))
     raise ValueError(f"backend = {cfg.backend!r}: allowed 'emulator', 'twincat'")

@@ -25,10 +25,12 @@ def add_parser(sub) -> None:
     br.add_argument("--seed", type=int, default=0, help="emulator noise seed")
     br.add_argument("--drop-rate", type=float, default=0.0, help="fault injection: drop this share of sensor frames")
     br.add_argument("--truth", action="store_true", help="emulator: publish the true state on umm/ROBOT/truth")
-    br.add_argument("--symbols", help="twincat: TOML symbol map (default: hardware_bridge/twincat_symbols.toml)")
+    br.add_argument("--symbols", help="twincat: TOML symbol map: PLC symbol, scale, offset per signal (default: "
+                    "hardware_bridge/twincat_symbols.toml; format: hardware_bridge/PROTOCOL.md)")
     br.add_argument("--ams-net-id", help="twincat: AMS net id of the CX2040, e.g. 5.12.34.56.1.1")
     br.add_argument("--ams-port", type=int, default=851, help="twincat: ADS port of the PLC runtime (default 851)")
-    br.add_argument("--ip", help="twincat: IP address of the CX2040 (default: from the AMS net id)")
+    br.add_argument("--ip", help="twincat: IP address (or IP:PORT) of the CX2040 (default: the first four bytes "
+                    "of the AMS net id)")
     br.set_defaults(func=cmd_bridge)
 
 
@@ -46,6 +48,9 @@ def cmd_bridge(args: argparse.Namespace) -> int:
         return 2
     if args.backend == "twincat" and not args.ams_net_id:
         print("umm bridge: error: --backend twincat needs --ams-net-id", file=sys.stderr)
+        return 2
+    if args.backend == "twincat" and (args.truth or args.effect):
+        print("umm bridge: error: --truth and --effect are emulator options (--backend emulator)", file=sys.stderr)
         return 2
     cfg = BridgeConfig(robot=args.robot, backend=args.backend, connect=tuple(args.connect),
                        listen=tuple(args.listen), drop_rate=args.drop_rate, truth=args.truth,
@@ -73,6 +78,9 @@ def cmd_bridge(args: argparse.Namespace) -> int:
           f"listen {list(cfg.listen)}, connect {list(cfg.connect)}, {sched}", file=sys.stderr, flush=True)
     try:
         bridge.run(stop)
+    except OSError as exc:  # the rig's link failed (TwinCAT: ADSLinkError): nothing stale is published
+        print(f"umm bridge: error: {exc}; the rig was told its safe state", file=sys.stderr, flush=True)
+        return 1
     finally:
         bridge.close()
     print("umm bridge: stopped (rig in its safe state)", file=sys.stderr, flush=True)
