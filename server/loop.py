@@ -27,7 +27,24 @@ from umm_engine.supervisor import Event, Move, Supervisor
 N_SIGNALS = len(SIGNALS)
 #: SCHED_FIFO priority of the loop thread when the OS allows it (1-99; kernel threads sit around 50).
 REALTIME_PRIORITY = 20
+#: SCHED_FIFO priority of every other thread of the service (HTTP, recorder, console), below the loop's.
+SERVICE_PRIORITY = 10
 _COL = {name: i for i, name in enumerate(SIGNALS)}
+
+
+def service_priority(priority: int = SERVICE_PRIORITY) -> str:
+    """Put the calling thread, and every thread it starts later, in SCHED_FIFO below the loop; the result as text.
+
+    Why: the loop needs the GIL each tick. A normal-priority thread holding the GIL and preempted by some
+    other busy process stalls the real-time loop behind it (priority inversion: 80 ms gaps under load).
+    Threads that may hold the GIL therefore all run real-time; spawned worker processes drop back to normal
+    (`tasks._child_main`). Without privilege nothing changes.
+    """
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        return f"SCHED_FIFO priority {priority}"
+    except (AttributeError, OSError) as exc:
+        return f"normal ({type(exc).__name__}: real-time scheduling not permitted)"
 
 
 class SampleRing:

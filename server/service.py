@@ -1,8 +1,9 @@
 """The operator service: the engine loop, its controller and tuning, jobs and runs, behind one object.
 
 HTTP handlers (api.py) call these methods; every refusal is a `ServiceError` (status, field, message) so the
-API can answer 4xx with the field named. Schedules are built and judged here, in the caller's thread, and only
-a checked schedule reaches the loop, so a refused change leaves the running controller untouched.
+API can answer 4xx with the field named. A change's schedule is built in a worker process (`designs.py`: the
+loop keeps its deadlines) and judged here, and only a checked schedule reaches the loop, so a refused change
+leaves the running controller untouched.
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from server.designs import Designer
 from server.loop import CancelJob, Disturbance, EngineLoop, SetSchedule, Stop
 from server.recorder import Recorder
 from server.rig import SimRig
@@ -22,7 +24,7 @@ from umm_engine.model import Model
 from umm_engine.mpc import MPCDesignError
 from umm_engine.params import Params, table1
 from umm_engine.presets import get_preset
-from umm_engine.schedule import GainSchedule, OperatingPoints, build_schedule, operating_points
+from umm_engine.schedule import GainSchedule, build_schedule, operating_points
 from umm_engine.supervisor import Move, Supervisor
 from umm_engine.tuning import accepted_fields, apply_tuning, tuning_of
 
@@ -85,7 +87,6 @@ class Service:
         self.model = Model(self.params)
         self.store = Store(config.data_dir)
         self.recovered = self.store.recover()
-        self._ops: dict[Policy, OperatingPoints] = {}
         self._lock = threading.Lock()  # one controller change at a time
         schedule = self._schedule(config.controller, get_preset(config.controller, config.preset), None)
         if not schedule.stable:
@@ -106,13 +107,24 @@ class Service:
         self.supervisor = Supervisor(schedule, self.model, HOME_P_S)
         self.loop = EngineLoop(self.rig, self.supervisor, self._info(schedule), Ts=config.Ts)
         self.recorder = Recorder(self.loop, self.store, self.params)
+        self.designer = Designer(self.params)
         self.started_at = time.time()
 
     def start(self) -> None:
         self.recorder.start()
         self.loop.start()
+        s = self.schedule
+        threading.Thread(target=self._warm_designer, args=(s.name, s.preset, s.policy.value), daemon=True,
+                         name="umm-design-warmup").start()
+
+    def _warm_designer(self, name: str, preset, policy: str) -> None:
+        try:
+            self.designer.start(name, preset, policy)
+        except Exception:  # the first change then starts it again and reports what went wrong
+            pass
 
     def close(self) -> None:
+        self.designer.close()
         self.loop.stop()
         self.recorder.stop()
         if hasattr(self.rig, "close"):
@@ -120,13 +132,25 @@ class Service:
 
     # ---------------------------------------------------------------------------------- controller
     def _schedule(self, name: str, preset, policy: str | None) -> GainSchedule:
+        """The start-up schedule, built here (the loop is not running yet)."""
         try:
             pol = Policy(policy or preset.policy)
-            if pol not in self._ops:
-                self._ops[pol] = operating_points(self.model, pol)
-            return build_schedule(name, self.model, preset, pol, ops=self._ops[pol])
+            return build_schedule(name, self.model, preset, pol, ops=operating_points(self.model, pol))
         except (EquilibriumError, MPCDesignError, ValueError) as exc:
             raise ServiceError(409, "tuning", f"ill-posed: {exc}") from None
+
+    def _design(self, name: str, preset, policy: str | None) -> GainSchedule:
+        """A change's schedule, built in the design worker while the loop runs."""
+        try:
+            pol = Policy(policy or preset.policy)
+        except ValueError as exc:
+            raise ServiceError(422, "policy", str(exc)) from None
+        try:
+            return self.designer.build(name, preset, pol.value)
+        except ValueError as exc:
+            raise ServiceError(409, "tuning", f"ill-posed: {exc}") from None
+        except RuntimeError as exc:
+            raise ServiceError(503, "tuning", f"{exc}; the running controller is unchanged") from None
 
     def _info(self, s: GainSchedule) -> dict[str, object]:
         return _clean({"name": s.name, "preset": s.preset.name, "policy": s.policy.value,
@@ -161,7 +185,7 @@ class Service:
         except ValueError as exc:
             raise ServiceError(422, "preset", str(exc)) from None
         with self._lock:
-            s = self._schedule(name, pre, policy)
+            s = self._design(name, pre, policy)
             self._judge(s)
             self._apply(s)
         return self.controller()
@@ -183,7 +207,7 @@ class Service:
             except ValueError as exc:
                 field = str(exc).split(" ", 1)[0].split("[", 1)[0].rstrip(":")
                 raise ServiceError(422, field, str(exc)) from None
-            s = self._schedule(current.name, pre, current.policy.value)
+            s = self._design(current.name, pre, current.policy.value)
             report = self._judge(s)
             if not dry_run:
                 self._apply(s)

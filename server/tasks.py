@@ -131,6 +131,8 @@ def _watch_parent(parent_pid: int) -> None:
 def _child_main(inbox, outbox, parent_pid: int, nice: int) -> None:
     """The worker process: run jobs from `inbox`, report progress and outcome on `outbox`."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C goes to the server, which stops us
+    with contextlib.suppress(AttributeError, OSError):  # the server's threads run SCHED_FIFO: not its workers
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
     with contextlib.suppress(OSError):
         os.nice(nice)
     threading.Thread(target=_watch_parent, args=(parent_pid,), daemon=True).start()

@@ -36,6 +36,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
     import uvicorn
 
     from server.app import create_app
+    from server.loop import service_priority
     from server.service import ServiceConfig, ServiceError
 
     # The loop thread needs the GIL within ~1 ms of waking, whatever the HTTP threads do (default: 5 ms).
@@ -53,6 +54,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
     if args.noise < 0:
         print(f"umm serve: error: --noise {args.noise}: must be >= 0", file=sys.stderr)
         return 2
+    sched = service_priority()  # before any thread starts: they all inherit it (server/loop.py says why)
     config = ServiceConfig(data_dir=Path(args.data_dir), host=args.host, port=args.port, backend=args.backend,
                            controller=args.controller, preset=args.preset, noise_scale=args.noise,
                            guard_reads=args.guard_reads, cors_origins=tuple(args.cors_origin),
@@ -62,7 +64,8 @@ def cmd_serve(args: argparse.Namespace) -> int:
     except ServiceError as exc:
         print(f"umm serve: error: {exc.message}", file=sys.stderr)
         return 2
-    print(f"umm serve: http://{args.host}:{args.port}/  (API /api/v1, docs /docs, data {config.data_dir})",
+    print(f"umm serve: http://{args.host}:{args.port}/  (API /api/v1, docs /docs, data {config.data_dir}; "
+          f"threads {sched})",
           file=sys.stderr, flush=True)
     if args.console_port:
         print(f"umm serve: console http://{args.host}:{args.console_port}/  (3D view, live plots, operate, lab)",

@@ -1,0 +1,76 @@
+"""Controller designs for a running service, built in a worker process so the engine loop keeps its deadlines.
+
+Why a process: a schedule is 49 designs (Riccati solutions, QP condensing, eigenvalues), ~0.1 s of numpy and
+LAPACK calls that hold the GIL for milliseconds at a time; built in the server's process while the loop runs
+it made the loop miss 3-6 % of its ticks during a retune. The worker keeps the model and the operating points
+of each policy between calls, so a retune costs only the designs; the schedule comes back pickled (~0.25 MB,
+~1.5 ms to load) and is judged in the server.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+from server.tasks import JobError, WorkerProcess
+from umm_engine.equilibrium import EquilibriumError, Policy
+from umm_engine.model import Model
+from umm_engine.mpc import MPCDesignError
+from umm_engine.params import Params
+from umm_engine.presets import Preset
+from umm_engine.schedule import GainSchedule, OperatingPoints, build_schedule, operating_points
+
+#: A design should take ~0.1-0.5 s; beyond this the worker is judged stuck and restarted.
+DESIGN_TIMEOUT_S = 60.0
+
+_cache: dict[Params, tuple[Model, dict[Policy, OperatingPoints]]] = {}  # the worker process's own
+
+
+def _build(args: dict, progress: Callable[[float | None, str], None]) -> GainSchedule:
+    """Worker side: the schedule of `args` (name, preset, policy, params). Ill-posed designs raise ValueError."""
+    params: Params = args["params"]
+    if params not in _cache:
+        _cache.clear()
+        _cache[params] = (Model(params), {})
+    model, ops = _cache[params]
+    policy = Policy(args["policy"])
+    try:
+        if policy not in ops:
+            ops[policy] = operating_points(model, policy)
+        return build_schedule(args["name"], model, args["preset"], policy, ops=ops[policy])
+    except (EquilibriumError, MPCDesignError) as exc:
+        raise ValueError(str(exc)) from None
+
+
+def _warm(args: dict, progress: Callable[[float | None, str], None]) -> bool:
+    """Worker side: import and compile what `_build` needs before the first real call."""
+    _build(args, progress)
+    return True
+
+
+class Designer:
+    """Builds schedules in one worker process; `start()` warms it up, `build()` blocks the calling thread only."""
+
+    def __init__(self, params: Params) -> None:
+        self.params = params
+        self._worker = WorkerProcess("umm-design", nice=0)
+
+    def start(self, name: str, preset: Preset, policy: str) -> None:
+        """Start the worker and build one schedule there (imports, numba cache, operating points)."""
+        self._worker.call(_warm, self._args(name, preset, policy), DESIGN_TIMEOUT_S)
+
+    def build(self, name: str, preset: Preset, policy: str) -> GainSchedule:
+        """The schedule; ValueError when ill-posed, RuntimeError when the worker failed."""
+        try:
+            return self._worker.call(_build, self._args(name, preset, policy), DESIGN_TIMEOUT_S)
+        except JobError as exc:
+            if exc.value_error:
+                raise ValueError(str(exc)) from None
+            raise RuntimeError(f"the design worker failed: {exc}") from None
+        except TimeoutError as exc:
+            raise RuntimeError(f"the design worker failed: {exc}") from None
+
+    def close(self) -> None:
+        self._worker.stop(polite=True)
+
+    def _args(self, name: str, preset: Preset, policy: str) -> dict:
+        return {"name": name, "preset": preset, "policy": policy, "params": self.params}
