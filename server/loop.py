@@ -163,6 +163,7 @@ class EngineLoop:
         self.want_realtime = realtime
         self.scheduling = "normal"  #: what the OS granted the loop thread
         self._paced = bool(getattr(rig, "paced", False))  #: a networked rig (Zenoh): ticks follow its frames
+        self._watching = bool(getattr(getattr(rig, "cfg", None), "read_only", False))  #: watch another engine
         self._rig_lost = False
         self._anchored = 0  #: the rig connection the controller was last re-anchored on
 
@@ -316,8 +317,11 @@ class EngineLoop:
         x = self.rig.x if hasattr(self.rig, "x") else meas
         row[0] = t
         row[1:13] = x
-        row[13] = u[0] + td1
-        row[14] = u[1] + td2
+        if self._watching:  # a read-only rig: the inputs seen on the wire, not this engine's idle controller
+            row[13], row[14], _ = self.rig.observed_input()
+        else:
+            row[13] = u[0] + td1
+            row[14] = u[1] + td2
         row[15] = f_s
         row[16] = self.sup.p_ref
         row[17] = self.sup.r[0]
@@ -328,7 +332,7 @@ class EngineLoop:
         row[22] = td1
         row[23] = td2
         row[24:27] = self.sup.raw
-        row[27] = math.nan
+        row[27] = getattr(self.rig, "last_v_cmd", math.nan)  # the stepper velocity sent (a networked rig)
         self.ring.write(row)
 
     def _disturbance(self) -> tuple[float, float]:

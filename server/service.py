@@ -55,6 +55,7 @@ class ServiceConfig:
     robot: str | None = None  #: zenoh: the robot id (umm/<robot>/...)
     connect: tuple[str, ...] = ()  #: zenoh: endpoints to connect to, e.g. tcp/127.0.0.1:7447
     listen: tuple[str, ...] = ()  #: zenoh: endpoints to listen on
+    read_only: bool = False  #: zenoh: watch a robot another engine drives (estimate, record, never command)
     controller: str = "mpc-pi"
     preset: str = "ours"
     noise_scale: float = 1.0  #: simulator sensor noise, x the engine's default standard deviations
@@ -82,6 +83,8 @@ class Service:
             raise ServiceError(422, "backend", f"backend = {config.backend!r}: allowed 'sim', 'zenoh'")
         if config.backend == "zenoh" and not config.robot:
             raise ServiceError(422, "robot", "backend 'zenoh' needs a robot id (--robot)")
+        if config.read_only and config.backend != "zenoh":
+            raise ServiceError(422, "read_only", "read-only watches a robot over Zenoh: needs backend 'zenoh'")
         self.config = config
         self.params = params or table1()
         self.model = Model(self.params)
@@ -98,7 +101,8 @@ class Service:
             from server.zenoh_rig import ZenohRig, ZenohRigConfig
 
             try:
-                self.rig = ZenohRig(self.model, ZenohRigConfig(config.robot, config.connect, config.listen),
+                self.rig = ZenohRig(self.model, ZenohRigConfig(config.robot, config.connect, config.listen,
+                                                               read_only=config.read_only),
                                     Ts=config.Ts, policy=schedule.policy.value)
             except ValueError as exc:
                 raise ServiceError(422, "robot", str(exc)) from None
@@ -179,7 +183,15 @@ class Service:
             raise ServiceError(503, "loop", "the engine loop did not take the change within 2 s")
         self.schedule = s
 
+    def _commanding(self, field: str) -> None:
+        """Refuse a command on a read-only watcher (409): the robot is driven by another engine."""
+        if self.config.read_only:
+            raise ServiceError(409, field, f"this engine only watches robot {self.config.robot!r} (umm serve "
+                               "--read-only): jobs, stops, controller changes and disturbances go to the engine "
+                               "that drives it")
+
     def set_controller(self, name: str, preset: str, policy: str | None) -> dict[str, object]:
+        self._commanding("name")
         try:
             pre = get_preset(name, preset)
         except ValueError as exc:
@@ -197,6 +209,7 @@ class Service:
 
     def tune(self, changes: dict[str, object], dry_run: bool = False) -> dict[str, object]:
         """Check a change over the whole travel; apply it (bumplessly) unless dry_run or refused."""
+        self._commanding("body")
         if not changes:
             raise ServiceError(422, "body", "no field to change; tunable: "
                                f"{list(accepted_fields(self.schedule.preset))}")
@@ -215,6 +228,7 @@ class Service:
 
     # ---------------------------------------------------------------------------------- jobs
     def submit_job(self, moves: list[dict], name: str | None) -> dict:
+        self._commanding("moves")
         parsed = []
         for i, m in enumerate(moves):
             mv = Move(float(m["target_ps"]), float(m["dwell_s"]), float(m["max_speed"]))
@@ -256,6 +270,7 @@ class Service:
         return self.job(jid)
 
     def stop(self) -> dict:
+        self._commanding("stop")
         cmd = Stop()
         self.loop.submit(cmd)
         if not cmd.done.wait(2.0):
@@ -263,6 +278,7 @@ class Service:
         return {"stopped": True, "hold_p_s": self.supervisor.rest_position}
 
     def disturb(self, pendulum: int, torque: float, duration_s: float) -> dict:
+        self._commanding("pendulum")
         if not self.rig.supports_disturbance:
             raise ServiceError(409, "backend", f"backend {self.rig.name!r}: disturbances are simulator-only")
         self.loop.submit(Disturbance(pendulum, torque, duration_s))
@@ -283,7 +299,8 @@ class Service:
             job = {"id": sup.job.job_id, "move_index": sup.job.index, "moves": len(sup.job.moves),
                    "phase": sup.job.reports[sup.job.index].status}
         return _clean({
-            "backend": self.rig.name, "controller": self.loop.controller, "job": job,
+            "backend": self.rig.name, "read_only": self.config.read_only, "controller": self.loop.controller,
+            "job": job,
             "queued_jobs": self.loop.queued_ids(), "t": self.loop.t,
             "loop": {"running": self.loop.running, "scheduling": self.loop.scheduling, **self.loop.stats.summary()},
             "alarm": self.loop.alarm, "recorder_errors": self.recorder.errors,

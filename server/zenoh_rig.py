@@ -12,6 +12,11 @@ The bridge counts as lost when no valid sensor frame has come for `lost_after_s`
 also catch a frozen bridge) or its liveliness token umm/<robot>/alive/bridge disappears (a killed one, within
 milliseconds). Then no commands are sent; the loop stops jobs and raises the alarm. When frames return the
 estimator restarts from them and the loop re-anchors the controller at the measured slider position.
+
+A read-only rig (`read_only`, `umm serve --read-only`) watches a robot another engine drives: it never
+commands, and its estimator predicts with the commands it sees on umm/<robot>/commands (the newest enabled
+one, from whichever engine; none seen or not enabled: the rig's safe state, zero torque and velocity), so its
+states and recorded inputs are those of the rig, not of its own idle controller.
 """
 
 from __future__ import annotations
@@ -84,10 +89,14 @@ class ZenohRig:
         self._y = np.zeros(9)
         self._x = np.zeros(12)
         self._closed = False
+        self.observed: P.CommandFrame | None = None  #: read-only: the newest command seen on the wire
+        self.commands_seen = 0
         with realtime_threads():
             self.session = zenoh.open(zenoh_config(cfg.connect, cfg.listen, cfg.lease_ms))
         self.pub = None if cfg.read_only else realtime_publisher(self.session, P.key_commands(self.robot))
         self.sub = self.session.declare_subscriber(P.key_sensors(self.robot), self._on_sensors)
+        self.cmd_sub = (self.session.declare_subscriber(P.key_commands(self.robot), self._on_command)
+                        if cfg.read_only else None)
         self.alive_sub = self.session.liveliness().declare_subscriber(P.key_alive(self.robot, "bridge"),
                                                                       self._on_alive, history=True)
         role_id = f"{self.epoch:08x}" + ("-ro" if cfg.read_only else "")
@@ -111,6 +120,23 @@ class ZenohRig:
             self.counters.accepted += 1
             self._frame, self._fresh, self._rx = f, True, time.perf_counter()
             self._cond.notify_all()
+
+    def _on_command(self, sample) -> None:
+        """Read-only: keep the newest valid command of whichever engine drives the robot."""
+        try:
+            cmd = P.decode_command(sample.payload.to_bytes())
+        except P.FrameError:
+            return
+        with self._cond:
+            self.observed = cmd
+            self.commands_seen += 1
+
+    def observed_input(self) -> tuple[float, float, float]:
+        """Read-only: (tau_p1 N m, tau_p2 N m, v_s m/s) the rig is applying as far as the wire shows."""
+        c = self.observed
+        if c is None or not c.flags & P.CMD_ENABLE:
+            return 0.0, 0.0, 0.0
+        return c.tau_p1, c.tau_p2, c.v_s
 
     def _on_alive(self, sample) -> None:
         import zenoh
@@ -163,15 +189,27 @@ class ZenohRig:
                 self.est.reset(frame.theta_p1, frame.theta_p2, frame.p_s)
                 self.connections += 1
                 self.alarm = None
+            elif self.cfg.read_only:
+                self._watch_predict()
             self.est.update(y)
             self.answers, self.sensor_epoch, self.frame_rx = frame.seq, frame.epoch, rx
         else:
             self.frame_rx = None
+            if self.cfg.read_only and not lost and self.connections:
+                self._watch_predict()
         self._x[:] = self.est.x
         return self._x
 
+    def _watch_predict(self) -> None:
+        """Read-only: one Ts ahead under the command seen on the wire (by now the one answering the last frame)."""
+        tau1, tau2, v = self.observed_input()
+        self.est.predict(tau1, tau2, v)
+        self.last_v_cmd = v
+
     def step(self, u: np.ndarray, tau_d1: float = 0.0, tau_d2: float = 0.0) -> float:
         """Send the command answering the last frame (unless lost or read-only); predict; returns f_s (N)."""
+        if self.cfg.read_only:
+            return math.nan  # the watcher's own controller acts on nothing; measure() predicts
         v = stepper_velocity(float(u[2]), float(self.est.x[11]), self.model, self.Ts, self.v_max)
         if not self.lost and self.pub is not None:
             self.cmd_seq += 1
@@ -192,7 +230,8 @@ class ZenohRig:
         return {"robot": self.robot, "connected": not self.lost, "alarm": self.alarm,
                 "liveliness": self._alive, "last_frame_age_ms": age * 1e3 if math.isfinite(age) else None,
                 "sensor_frames": self.counters.as_dict(), "commands_sent": self.commands_sent,
-                "connections": self.connections, "read_only": self.cfg.read_only, "lost_at_monotonic": self.lost_at,
+                "connections": self.connections, "read_only": self.cfg.read_only, "commands_seen": self.commands_seen,
+                "lost_at_monotonic": self.lost_at,
                 "estimator": {"bias": self.est.b.tolist(),
                               "innovation": self.est.innovation.tolist()}}
 
@@ -203,7 +242,7 @@ class ZenohRig:
         with self._cond:
             self._closed = True
             self._cond.notify_all()
-        for ent in (self.token, self.alive_sub, self.sub, self.pub):
+        for ent in (self.token, self.alive_sub, self.sub, self.cmd_sub, self.pub):
             if ent is not None:
                 try:
                     ent.undeclare()

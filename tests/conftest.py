@@ -24,6 +24,12 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def umm_cmd() -> list[str]:
+    """The `umm` command of this interpreter's environment (as users run it)."""
+    exe = shutil.which("umm", path=str(Path(sys.executable).parent))
+    return [exe] if exe else [sys.executable, "-m", "umm_cli.main"]
+
+
 class LiveServer:
     """`umm serve` as users start it; `.url`, `.token`, `.headers`, `.data_dir`; restart() is a kill -9."""
 
@@ -39,11 +45,9 @@ class LiveServer:
         self.log = data_dir.parent / f"serve-{self.port}.log"
 
     def start(self) -> None:
-        exe = shutil.which("umm", path=str(Path(sys.executable).parent))
-        cmd = [exe] if exe else [sys.executable, "-m", "umm_cli.main"]
         env = {**os.environ, "UMM_TOKEN": self.token}
         log = self.log.open("ab")
-        self.proc = subprocess.Popen([*cmd, "serve", "--host", "127.0.0.1", "--port", str(self.port),
+        self.proc = subprocess.Popen([*umm_cmd(), "serve", "--host", "127.0.0.1", "--port", str(self.port),
                                       "--data-dir", str(self.data_dir), *self.extra],
                                      stdout=log, stderr=subprocess.STDOUT, env=env)
         deadline = time.monotonic() + START_TIMEOUT_S
@@ -104,3 +108,40 @@ def shared_server(tmp_path_factory: pytest.TempPathFactory):
     finally:
         if srv.proc.poll() is None:
             srv.terminate()
+
+
+class BridgeProc:
+    """`umm bridge --robot ROBOT --listen tcp/127.0.0.1:PORT [extra]` as a subprocess."""
+
+    def __init__(self, robot: str, port: int, log: Path, *extra: str) -> None:
+        self.robot, self.port, self.log, self.extra = robot, port, log, extra
+        self.endpoint = f"tcp/127.0.0.1:{port}"
+        self.proc: subprocess.Popen | None = None
+
+    def start(self, *extra: str) -> BridgeProc:
+        args = extra or self.extra
+        with self.log.open("ab") as log:
+            self.proc = subprocess.Popen([*umm_cmd(), "bridge", "--robot", self.robot, "--listen", self.endpoint,
+                                          *args], stdout=log, stderr=subprocess.STDOUT)
+        return self
+
+    def kill9(self) -> float:
+        """kill -9; returns time.monotonic() of the kill."""
+        assert self.proc is not None
+        t = time.monotonic()
+        self.proc.send_signal(signal.SIGKILL)
+        self.proc.wait(10)
+        return t
+
+    def terminate(self, timeout: float = 15.0) -> float:
+        if self.proc is None or self.proc.poll() is not None:
+            return 0.0
+        t0 = time.monotonic()
+        self.proc.send_signal(signal.SIGTERM)
+        try:
+            self.proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait(5)
+            raise
+        return time.monotonic() - t0

@@ -20,6 +20,8 @@ def add_parser(sub) -> None:
     sv.add_argument("--connect", action="append", default=[], help="zenoh: endpoint to connect to, e.g. "
                     "tcp/127.0.0.1:7447 (repeatable)")
     sv.add_argument("--listen", action="append", default=[], help="zenoh: endpoint to listen on (repeatable)")
+    sv.add_argument("--read-only", action="store_true", help="zenoh: only watch the robot another engine drives "
+                    "(estimate, record, show; jobs and commands refused)")
     sv.add_argument("--data-dir", default="umm-data", help="runs, datasets, ledger, token (default ./umm-data)")
     sv.add_argument("--controller", default="mpc-pi", help="controller at start (default mpc-pi)")
     sv.add_argument("--preset", default="ours", help="preset at start (default ours)")
@@ -44,6 +46,9 @@ def cmd_serve(args: argparse.Namespace) -> int:
     if args.backend == "zenoh" and not args.robot:
         print("umm serve: error: --backend zenoh needs --robot ID", file=sys.stderr)
         return 2
+    if args.read_only and args.backend != "zenoh":
+        print("umm serve: error: --read-only watches a robot over Zenoh: needs --backend zenoh", file=sys.stderr)
+        return 2
     if not 0 < args.port < 65536:
         print(f"umm serve: error: --port {args.port}: must be in 1..65535", file=sys.stderr)
         return 2
@@ -58,7 +63,8 @@ def cmd_serve(args: argparse.Namespace) -> int:
     config = ServiceConfig(data_dir=Path(args.data_dir), host=args.host, port=args.port, backend=args.backend,
                            controller=args.controller, preset=args.preset, noise_scale=args.noise,
                            guard_reads=args.guard_reads, cors_origins=tuple(args.cors_origin),
-                           robot=args.robot, connect=tuple(args.connect), listen=tuple(args.listen))
+                           robot=args.robot, connect=tuple(args.connect), listen=tuple(args.listen),
+                           read_only=args.read_only)
     try:
         app = create_app(config, console_port=args.console_port)
     except ServiceError as exc:

@@ -6,62 +6,16 @@ Peer mode, multicast scouting off, explicit tcp/127.0.0.1 endpoints on free port
 from __future__ import annotations
 
 import os
-import shutil
-import signal
-import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
 
 import pytest
-from conftest import LiveServer, free_port
+from conftest import BridgeProc, LiveServer, free_port
 
 REPO = Path(__file__).resolve().parents[2]
 # the package is importable from the repository root whatever the install (pyproject lists hardware_bridge*)
 os.environ["PYTHONPATH"] = os.pathsep.join(p for p in (str(REPO), os.environ.get("PYTHONPATH", "")) if p)
-
-
-def umm_cmd() -> list[str]:
-    exe = shutil.which("umm", path=str(Path(sys.executable).parent))
-    return [exe] if exe else [sys.executable, "-m", "umm_cli.main"]
-
-
-class BridgeProc:
-    """`umm bridge --robot ROBOT --listen tcp/127.0.0.1:PORT [extra]` as a subprocess."""
-
-    def __init__(self, robot: str, port: int, log: Path, *extra: str) -> None:
-        self.robot, self.port, self.log, self.extra = robot, port, log, extra
-        self.endpoint = f"tcp/127.0.0.1:{port}"
-        self.proc: subprocess.Popen | None = None
-
-    def start(self, *extra: str) -> BridgeProc:
-        args = extra or self.extra
-        with self.log.open("ab") as log:
-            self.proc = subprocess.Popen([*umm_cmd(), "bridge", "--robot", self.robot, "--listen", self.endpoint,
-                                          *args], stdout=log, stderr=subprocess.STDOUT)
-        return self
-
-    def kill9(self) -> float:
-        """kill -9; returns time.monotonic() of the kill."""
-        assert self.proc is not None
-        t = time.monotonic()
-        self.proc.send_signal(signal.SIGKILL)
-        self.proc.wait(10)
-        return t
-
-    def terminate(self, timeout: float = 15.0) -> float:
-        if self.proc is None or self.proc.poll() is not None:
-            return 0.0
-        t0 = time.monotonic()
-        self.proc.send_signal(signal.SIGTERM)
-        try:
-            self.proc.wait(timeout)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            self.proc.wait(5)
-            raise
-        return time.monotonic() - t0
 
 
 class Watcher:

@@ -12,12 +12,11 @@ import struct
 import time
 
 import httpx
-import numpy as np
 import pytest
 from bridge_procs import Watcher, zenoh_pair_of
+from conftest import LiveServer
 
-#: Opt-in (`pytest -m two_process`): under load these runs still see ~85 ms sensor-frame gaps now and then,
-#: which the engine rightly treats as a lost bridge (issue 6 notes). Not in the default suite until fixed.
+#: In the default suite; `pytest -m two_process` selects just these (~1 min).
 pytestmark = pytest.mark.two_process
 
 
@@ -94,6 +93,40 @@ def test_pick_and_place_through_the_bridge_matches_the_simulator(zenoh_pair):
     frames = st["bridge"]["sensor_frames"]
     assert frames["accepted"] > 300 and sum(frames["refused"].values()) == 0
     assert st["loop"]["miss_ratio"] < 0.05  # a loaded 2-core CI box; the benchmark measures the real figure
+
+
+def test_a_read_only_engine_watches_the_robot_another_engine_drives(zenoh_pair, tmp_path):
+    bridge, srv = zenoh_pair
+    watcher = LiveServer(tmp_path / "watch", "--backend", "zenoh", "--robot", "r1", "--connect", bridge.endpoint,
+                         "--read-only", "--console-port", "0")
+    watcher.start()
+    try:
+        st = _wait(lambda s: s["bridge"]["connected"], 20, "watcher connected", watcher)
+        assert st["read_only"] and st["bridge"]["read_only"]
+        refused = httpx.post(f"{watcher.api}/jobs", json={"moves": MOVES}, headers=watcher.headers, timeout=5)
+        assert refused.status_code == 409 and "only watches robot 'r1'" in refused.json()["detail"]["message"]
+        assert httpx.post(f"{watcher.api}/stop", headers=watcher.headers, timeout=5).status_code == 409
+        job = httpx.post(f"{srv.api}/jobs", json={"moves": [{"target_ps": 0.12, "dwell_s": 0.5}]},
+                         headers=srv.headers, timeout=5).json()
+        seen, deadline = [], time.monotonic() + 30
+        while time.monotonic() < deadline:
+            seen.append(httpx.get(f"{watcher.api}/state", timeout=5).json())
+            if httpx.get(f"{srv.api}/jobs/{job['id']}", timeout=5).json()["status"] not in ("queued", "running"):
+                break
+            time.sleep(0.05)
+        mine = httpx.get(f"{srv.api}/state", timeout=5).json()
+        time.sleep(0.3)
+        theirs = httpx.get(f"{watcher.api}/state", timeout=5).json()
+        # the watcher saw the motion, with the driving engine's torques, and agrees on where the rig ended
+        assert max(s["p_s"] for s in seen) > 0.11, [round(s["p_s"], 3) for s in seen[::10]]
+        assert max(abs(s["tau_p1"]) for s in seen) > 1e-3
+        assert abs(theirs["p_s"] - mine["p_s"]) < 1e-3, (theirs["p_s"], mine["p_s"])
+        assert abs(theirs["p_mz"] - mine["p_mz"]) < 1e-3 and abs(theirs["alpha_m"] - mine["alpha_m"]) < 1e-3
+        b = _status(watcher)["bridge"]
+        assert b["commands_sent"] == 0 and b["commands_seen"] > 100, b
+        assert _status(srv)["bridge"]["connected"]  # the driving engine never noticed the watcher
+    finally:
+        watcher.terminate()
 
 
 def test_wrong_version_garbage_and_nan_frames_are_refused_and_counted(zenoh_pair):
@@ -179,4 +212,3 @@ def test_sigterm_exits_promptly(zenoh_pair):
     bridge, srv = zenoh_pair
     assert bridge.terminate() < 5.0
     assert srv.terminate() < 10.0
-    assert np.isfinite(1.0)
