@@ -89,6 +89,8 @@ class ZenohRig:
         self._y = np.zeros(9)
         self._x = np.zeros(12)
         self._closed = False
+        self.max_gap_s = 0.0  #: the longest time between two valid sensor frames, s (seq delta beside it)
+        self.max_gap_seq = 0
         self.observed: P.CommandFrame | None = None  #: read-only: the newest command seen on the wire
         self.commands_seen = 0
         with realtime_threads():
@@ -118,7 +120,10 @@ class ZenohRig:
             if self._given_up is not None and f.seq <= self._given_up:
                 self.counters.late += 1
             self.counters.accepted += 1
-            self._frame, self._fresh, self._rx = f, True, time.perf_counter()
+            now = time.perf_counter()
+            if self._frame is not None and verdict != "restart" and now - self._rx > self.max_gap_s:
+                self.max_gap_s, self.max_gap_seq = now - self._rx, f.seq - self._frame.seq
+            self._frame, self._fresh, self._rx = f, True, now
             self._cond.notify_all()
 
     def _on_command(self, sample) -> None:
@@ -231,6 +236,7 @@ class ZenohRig:
                 "liveliness": self._alive, "last_frame_age_ms": age * 1e3 if math.isfinite(age) else None,
                 "sensor_frames": self.counters.as_dict(), "commands_sent": self.commands_sent,
                 "connections": self.connections, "read_only": self.cfg.read_only, "commands_seen": self.commands_seen,
+                "max_frame_gap": {"ms": self.max_gap_s * 1e3, "frames": self.max_gap_seq},
                 "lost_at_monotonic": self.lost_at,
                 "estimator": {"bias": self.est.b.tolist(),
                               "innovation": self.est.innovation.tolist()}}

@@ -30,7 +30,35 @@ def umm_cmd() -> list[str]:
     return [exe] if exe else [sys.executable, "-m", "umm_cli.main"]
 
 
-class LiveServer:
+class _Process:
+    """A subprocess of ours that tests kill -9 or stop with SIGTERM."""
+
+    proc: subprocess.Popen | None = None
+
+    def kill9(self) -> float:
+        """kill -9; returns time.monotonic() of the kill."""
+        assert self.proc is not None
+        t = time.monotonic()
+        self.proc.send_signal(signal.SIGKILL)
+        self.proc.wait(10)
+        return t
+
+    def terminate(self, timeout: float = 15.0) -> float:
+        """SIGTERM and wait; returns how long the exit took, s (0 if it was not running)."""
+        if self.proc is None or self.proc.poll() is not None:
+            return 0.0
+        t0 = time.monotonic()
+        self.proc.send_signal(signal.SIGTERM)
+        try:
+            self.proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait(5)
+            raise
+        return time.monotonic() - t0
+
+
+class LiveServer(_Process):
     """`umm serve` as users start it; `.url`, `.token`, `.headers`, `.data_dir`; restart() is a kill -9."""
 
     def __init__(self, data_dir: Path, *extra: str, token: str | None = None) -> None:
@@ -62,29 +90,24 @@ class LiveServer:
             time.sleep(0.1)
         raise RuntimeError(f"umm serve did not answer within {START_TIMEOUT_S} s: {self.log.read_text()[-3000:]}")
 
-    def kill9(self) -> None:
-        assert self.proc is not None
-        self.proc.send_signal(signal.SIGKILL)
-        self.proc.wait(10)
-
     def restart(self) -> None:
         """kill -9, then start again on the same port and data dir."""
         self.kill9()
         self.start()
 
-    def terminate(self, timeout: float = 15.0) -> float:
-        """SIGTERM and wait; returns how long the exit took, s."""
-        if self.proc is None or self.proc.poll() is not None:
-            return 0.0
-        t0 = time.monotonic()
-        self.proc.send_signal(signal.SIGTERM)
-        try:
-            self.proc.wait(timeout)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            self.proc.wait(5)
-            raise
-        return time.monotonic() - t0
+    def status(self) -> dict:
+        return httpx.get(f"{self.api}/status", timeout=5).json()
+
+    def wait_status(self, pred, timeout: float, what: str) -> dict:
+        """Poll GET /status until `pred(status)`; AssertionError naming `what` and the last status after `timeout` s."""
+        deadline = time.monotonic() + timeout
+        st = None
+        while time.monotonic() < deadline:
+            st = self.status()
+            if pred(st):
+                return st
+            time.sleep(0.1)
+        raise AssertionError(f"{what}: not within {timeout} s; status {st}")
 
 
 @pytest.fixture
@@ -110,7 +133,7 @@ def shared_server(tmp_path_factory: pytest.TempPathFactory):
             srv.terminate()
 
 
-class BridgeProc:
+class BridgeProc(_Process):
     """`umm bridge --robot ROBOT --listen tcp/127.0.0.1:PORT [extra]` as a subprocess."""
 
     def __init__(self, robot: str, port: int, log: Path, *extra: str) -> None:
@@ -125,23 +148,3 @@ class BridgeProc:
                                           *args], stdout=log, stderr=subprocess.STDOUT)
         return self
 
-    def kill9(self) -> float:
-        """kill -9; returns time.monotonic() of the kill."""
-        assert self.proc is not None
-        t = time.monotonic()
-        self.proc.send_signal(signal.SIGKILL)
-        self.proc.wait(10)
-        return t
-
-    def terminate(self, timeout: float = 15.0) -> float:
-        if self.proc is None or self.proc.poll() is not None:
-            return 0.0
-        t0 = time.monotonic()
-        self.proc.send_signal(signal.SIGTERM)
-        try:
-            self.proc.wait(timeout)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            self.proc.wait(5)
-            raise
-        return time.monotonic() - t0

@@ -230,7 +230,7 @@ class Console:
         job_text = (f"{job['id']}, move {job['move_index'] + 1}/{job['moves']} ({job['phase']})" if job else "idle")
         rho = c.get("max_spectral_radius")
         rho_text = f", max rho {rho:.4f}" if isinstance(rho, float) and math.isfinite(rho) else ""
-        lines = [f"**Control lease:** {holder}",
+        lines = [f"**Control lease:** {holder}", *_backend_lines(st),
                  f"**Controller:** {c.get('name')} / {c.get('preset')}{rho_text}",
                  f"**Job:** {job_text}" + (f" · {len(st['queued_jobs'])} queued" if st["queued_jobs"] else ""),
                  f"**Loop:** {loop['deadline_misses']} misses in {loop['ticks']} ticks "
@@ -241,3 +241,21 @@ class Console:
         if self.status.content != text:
             self.status.content = text
         return loop
+
+
+def _backend_lines(st: dict) -> list[str]:
+    """The status panel's rig lines: the backend, and on the Zenoh backend the bridge's health (robot,
+    connected, last sensor frame's age, frames lost and refused; `status["bridge"]`, None on the simulator)."""
+    br = st.get("bridge")
+    if not br:
+        return [f"**Backend:** {st.get('backend')}" + (" (embedded simulator)" if st.get("backend") == "sim" else "")]
+    frames = br.get("sensor_frames") or {}
+    refused = frames.get("refused") or {}
+    refused_n = sum(refused.values()) if isinstance(refused, dict) else int(refused)
+    age = br.get("last_frame_age_ms")
+    age_text = ("no sensor frame yet" if age is None else
+                f"last frame {age:.0f} ms ago" if age < 1e3 else f"last frame {age / 1e3:.0f} s ago")
+    state = "connected" if br.get("connected") else "**not connected**"
+    mode = ", read-only" if br.get("read_only") else ""
+    return [f"**Backend:** {st.get('backend')}, bridge **{br.get('robot')}** {state}{mode}",
+            f"**Bridge:** {age_text} · {frames.get('lost', 0)} lost · {refused_n} refused"]

@@ -28,21 +28,6 @@ def zenoh_pair(tmp_path_factory):
 MOVES = [{"target_ps": 0.15, "dwell_s": 0.3}, {"target_ps": -0.1, "dwell_s": 0.3}]
 
 
-def _status(srv) -> dict:
-    return httpx.get(f"{srv.api}/status", timeout=5).json()
-
-
-def _wait(pred, timeout: float, what: str, srv) -> dict:
-    deadline = time.monotonic() + timeout
-    st = None
-    while time.monotonic() < deadline:
-        st = _status(srv)
-        if pred(st):
-            return st
-        time.sleep(0.1)
-    raise AssertionError(f"{what}: not within {timeout} s; status {st}")
-
-
 def _run_job(srv, timeout: float = 30.0) -> dict:
     job = httpx.post(f"{srv.api}/jobs", json={"moves": MOVES}, headers=srv.headers, timeout=5).json()
     deadline = time.monotonic() + timeout
@@ -81,7 +66,7 @@ def _sim_reference() -> tuple[float, float]:
 
 def test_pick_and_place_through_the_bridge_matches_the_simulator(zenoh_pair):
     _, srv = zenoh_pair
-    st = _wait(lambda s: s["bridge"]["connected"], 20, "bridge connected", srv)
+    st = srv.wait_status(lambda s: s["bridge"]["connected"], 20, "bridge connected")
     assert st["backend"] == "zenoh" and st["bridge"]["robot"] == "r1" and st["bridge"]["alarm"] is None
     job = _run_job(srv)
     assert job["status"] == "done", (job.get("error"), [r.get("reason") for r in job["reports"]])
@@ -89,7 +74,7 @@ def test_pick_and_place_through_the_bridge_matches_the_simulator(zenoh_pair):
     p_ref, z_ref = _sim_reference()
     assert abs(state["p_s"] - p_ref) < 2e-3, (state["p_s"], p_ref)
     assert abs(state["z_e"] - z_ref) < 2e-3, (state["z_e"], z_ref)
-    st = _status(srv)
+    st = srv.status()
     frames = st["bridge"]["sensor_frames"]
     assert frames["accepted"] > 300 and sum(frames["refused"].values()) == 0
     assert st["loop"]["miss_ratio"] < 0.05  # a loaded 2-core CI box; the benchmark measures the real figure
@@ -101,7 +86,7 @@ def test_a_read_only_engine_watches_the_robot_another_engine_drives(zenoh_pair, 
                          "--read-only", "--console-port", "0")
     watcher.start()
     try:
-        st = _wait(lambda s: s["bridge"]["connected"], 20, "watcher connected", watcher)
+        st = watcher.wait_status(lambda s: s["bridge"]["connected"], 20, "watcher connected")
         assert st["read_only"] and st["bridge"]["read_only"]
         refused = httpx.post(f"{watcher.api}/jobs", json={"moves": MOVES}, headers=watcher.headers, timeout=5)
         assert refused.status_code == 409 and "only watches robot 'r1'" in refused.json()["detail"]["message"]
@@ -122,9 +107,9 @@ def test_a_read_only_engine_watches_the_robot_another_engine_drives(zenoh_pair, 
         assert max(abs(s["tau_p1"]) for s in seen) > 1e-3
         assert abs(theirs["p_s"] - mine["p_s"]) < 1e-3, (theirs["p_s"], mine["p_s"])
         assert abs(theirs["p_mz"] - mine["p_mz"]) < 1e-3 and abs(theirs["alpha_m"] - mine["alpha_m"]) < 1e-3
-        b = _status(watcher)["bridge"]
+        b = watcher.status()["bridge"]
         assert b["commands_sent"] == 0 and b["commands_seen"] > 100, b
-        assert _status(srv)["bridge"]["connected"]  # the driving engine never noticed the watcher
+        assert srv.status()["bridge"]["connected"]  # the driving engine never noticed the watcher
     finally:
         watcher.terminate()
 
@@ -144,24 +129,24 @@ def test_wrong_version_garbage_and_nan_frames_are_refused_and_counted(zenoh_pair
             w.pub.put(bad_version)
             w.pub.put(b"\x01\x01garbage")
             w.pub.put(bytes(nan))
-        refused = _wait(lambda s: s["bridge"]["sensor_frames"]["refused"]["version"] >= 5
+        refused = srv.wait_status(lambda s: s["bridge"]["sensor_frames"]["refused"]["version"] >= 5
                         and s["bridge"]["sensor_frames"]["refused"]["malformed"] >= 5
-                        and s["bridge"]["sensor_frames"]["refused"]["invalid"] >= 5, 5, "refusals counted", srv)
+                        and s["bridge"]["sensor_frames"]["refused"]["invalid"] >= 5, 5, "refusals counted")
         assert refused["bridge"]["sensor_frames"]["accepted"] > 0
         # the refused frames never reached the controller: the loop keeps running on the bridge's frames
-        _wait(lambda s: s["bridge"]["connected"] and s["alarm"] is None, 5, "still connected", srv)
+        srv.wait_status(lambda s: s["bridge"]["connected"] and s["alarm"] is None, 5, "still connected")
     finally:
         w.close()
 
 
 def test_kill9_of_the_bridge_alarms_and_stops_jobs_then_resumes(zenoh_pair):
     bridge, srv = zenoh_pair
-    _wait(lambda s: s["bridge"]["connected"], 20, "connected", srv)
+    srv.wait_status(lambda s: s["bridge"]["connected"], 20, "connected")
     job = httpx.post(f"{srv.api}/jobs", json={"moves": [{"target_ps": 0.2, "dwell_s": 2.0}]}, headers=srv.headers,
                      timeout=5).json()
-    _wait(lambda s: s["job"] is not None, 5, "job running", srv)
+    srv.wait_status(lambda s: s["job"] is not None, 5, "job running")
     t_kill = bridge.kill9()
-    st = _wait(lambda s: s["alarm"] is not None and not s["bridge"]["connected"], 2, "alarm", srv)
+    st = srv.wait_status(lambda s: s["alarm"] is not None and not s["bridge"]["connected"], 2, "alarm")
     detect = st["bridge"]["lost_at_monotonic"] - t_kill
     assert detect < 0.1, f"lost bridge noticed {detect * 1e3:.0f} ms after kill -9"
     assert "bridge r1 lost" in st["alarm"] and st["bridge"]["alarm"] == st["alarm"]
@@ -172,7 +157,7 @@ def test_kill9_of_the_bridge_alarms_and_stops_jobs_then_resumes(zenoh_pair):
         j = httpx.get(f"{srv.api}/jobs/{job['id']}", timeout=5).json()
     assert j["status"] == "cancelled", j
     bridge.start()
-    st = _wait(lambda s: s["bridge"]["connected"] and s["alarm"] is None, 20, "resumed", srv)
+    st = srv.wait_status(lambda s: s["bridge"]["connected"] and s["alarm"] is None, 20, "resumed")
     assert st["bridge"]["connections"] >= 2 and st["bridge"]["sensor_frames"]["epochs"] >= 1
     job = _run_job(srv)
     assert job["status"] == "done", (job.get("error"), [r.get("reason") for r in job["reports"]])
@@ -180,7 +165,7 @@ def test_kill9_of_the_bridge_alarms_and_stops_jobs_then_resumes(zenoh_pair):
 
 def test_kill9_of_the_engine_puts_the_rig_in_its_safe_state_within_50_ms(zenoh_pair):
     bridge, srv = zenoh_pair
-    _wait(lambda s: s["bridge"]["connected"], 20, "connected", srv)
+    srv.wait_status(lambda s: s["bridge"]["connected"], 20, "connected")
     w = Watcher(bridge.endpoint, "r1")
     try:
         w.wait_status(lambda s: not s["safe_state"], 5)
@@ -188,7 +173,7 @@ def test_kill9_of_the_engine_puts_the_rig_in_its_safe_state_within_50_ms(zenoh_p
         st = w.wait_status(lambda s: s["safe_state"], 3)
         assert st["safe_after_command_s"] <= 0.05 + 1e-3, st
         srv.start()  # resume: the engine returns and commands again
-        _wait(lambda s: s["bridge"]["connected"] and s["alarm"] is None, 30, "engine back", srv)
+        srv.wait_status(lambda s: s["bridge"]["connected"] and s["alarm"] is None, 30, "engine back")
         w.wait_status(lambda s: not s["safe_state"], 5)
     finally:
         w.close()
@@ -198,10 +183,10 @@ def test_five_percent_frame_loss_keeps_the_loop_stable(zenoh_pair):
     bridge, srv = zenoh_pair
     bridge.terminate()
     bridge.start("--drop-rate", "0.05", "--seed", "3")
-    _wait(lambda s: s["bridge"]["connected"] and s["alarm"] is None, 20, "bridge with loss", srv)
+    srv.wait_status(lambda s: s["bridge"]["connected"] and s["alarm"] is None, 20, "bridge with loss")
     job = _run_job(srv)
     assert job["status"] == "done", (job.get("error"), [r.get("reason") for r in job["reports"]])
-    st = _status(srv)
+    st = srv.status()
     frames = st["bridge"]["sensor_frames"]
     assert frames["lost"] > 0.02 * frames["accepted"] / 2, frames  # the loss was seen and counted
     assert all(r["final_error_mm"] < 1.0 for r in job["reports"])

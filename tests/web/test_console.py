@@ -17,194 +17,38 @@ rendering test and the mid-move screenshot use it full size.
 
 from __future__ import annotations
 
-import io
 import os
 import re
-import shutil
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import httpx
-import numpy as np
 import pytest
-from conftest import LiveServer, free_port
+from conftest import (
+    _HIDE_3D,
+    NEEDS_CHROMIUM,
+    LiveServer,
+    _no_lease,
+    _open,
+    _save,
+    _state,
+    assert_not_blank,
+    button,
+    canvas_centre,
+    field,
+    release,
+    shoot,
+    take_control,
+)
 
 sync_api = pytest.importorskip("playwright.sync_api")
 
-CHROMIUM = "/usr/bin/chromium"
-FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
-         "--disable-component-update", "--no-first-run"]
-REPO = Path(__file__).resolve().parents[2]
-WAIT_MS = 30_000
-#: With UMM_CONSOLE_SHOT (making the README's screenshot) a larger window.
-VIEWPORT = {"width": 1600, "height": 1000} if os.environ.get("UMM_CONSOLE_SHOT") else {"width": 1280, "height": 800}
-
-pytestmark = pytest.mark.skipif(not Path(CHROMIUM).exists(), reason=f"{CHROMIUM} not installed (Debian package "
-                                "chromium; .ci/run installs it)")
+pytestmark = NEEDS_CHROMIUM
 
 
 # --------------------------------------------------------------------------------------------- fixtures
-@pytest.fixture(scope="module")
-def console(tmp_path_factory: pytest.TempPathFactory):
-    srv = LiveServer(tmp_path_factory.mktemp("console") / "data", "--console-port", str(free_port()))
-    srv.start()
-    srv.console_url = httpx.get(f"{srv.api}/status").json()["console_url"]
-    assert srv.console_url and srv.console_url.startswith("http://127.0.0.1:")
-    try:
-        yield srv
-    finally:
-        srv.terminate()
-
-
-@pytest.fixture(scope="module")
-def browser():
-    with sync_api.sync_playwright() as p:
-        b = p.chromium.launch(executable_path=CHROMIUM, args=FLAGS, headless=True)
-        try:
-            yield b
-        finally:
-            b.close()
-
-
-@pytest.fixture(scope="module")
-def artifacts(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return tmp_path_factory.mktemp("artifacts")
-
-
-def _save(png: bytes, name: str, artifacts: Path) -> Path:
-    path = artifacts / name
-    path.write_bytes(png)
-    if os.environ.get("UMM_ARTIFACTS"):
-        keep = REPO / "test-artifacts"
-        keep.mkdir(exist_ok=True)
-        shutil.copy(path, keep / name)
-    return path
-
-
-#: The client's "software WebGL rendering detected" notice, kept off the screenshots.
-NOTICE_OFF = "#webgl-software-rendering { display: none !important; }"
-_HIDE_3D = """(hide) => {
-    let s = document.getElementById('umm-hide-3d');
-    if (!s) {
-        s = document.createElement('style');
-        s.id = 'umm-hide-3d';
-        s.textContent = 'canvas:not(.uplot canvas) { width: 2px !important; height: 2px !important; }';
-        document.head.appendChild(s);
-    }
-    s.disabled = !hide;
-}"""
-
-
-def _open(browser, url: str, render: bool = True):
-    """A fresh browser context (no shared storage) on the console, once its per-browser controls are there."""
-    ctx = browser.new_context(viewport=VIEWPORT)
-    page = ctx.new_page()
-    page.set_default_timeout(WAIT_MS)
-    page.goto(url)
-    page.add_style_tag(content=NOTICE_OFF)
-    page.get_by_role("button", name="Take control", exact=True).wait_for()
-    if not render:
-        page.evaluate(_HIDE_3D, True)
-    return ctx, page
-
-
-def shoot(page, name: str, artifacts: Path) -> bytes:
-    """A screenshot with the 3D view shown (if the test hid it), saved as an artifact."""
-    hidden = page.evaluate("() => { const s = document.getElementById('umm-hide-3d'); return !!s && !s.disabled; }")
-    if hidden:
-        page.evaluate(_HIDE_3D, False)
-        time.sleep(1.5)
-    png = page.screenshot()
-    _save(png, name, artifacts)
-    if hidden:
-        page.evaluate(_HIDE_3D, True)
-    return png
-
-
-def _no_lease(console: LiveServer) -> None:
-    """Wait (bounded) until no one holds the control lease (a closed browser releases it)."""
-    for _ in range(100):
-        if httpx.get(f"{console.api}/lease").json()["lease"] is None:
-            return
-        time.sleep(0.05)
-    raise AssertionError(f"the lease is still held: {httpx.get(f'{console.api}/lease').json()}")
-
-
-@pytest.fixture
-def page(browser, console, request, artifacts):
-    _no_lease(console)
-    before = httpx.get(f"{console.api}/status").json()["loop"]
-    ctx, page = _open(browser, console.console_url, render=getattr(request, "param", False))
-    try:
-        yield page
-    finally:
-        ctx.close()
-        _no_lease(console)
-        after = httpx.get(f"{console.api}/status").json()["loop"]  # loop health beside a software-GL browser
-        with (artifacts / "loop-misses.txt").open("a") as f:
-            f.write(f"{request.node.name}: {after['deadline_misses'] - before['deadline_misses']} deadline misses "
-                    f"in {after['ticks'] - before['ticks']} ticks\n")
-        if os.environ.get("UMM_ARTIFACTS"):
-            (REPO / "test-artifacts").mkdir(exist_ok=True)
-            shutil.copy(artifacts / "loop-misses.txt", REPO / "test-artifacts" / "loop-misses.txt")
-
-
-def field(page, label: str):
-    """The input next to a viser label (its text inputs carry no id for the label's `for`)."""
-    lab = page.locator("label").filter(has_text=re.compile(rf"^{re.escape(label)}$"))
-    return lab.locator("xpath=ancestor::div[.//input][1]//input").first
-
-
-def button(page, name: str):
-    return page.get_by_role("button", name=name, exact=True)
-
-
-def take_control(page, console: LiveServer, name: str) -> None:
-    field(page, "token").fill(console.token)
-    field(page, "your name").fill(name)
-    button(page, "Take control").click()
-    sync_api.expect(button(page, "Go")).to_be_enabled()
-
-
-def release(page) -> None:
-    page.get_by_role("tab", name="Operate").click()
-    button(page, "Release control").click()
-    sync_api.expect(button(page, "Go")).to_be_disabled()
-
-
-def _pixels(png: bytes) -> np.ndarray:
-    import matplotlib.image
-
-    return (matplotlib.image.imread(io.BytesIO(png), format="png")[..., :3] * 255).astype(np.uint8)
-
-
-def assert_not_blank(png: bytes, what: str, min_colours: int, min_std: float) -> None:
-    rgb = _pixels(png)
-    colours = len(np.unique(rgb.reshape(-1, 3), axis=0))
-    std = float(rgb.std())
-    assert colours >= min_colours and std >= min_std, f"{what} looks blank: {colours} colours, std {std:.1f}"
-
-
-def canvas_centre(page) -> dict:
-    """The middle half of the largest canvas (the 3D view), clear of the docked panels and notices."""
-    box = page.evaluate("""() => {
-        let best = null;
-        for (const c of document.querySelectorAll('canvas')) {
-            const r = c.getBoundingClientRect();
-            if (!best || r.width * r.height > best.width * best.height) best = r;
-        }
-        return best && {x: best.x, y: best.y, width: best.width, height: best.height};
-    }""")
-    assert box and box["width"] > 300 and box["height"] > 300, f"no 3D canvas: {box}"
-    return {"x": box["x"] + box["width"] / 4, "y": box["y"] + box["height"] / 4, "width": box["width"] / 2,
-            "height": box["height"] / 2}
-
-
-def _state(console: LiveServer) -> dict:
-    return httpx.get(f"{console.api}/state").json()
-
-
+# console, browser, artifacts, page and the helpers: tests/web/conftest.py
 @pytest.fixture(scope="module")
 def hidden_friction_csv(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A 10 s synthetic record whose pendulum joints carry 0.01 N m of Coulomb friction the model lacks."""
