@@ -182,13 +182,16 @@ class Bridge:
         self.seq = 0
         self._rng = random.Random(cfg.seed + 1)
         self.started = time.time()
+        # Zenoh's runtime threads and the Python thread that runs our callbacks (zenoh-python's pyo3 closure
+        # thread, made at declare_subscriber) inherit SCHED_FIFO: a normal-priority callback thread holding the
+        # GIL, preempted by some busy process, stalled this loop for 80-200 ms (priority inversion).
         with realtime_threads():
             self.session = zenoh.open(zenoh_config(cfg.connect, cfg.listen, cfg.lease_ms))
-        self.pub = realtime_publisher(self.session, P.key_sensors(self.robot))
-        self.pub_truth = realtime_publisher(self.session, P.key_truth(self.robot)) if cfg.truth else None
-        self.pub_status = self.session.declare_publisher(P.key_status(self.robot))
-        self.sub = self.session.declare_subscriber(P.key_commands(self.robot), self._on_command)
-        self.token = self.session.liveliness().declare_token(P.key_alive(self.robot, "bridge"))
+            self.pub = realtime_publisher(self.session, P.key_sensors(self.robot))
+            self.pub_truth = realtime_publisher(self.session, P.key_truth(self.robot)) if cfg.truth else None
+            self.pub_status = self.session.declare_publisher(P.key_status(self.robot))
+            self.sub = self.session.declare_subscriber(P.key_commands(self.robot), self._on_command)
+            self.token = self.session.liveliness().declare_token(P.key_alive(self.robot, "bridge"))
         self._closed = False
 
     # ------------------------------------------------------------------------------------ commands

@@ -91,18 +91,21 @@ class ZenohRig:
         self._closed = False
         self.max_gap_s = 0.0  #: the longest time between two valid sensor frames, s (seq delta beside it)
         self.max_gap_seq = 0
+        self.max_gap_at: float | None = None  #: time.monotonic() when that gap ended
+        self._measuring = False  #: gaps count once the loop runs (start-up pauses before it are harmless)
         self.observed: P.CommandFrame | None = None  #: read-only: the newest command seen on the wire
         self.commands_seen = 0
+        # the callback threads too (zenoh-python makes one per declare_*): see hardware_bridge.bridge
         with realtime_threads():
             self.session = zenoh.open(zenoh_config(cfg.connect, cfg.listen, cfg.lease_ms))
-        self.pub = None if cfg.read_only else realtime_publisher(self.session, P.key_commands(self.robot))
-        self.sub = self.session.declare_subscriber(P.key_sensors(self.robot), self._on_sensors)
-        self.cmd_sub = (self.session.declare_subscriber(P.key_commands(self.robot), self._on_command)
-                        if cfg.read_only else None)
-        self.alive_sub = self.session.liveliness().declare_subscriber(P.key_alive(self.robot, "bridge"),
-                                                                      self._on_alive, history=True)
-        role_id = f"{self.epoch:08x}" + ("-ro" if cfg.read_only else "")
-        self.token = self.session.liveliness().declare_token(P.key_alive(self.robot, "engine", role_id))
+            self.pub = None if cfg.read_only else realtime_publisher(self.session, P.key_commands(self.robot))
+            self.sub = self.session.declare_subscriber(P.key_sensors(self.robot), self._on_sensors)
+            self.cmd_sub = (self.session.declare_subscriber(P.key_commands(self.robot), self._on_command)
+                            if cfg.read_only else None)
+            self.alive_sub = self.session.liveliness().declare_subscriber(P.key_alive(self.robot, "bridge"),
+                                                                          self._on_alive, history=True)
+            role_id = f"{self.epoch:08x}" + ("-ro" if cfg.read_only else "")
+            self.token = self.session.liveliness().declare_token(P.key_alive(self.robot, "engine", role_id))
 
     # ------------------------------------------------------------------------------------ Zenoh callbacks
     def _on_sensors(self, sample) -> None:
@@ -121,8 +124,9 @@ class ZenohRig:
                 self.counters.late += 1
             self.counters.accepted += 1
             now = time.perf_counter()
-            if self._frame is not None and verdict != "restart" and now - self._rx > self.max_gap_s:
+            if self._measuring and verdict != "restart" and now - self._rx > self.max_gap_s:
                 self.max_gap_s, self.max_gap_seq = now - self._rx, f.seq - self._frame.seq
+                self.max_gap_at = time.monotonic()
             self._frame, self._fresh, self._rx = f, True, now
             self._cond.notify_all()
 
@@ -165,6 +169,7 @@ class ZenohRig:
         """The estimated state (12,) after correcting with the newest frame (a view: copy to keep)."""
         now = time.perf_counter()
         with self._cond:
+            self._measuring = self._frame is not None
             frame = self._frame if self._fresh else None
             self._fresh = False
             rx = self._rx
@@ -236,7 +241,8 @@ class ZenohRig:
                 "liveliness": self._alive, "last_frame_age_ms": age * 1e3 if math.isfinite(age) else None,
                 "sensor_frames": self.counters.as_dict(), "commands_sent": self.commands_sent,
                 "connections": self.connections, "read_only": self.cfg.read_only, "commands_seen": self.commands_seen,
-                "max_frame_gap": {"ms": self.max_gap_s * 1e3, "frames": self.max_gap_seq},
+                "max_frame_gap": {"ms": self.max_gap_s * 1e3, "frames": self.max_gap_seq,
+                                  "at_monotonic": self.max_gap_at},
                 "lost_at_monotonic": self.lost_at,
                 "estimator": {"bias": self.est.b.tolist(),
                               "innovation": self.est.innovation.tolist()}}

@@ -2,112 +2,10 @@
 
 from __future__ import annotations
 
-import os
-import secrets
-import shutil
-import signal
-import socket
-import subprocess
-import sys
-import time
 from pathlib import Path
 
-import httpx
 import pytest
-
-START_TIMEOUT_S = 60.0
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def umm_cmd() -> list[str]:
-    """The `umm` command of this interpreter's environment (as users run it)."""
-    exe = shutil.which("umm", path=str(Path(sys.executable).parent))
-    return [exe] if exe else [sys.executable, "-m", "umm_cli.main"]
-
-
-class _Process:
-    """A subprocess of ours that tests kill -9 or stop with SIGTERM."""
-
-    proc: subprocess.Popen | None = None
-
-    def kill9(self) -> float:
-        """kill -9; returns time.monotonic() of the kill."""
-        assert self.proc is not None
-        t = time.monotonic()
-        self.proc.send_signal(signal.SIGKILL)
-        self.proc.wait(10)
-        return t
-
-    def terminate(self, timeout: float = 15.0) -> float:
-        """SIGTERM and wait; returns how long the exit took, s (0 if it was not running)."""
-        if self.proc is None or self.proc.poll() is not None:
-            return 0.0
-        t0 = time.monotonic()
-        self.proc.send_signal(signal.SIGTERM)
-        try:
-            self.proc.wait(timeout)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            self.proc.wait(5)
-            raise
-        return time.monotonic() - t0
-
-
-class LiveServer(_Process):
-    """`umm serve` as users start it; `.url`, `.token`, `.headers`, `.data_dir`; restart() is a kill -9."""
-
-    def __init__(self, data_dir: Path, *extra: str, token: str | None = None) -> None:
-        self.data_dir = data_dir
-        self.extra = extra
-        self.token = token or secrets.token_urlsafe(16)
-        self.port = free_port()
-        self.url = f"http://127.0.0.1:{self.port}"
-        self.api = f"{self.url}/api/v1"
-        self.headers = {"Authorization": f"Bearer {self.token}"}
-        self.proc: subprocess.Popen | None = None
-        self.log = data_dir.parent / f"serve-{self.port}.log"
-
-    def start(self) -> None:
-        env = {**os.environ, "UMM_TOKEN": self.token}
-        log = self.log.open("ab")
-        self.proc = subprocess.Popen([*umm_cmd(), "serve", "--host", "127.0.0.1", "--port", str(self.port),
-                                      "--data-dir", str(self.data_dir), *self.extra],
-                                     stdout=log, stderr=subprocess.STDOUT, env=env)
-        deadline = time.monotonic() + START_TIMEOUT_S
-        while time.monotonic() < deadline:
-            if self.proc.poll() is not None:
-                raise RuntimeError(f"umm serve exited with {self.proc.returncode}: {self.log.read_text()[-3000:]}")
-            try:
-                if httpx.get(f"{self.api}/status", timeout=1.0).status_code == 200:
-                    return
-            except httpx.HTTPError:
-                pass
-            time.sleep(0.1)
-        raise RuntimeError(f"umm serve did not answer within {START_TIMEOUT_S} s: {self.log.read_text()[-3000:]}")
-
-    def restart(self) -> None:
-        """kill -9, then start again on the same port and data dir."""
-        self.kill9()
-        self.start()
-
-    def status(self) -> dict:
-        return httpx.get(f"{self.api}/status", timeout=5).json()
-
-    def wait_status(self, pred, timeout: float, what: str) -> dict:
-        """Poll GET /status until `pred(status)`; AssertionError naming `what` and the last status after `timeout` s."""
-        deadline = time.monotonic() + timeout
-        st = None
-        while time.monotonic() < deadline:
-            st = self.status()
-            if pred(st):
-                return st
-            time.sleep(0.1)
-        raise AssertionError(f"{what}: not within {timeout} s; status {st}")
+from procs import LiveServer
 
 
 @pytest.fixture
@@ -131,20 +29,3 @@ def shared_server(tmp_path_factory: pytest.TempPathFactory):
     finally:
         if srv.proc.poll() is None:
             srv.terminate()
-
-
-class BridgeProc(_Process):
-    """`umm bridge --robot ROBOT --listen tcp/127.0.0.1:PORT [extra]` as a subprocess."""
-
-    def __init__(self, robot: str, port: int, log: Path, *extra: str) -> None:
-        self.robot, self.port, self.log, self.extra = robot, port, log, extra
-        self.endpoint = f"tcp/127.0.0.1:{port}"
-        self.proc: subprocess.Popen | None = None
-
-    def start(self, *extra: str) -> BridgeProc:
-        args = extra or self.extra
-        with self.log.open("ab") as log:
-            self.proc = subprocess.Popen([*umm_cmd(), "bridge", "--robot", self.robot, "--listen", self.endpoint,
-                                          *args], stdout=log, stderr=subprocess.STDOUT)
-        return self
-

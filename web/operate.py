@@ -254,6 +254,7 @@ class OperatePanel:
     def _check(self) -> str:
         changes = self._changes()
         self._checked = None
+        self.check_note.content = f"*Checking {', '.join(changes)} at every slider position (a design each)…*"
         try:
             report = self.svc.tune(changes, dry_run=True)
         except ServiceError as exc:

@@ -11,7 +11,7 @@ import time
 from pathlib import Path
 
 import pytest
-from conftest import BridgeProc, LiveServer, free_port
+from procs import BridgeProc, LiveServer, free_port
 
 REPO = Path(__file__).resolve().parents[2]
 # the package is importable from the repository root whatever the install (pyproject lists hardware_bridge*)

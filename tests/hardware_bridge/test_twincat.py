@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 
 pyads = pytest.importorskip("pyads")
-from conftest import free_port  # noqa: E402
+from procs import free_port  # noqa: E402
 from pyads import constants as C  # noqa: E402
 from pyads.testserver import AdsTestServer, AdvancedHandler, PLCVariable  # noqa: E402
 from pyads.testserver.handler import AmsResponseData  # noqa: E402

@@ -14,7 +14,7 @@ import time
 import httpx
 import pytest
 from bridge_procs import Watcher, zenoh_pair_of
-from conftest import LiveServer
+from procs import LiveServer
 
 #: In the default suite; `pytest -m two_process` selects just these (~1 min).
 pytestmark = pytest.mark.two_process

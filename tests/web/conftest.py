@@ -1,95 +1,15 @@
-"""The browser tests' shared fixtures and helpers: a real `umm serve --console-port P`, Debian's headless
-Chromium (/usr/bin/chromium, never a downloaded browser) driven by Playwright, and the console's controls.
-
-Software GL (SwiftShader) on a small CI machine renders the 3D view at ~10 frames/s, which slows every
-Playwright action in the page (two such pages slow it to a crawl); tests about the controls therefore shrink
-the 3D canvas to 2 px (CSS, `_HIDE_3D`; the console itself is unchanged) and restore it for their screenshots
-(`shoot`). Screenshots go to a per-run artifacts dir, and to test-artifacts/ in the repository when
-UMM_ARTIFACTS is set (CI keeps them).
-
-A conftest.py outside a package is imported as the module `conftest`, so from here on `from conftest import
-...` in a test module finds this file rather than tests/conftest.py: this one therefore re-exports
-tests/conftest.py's names (`LiveServer`, `free_port`, `umm_cmd`, `BridgeProc`, and any added later).
-"""
+"""The browser tests' fixtures: one console server per module, one Chromium per module, a fresh page per test
+(the helpers are in console_driver.py)."""
 
 from __future__ import annotations
 
-import importlib.util
-import io
 import os
-import re
 import shutil
-import sys
-import time
 from pathlib import Path
 
 import httpx
-import numpy as np
 import pytest
-
-
-def _load_root_conftest():
-    """tests/conftest.py as a module of its own name (pytest already loaded it as `conftest`, then let this file
-    take that name); its fixtures stay pytest's registered ones, this copy only lends its classes and helpers."""
-    name = "umm_tests_root_conftest"
-    if name not in sys.modules:
-        spec = importlib.util.spec_from_file_location(name, Path(__file__).resolve().parents[1] / "conftest.py")
-        assert spec is not None and spec.loader is not None
-        mod = importlib.util.module_from_spec(spec)
-        sys.modules[name] = mod
-        spec.loader.exec_module(mod)
-    return sys.modules[name]
-
-
-_root = _load_root_conftest()
-LiveServer = _root.LiveServer
-free_port = _root.free_port
-umm_cmd = _root.umm_cmd
-BridgeProc = _root.BridgeProc
-
-
-def __getattr__(name: str):  # `from conftest import X` for whatever else tests/conftest.py defines
-    if name.startswith(("_", "pytest", "collect_")):  # never lend pytest's own conftest names
-        raise AttributeError(name)
-    try:
-        return getattr(_root, name)
-    except AttributeError:
-        raise AttributeError(f"module 'conftest' (tests/web/conftest.py) has no attribute {name!r}") from None
-
-
-CHROMIUM = "/usr/bin/chromium"
-FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
-         "--disable-component-update", "--no-first-run"]
-REPO = Path(__file__).resolve().parents[2]
-WAIT_MS = 30_000
-#: With UMM_CONSOLE_SHOT (making the README's screenshot) a larger window.
-VIEWPORT = {"width": 1600, "height": 1000} if os.environ.get("UMM_CONSOLE_SHOT") else {"width": 1280, "height": 800}
-#: For the browser test modules: `pytestmark = NEEDS_CHROMIUM`.
-NEEDS_CHROMIUM = pytest.mark.skipif(not Path(CHROMIUM).exists(), reason=f"{CHROMIUM} not installed (Debian "
-                                    "package chromium; .ci/run installs it)")
-
-
-def sync_api():
-    """playwright.sync_api (the tests skip without it; the non-browser tests here do not need it)."""
-    return pytest.importorskip("playwright.sync_api")
-
-
-def expect(*args, **kwargs):
-    return sync_api().expect(*args, **kwargs)
-
-
-# --------------------------------------------------------------------------------------------- fixtures
-def start_console(data_dir: Path, *extra: str) -> LiveServer:
-    """A started `umm serve --console-port <free> [extra]` with `.console_url`."""
-    srv = LiveServer(data_dir, "--console-port", str(free_port()), *extra)
-    srv.start()
-    try:
-        srv.console_url = httpx.get(f"{srv.api}/status").json()["console_url"]
-        assert srv.console_url and srv.console_url.startswith("http://127.0.0.1:"), srv.console_url
-    except BaseException:
-        srv.terminate()
-        raise
-    return srv
+from console_driver import CHROMIUM, FLAGS, REPO, no_lease, open_page, start_console, sync_api
 
 
 @pytest.fixture(scope="module")
@@ -116,75 +36,16 @@ def artifacts(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return tmp_path_factory.mktemp("artifacts")
 
 
-def _save(png: bytes, name: str, artifacts: Path) -> Path:
-    path = artifacts / name
-    path.write_bytes(png)
-    if os.environ.get("UMM_ARTIFACTS"):
-        keep = REPO / "test-artifacts"
-        keep.mkdir(exist_ok=True)
-        shutil.copy(path, keep / name)
-    return path
-
-
-#: The client's "software WebGL rendering detected" notice, kept off the screenshots.
-NOTICE_OFF = "#webgl-software-rendering { display: none !important; }"
-_HIDE_3D = """(hide) => {
-    let s = document.getElementById('umm-hide-3d');
-    if (!s) {
-        s = document.createElement('style');
-        s.id = 'umm-hide-3d';
-        s.textContent = 'canvas:not(.uplot canvas) { width: 2px !important; height: 2px !important; }';
-        document.head.appendChild(s);
-    }
-    s.disabled = !hide;
-}"""
-
-
-def _open(browser, url: str, render: bool = True):
-    """A fresh browser context (no shared storage) on the console, once its per-browser controls are there."""
-    ctx = browser.new_context(viewport=VIEWPORT)
-    page = ctx.new_page()
-    page.set_default_timeout(WAIT_MS)
-    page.goto(url)
-    page.add_style_tag(content=NOTICE_OFF)
-    page.get_by_role("button", name="Take control", exact=True).wait_for()
-    if not render:
-        page.evaluate(_HIDE_3D, True)
-    return ctx, page
-
-
-def shoot(page, name: str, artifacts: Path) -> bytes:
-    """A screenshot with the 3D view shown (if the test hid it), saved as an artifact."""
-    hidden = page.evaluate("() => { const s = document.getElementById('umm-hide-3d'); return !!s && !s.disabled; }")
-    if hidden:
-        page.evaluate(_HIDE_3D, False)
-        time.sleep(1.5)
-    png = page.screenshot()
-    _save(png, name, artifacts)
-    if hidden:
-        page.evaluate(_HIDE_3D, True)
-    return png
-
-
-def _no_lease(console: LiveServer) -> None:
-    """Wait (bounded) until no one holds the control lease (a closed browser releases it)."""
-    for _ in range(100):
-        if httpx.get(f"{console.api}/lease").json()["lease"] is None:
-            return
-        time.sleep(0.05)
-    raise AssertionError(f"the lease is still held: {httpx.get(f'{console.api}/lease').json()}")
-
-
 @pytest.fixture
 def page(browser, console, request, artifacts):
-    _no_lease(console)
+    no_lease(console)
     before = httpx.get(f"{console.api}/status").json()["loop"]
-    ctx, page = _open(browser, console.console_url, render=getattr(request, "param", False))
+    ctx, page = open_page(browser, console.console_url, render=getattr(request, "param", False))
     try:
         yield page
     finally:
         ctx.close()
-        _no_lease(console)
+        no_lease(console)
         after = httpx.get(f"{console.api}/status").json()["loop"]  # loop health beside a software-GL browser
         with (artifacts / "loop-misses.txt").open("a") as f:
             f.write(f"{request.node.name}: {after['deadline_misses'] - before['deadline_misses']} deadline misses "
@@ -194,65 +55,3 @@ def page(browser, console, request, artifacts):
             shutil.copy(artifacts / "loop-misses.txt", REPO / "test-artifacts" / "loop-misses.txt")
 
 
-# --------------------------------------------------------------------------------------------- controls
-def field(page, label: str):
-    """The input next to a viser label (its text inputs carry no id for the label's `for`)."""
-    lab = page.locator("label").filter(has_text=re.compile(rf"^{re.escape(label)}$"))
-    return lab.locator("xpath=ancestor::div[.//input][1]//input").first
-
-
-def button(page, name: str):
-    return page.get_by_role("button", name=name, exact=True)
-
-
-def choose(page, label: str, option: str) -> None:
-    """Pick `option` in the viser dropdown `label` (a Mantine Select: open it, click the option)."""
-    field(page, label).click()
-    page.get_by_role("option", name=option, exact=True).click()
-    expect(field(page, label)).to_have_value(option)
-
-
-def take_control(page, console: LiveServer, name: str) -> None:
-    field(page, "token").fill(console.token)
-    field(page, "your name").fill(name)
-    button(page, "Take control").click()
-    expect(button(page, "Go")).to_be_enabled()
-
-
-def release(page) -> None:
-    page.get_by_role("tab", name="Operate").click()
-    button(page, "Release control").click()
-    expect(button(page, "Go")).to_be_disabled()
-
-
-# --------------------------------------------------------------------------------------------- pixels, REST
-def _pixels(png: bytes) -> np.ndarray:
-    import matplotlib.image
-
-    return (matplotlib.image.imread(io.BytesIO(png), format="png")[..., :3] * 255).astype(np.uint8)
-
-
-def assert_not_blank(png: bytes, what: str, min_colours: int, min_std: float) -> None:
-    rgb = _pixels(png)
-    colours = len(np.unique(rgb.reshape(-1, 3), axis=0))
-    std = float(rgb.std())
-    assert colours >= min_colours and std >= min_std, f"{what} looks blank: {colours} colours, std {std:.1f}"
-
-
-def canvas_centre(page) -> dict:
-    """The middle half of the largest canvas (the 3D view), clear of the docked panels and notices."""
-    box = page.evaluate("""() => {
-        let best = null;
-        for (const c of document.querySelectorAll('canvas')) {
-            const r = c.getBoundingClientRect();
-            if (!best || r.width * r.height > best.width * best.height) best = r;
-        }
-        return best && {x: best.x, y: best.y, width: best.width, height: best.height};
-    }""")
-    assert box and box["width"] > 300 and box["height"] > 300, f"no 3D canvas: {box}"
-    return {"x": box["x"] + box["width"] / 4, "y": box["y"] + box["height"] / 4, "width": box["width"] / 2,
-            "height": box["height"] / 2}
-
-
-def _state(console: LiveServer) -> dict:
-    return httpx.get(f"{console.api}/state").json()

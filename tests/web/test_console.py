@@ -25,22 +25,23 @@ from pathlib import Path
 
 import httpx
 import pytest
-from conftest import (
-    _HIDE_3D,
+from console_driver import (
+    HIDE_3D,
     NEEDS_CHROMIUM,
-    LiveServer,
-    _no_lease,
-    _open,
-    _save,
-    _state,
+    WAIT_MS,
     assert_not_blank,
     button,
     canvas_centre,
     field,
+    no_lease,
+    open_page,
     release,
+    rest_state,
+    save_png,
     shoot,
     take_control,
 )
+from procs import LiveServer
 
 sync_api = pytest.importorskip("playwright.sync_api")
 
@@ -70,12 +71,12 @@ def test_console_renders_the_rig_and_the_plots(page, console: LiveServer, artifa
     sync_api.expect(page.get_by_text("Control lease:")).to_be_visible()
     sync_api.expect(page.get_by_text(re.compile(r"free \(take it"))).to_be_visible()
     time.sleep(2.0)  # a few plot frames and rendered 3D frames
-    _save(page.screenshot(), "console-viewer.png", artifacts)
+    save_png(page.screenshot(), "console-viewer.png", artifacts)
     view = page.screenshot(clip=canvas_centre(page))
-    _save(view, "console-3d-centre.png", artifacts)
+    save_png(view, "console-3d-centre.png", artifacts)
     assert_not_blank(view, "the 3D canvas", min_colours=64, min_std=8.0)
     plot = page.locator(".uplot canvas").first.screenshot()
-    _save(plot, "console-plot.png", artifacts)
+    save_png(plot, "console-plot.png", artifacts)
     assert_not_blank(plot, "the first live plot", min_colours=8, min_std=4.0)
     front = httpx.get(f"{console.url}/").text  # the service's front page links the console
     assert console.console_url in front
@@ -120,7 +121,7 @@ def test_a_scripted_viewer_cannot_press_disabled_buttons(console: LiveServer) ->
     import viser
     import websockets
 
-    _no_lease(console)
+    no_lease(console)
     jobs_before = len(httpx.get(f"{console.api}/jobs").json())
     camera = msgspec.msgpack.encode({"type": "ViewerCameraMessage", "wxyz": [1.0, 0, 0, 0], "position": [1.0, 0.5, 1.5],
                                      "fov": 0.9, "near": 0.01, "far": 100.0, "image_height": 800, "image_width": 1280,
@@ -166,7 +167,7 @@ def test_pick_and_place_from_the_console_moves_the_slider(page, browser, console
                                                           artifacts: Path) -> None:
     httpx.post(f"{console.api}/stop", headers=console.headers)  # no lease held yet: the token suffices
     take_control(page, console, "alice")
-    viewer_ctx, viewer = _open(browser, console.console_url, render=False)  # a second browser: a viewer
+    viewer_ctx, viewer = open_page(browser, console.console_url, render=False)  # a second browser: a viewer
     try:
         sync_api.expect(viewer.get_by_text(re.compile(r"held by alice"))).to_be_visible()
         sync_api.expect(button(viewer, "Go")).to_be_disabled()
@@ -181,11 +182,11 @@ def test_pick_and_place_from_the_console_moves_the_slider(page, browser, console
     field(page, "targets p_s (m)").fill("0.25, -0.2")
     button(page, "Go").click()
     sync_api.expect(page.get_by_text(re.compile(r"Job job-\d+ queued: 2 move"))).to_be_visible()
-    page.evaluate(_HIDE_3D, False)  # show the 3D view for the mid-move screenshot
+    page.evaluate(HIDE_3D, False)  # show the 3D view for the mid-move screenshot
     shot, seen, reached = None, [], False
     deadline = time.monotonic() + 40.0
     while time.monotonic() < deadline:
-        p_s = _state(console)["p_s"]
+        p_s = rest_state(console)["p_s"]
         seen.append(p_s)
         reached = reached or p_s > 0.245
         if reached and shot is None and p_s < 0.1:
@@ -198,10 +199,10 @@ def test_pick_and_place_from_the_console_moves_the_slider(page, browser, console
     assert jobs[0]["name"] == "console (alice)"
     assert [m["target_ps"] for m in jobs[0]["moves"]] == [0.25, -0.2]
     assert shot is not None
-    _save(shot, "console-mid-move.png", artifacts)
+    save_png(shot, "console-mid-move.png", artifacts)
     if os.environ.get("UMM_CONSOLE_SHOT"):
         Path(os.environ["UMM_CONSOLE_SHOT"]).write_bytes(shot)
-    page.evaluate(_HIDE_3D, True)
+    page.evaluate(HIDE_3D, True)
     release(page)
     sync_api.expect(page.get_by_text(re.compile(r"free \(take it"))).to_be_visible()
     assert httpx.get(f"{console.api}/lease").json()["lease"] is None
@@ -211,16 +212,18 @@ def test_tuning_shows_the_spectral_radius_before_apply(page, console: LiveServer
     take_control(page, console, "tuner")
     field(page, "K_pi").fill("40, 20000")
     button(page, "Check stability").click()
-    sync_api.expect(page.get_by_text(re.compile(r"unstable at \d+ of 49")).first).to_be_visible()
+    # 49 designs in the service's design worker: seconds on a loaded 2-core machine, hence WAIT_MS
+    sync_api.expect(page.get_by_text(re.compile(r"unstable at \d+ of 49")).first).to_be_visible(timeout=WAIT_MS)
     sync_api.expect(page.get_by_text(re.compile(r"rho = 1\.2\d+")).first).to_be_visible()  # the modes shown
     sync_api.expect(button(page, "Apply")).to_be_disabled()
     field(page, "K_pi").fill("30, 50")
     button(page, "Check stability").click()
-    sync_api.expect(page.get_by_text(re.compile(r"max closed-loop spectral radius 0\.9\d+"))).to_be_visible()
+    sync_api.expect(page.get_by_text(re.compile(r"max closed-loop spectral radius 0\.9\d+"))).to_be_visible(
+        timeout=WAIT_MS)
     sync_api.expect(button(page, "Apply")).to_be_enabled()
     shoot(page, "console-tuning-checked.png", artifacts)
     button(page, "Apply").click()
-    sync_api.expect(page.get_by_text(re.compile(r"Applied K_pi"))).to_be_visible()
+    sync_api.expect(page.get_by_text(re.compile(r"Applied K_pi"))).to_be_visible(timeout=WAIT_MS)
     assert httpx.get(f"{console.api}/tuning").json()["values"]["K_pi"] == [30.0, 50.0]
     release(page)
 

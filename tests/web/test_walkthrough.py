@@ -22,23 +22,22 @@ from pathlib import Path
 import httpx
 import numpy as np
 import pytest
-from conftest import (
-    _HIDE_3D,
+from console_driver import (
+    HIDE_3D,
     NEEDS_CHROMIUM,
-    BridgeProc,
-    _open,
-    _save,
     assert_not_blank,
     button,
     canvas_centre,
     choose,
     field,
-    free_port,
+    open_page,
     release,
+    save_png,
     shoot,
     start_console,
     take_control,
 )
+from procs import BridgeProc, free_port
 
 sync_api = pytest.importorskip("playwright.sync_api")
 
@@ -127,17 +126,17 @@ def _run_job_from_console(page, srv, artifacts: Path, tag: str) -> tuple[dict, d
         time.sleep(0.05)
     else:
         raise AssertionError(f"{tag}: the reference did not reach {TARGETS[0]} m within {JOB_TIMEOUT_S} s")
-    page.evaluate(_HIDE_3D, False)
+    page.evaluate(HIDE_3D, False)
     page.get_by_text("Control lease:").scroll_into_view_if_needed()  # the status panel (job, controller) in view
     try:
         for k, at in enumerate((0.5, 2.0)):  # s after the reference's end (the 3D view takes ~1 s to come back)
             time.sleep(max(0.0, t_ref + at - time.monotonic()))
             png = page.screenshot()
-            _save(png, f"walkthrough-{tag}-settling-{k + 1}.png", artifacts)
+            save_png(png, f"walkthrough-{tag}-settling-{k + 1}.png", artifacts)
         assert_not_blank(page.screenshot(clip=canvas_centre(page)), f"the 3D view ({tag})", min_colours=64,
                          min_std=8.0)
     finally:
-        page.evaluate(_HIDE_3D, True)
+        page.evaluate(HIDE_3D, True)
     while time.monotonic() < deadline:
         job = httpx.get(f"{srv.api}/jobs/{job_id}", timeout=5).json()
         if job["status"] not in ("queued", "running"):
@@ -205,7 +204,7 @@ def test_the_bridge_alarm_is_visible_in_the_console(browser, tmp_path: Path, art
                             "--noise", "0")
         _wait_status(srv, lambda s: (s["bridge"] or {}).get("connected") and s["alarm"] is None, 30,
                      "the bridge connected")
-        ctx, page = _open(browser, srv.console_url, render=False)
+        ctx, page = open_page(browser, srv.console_url, render=False)
         connected = page.get_by_text(re.compile(r"Backend: zenoh, bridge rc connected"))
         alarm = page.get_by_text(re.compile(r"Alarm: "))
         sync_api.expect(connected).to_be_visible()
