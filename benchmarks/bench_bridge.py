@@ -6,7 +6,10 @@ The bridge times each cycle from publishing its sensor frame to receiving the co
 (umm/<robot>/status "rtt_us" over the last 10,000 cycles); the engine counts ticks whose command left more
 than 5 ms after its frame; the bridge counts cycles whose command was not in within its 6 ms wait.
 
-    .venv/bin/python benchmarks/bench_bridge.py [--cycles 10000]
+    .venv/bin/python benchmarks/bench_bridge.py [--cycles 10000] [--repeat 3] [--json]
+
+Prints the machine, each run and the median of the per-run figures. Not a test: nothing here asserts.
+Targets (issue 6): round trip p99 < 2 ms on loopback, deadline misses < 0.1 %.
 """
 
 from __future__ import annotations
@@ -35,16 +38,14 @@ def _port() -> int:
         return s.getsockname()[1]
 
 
-def main() -> int:
+def one_run(cycles: int) -> dict:
+    """Start bridge and engine, run jobs for `cycles` Ts, return the figures of that window."""
     import httpx
     import zenoh
 
     from hardware_bridge import protocol as P
     from hardware_bridge.bridge import zenoh_config
 
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--cycles", type=int, default=10_000)
-    args = ap.parse_args()
     umm = [str(Path(sys.executable).parent / "umm")]
     tmp = Path(tempfile.mkdtemp(prefix="bench-bridge-"))
     zport, hport, token = _port(), _port(), secrets.token_urlsafe(8)
@@ -74,12 +75,13 @@ def main() -> int:
             except (httpx.HTTPError, KeyError, TypeError, ValueError):
                 pass
             time.sleep(0.2)
+        time.sleep(1.2)  # two status frames after the engine came: the window starts connected
         with lock:
             start = dict(status)
         n0, late0 = start.get("rtt_us", {}).get("n", 0), start.get("late_commands", 0)
         s0 = httpx.get(f"{api}/status", timeout=2).json()["loop"]
         auth = {"Authorization": f"Bearer {token}"}
-        t_end = time.monotonic() + args.cycles * 0.01 + 1.0
+        t_end = time.monotonic() + cycles * 0.01 + 1.0
         targets = [0.2, -0.2]
         while time.monotonic() < t_end:
             st = httpx.get(f"{api}/status", timeout=2).json()
@@ -93,12 +95,12 @@ def main() -> int:
             end = dict(status)
         s1 = httpx.get(f"{api}/status", timeout=2).json()
         loop = s1["loop"]
-        cycles = end["seq"] - start.get("seq", 0)
+        n_cycles = end["seq"] - start["seq"]
         out = {
-            "cycles": cycles,
+            "cycles": n_cycles,
             "round_trip_us": end["rtt_us"],
             "rig_late_commands": end["late_commands"] - late0,
-            "rig_late_ratio": (end["late_commands"] - late0) / max(cycles, 1),
+            "rig_late_ratio": (end["late_commands"] - late0) / max(n_cycles, 1),
             "engine_ticks": loop["ticks"] - s0["ticks"],
             "engine_deadline_misses": loop["deadline_misses"] - s0["deadline_misses"],
             "engine_miss_ratio": (loop["deadline_misses"] - s0["deadline_misses"]) / max(loop["ticks"] - s0["ticks"],
@@ -108,7 +110,7 @@ def main() -> int:
             "round_trips_measured": end["rtt_us"]["n"] - n0 if end["rtt_us"]["n"] < 10_000 else 10_000,
             "scheduling": loop["scheduling"],
         }
-        print(json.dumps(out, indent=2))
+        return out
     finally:
         sub.undeclare()
         session.close()
@@ -119,6 +121,37 @@ def main() -> int:
                 p.wait(15)
             except subprocess.TimeoutExpired:
                 p.kill()
+
+
+def main() -> int:
+    import platform
+    import statistics
+
+    ap = argparse.ArgumentParser(description="Sensor-to-command round trip over Zenoh and the loop's deadline misses")
+    ap.add_argument("--cycles", type=int, default=10_000, help="cycles (Ts = 10 ms) per run (default 10000)")
+    ap.add_argument("--repeat", type=int, default=1, help="runs; medians are reported (default 1)")
+    ap.add_argument("--json", action="store_true", help="print one JSON document")
+    args = ap.parse_args()
+    machine = {"platform": platform.platform(), "cpus": os.cpu_count(), "python": platform.python_version(),
+               "loadavg_1m_at_start": round(os.getloadavg()[0], 2)}
+    runs = []
+    for i in range(args.repeat):
+        r = one_run(args.cycles)
+        runs.append(r)
+        if not args.json:
+            rt = r["round_trip_us"]
+            print(f"run {i + 1}: round trip p50 {rt['p50'] / 1e3:.2f} ms, p99 {rt['p99'] / 1e3:.2f} ms, max "
+                  f"{rt['max'] / 1e3:.1f} ms over {rt['n']} cycles; deadline misses {r['engine_deadline_misses']} of "
+                  f"{r['engine_ticks']} ticks; commands past the bridge's 6 ms wait {r['rig_late_commands']} of "
+                  f"{r['cycles']}; sensor frames lost {r['sensor_frames']['lost']}", flush=True)
+    med = {k: statistics.median(r["round_trip_us"][k] for r in runs) / 1e3 for k in ("p50", "p99", "max")}
+    med["miss_ratio"] = statistics.median(r["engine_miss_ratio"] for r in runs)
+    if args.json:
+        print(json.dumps({"machine": machine, "runs": runs, "median_ms": med}, indent=2))
+    else:
+        print(f"machine: {machine}")
+        print(f"median of {len(runs)}: round trip p50 {med['p50']:.2f} ms, p99 {med['p99']:.2f} ms (target < 2), "
+              f"max {med['max']:.1f} ms; deadline misses {100 * med['miss_ratio']:.3f} % (target < 0.1 %)")
     return 0
 
 
