@@ -28,34 +28,63 @@ def _ledger(args: argparse.Namespace, data: Path):
     return Ledger(Path(args.ledger) if args.ledger else default_ledger_path(data))
 
 
-def _model(args: argparse.Namespace, meas, data: Path):
-    """The LabModel of --model VERSION (default: base) for this measurement, and the version id."""
-    from umm_engine.catalog import ActiveEffect, LabModel
+def _model(args: argparse.Namespace, meas, data: Path, customs: tuple = ()):
+    """The LabModel of --model VERSION (default: base) for this measurement, and the version id.
+
+    customs: the user effects of --effects-module, which a version's effects may name.
+    """
+    from umm_engine.catalog import CATALOG, ActiveEffect, LabModel
 
     version_id = args.model or "base"
     if version_id == "base" and not args.ledger:
         return LabModel.for_measurement(meas), "base"
     version = _ledger(args, data).get(version_id)
-    effects = [ActiveEffect(e.name, dict(e.params)) for e in version.effects]
+    known = {c.name for c in customs}
+    missing = [e.name for e in version.effects if e.name not in CATALOG and e.name not in known]
+    if missing:
+        raise ValueError(f"model {version.id} uses user effect(s) {missing}: give the file defining them with "
+                         f"--effects-module FILE.py" + (f" (loaded: {sorted(known)})" if known else ""))
+    effects = [ActiveEffect.of(e.name, dict(e.params), customs) for e in version.effects]
     return LabModel.for_measurement(meas, effects=effects), version.id
 
 
-def _user_effects(args: argparse.Namespace) -> None:
-    """Import --effects-module files: their @custom_effect functions register themselves by name."""
+def _user_effects(args: argparse.Namespace) -> tuple:
+    """The user effects (`CustomEffect`s at module level) of the --effects-module files, in file order.
+
+    Each file is imported as its own module (nothing is registered anywhere); a name defined by two
+    different effects is refused, naming both files.
+    """
     import importlib.util
 
-    for i, path in enumerate(getattr(args, "effects_module", None) or []):
+    from umm_engine.catalog import CustomEffect
+
+    found: dict[str, tuple[CustomEffect, str]] = {}
+    paths = list(dict.fromkeys(getattr(args, "effects_module", None) or []))  # a file given twice: once
+    for i, path in enumerate(paths):
         spec = importlib.util.spec_from_file_location(f"umm_user_effects_{i}", path)
-        if spec is None or spec.loader is None or not Path(path).exists():
+        if spec is None or spec.loader is None or not Path(path).is_file():
             raise ValueError(f"--effects-module {path!r}: not a readable Python file")
-        spec.loader.exec_module(importlib.util.module_from_spec(spec))
+        module = importlib.util.module_from_spec(spec)
+        try:
+            spec.loader.exec_module(module)
+        except Exception as exc:  # the user's code: report it as an input error, not a traceback
+            raise ValueError(f"--effects-module {path!r}: importing it failed: {type(exc).__name__}: {exc}") from None
+        mine = [v for v in vars(module).values() if isinstance(v, CustomEffect)]
+        if not mine:
+            raise ValueError(f"--effects-module {path!r}: defines no effect (decorate a function with "
+                             "@custom_effect at module level)")
+        for eff in mine:
+            seen = found.get(eff.name)
+            if seen is not None and seen[0] is not eff:
+                where = f"both in {path!r}" if seen[1] == path else f"in {seen[1]!r} and in {path!r}"
+                raise ValueError(f"--effects-module: user effect {eff.name!r} is defined twice, {where}; "
+                                 "rename one")
+            found.setdefault(eff.name, (eff, path))
+    return tuple(eff for eff, _ in found.values())
 
 
-def _load(path: str, args: argparse.Namespace | None = None):
+def _load(path: str):
     from umm_engine.measurement import load_measurement
-
-    if args is not None:
-        _user_effects(args)
 
     try:
         return load_measurement(path)
@@ -68,8 +97,9 @@ def cmd_compare(args: argparse.Namespace) -> int:
     from umm_engine.replay import replay
 
     try:
-        meas = _load(args.data, args)
-        model, vid = _model(args, meas, Path(args.data))
+        customs = _user_effects(args)
+        meas = _load(args.data)
+        model, vid = _model(args, meas, Path(args.data), customs)
         rep = replay(meas, model, horizon=args.horizon)
     except ValueError as exc:
         return _fail(str(exc))
@@ -93,8 +123,9 @@ def cmd_diagnose(args: argparse.Namespace) -> int:
     from umm_engine.diagnose import diagnose
 
     try:
-        meas = _load(args.data, args)
-        model, vid = _model(args, meas, Path(args.data))
+        customs = _user_effects(args)
+        meas = _load(args.data)
+        model, vid = _model(args, meas, Path(args.data), customs)
     except ValueError as exc:
         return _fail(str(exc))
     with ThreadPoolExecutor(max_workers=args.workers) as pool:
@@ -128,10 +159,11 @@ def cmd_fit(args: argparse.Namespace) -> int:
 
     data = Path(args.data)
     try:
-        meas = _load(args.data, args)
-        model, vid = _model(args, meas, data)
+        customs = _user_effects(args)
+        meas = _load(args.data)
+        model, vid = _model(args, meas, data, customs)
         ledger = _ledger(args, data)
-        result = fit_effects(meas, model, args.effect, progress=_progress(args))
+        result = fit_effects(meas, model, args.effect, progress=_progress(args), customs=customs)
     except ValueError as exc:
         return _fail(str(exc))
     from umm_engine.diagnose import measurement_report
@@ -189,7 +221,8 @@ def cmd_synth(args: argparse.Namespace) -> int:
     from umm_engine.synth import parse_effect, sidecar, synthesize, to_csv
 
     try:
-        effects = [parse_effect(text) for text in args.effect]
+        customs = _user_effects(args)
+        effects = [parse_effect(text, customs) for text in args.effect]
         meas, _ = synthesize(effects, Excitation(duration=args.duration), seed=args.seed, slider_mode=args.slider)
     except ValueError as exc:
         return _fail(str(exc))
@@ -231,7 +264,8 @@ def add_parsers(sub) -> None:
     p = sub.add_parser("fit", help="fit effects and record a new model version in the ledger",
                        description="Fit the named effects on top of --model and record the result in the ledger.")
     common(p)
-    p.add_argument("--effect", action="append", required=True, help="catalog effect name (repeatable)")
+    p.add_argument("--effect", action="append", required=True,
+                   help="catalog effect name, or a user effect of --effects-module (repeatable)")
     p.set_defaults(func=cmd_fit)
 
     p = sub.add_parser("ledger", help="the model versions and how the error fell",
@@ -252,4 +286,6 @@ def add_parsers(sub) -> None:
                    help="kinematic: p_s imposed, as the rig's stepper (default); force: f_s recorded as the input")
     p.add_argument("--out", required=True, help="CSV path (the sidecar goes beside it)")
     p.add_argument("--json", action="store_true", help="print a JSON summary")
+    p.add_argument("--effects-module", action="append", metavar="FILE.py",
+                   help="Python file defining your own effects with @custom_effect (repeatable)")
     p.set_defaults(func=cmd_synth)

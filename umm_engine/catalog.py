@@ -46,6 +46,7 @@ compiled one, a few seconds for 30 s of data), and is fitted exactly like a cata
 
     import numpy as np
     from umm_engine.catalog import ActiveEffect, LabModel, ParamSpec, custom_effect
+    from umm_engine.fitting import fit_effects
 
     @custom_effect(params=[ParamSpec("k", "N m s^3/rad^3", 0.0, 10.0, off=0.0, typical=0.1)],
                    meaning="cubic damping in both pendulum joints",
@@ -56,17 +57,27 @@ compiled one, a few seconds for 30 s of data), and is fitted exactly like a cata
         f[4] = p["k"] * x[9] ** 3
         return f
 
-    model = LabModel(base, (ActiveEffect("pendulum_cubic_damping", {"k": 0.2}),))
-    # or: LabModel(base, (pendulum_cubic_damping.activate(k=0.2),))
+    model = LabModel(base, (pendulum_cubic_damping.activate(k=0.2),))
+    fit = fit_effects(meas, LabModel(base), [pendulum_cubic_damping])  # from its typical values
 
-The decorator registers the effect by name (`CUSTOM_EFFECTS`), so `lookup(name)` and `ActiveEffect(name)`
-find it like a catalog entry; a name already in the catalog is refused.
+    # or by name: pass the user effects that the names may refer to
+    users = (pendulum_cubic_damping,)
+    model = LabModel(base, (ActiveEffect.of("pendulum_cubic_damping", {"k": 0.2}, users),))
+    fit = fit_effects(meas, LabModel(base), ["pendulum_cubic_damping"], customs=users)
+
+The decorator only builds the `CustomEffect`: nothing is registered (the engine keeps no global state).
+Where an effect is given by name, the user effects it may refer to are passed in explicitly (``customs``,
+any iterable of `CustomEffect`): `lookup(name, customs)`, `ActiveEffect.of(name, values, customs)`,
+`umm_engine.synth.parse_effect(text, customs)`, `umm_engine.fitting.fit_effects(..., customs=...)`.
+`EffectSet` is such a collection, checked once (each name once; no user effect may take a catalog name,
+`CustomEffect` refuses that itself). An active user effect carries its `CustomEffect`
+(`ActiveEffect.custom`), so a `LabModel` needs nothing more. `diagnose` tries catalog effects only.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numba
@@ -310,6 +321,8 @@ class CustomEffect:
     def __post_init__(self) -> None:
         if not self.name.isidentifier():
             raise EffectError(f"custom effect name {self.name!r}: must be an identifier")
+        if self.name in CATALOG:
+            raise EffectError(f"custom effect {self.name!r}: the name is a catalog effect; choose another")
         if not callable(self.func):
             raise EffectError(f"custom effect {self.name!r}: func must be callable")
         params = tuple(p if isinstance(p, ParamSpec) else ParamSpec(*p) for p in self.params)
@@ -336,38 +349,85 @@ class CustomEffect:
         return ActiveEffect(self.name, values, custom=self)
 
 
-#: User effects registered by name (by `custom_effect` or `register`).
-CUSTOM_EFFECTS: dict[str, CustomEffect] = {}
+@dataclass(frozen=True)
+class EffectSet:
+    """An immutable collection of user effects, looked up by name alongside the catalog.
 
+    Built from any iterable of `CustomEffect` (an `EffectSet` too); refuses two effects with one name.
+    Functions that resolve effect names take ``customs`` (an iterable of `CustomEffect`) and build one.
+    """
 
-def register(effect: CustomEffect) -> CustomEffect:
-    """Make a user effect findable by name; refuses catalog names (re-registering a name replaces it)."""
-    if effect.name in CATALOG:
-        raise EffectError(f"custom effect {effect.name!r}: the name is a catalog effect; choose another")
-    CUSTOM_EFFECTS[effect.name] = effect
-    return effect
+    effects: tuple[CustomEffect, ...] = ()
+
+    def __post_init__(self) -> None:
+        effects = tuple(self.effects)
+        for e in effects:
+            if not isinstance(e, CustomEffect):
+                raise EffectError(f"user effects: {e!r} is not a CustomEffect (build it with @custom_effect)")
+        names = [e.name for e in effects]
+        dup = sorted({n for n in names if names.count(n) > 1})
+        if dup:
+            raise EffectError(f"user effect(s) {dup} given more than once; give each name once")
+        object.__setattr__(self, "effects", effects)
+
+    @classmethod
+    def of(cls, customs: Iterable[CustomEffect] = ()) -> EffectSet:
+        """`customs` as an EffectSet (returned as is when it already is one)."""
+        return customs if isinstance(customs, EffectSet) else cls(tuple(customs))
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        return tuple(e.name for e in self.effects)
+
+    def __iter__(self) -> Iterator[CustomEffect]:
+        return iter(self.effects)
+
+    def __len__(self) -> int:
+        return len(self.effects)
+
+    def __contains__(self, name: object) -> bool:
+        return any(e.name == name for e in self.effects)
+
+    def get(self, name: str) -> CustomEffect | None:
+        """The user effect called `name`, or None."""
+        for e in self.effects:
+            if e.name == name:
+                return e
+        return None
+
+    def lookup(self, name: str) -> EffectSpec:
+        """The spec of a catalog effect or of one of these user effects; EffectError listing both if unknown."""
+        if name in CATALOG:
+            return CATALOG[name]
+        custom = self.get(name)
+        if custom is not None:
+            return custom.spec
+        raise EffectError(f"effect {name!r}: unknown; catalog {list(CATALOG)}"
+                          + (f", user effects {list(self.names)}" if self.effects else ""))
+
+    def activate(self, name: str, values: Mapping[str, float] | None = None) -> ActiveEffect:
+        """The catalog or user effect `name` switched on with `values` (missing ones off)."""
+        if name not in CATALOG:
+            self.lookup(name)  # raises, naming the allowed effects
+        return ActiveEffect(name, {} if values is None else values, custom=self.get(name))
 
 
 def custom_effect(name: str | None = None, *, params: Sequence[ParamSpec | tuple] = (), meaning: str = "",
-                  signature: str = "", visible_in: Sequence[str] = SLIDER_MODES,
-                  register_it: bool = True) -> Callable[[Callable], CustomEffect]:
-    """Decorator turning ``f(t, x, u, params) -> F_eff`` into a registered `CustomEffect`."""
+                  signature: str = "", visible_in: Sequence[str] = SLIDER_MODES) -> Callable[[Callable], CustomEffect]:
+    """Decorator turning ``f(t, x, u, params) -> F_eff`` into a `CustomEffect` (named after f by default).
+
+    Nothing is registered: pass the effect (or `activate` it) where it is used.
+    """
 
     def wrap(func: Callable) -> CustomEffect:
-        eff = CustomEffect(name or func.__name__, func, tuple(params), meaning, signature, tuple(visible_in))
-        return register(eff) if register_it else eff
+        return CustomEffect(name or func.__name__, func, tuple(params), meaning, signature, tuple(visible_in))
 
     return wrap
 
 
-def lookup(name: str) -> EffectSpec:
-    """The spec of a catalog or registered user effect."""
-    if name in CATALOG:
-        return CATALOG[name]
-    if name in CUSTOM_EFFECTS:
-        return CUSTOM_EFFECTS[name].spec
-    raise EffectError(f"effect {name!r}: unknown; catalog {list(CATALOG)}"
-                      + (f", user effects {list(CUSTOM_EFFECTS)}" if CUSTOM_EFFECTS else ""))
+def lookup(name: str, customs: Iterable[CustomEffect] = ()) -> EffectSpec:
+    """The spec of a catalog effect or of one of the user effects `customs`."""
+    return EffectSet.of(customs).lookup(name)
 
 
 # --- active effects and the lab model -------------------------------------------------------------------
@@ -375,7 +435,12 @@ def lookup(name: str) -> EffectSpec:
 
 @dataclass(frozen=True)
 class ActiveEffect:
-    """An effect switched on with values (missing parameters take their off value; all are range-checked)."""
+    """An effect switched on with values (missing parameters take their off value; all are range-checked).
+
+    ``ActiveEffect(name, values)`` names a catalog effect; a user effect comes with its `CustomEffect`:
+    ``custom.activate(**values)``, ``ActiveEffect(name, values, custom=custom)`` or, by name from a set of
+    user effects, ``ActiveEffect.of(name, values, customs)``.
+    """
 
     name: str
     values: Mapping[str, float] = field(default_factory=dict)
@@ -387,14 +452,18 @@ class ActiveEffect:
             if custom.name != self.name:
                 raise EffectError(f"effect {self.name!r}: custom effect is named {custom.name!r}")
         elif self.name not in CATALOG:
-            if self.name not in CUSTOM_EFFECTS:
-                lookup(self.name)  # raises, naming the allowed effects
-            custom = CUSTOM_EFFECTS[self.name]
+            raise EffectError(f"effect {self.name!r}: unknown; catalog {list(CATALOG)} (a user effect comes with "
+                              "its CustomEffect: effect.activate(...) or ActiveEffect.of(name, values, customs))")
         spec = CATALOG[self.name] if custom is None else custom.spec
         if not isinstance(self.values, Mapping):
             raise EffectError(f"effect {self.name!r}: values must be a mapping of parameter -> number")
         object.__setattr__(self, "values", spec.validate(self.values))
-        object.__setattr__(self, "custom", custom)
+
+    @classmethod
+    def of(cls, name: str, values: Mapping[str, float] | None = None,
+           customs: Iterable[CustomEffect] = ()) -> ActiveEffect:
+        """Catalog or user effect `name` (one of `customs`) with `values`; EffectError listing both if unknown."""
+        return EffectSet.of(customs).activate(name, values)
 
     @property
     def spec(self) -> EffectSpec:
@@ -463,9 +532,19 @@ class LabModel:
             base = params_at(base, px, py)
         return cls(base, tuple(effects), coupling)
 
-    def with_effect(self, name: str | ActiveEffect, **values: float) -> LabModel:
-        """A copy with effect `name` set to `values` (replacing it if already active)."""
-        new = name if isinstance(name, ActiveEffect) else ActiveEffect(name, values)
+    def with_effect(self, name: str | ActiveEffect | CustomEffect, **values: float) -> LabModel:
+        """A copy with effect `name` set to `values` (replacing it if already active).
+
+        `name` is a catalog effect, a user effect already active in this model, a `CustomEffect` or an
+        `ActiveEffect` (then `values` are ignored).
+        """
+        if isinstance(name, ActiveEffect):
+            new = name
+        elif isinstance(name, CustomEffect):
+            new = name.activate(**values)
+        else:
+            active = self.effect(name)
+            new = ActiveEffect(name, values, custom=active.custom if active is not None else None)
         rest = tuple(e for e in self.effects if e.name != new.name)
         return LabModel(self.base, (*rest, new), self.coupling)
 

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from umm_engine.catalog import CATALOG, LabModel
+from umm_engine.catalog import CATALOG, EffectError, LabModel
 from umm_engine.compare import CompareReport, compare_signals
 from umm_engine.fitting import FitResult, channel_scales, effective_n, fit_effects, residual_vector
 from umm_engine.measurement import Measurement
@@ -186,10 +186,16 @@ def diagnose(meas: Measurement, base: LabModel | None = None, candidates: Sequen
              map_fn: Callable[[Callable, Iterable], Iterable] = map) -> Diagnosis:
     """Fit each candidate effect on top of `base` and say which one (if any) is missing.
 
-    map_fn lets a caller fit candidates in parallel (the engine itself starts no threads).
+    candidates: catalog effect names (default: the whole catalog). User effects are not candidates (fit
+    them with `fitting.fit_effects`); `base` may carry active ones. map_fn lets a caller fit candidates in
+    parallel (the engine itself starts no threads).
     """
     settings = settings or DiagnoseSettings()
     base = base or LabModel.for_measurement(meas)
+    unknown = [n for n in (candidates or ()) if n not in CATALOG]
+    if unknown:
+        raise EffectError(f"diagnose: candidate(s) {unknown} are not catalog effects; allowed {list(CATALOG)} "
+                          "(user effects are fitted with fit_effects, not diagnosed)")
     present = {e.name for e in base.effects}
     names = [n for n in (candidates or list(CATALOG)) if n not in present and CATALOG[n].visible(meas.slider_mode)]
     full = Replayer(meas)

@@ -9,13 +9,13 @@ N / N_eff because 100 Hz residuals are autocorrelated (N_eff: effective sample s
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 from scipy.optimize import least_squares
 
-from umm_engine.catalog import ActiveEffect, LabModel, lookup
+from umm_engine.catalog import ActiveEffect, CustomEffect, EffectSet, LabModel
 from umm_engine.measurement import Measurement
 from umm_engine.replay import Replayer
 
@@ -153,12 +153,15 @@ def _scan(start: np.ndarray, params: list, residual: Callable[[np.ndarray], np.n
     return best
 
 
-def fit_effects(meas: Measurement, base: LabModel, effects: Sequence[str | ActiveEffect],
+def fit_effects(meas: Measurement, base: LabModel, effects: Sequence[str | ActiveEffect | CustomEffect],
                 replayer: Replayer | None = None, max_nfev: int = 40,
                 progress: Callable[[str], None] | None = None, refit_existing: bool = True,
-                x0: np.ndarray | str = "fit") -> FitResult:
+                x0: np.ndarray | str = "fit", customs: Iterable[CustomEffect] = ()) -> FitResult:
     """Fit the parameters of `effects` (added to `base`, starting from their typical values) to `meas`.
 
+    effects: catalog or user effect names (a user effect's name must be among `customs`, or already active
+    in `base`), `CustomEffect`s (started at their typical values) or `ActiveEffect`s (started at their
+    values). customs: the user effects the names may refer to (nothing is looked up globally).
     refit_existing: also refine the effects `base` already has (from their current values), so an effect
     fitted earlier without the one now added loses the bias it had taken on. x0: the initial state
     ("fit": estimated for every trial model; an array: held, which halves the cost of each replay and
@@ -166,12 +169,18 @@ def fit_effects(meas: Measurement, base: LabModel, effects: Sequence[str | Activ
     """
     replayer = replayer or Replayer(meas)
     scales = channel_scales(meas)
+    users = EffectSet.of(customs)
     model = base
     for e in effects:
         if isinstance(e, ActiveEffect):
             model = model.with_effect(e)
+        elif isinstance(e, CustomEffect):
+            model = model.with_effect(e.activate(**e.spec.typical_values()))
         else:
-            model = model.with_effect(e, **lookup(e).typical_values())
+            active = model.effect(e)  # a user effect already in the model brings its CustomEffect
+            custom = active.custom if active is not None else users.get(e)
+            spec = custom.spec if custom is not None else users.lookup(e)  # unknown: raises, listing the allowed
+            model = model.with_effect(ActiveEffect(e, spec.typical_values(), custom=custom))
     free = model.free_parameters()
     fitted_names = {e if isinstance(e, str) else e.name for e in effects}
     if refit_existing:

@@ -10,13 +10,13 @@ driven by a pendulum torque, that a sensor channel picks up.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 from scipy.signal import cont2discrete, lfilter
 
-from umm_engine.catalog import ActiveEffect, LabModel
+from umm_engine.catalog import ActiveEffect, CustomEffect, EffectSet, LabModel
 from umm_engine.excitation import Excitation, generate
 from umm_engine.measurement import Measurement, measurement_from_arrays
 from umm_engine.params import Params, table1
@@ -53,15 +53,17 @@ class Noise:
     quantise: bool = True
 
 
-def parse_effect(text: str) -> ActiveEffect:
-    """'NAME:param=value,param=value' (or just 'NAME' for its typical values) -> ActiveEffect."""
-    from umm_engine.catalog import lookup
+def parse_effect(text: str, customs: Iterable[CustomEffect] = ()) -> ActiveEffect:
+    """'NAME:param=value,param=value' (or just 'NAME' for its typical values) -> ActiveEffect.
 
+    NAME is a catalog effect or one of the user effects `customs`.
+    """
+    users = EffectSet.of(customs)
     name, _, rest = text.partition(":")
-    spec = lookup(name.strip())
+    spec = users.lookup(name.strip())
     values: dict[str, float] = {}
     if not rest.strip():
-        return ActiveEffect(spec.name, spec.typical_values())
+        return users.activate(spec.name, spec.typical_values())
     for item in rest.split(","):
         key, eq, value = item.partition("=")
         if not eq:
@@ -70,7 +72,7 @@ def parse_effect(text: str) -> ActiveEffect:
             values[key.strip()] = float(value)
         except ValueError:
             raise ValueError(f"effect {name!r}: parameter {key.strip()!r} = {value!r} is not a number") from None
-    return ActiveEffect(spec.name, values)
+    return users.activate(spec.name, values)
 
 
 def synthesize(effects: Sequence[ActiveEffect] = (), excitation: Excitation | None = None, seed: int = 0,

@@ -83,3 +83,56 @@ def test_bad_model_version_names_the_existing_ones(tmp_path: Path) -> None:
     assert _umm("synth", "--duration", "5", "--out", str(data)).returncode == 0
     res = _umm("compare", str(data), "--model", "v9")
     assert res.returncode == 2 and "v9" in res.stderr and "base" in res.stderr, res.stderr
+
+
+USER_EFFECTS = '''
+import numpy as np
+from umm_engine.catalog import ParamSpec, custom_effect
+
+@custom_effect(params=[ParamSpec("k", "N m s^3/rad^3", 0.0, 10.0, off=0.0, typical=0.1)],
+               meaning="cubic damping in both pendulum joints")
+def pendulum_cubic_damping(t, x, u, p):
+    f = np.zeros(6)
+    f[3] = p["k"] * x[7] ** 3
+    f[4] = p["k"] * x[9] ** 3
+    return f
+'''
+
+
+def test_effects_module_user_effect_end_to_end(tmp_path: Path) -> None:
+    """--effects-module: a user effect is synthesised, fitted into the ledger and replayed from it."""
+    effects = tmp_path / "my_effects.py"
+    effects.write_text(USER_EFFECTS)
+    data = tmp_path / "rig.csv"
+    res = _umm("synth", "--effect", "pendulum_cubic_damping:k=0.5", "--duration", "5", "--seed", "3",
+               "--out", str(data), "--effects-module", str(effects))
+    assert res.returncode == 0, res.stderr
+
+    res = _umm("fit", str(data), "--effect", "pendulum_cubic_damping", "--json")  # not loaded: a clear error
+    assert res.returncode == 2 and "pendulum_cubic_damping" in res.stderr and "Traceback" not in res.stderr
+    res = _umm("fit", str(data), "--effect", "pendulum_cubic_damping", "--effects-module", str(effects), "--json")
+    assert res.returncode == 0, res.stderr
+    fit = json.loads(res.stdout)
+    assert fit["version"] == "v1" and fit["effects"] == ["pendulum_cubic_damping"]
+    assert abs(fit["params"]["pendulum_cubic_damping"]["k"] - 0.5) < 0.05
+    assert fit["nrmse_after"] < 0.1 * fit["nrmse_before"]
+
+    res = _umm("compare", str(data), "--model", "v1", "--effects-module", str(effects), "--json")
+    assert res.returncode == 0, res.stderr
+    assert json.loads(res.stdout)["mean_nrmse"] == pytest.approx(fit["nrmse_after"], rel=1e-6)
+    res = _umm("compare", str(data), "--model", "v1")
+    assert res.returncode == 2 and "pendulum_cubic_damping" in res.stderr and "--effects-module" in res.stderr
+
+    twin = tmp_path / "twin.py"
+    twin.write_text(USER_EFFECTS)
+    res = _umm("compare", str(data), "--effects-module", str(effects), "--effects-module", str(twin))
+    assert res.returncode == 2 and "'pendulum_cubic_damping' is defined twice" in res.stderr
+    assert str(effects) in res.stderr and str(twin) in res.stderr
+    empty = tmp_path / "empty.py"
+    empty.write_text("X = 1\n")
+    res = _umm("compare", str(data), "--effects-module", str(empty))
+    assert res.returncode == 2 and "defines no effect" in res.stderr, res.stderr
+    broken = tmp_path / "broken.py"
+    broken.write_text("from umm_engine.catalog import register\n")  # the removed registry API
+    res = _umm("compare", str(data), "--effects-module", str(broken))
+    assert res.returncode == 2 and "ImportError" in res.stderr and "Traceback" not in res.stderr, res.stderr

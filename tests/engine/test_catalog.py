@@ -246,36 +246,73 @@ def test_sensor_bias_adds_to_the_named_channels() -> None:
     assert model.bias() == {"p_mz": 1e-4, "theta_p2": -2e-3}
 
 
-def test_user_effect_is_declared_registered_and_checked() -> None:
+def test_user_effect_is_declared_passed_explicitly_and_checked() -> None:
     @custom_effect(params=[ParamSpec("k", "N m s^3/rad^3", 0.0, 10.0, 0.0, 0.1)], meaning="cubic joint damping")
     def test_cubic_joint_damping(t, x, u, p):
         f = np.zeros(6)
         f[3], f[4] = p["k"] * x[7] ** 3, p["k"] * x[9] ** 3
         return f
 
-    try:
-        assert isinstance(test_cubic_joint_damping, CustomEffect)
-        assert cat.lookup("test_cubic_joint_damping").kind == "custom"
-        e = ActiveEffect("test_cubic_joint_damping", {"k": 2.0})
-        assert e.custom is test_cubic_joint_damping
-        model = LabModel(table1(), (e, ActiveEffect("pendulum_coulomb_friction", {"torque": 0.01})))
-        assert not model.compiled
-        x = np.zeros(12)
-        x[7] = 0.5
-        f = model.generalized_force(0.0, x, np.zeros(3))
-        assert f[3] == pytest.approx(2.0 * 0.125 + 0.01 * math.tanh(50.0)) and f[4] == 0.0
-        with pytest.raises(EffectError, match=r"'test_cubic_joint_damping'.*'k' = 11.0"):
-            test_cubic_joint_damping.activate(k=11.0)
-        assert model.free_parameters()[0][1].name == "k"
-        np.testing.assert_allclose(model.with_vector([3.0, 0.02]).vector(), [3.0, 0.02])
-    finally:
-        cat.CUSTOM_EFFECTS.pop("test_cubic_joint_damping", None)
+    assert isinstance(test_cubic_joint_damping, CustomEffect)
+    assert not hasattr(cat, "register")  # no registry: the decorator only builds the effect
+    users = (test_cubic_joint_damping,)
+    assert cat.lookup("test_cubic_joint_damping", users).kind == "custom"
+    with pytest.raises(EffectError, match=r"unknown; catalog"):  # nothing was registered by the decorator
+        cat.lookup("test_cubic_joint_damping")
+    with pytest.raises(EffectError, match=r"unknown; catalog.*CustomEffect"):
+        ActiveEffect("test_cubic_joint_damping", {"k": 2.0})
+    e = ActiveEffect.of("test_cubic_joint_damping", {"k": 2.0}, users)
+    assert e.custom is test_cubic_joint_damping and e == test_cubic_joint_damping.activate(k=2.0)
+    model = LabModel(table1(), (e, ActiveEffect("pendulum_coulomb_friction", {"torque": 0.01})))
+    assert not model.compiled
+    x = np.zeros(12)
+    x[7] = 0.5
+    f = model.generalized_force(0.0, x, np.zeros(3))
+    assert f[3] == pytest.approx(2.0 * 0.125 + 0.01 * math.tanh(50.0)) and f[4] == 0.0
+    with pytest.raises(EffectError, match=r"'test_cubic_joint_damping'.*'k' = 11.0"):
+        test_cubic_joint_damping.activate(k=11.0)
+    assert model.free_parameters()[0][1].name == "k"
+    np.testing.assert_allclose(model.with_vector([3.0, 0.02]).vector(), [3.0, 0.02])
+    # an active user effect is found by name in its model, and a CustomEffect can be given directly
+    assert model.with_effect("test_cubic_joint_damping", k=4.0).effect("test_cubic_joint_damping").custom is e.custom
+    assert LabModel(table1()).with_effect(test_cubic_joint_damping, k=1.0).value("test_cubic_joint_damping", "k") == 1.0
 
     with pytest.raises(EffectError, match="catalog effect"):
         custom_effect("input_delay")(lambda t, x, u, p: np.zeros(6))
+    with pytest.raises(EffectError, match="catalog effect"):
+        CustomEffect("input_delay", lambda t, x, u, p: np.zeros(6), ())
     bad = CustomEffect("bad_shape", lambda t, x, u, p: np.zeros(3), ())
     with pytest.raises(EffectError, match=r"shape \(3,\)"):
         LabModel(table1(), (bad.activate(),)).generalized_force(0.0, np.zeros(12), np.zeros(3))
+
+
+def test_effect_sets_are_independent_values() -> None:
+    """Two sets with a user effect of the same name do not interfere: no state is kept between calls."""
+    from umm_engine.synth import parse_effect
+
+    def push(gain: float) -> CustomEffect:
+        return custom_effect("user_push", params=[ParamSpec("a", "N", 0.0, 10.0, 0.0, 1.0)],
+                             meaning=f"push x{gain}")(lambda t, x, u, p: np.full(6, gain * p["a"]))
+
+    one, two = cat.EffectSet([push(1.0)]), cat.EffectSet([push(2.0)])
+    assert one.names == two.names == ("user_push",) and "user_push" in one and len(two) == 1
+    assert one.get("user_push") is not two.get("user_push") and one.get("nope") is None
+    assert one.lookup("user_push").meaning == "push x1.0" and two.lookup("user_push").meaning == "push x2.0"
+    assert cat.EffectSet.of(one) is one and cat.EffectSet.of(list(one)) == one
+    for _ in range(2):  # alternate: whichever was used last must not win
+        for users, gain in ((one, 1.0), (two, 2.0), (list(one), 1.0)):
+            model = LabModel(table1(), (parse_effect("user_push:a=3", users),))
+            assert model.generalized_force(0.0, np.zeros(12), np.zeros(3))[0] == pytest.approx(3.0 * gain)
+            assert ActiveEffect.of("user_push", {}, users).custom is cat.EffectSet.of(users).get("user_push")
+    with pytest.raises(EffectError, match=r"unknown; catalog \[.*\], user effects \['user_push'\]"):
+        one.lookup("user_pull")
+    with pytest.raises(EffectError, match=r"unknown; catalog \[.*\], user effects \['user_push'\]"):
+        parse_effect("user_pull", two)
+    with pytest.raises(EffectError, match=r"\['user_push'\] given more than once"):
+        cat.EffectSet([*one, *two])
+    with pytest.raises(EffectError, match="not a CustomEffect"):
+        cat.EffectSet(["user_push"])
+    assert parse_effect("pendulum_coulomb_friction", one).custom is None  # catalog names still resolve
 
 
 def test_for_measurement_applies_load_and_position() -> None:

@@ -133,3 +133,25 @@ def test_shared_sample_b_hidden_friction_is_found() -> None:
     result = diagnose(meas)
     assert result.missing_effect == "pendulum_coulomb_friction", result.message
     assert abs(result.candidates[0].params["torque"] - 0.01) < 0.0025
+
+
+def test_user_effect_is_fitted_by_name_when_passed_in() -> None:
+    """A user effect is fitted like a catalog one; its name resolves only against the effects passed in."""
+    from umm_engine.catalog import EffectError, ParamSpec, custom_effect
+
+    @custom_effect(params=[ParamSpec("k", "N m s^3/rad^3", 0.0, 10.0, 0.0, 0.1)])
+    def joint_cubic_damping(t, x, u, p):
+        f = np.zeros(6)
+        f[3], f[4] = p["k"] * x[7] ** 3, p["k"] * x[9] ** 3
+        return f
+
+    meas, _ = synthesize([joint_cubic_damping.activate(k=0.5)], Excitation(duration=5.0), seed=3)
+    base = LabModel.for_measurement(meas)
+    with pytest.raises(EffectError, match="'joint_cubic_damping': unknown"):
+        fit_effects(meas, base, ["joint_cubic_damping"])
+    fit = fit_effects(meas, base, ["joint_cubic_damping"], customs=[joint_cubic_damping], max_nfev=10)
+    assert abs(fit.params["joint_cubic_damping"]["k"] - 0.5) < 0.05, fit.params
+    assert fit.nrmse_after < 0.1 * fit.nrmse_before
+    assert fit.model.effect("joint_cubic_damping").custom is joint_cubic_damping
+    with pytest.raises(EffectError, match=r"\['joint_cubic_damping'\] are not catalog effects"):
+        diagnose(meas, base, candidates=["joint_cubic_damping"])
