@@ -24,13 +24,7 @@ import json
 import multiprocessing as mp
 import os
 import platform
-import secrets
-import shutil
-import signal
-import socket
 import statistics
-import subprocess
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -38,66 +32,12 @@ from typing import Any
 
 import httpx
 import numpy as np
+from bench_service import Server
 
-REPO = Path(__file__).resolve().parents[1]
-START_TIMEOUT_S = 90.0
 TARGET_MISS_RATIO = 1e-3
 CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
                   "--disable-component-update", "--no-first-run"]
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-class Server:
-    """`umm serve` with its console in a subprocess, as users start it."""
-
-    def __init__(self, root: Path) -> None:
-        self.token = secrets.token_urlsafe(16)
-        self.port, self.console_port = _free_port(), _free_port()
-        self.api = f"http://127.0.0.1:{self.port}/api/v1"
-        self.headers = {"Authorization": f"Bearer {self.token}"}
-        self.data_dir = root / "data"
-        self.log = root / f"serve-{self.port}.log"
-        self.proc: subprocess.Popen | None = None
-
-    def start(self) -> None:
-        exe = shutil.which("umm", path=str(Path(sys.executable).parent))
-        cmd = [exe] if exe else [sys.executable, "-m", "umm_cli.main"]
-        path = os.pathsep.join(p for p in (str(REPO), os.environ.get("PYTHONPATH", "")) if p)
-        env = {**os.environ, "UMM_TOKEN": self.token, "PYTHONPATH": path}
-        with self.log.open("ab") as log:
-            self.proc = subprocess.Popen([*cmd, "serve", "--host", "127.0.0.1", "--port", str(self.port),
-                                          "--console-port", str(self.console_port), "--data-dir",
-                                          str(self.data_dir)], stdout=log, stderr=subprocess.STDOUT, env=env,
-                                         cwd=REPO)
-        deadline = time.monotonic() + START_TIMEOUT_S
-        while time.monotonic() < deadline:
-            if self.proc.poll() is not None:
-                raise RuntimeError(f"umm serve exited with {self.proc.returncode}: {self.log.read_text()[-3000:]}")
-            try:
-                r = httpx.get(f"{self.api}/status", timeout=1.0, trust_env=False)
-                if r.status_code == 200 and r.json().get("console_url"):
-                    self.console_url = r.json()["console_url"]
-                    return
-            except httpx.HTTPError:
-                pass
-            time.sleep(0.1)
-        raise RuntimeError(f"umm serve did not answer within {START_TIMEOUT_S} s: {self.log.read_text()[-3000:]}")
-
-    def stop(self) -> None:
-        if self.proc is None or self.proc.poll() is not None:
-            return
-        self.proc.send_signal(signal.SIGTERM)
-        try:
-            self.proc.wait(15.0)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            self.proc.wait(10.0)
 
 
 # --------------------------------------------------------------------------------------------- children
@@ -348,7 +288,7 @@ def main() -> None:
         parser.error("bounds: 0 < duration <= 600, 1 <= repeat <= 20, 1 <= clients <= 100, 0 <= browsers <= 4")
     host = machine()
     with tempfile.TemporaryDirectory(prefix="bench-console-") as tmp:
-        srv = Server(Path(tmp))
+        srv = Server(Path(tmp), console=True)
         try:
             srv.start()
             time.sleep(2.0)

@@ -54,11 +54,14 @@ def _free_port() -> int:
 
 
 class Server:
-    """`umm serve` in a subprocess, as users start it (the few lines of tests/conftest.py's LiveServer)."""
+    """`umm serve` in a subprocess, as users start it (the few lines of tests/procs.py's LiveServer); with
+    `console` its browser console on a free port too (`console_url` once it answers). Shared by the benchmarks."""
 
-    def __init__(self, root: Path) -> None:
+    def __init__(self, root: Path, console: bool = False) -> None:
         self.token = secrets.token_urlsafe(16)
         self.port = _free_port()
+        self.console_port = _free_port() if console else 0
+        self.console_url: str | None = None
         self.url = f"http://127.0.0.1:{self.port}"
         self.api = f"{self.url}/api/v1"
         self.headers = {"Authorization": f"Bearer {self.token}"}
@@ -72,14 +75,17 @@ class Server:
         env = {**os.environ, "UMM_TOKEN": self.token}
         with self.log.open("ab") as log:
             self.proc = subprocess.Popen([*cmd, "serve", "--host", "127.0.0.1", "--port", str(self.port),
-                                          "--data-dir", str(self.data_dir)], stdout=log, stderr=subprocess.STDOUT,
-                                         env=env, cwd=REPO)
+                                          "--console-port", str(self.console_port), "--data-dir",
+                                          str(self.data_dir)], stdout=log, stderr=subprocess.STDOUT, env=env,
+                                         cwd=REPO)
         deadline = time.monotonic() + START_TIMEOUT_S
         while time.monotonic() < deadline:
             if self.proc.poll() is not None:
                 raise RuntimeError(f"umm serve exited with {self.proc.returncode}: {self.log.read_text()[-3000:]}")
             try:
-                if httpx.get(f"{self.api}/status", timeout=1.0, trust_env=False).status_code == 200:
+                r = httpx.get(f"{self.api}/status", timeout=1.0, trust_env=False)
+                if r.status_code == 200 and (not self.console_port or r.json().get("console_url")):
+                    self.console_url = r.json().get("console_url")
                     return
             except httpx.HTTPError:
                 pass

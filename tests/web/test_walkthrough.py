@@ -60,21 +60,6 @@ def console(tmp_path: Path):
         srv.terminate()
 
 
-def _status(srv) -> dict:
-    return httpx.get(f"{srv.api}/status", timeout=5).json()
-
-
-def _wait_status(srv, pred, timeout: float, what: str) -> dict:
-    deadline = time.monotonic() + timeout
-    st = None
-    while time.monotonic() < deadline:
-        st = _status(srv)
-        if pred(st):
-            return st
-        time.sleep(0.1)
-    raise AssertionError(f"{what}: not within {timeout} s; status {st}")
-
-
 # --------------------------------------------------------------------------------------------- 1. walk-through
 def _read_run(srv, run_id: str) -> dict[str, np.ndarray]:
     text = httpx.get(f"{srv.api}/runs/{run_id}/data.csv", timeout=10).text
@@ -202,7 +187,7 @@ def test_the_bridge_alarm_is_visible_in_the_console(browser, tmp_path: Path, art
         bridge.start()
         srv = start_console(tmp_path / "data", "--backend", "zenoh", "--robot", "rc", "--connect", bridge.endpoint,
                             "--noise", "0")
-        _wait_status(srv, lambda s: (s["bridge"] or {}).get("connected") and s["alarm"] is None, 30,
+        srv.wait_status(lambda s: (s["bridge"] or {}).get("connected") and s["alarm"] is None, 30,
                      "the bridge connected")
         ctx, page = open_page(browser, srv.console_url, render=False)
         connected = page.get_by_text(re.compile(r"Backend: zenoh, bridge rc connected"))
@@ -217,7 +202,7 @@ def test_the_bridge_alarm_is_visible_in_the_console(browser, tmp_path: Path, art
         sync_api.expect(page.get_by_text(re.compile(r"Alarm: bridge rc lost: "))).to_be_visible(timeout=5_000)
         seen_after = time.monotonic() - t_kill
         shown = re.search(r"Alarm: (.*)", alarm.inner_text()).group(1).strip()
-        st = _status(srv)
+        st = srv.status()
         assert st["alarm"] == shown and st["alarm"].startswith("bridge rc lost"), (st["alarm"], shown)
         assert st["bridge"]["connected"] is False and st["bridge"]["alarm"] == st["alarm"], st["bridge"]
         sync_api.expect(page.get_by_text(re.compile(r"Backend: zenoh, bridge rc not connected"))).to_be_visible()
@@ -227,7 +212,7 @@ def test_the_bridge_alarm_is_visible_in_the_console(browser, tmp_path: Path, art
         bridge.start()
         sync_api.expect(alarm).to_have_count(0, timeout=30_000)
         sync_api.expect(connected).to_be_visible()
-        st = _status(srv)
+        st = srv.status()
         assert st["alarm"] is None and st["bridge"]["connected"] and st["bridge"]["connections"] >= 2, st["bridge"]
         shoot(page, "bridge-back.png", artifacts)
     finally:
