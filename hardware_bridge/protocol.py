@@ -45,6 +45,10 @@ SENSOR_RANGES = {
 COMMAND_RANGES = {"tau": (-10.0, 10.0), "v_s": (-1.0, 1.0)}  #: N m, m/s: beyond is garbage, not a command
 
 
+#: Where `umm bridge` listens and `umm serve --backend zenoh` connects when given no endpoint (loopback, one host).
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+
+
 def key_sensors(robot: str) -> str:
     return f"umm/{robot}/sensors"
 

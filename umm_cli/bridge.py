@@ -18,7 +18,8 @@ def add_parser(sub) -> None:
                     help="emulator (the model in real time, default) or twincat (ADS via pyads)")
     br.add_argument("--connect", action="append", default=[], help="Zenoh endpoint to connect to, e.g. "
                     "tcp/127.0.0.1:7447 (repeatable)")
-    br.add_argument("--listen", action="append", default=[], help="Zenoh endpoint to listen on (repeatable)")
+    br.add_argument("--listen", action="append", default=[], help="Zenoh endpoint to listen on (repeatable; "
+                    "with neither --listen nor --connect: tcp/127.0.0.1:7447)")
     br.add_argument("--effect", action="append", default=[], help="emulator: a hidden catalog effect "
                     "NAME[:param=value,...] (repeatable; see `umm diagnose`)")
     br.add_argument("--no-noise", action="store_true", help="emulator: sensor noise off (bias, quantisation stay)")
@@ -52,8 +53,11 @@ def cmd_bridge(args: argparse.Namespace) -> int:
     if args.backend == "twincat" and (args.truth or args.effect):
         print("umm bridge: error: --truth and --effect are emulator options (--backend emulator)", file=sys.stderr)
         return 2
+    from hardware_bridge.protocol import DEFAULT_ENDPOINT
+
+    listen = tuple(args.listen) or (() if args.connect else (DEFAULT_ENDPOINT,))
     cfg = BridgeConfig(robot=args.robot, backend=args.backend, connect=tuple(args.connect),
-                       listen=tuple(args.listen), drop_rate=args.drop_rate, truth=args.truth,
+                       listen=listen, drop_rate=args.drop_rate, truth=args.truth,
                        effects=tuple(args.effect), noise=not args.no_noise, seed=args.seed,
                        extra={"symbols": args.symbols, "ams_net_id": args.ams_net_id, "ams_port": args.ams_port,
                               "ip": args.ip})

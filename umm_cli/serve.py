@@ -17,8 +17,8 @@ def add_parser(sub) -> None:
     sv.add_argument("--port", type=int, default=8000, help="TCP port (default 8000)")
     sv.add_argument("--backend", default="sim", choices=("sim", "zenoh"), help="rig: sim (default) or zenoh")
     sv.add_argument("--robot", help="zenoh: the robot id the bridge serves (umm bridge --robot ID)")
-    sv.add_argument("--connect", action="append", default=[], help="zenoh: endpoint to connect to, e.g. "
-                    "tcp/127.0.0.1:7447 (repeatable)")
+    sv.add_argument("--connect", action="append", default=[], help="zenoh: endpoint to connect to (repeatable; "
+                    "with neither --connect nor --listen: tcp/127.0.0.1:7447, where `umm bridge` listens by default)")
     sv.add_argument("--listen", action="append", default=[], help="zenoh: endpoint to listen on (repeatable)")
     sv.add_argument("--read-only", action="store_true", help="zenoh: only watch the robot another engine drives "
                     "(estimate, record, show; jobs and commands refused)")
@@ -60,10 +60,15 @@ def cmd_serve(args: argparse.Namespace) -> int:
         print(f"umm serve: error: --noise {args.noise}: must be >= 0", file=sys.stderr)
         return 2
     sched = service_priority()  # before any thread starts: they all inherit it (server/loop.py says why)
+    connect = tuple(args.connect)
+    if args.backend == "zenoh" and not args.connect and not args.listen:
+        from hardware_bridge.protocol import DEFAULT_ENDPOINT
+
+        connect = (DEFAULT_ENDPOINT,)
     config = ServiceConfig(data_dir=Path(args.data_dir), host=args.host, port=args.port, backend=args.backend,
                            controller=args.controller, preset=args.preset, noise_scale=args.noise,
                            guard_reads=args.guard_reads, cors_origins=tuple(args.cors_origin),
-                           robot=args.robot, connect=tuple(args.connect), listen=tuple(args.listen),
+                           robot=args.robot, connect=connect, listen=tuple(args.listen),
                            read_only=args.read_only)
     try:
         app = create_app(config, console_port=args.console_port)
