@@ -9,7 +9,8 @@ One console thread drives everything: every 1/POSE_HZ s it reads the newest samp
 the plots and the end-effector trail from the last 10 s (250 points per series); every SLOW_EVERY-th frame
 it refreshes the status, renews leases and re-locks browsers whose lease went away. Each frame's updates
 go out as one batch (`server.atomic()`); viser drops superseded updates for a client that falls behind.
-The console's threads run below the loop's real-time priority and above everything else (web/priority.py).
+The console's threads run below the loop's real-time priority and above everything else
+(`server.loop.service_priority`: a preempted GIL holder would stall the loop).
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ import numpy as np
 import viser
 
 from server.lab import LabService
+from server.loop import service_priority
 from server.security import Security
 from server.service import Service
 from server.store import SIGNALS
@@ -32,7 +34,6 @@ from web.lab_tab import LabControls, LabTab
 from web.lease import OperatorSession
 from web.operate import OperatePanel
 from web.plots import DECIMATE, LivePlots
-from web.priority import boost
 from web.scene import RigScene
 
 POSE_HZ = 40.0
@@ -88,7 +89,8 @@ class Console:
             self.server = viser.ViserServer(host=self.host, port=self.requested_port, label="UMM Operator",
                                             verbose=False)
         self._build()
-        self.server.get_event_loop().call_soon_threadsafe(boost)  # viser's thread: it serialises every frame
+        # viser's thread serialises every frame: real-time too
+        self.server.get_event_loop().call_soon_threadsafe(service_priority)
         self.server.on_client_connect(self._connect)
         self.server.on_client_disconnect(self._disconnect)
         self._thread = threading.Thread(target=self._run, name="umm-console", daemon=True)
@@ -164,7 +166,7 @@ class Console:
 
     # ------------------------------------------------------------------------------------------ the thread
     def _run(self) -> None:
-        self.scheduling = boost()
+        self.scheduling = service_priority()
         ring = self.svc.loop.ring
         next_t = time.perf_counter()
         last_seq = -1

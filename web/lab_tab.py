@@ -20,9 +20,9 @@ import numpy as np
 import viser
 
 from server.lab import LabError, LabService
+from server.loop import service_priority
 from umm_engine.measurement import OUTPUT_CHANNELS
 from web.lease import Locked, OperatorSession
-from web.priority import boost
 
 #: Every channel a compare can return (p_s only for force-driven records).
 CHANNELS = (*OUTPUT_CHANNELS, "p_s")
@@ -113,7 +113,7 @@ class LabTab:
         self._ops.put(op)
 
     def _worker(self) -> None:
-        boost()  # it parses results and sets plot data while the loop runs (web/priority.py)
+        service_priority()  # it parses results and sets plot data while the loop runs (server/loop.py)
         while not self._stop.is_set():
             op = self._ops.get()
             if op is None:

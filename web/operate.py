@@ -23,7 +23,6 @@ from server.security import Security
 from server.service import Service, ServiceError
 from umm_engine.presets import CONTROLLER_NAMES, available
 from web.lease import Locked, OperatorSession, message
-from web.priority import boosted
 
 #: Every field any controller can tune (the running controller shows its own; the others are hidden).
 TUNABLE = ("Q", "R", "P", "Np", "Nc", "K_fbi", "K_pi", "u_max", "Qz")
@@ -99,6 +98,11 @@ class OperatePanel:
                 self.take = gui.add_button("Take control", icon=viser.Icon.LOCK_OPEN)
                 self.release = gui.add_button("Release control", icon=viser.Icon.LOCK, disabled=True)
                 self.lock_note = gui.add_markdown("*Locked: viewing only. Enter the token and take control.*")
+                self.watch_only = bool(getattr(service.config, "read_only", False))
+                if self.watch_only:  # umm serve --read-only: another engine drives the robot
+                    self.take.disabled = True
+                    self.lock_note.content = (f"**Watching only:** this engine follows robot "
+                                              f"*{service.config.robot}*, driven by another engine; no control here.")
             with gui.add_folder("Pick and place", order=11):
                 self.targets = gui.add_text("targets p_s (m)", "0.2, -0.15", disabled=True,
                                             hint="one or more slider targets, comma-separated, within +-0.295 m")
@@ -151,6 +155,8 @@ class OperatePanel:
 
     # ------------------------------------------------------------------------------------------ lease
     def _take(self) -> None:
+        if self.watch_only:
+            return  # the button is disabled; a scripted client pressing it anyway gets nothing
         try:
             lease = self.session.take(self.token.value, self.holder.value)
         except HTTPException as exc:
@@ -169,12 +175,12 @@ class OperatePanel:
 
     def refresh_lock(self) -> None:
         """Enable the controls iff this browser holds the lease."""
-        holding = self.session.holding
+        holding = self.session.holding and not self.watch_only
         with self.client.atomic():
             for h in self.controls:
                 h.disabled = not holding
             self.apply.disabled = not holding or self._checked is None
-            self.take.disabled = holding
+            self.take.disabled = holding or self.watch_only
             self.token.disabled = holding
             self.holder.disabled = holding
             self.release.disabled = not holding
@@ -190,8 +196,7 @@ class OperatePanel:
         try:
             self.session.authorize()
             self._say(f"*{what}...*")
-            with boosted():  # never preempted while holding the GIL the loop waits for (web/priority.py)
-                self._say(action())
+            self._say(action())  # this thread runs SCHED_FIFO below the loop (server.loop.service_priority)
         except Locked as exc:
             self._say(f"**{what} refused:** {exc}")
             self.refresh_lock()

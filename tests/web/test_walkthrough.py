@@ -215,6 +215,22 @@ def test_the_bridge_alarm_is_visible_in_the_console(browser, tmp_path: Path, art
         st = srv.status()
         assert st["alarm"] is None and st["bridge"]["connected"] and st["bridge"]["connections"] >= 2, st["bridge"]
         shoot(page, "bridge-back.png", artifacts)
+        ctx.close()
+        ctx = None
+
+        # a read-only watcher of the same robot: its console shows the robot and offers no control
+        watcher = start_console(tmp_path / "watch", "--backend", "zenoh", "--robot", "rc", "--connect",
+                                bridge.endpoint, "--read-only")
+        try:
+            watcher.wait_status(lambda s: (s["bridge"] or {}).get("connected"), 30, "the watcher connected")
+            ctx, page = open_page(browser, watcher.console_url, render=False)
+            sync_api.expect(page.get_by_text(re.compile(r"Watching only:"))).to_be_visible()
+            sync_api.expect(page.get_by_text(re.compile(r"bridge rc connected, read-only"))).to_be_visible()
+            sync_api.expect(button(page, "Take control")).to_be_disabled()
+            sync_api.expect(button(page, "Go")).to_be_disabled()
+            shoot(page, "watcher.png", artifacts)
+        finally:
+            watcher.terminate()
     finally:
         if ctx is not None:
             ctx.close()
