@@ -142,6 +142,9 @@ class TwinCATSettings:
     symbols: str | Path | None = None  #: TOML symbol map; None: DEFAULT_SYMBOLS
     read_mode: str = "sum"  #: "sum": one ADS sum-read per cycle; "per_symbol": one read per symbol (fallback)
     timeout_ms: int = 200  #: ADS timeout of every call, ms
+    #: Read the ADS state every this many cycles (10: 100 ms): a PLC gone to STOP/CONFIG keeps answering reads
+    #: with frozen values, which must not pass for a live rig.
+    state_every: int = 10
 
     def __post_init__(self) -> None:
         if not isinstance(self.ams_net_id, str) or not _NET_ID.match(self.ams_net_id) or any(
@@ -153,6 +156,8 @@ class TwinCATSettings:
             raise ValueError(f"read_mode = {self.read_mode!r}: allowed {', '.join(READ_MODES)}")
         if not (isinstance(self.timeout_ms, int) and self.timeout_ms > 0):
             raise ValueError(f"timeout_ms = {self.timeout_ms!r}: need a positive integer")
+        if not (isinstance(self.state_every, int) and self.state_every > 0):
+            raise ValueError(f"state_every = {self.state_every!r}: need a positive integer (cycles)")
 
     @classmethod
     def from_extra(cls, extra: dict) -> TwinCATSettings:
@@ -175,14 +180,12 @@ class TwinCATBackend:
         self.where = f"PLC {settings.ams_net_id}:{settings.ams_port}"
         self._read = [s.symbol for s in (*self.map.sensors, *((self.map.t_rig,) if self.map.t_rig else ()))]
         self.safe, self._bits, self._beat, self._beat_mod = True, 0, 0, 2**15
-        self._closed, self._t0, self._symbols = False, time.monotonic(), {}
+        self._closed, self._t0, self._symbols, self._cycles = False, time.monotonic(), {}, 0
         self.conn = pyads.Connection(settings.ams_net_id, settings.ams_port, settings.ip)
         try:
             self._ads(self.conn.open, "opening the route")
             self._ads(self.conn.set_timeout, "setting the timeout", settings.timeout_ms)
-            state, _ = self._ads(self.conn.read_state, "reading the ADS state")
-            if state != pyads.ADSSTATE_RUN:
-                raise ADSLinkError(f"{self.where}: ADS state {state}, not RUN ({pyads.ADSSTATE_RUN}): start the PLC")
+            self._check_running("start the PLC")
             self._beat_mod = self._check_symbols()
             self.sample(0, 0)  # the cycle's read once: fills pyads' symbol cache, so cycles make one call
             self.apply(0.0, 0.0, 0.0, 0.0)
@@ -195,6 +198,11 @@ class TwinCATBackend:
             return fn(*args)
         except self._pyads.ADSError as exc:
             raise ADSLinkError(f"{self.where}: {what}: {exc}") from exc
+
+    def _check_running(self, advice: str) -> None:
+        state, _ = self._ads(self.conn.read_state, "reading the ADS state")
+        if state != self._pyads.ADSSTATE_RUN:
+            raise ADSLinkError(f"{self.where}: ADS state {state}, not RUN ({self._pyads.ADSSTATE_RUN}): {advice}")
 
     def _check_symbols(self) -> int:
         """Every mapped symbol exists with an allowed type; returns where the heartbeat counter wraps."""
@@ -219,7 +227,11 @@ class TwinCATBackend:
         return mod
 
     def sample(self, seq: int, epoch: int) -> SensorFrame:
-        """The sensors now (one ADS sum-read), in SI units; ADSLinkError when the read failed."""
+        """The sensors now (one ADS sum-read), in SI units; ADSLinkError when the read failed or, checked every
+        `state_every` cycles, the PLC has left RUN (its values would be frozen)."""
+        self._cycles += 1
+        if self._cycles % self.s.state_every == 0:
+            self._check_running("the PLC left RUN: its values are frozen")
         if self.s.read_mode == "sum":
             raw = self._ads(self.conn.read_list_by_name, "reading the sensors", self._read)
         else:

@@ -43,9 +43,17 @@ PLC_SI = {"theta_p1": 0.12, "theta_p2": -0.34, "p_s": 0.05, "acc_x": 0.1, "acc_y
 
 class PlcHandler(AdvancedHandler):
     """AdvancedHandler answering an unknown symbol name with ADS error 1808 (symbol not found), as TwinCAT does
-    (the stock handler raises KeyError in its thread and the client times out)."""
+    (the stock handler raises KeyError in its thread and the client times out), and reporting `ads_state`
+    (the stock one is always RUN) so a test can stop the PLC."""
+
+    ads_state = C.ADSSTATE_RUN
 
     def handle_request(self, request):
+        command = struct.unpack("<H", request.ams_header.command_id)[0]
+        if command == C.ADSCOMMAND_READSTATE and self.ads_state != C.ADSSTATE_RUN:
+            state = struct.pack("<H", struct.unpack("<H", request.ams_header.state_flags)[0] | 1)
+            return AmsResponseData(state, request.ams_header.error_code,
+                                   struct.pack("<IHH", 0, self.ads_state, 0))
         try:
             return super().handle_request(request)
         except KeyError:
@@ -239,6 +247,30 @@ def test_an_ads_failure_in_a_cycle_raises_ads_link_error_and_no_frame():
             b.apply(0.1, 0.1, 0.0, None)
     finally:
         b.close()
+
+
+def test_a_plc_that_leaves_run_is_noticed_within_state_every_cycles():
+    plc = Plc(default_variables())
+    b = TwinCATBackend(settings(plc, state_every=5))
+    try:
+        for k in range(7):
+            b.sample(k, 0)  # RUN: the state is read every 5th cycle and passes
+        plc.handler.ads_state = C.ADSSTATE_STOP  # values still readable, but frozen
+        with pytest.raises(ADSLinkError, match=r"ADS state 6, not RUN \(5\): the PLC left RUN"):
+            for k in range(7, 7 + 5):
+                b.sample(k, 0)
+    finally:
+        b.close()
+
+
+def test_a_stopped_plc_is_refused_at_start():
+    plc = Plc(default_variables())
+    plc.handler.ads_state = C.ADSSTATE_CONFIG
+    try:
+        with pytest.raises(ADSLinkError, match=r"not RUN.*start the PLC"):
+            TwinCATBackend(settings(plc))
+    finally:
+        plc.close()
 
 
 def test_no_plc_at_the_address_is_an_ads_link_error_at_start():
