@@ -46,6 +46,17 @@ class _Process:
         self.proc.wait(10)
         return t
 
+    def freeze(self) -> float:
+        """SIGSTOP (the process hangs, its sockets stay open); returns time.monotonic() of the signal."""
+        assert self.proc is not None
+        t = time.monotonic()
+        self.proc.send_signal(signal.SIGSTOP)
+        return t
+
+    def thaw(self) -> None:
+        assert self.proc is not None
+        self.proc.send_signal(signal.SIGCONT)
+
     def terminate(self, timeout: float = 15.0) -> float:
         """SIGTERM and wait; returns how long the exit took, s (0 if it was not running)."""
         if self.proc is None or self.proc.poll() is not None:

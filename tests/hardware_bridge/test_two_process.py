@@ -189,8 +189,24 @@ def test_five_percent_frame_loss_keeps_the_loop_stable(zenoh_pair):
     st = srv.status()
     frames = st["bridge"]["sensor_frames"]
     assert frames["lost"] > 0.02 * frames["accepted"] / 2, frames  # the loss was seen and counted
-    assert all(r["final_error_mm"] < 1.0 for r in job["reports"])
+    assert all(r["final_error_mm"] < 1.0 for r in job["reports"]), [r["final_error_mm"] for r in job["reports"]]
     assert st["alarm"] is None
+
+
+def test_a_frozen_bridge_is_noticed_by_its_missing_frames_within_100_ms_and_resumes(zenoh_pair):
+    bridge, srv = zenoh_pair
+    before = srv.wait_status(lambda s: s["bridge"]["connected"] and s["alarm"] is None, 20,
+                             "connected")["bridge"]["connections"]
+    t_stop = bridge.freeze()  # liveliness would tell only after the 1 s link lease: the frames must
+    try:
+        st = srv.wait_status(lambda s: s["alarm"] is not None, 2, "alarm")
+        detect = st["bridge"]["lost_at_monotonic"] - t_stop
+        assert "no valid sensor frame" in st["alarm"], st["alarm"]
+        assert detect < 0.1, f"frozen bridge noticed {detect * 1e3:.0f} ms after SIGSTOP"
+    finally:
+        bridge.thaw()
+    st = srv.wait_status(lambda s: s["bridge"]["connected"] and s["alarm"] is None, 20, "resumed after SIGCONT")
+    assert st["bridge"]["connections"] == before + 1  # the estimator restarted from the returning frames
 
 
 def test_sigterm_exits_promptly(zenoh_pair):
