@@ -1,4 +1,4 @@
-"""`umm serve`: the live operator service (FastAPI + the real-time engine loop) on the embedded simulator."""
+"""`umm serve`: the live operator service (FastAPI + the real-time engine loop) on the simulator or a Zenoh rig."""
 
 from __future__ import annotations
 
@@ -9,7 +9,9 @@ from pathlib import Path
 
 def add_parser(sub) -> None:
     sv = sub.add_parser("serve", help="run the live service: engine loop, REST API, telemetry",
-                        description="Run the engine loop in real time (Ts = 0.01 s) on the embedded simulator and "
+                        description="Run the engine loop in real time (Ts = 0.01 s) on the embedded simulator "
+                                    "(or a rig over Zenoh: --backend zenoh --robot ID, see `umm bridge`; "
+                                    "--read-only to watch one another engine drives) and "
                                     "serve pick-and-place jobs, tuning, runs and the model lab under /api/v1 "
                                     "(OpenAPI at /docs). State changes need the token: UMM_TOKEN, else the file "
                                     "DATA_DIR/token (generated and printed on first start).")
