@@ -33,7 +33,8 @@ _COL = {name: i for i, name in enumerate(SIGNALS)}
 
 
 def service_priority(priority: int = SERVICE_PRIORITY) -> str:
-    """Put the calling thread, and every thread it starts later, in SCHED_FIFO below the loop; the result as text.
+    """Put the calling thread, and every thread it starts later, in SCHED_FIFO `priority` (by default below the
+    loop, which asks for REALTIME_PRIORITY the same way); what the OS granted, as text.
 
     Why: the loop needs the GIL each tick. A normal-priority thread holding the GIL and preempted by some
     other busy process stalls the real-time loop behind it (priority inversion: 80 ms gaps under load).
@@ -209,17 +210,9 @@ class EngineLoop:
             return [j for j, _ in self.jobs]
 
     # ------------------------------------------------------------------------------------ the loop
-    def _realtime(self) -> None:
-        """Ask Linux for real-time (SCHED_FIFO) scheduling of this thread; without privilege, stay as we are."""
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(REALTIME_PRIORITY))
-            self.scheduling = f"SCHED_FIFO priority {REALTIME_PRIORITY}"
-        except (AttributeError, OSError, PermissionError) as exc:
-            self.scheduling = f"normal ({type(exc).__name__}: real-time scheduling not permitted)"
-
     def _run(self) -> None:
-        if self.want_realtime:
-            self._realtime()
+        if self.want_realtime:  # SCHED_FIFO for this thread; without privilege it stays as it is
+            self.scheduling = service_priority(REALTIME_PRIORITY)
         if self._paced:
             self._run_paced()
             return
