@@ -1,5 +1,8 @@
 """Model-lab speed: one replay of a 30 s, 100 Hz record and `diagnose` with the full catalog on it.
 
+The replay figures were a test's bound once (< 0.1 s); speed lives here now, as printed medians and the ratio
+of diagnose to replay measured in one run (issue 17).
+
 Run: python benchmarks/bench_lab.py [--repeat N] [--workers W] [--json]
 Prints medians of repeated runs and the machine. Not a test: nothing here asserts.
 """
@@ -34,12 +37,16 @@ def main() -> None:
     from umm_engine.catalog import LabModel
 
     model = LabModel.for_measurement(meas)
-    rp.run(model)
-    replays = []
+    x0 = rp.initial_state(model)
+    rp.run(model)  # warm (compiles on a cold numba cache)
+    replays, replays_x0 = [], []
     for _ in range(15):
         t0 = time.perf_counter()
         rp.run(model)
         replays.append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        rp.run(model, x0=x0)
+        replays_x0.append(time.perf_counter() - t0)
     walls, verdict = [], None
     for _ in range(args.repeat):
         t0 = time.perf_counter()
@@ -50,8 +57,11 @@ def main() -> None:
         "machine": f"{platform.node()} {platform.machine()} cpus={os.cpu_count()}",
         "python": platform.python_version(),
         "record_s": 30.0,
-        "replay_30s_ms": statistics.median(replays) * 1e3,
+        "replay_30s_ms": statistics.median(replays) * 1e3,  # free run, x0 estimated from the record
+        "replay_30s_x0_given_ms": statistics.median(replays_x0) * 1e3,
         "diagnose_30s_wall_s": statistics.median(walls),
+        # measured in this run: how many replays of the same record one diagnosis costs
+        "diagnose_in_replays": statistics.median(walls) / statistics.median(replays),
         "diagnose_workers": args.workers,
         "diagnose_verdict": verdict,
     }

@@ -89,8 +89,10 @@ class LiveServer(_Process):
     def start(self) -> None:
         env = {**os.environ, "UMM_TOKEN": self.token}
         log = self.log.open("ab")
+        # no 3D console unless the test asks for one (building its scene costs each server ~1 s of CPU)
+        console = () if "--console-port" in self.extra else ("--console-port", "0")
         self.proc = subprocess.Popen([*umm_cmd(), "serve", "--host", "127.0.0.1", "--port", str(self.port),
-                                      "--data-dir", str(self.data_dir), *self.extra],
+                                      "--data-dir", str(self.data_dir), *console, *self.extra],
                                      stdout=log, stderr=subprocess.STDOUT, env=env)
         deadline = time.monotonic() + START_TIMEOUT_S
         while time.monotonic() < deadline:

@@ -4,8 +4,6 @@ documented hidden effect, simulator runs reproduced, compiled vs Python paths, t
 from __future__ import annotations
 
 import json
-import statistics
-import time
 from pathlib import Path
 
 import numpy as np
@@ -328,24 +326,3 @@ def test_k_step_prediction(stepper_run, nominal: Measurement, sample_b: Measurem
         rp.run(base, horizon=2, estimator="ekf")
     with pytest.raises(ValueError, match="x0"):
         rp.run(base, x0=np.zeros(5))
-
-
-def test_a_30_s_replay_takes_well_under_a_tenth_of_a_second() -> None:
-    run = _sim("stepper", 30.0, scenario="pick-place")
-    meas = _as_measurement(run, "kinematic")
-    assert meas.n == 3000
-    rp = Replayer(meas)
-    model = LabModel(table1(), _friction(0.01))
-    x0 = rp.initial_state(model)
-    rp.run(model, x0=x0)  # warm
-    times = {}
-    for label, kwargs in (("free run, x0 given", {"x0": x0}), ("free run incl. x0 estimate", {})):
-        samples = []
-        for _ in range(7):
-            t0 = time.perf_counter()
-            rp.run(model, **kwargs)
-            samples.append(time.perf_counter() - t0)
-        times[label] = statistics.median(samples)
-    print("30 s replay, median of 7:", {k: f"{v * 1e3:.1f} ms" for k, v in times.items()})
-    assert times["free run, x0 given"] < 0.1
-    assert times["free run incl. x0 estimate"] < 0.2

@@ -17,7 +17,8 @@ from bridge_procs import Watcher, zenoh_pair_of
 from procs import LiveServer
 
 #: In the default suite; `pytest -m two_process` selects just these (~1 min).
-pytestmark = pytest.mark.two_process
+# one worker: the module shares one bridge + engine pair (pytest -n)
+pytestmark = [pytest.mark.two_process, pytest.mark.xdist_group("two_process")]
 
 
 @pytest.fixture(scope="module")
@@ -77,7 +78,9 @@ def test_pick_and_place_through_the_bridge_matches_the_simulator(zenoh_pair):
     st = srv.status()
     frames = st["bridge"]["sensor_frames"]
     assert frames["accepted"] > 300 and sum(frames["refused"].values()) == 0
-    assert st["loop"]["miss_ratio"] < 0.05  # a loaded 2-core CI box; the benchmark measures the real figure
+    # bench_bridge measures the real figure (0.01 % quiet); 5 % is ~5x what a loaded 2-core box showed on a
+    # slow day (issue 17: 1.26 % in the service test), a margin for a machine 3x slower under the suite's load
+    assert st["loop"]["miss_ratio"] < 0.05
 
 
 def test_a_read_only_engine_watches_the_robot_another_engine_drives(zenoh_pair, tmp_path):
@@ -148,6 +151,9 @@ def test_kill9_of_the_bridge_alarms_and_stops_jobs_then_resumes(zenoh_pair):
     t_kill = bridge.kill9()
     st = srv.wait_status(lambda s: s["alarm"] is not None and not s["bridge"]["connected"], 2, "alarm")
     detect = st["bridge"]["lost_at_monotonic"] - t_kill
+    # The issue's 100 ms is the behaviour. kill -9 closes the socket: the liveliness token goes within a few ms
+    # (measured 2-10 ms); the 80 ms frame silence is the fallback. The loop's own work per tick is ~1 ms at
+    # SCHED_FIFO, so a 3x slower machine adds ~3 ms: the margin is >= 15 ms either way.
     assert detect < 0.1, f"lost bridge noticed {detect * 1e3:.0f} ms after kill -9"
     assert "bridge r1 lost" in st["alarm"] and st["bridge"]["alarm"] == st["alarm"]
     j = httpx.get(f"{srv.api}/jobs/{job['id']}", timeout=5).json()
@@ -203,6 +209,9 @@ def test_a_frozen_bridge_is_noticed_by_its_missing_frames_within_100_ms_and_resu
         st = srv.wait_status(lambda s: s["alarm"] is not None, 2, "alarm")
         detect = st["bridge"]["lost_at_monotonic"] - t_stop
         assert "no valid sensor frame" in st["alarm"], st["alarm"]
+        # 80 ms of silence + the tick that sees it (ticks every 10 ms, 5 ms grace): 75-90 ms after SIGSTOP
+        # (the last frame left up to 10 ms before it). Wall-clock waiting, not computation: a 3x slower machine
+        # adds ~3 ms of tick work (SCHED_FIFO), inside the 10 ms left to the issue's 100 ms.
         assert detect < 0.1, f"frozen bridge noticed {detect * 1e3:.0f} ms after SIGSTOP"
     finally:
         bridge.thaw()

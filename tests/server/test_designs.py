@@ -12,6 +12,8 @@ from umm_engine.presets import get_preset
 from umm_engine.schedule import build_schedule, operating_points
 from umm_engine.tuning import apply_tuning, tuning_of
 
+pytestmark = pytest.mark.xdist_group("designs")  # one worker: the module shares one design process (pytest -n)
+
 
 @pytest.fixture(scope="module")
 def designer():

@@ -15,6 +15,8 @@ from pathlib import Path
 import httpx
 import pytest
 
+pytestmark = pytest.mark.xdist_group("lab_api")  # one worker: the module shares one synthetic record
+
 SHARED = Path(__file__).resolve().parents[3] / "shared" / "data"
 NOMINAL = SHARED / "rig-sample-nominal.csv"
 FINAL = ("done", "failed", "cancelled")

@@ -31,6 +31,8 @@ from hypothesis import HealthCheck, settings
 from schemathesis.checks import not_a_server_error
 from schemathesis.config import SchemathesisConfig
 
+pytestmark = pytest.mark.xdist_group("fuzz")  # one worker: the module shares one server (pytest -n)
+
 MAX_EXAMPLES = 20
 SEED = 20240514
 REQUEST_TIMEOUT_S = 30.0

@@ -14,6 +14,8 @@ import websockets
 
 from umm_engine.run import CSV_COLUMNS, read_csv_columns
 
+pytestmark = pytest.mark.xdist_group("service")  # one worker: the module shares one server (pytest -n)
+
 
 def _wait(predicate, timeout: float, step: float = 0.1):
     """Poll until predicate() is truthy (returns it) or fail after `timeout` s."""
@@ -228,9 +230,11 @@ def test_telemetry_decimates_per_client_and_a_stalled_client_slows_nobody(shared
     ws_url = srv.api.replace("http://", "ws://") + "/telemetry"
 
     async def scenario() -> tuple[list[dict], list[dict]]:
-        async with websockets.connect(f"{ws_url}?rate=100", max_size=None) as fast, \
-                websockets.connect(f"{ws_url}?rate=10") as slow, \
-                websockets.connect(f"{ws_url}?rate=100", max_size=2 ** 20) as stalled:
+        # close_timeout: a client that stops reading sees the server's close frame only behind its unread
+        # frames, so its close waited the default 10 s each (30 s of this test); the server closes at once.
+        async with websockets.connect(f"{ws_url}?rate=100", max_size=None, close_timeout=1) as fast, \
+                websockets.connect(f"{ws_url}?rate=10", close_timeout=1) as slow, \
+                websockets.connect(f"{ws_url}?rate=100", max_size=2 ** 20, close_timeout=1) as stalled:
             head = json.loads(await fast.recv())
             assert head["signals"][: len(CSV_COLUMNS)] == list(CSV_COLUMNS)
             await slow.recv()
@@ -246,6 +250,9 @@ def test_telemetry_decimates_per_client_and_a_stalled_client_slows_nobody(shared
             await asyncio.gather(read(fast, fast_frames, 3.0), read(slow, slow_frames, 3.0))
             return fast_frames, slow_frames
 
+    # The reference: this server's own miss rate on this machine right now, over as long a window, no clients.
+    ref0 = httpx.get(f"{srv.api}/status").json()["loop"]
+    time.sleep(3.0)
     ticks0 = httpx.get(f"{srv.api}/status").json()["loop"]
     fast, slow = asyncio.run(scenario())
     ticks1 = httpx.get(f"{srv.api}/status").json()["loop"]
@@ -254,11 +261,22 @@ def test_telemetry_decimates_per_client_and_a_stalled_client_slows_nobody(shared
     seqs = [f["seq"] for f in fast]
     assert seqs == sorted(seqs) and len(set(seqs)) == len(seqs)
     assert all(math.isfinite(f["p_s"]) for f in fast)
-    misses = ticks1["deadline_misses"] - ticks0["deadline_misses"]
-    assert misses <= 0.01 * (ticks1["ticks"] - ticks0["ticks"]), (misses, ticks1)
+    ref_ratio = _miss_ratio(ref0, ticks0)
+    ratio = _miss_ratio(ticks0, ticks1)
+    # A client that slowed the loop (a blocking send, buffers filling under the GIL) costs whole runs of ticks
+    # (a blocked loop misses every tick it skips). A busy or slow machine raises both windows alike: on a day
+    # 2.5x slower with the rest of the suite running, 1.26 % was seen where a quiet machine gives 0. The bound,
+    # three times the reference plus 2 %, holds that day with margin and still fails a loop stalled ~0.1 s.
+    assert ratio <= 3 * ref_ratio + 0.02, (ratio, ref_ratio, ticks1)
     with pytest.raises(websockets.exceptions.InvalidStatus if hasattr(websockets.exceptions, "InvalidStatus")
                        else Exception):
         asyncio.run(_connect_once(f"{ws_url}?rate=1000"))
+
+
+def _miss_ratio(before: dict, after: dict) -> float:
+    """Deadline misses per tick between two /status loop blocks (skipped ticks count as misses)."""
+    ticks = after["ticks"] - before["ticks"]
+    return (after["deadline_misses"] - before["deadline_misses"]) / max(ticks, 1)
 
 
 async def _connect_once(url: str) -> None:

@@ -26,7 +26,9 @@ CHROMIUM = "/usr/bin/chromium"
 FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
          "--disable-component-update", "--no-first-run"]
 REPO = Path(__file__).resolve().parents[2]
-WAIT_MS = 30_000
+#: Playwright's wait for anything in the page (screenshots included). A bound on waiting, not on speed: it costs
+#: nothing when the page is quick, and on a slow day a screenshot with software GL exceeded 30 s (issue 17).
+WAIT_MS = 60_000
 #: With UMM_CONSOLE_SHOT (making the README's screenshot) a larger window.
 VIEWPORT = {"width": 1600, "height": 1000} if os.environ.get("UMM_CONSOLE_SHOT") else {"width": 1280, "height": 800}
 #: For the browser test modules: `pytestmark = NEEDS_CHROMIUM`.

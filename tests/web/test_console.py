@@ -45,7 +45,8 @@ from procs import LiveServer
 
 sync_api = pytest.importorskip("playwright.sync_api")
 
-pytestmark = NEEDS_CHROMIUM
+# one worker for all browser tests: two software-GL pages at once crawl (pytest -n)
+pytestmark = [NEEDS_CHROMIUM, pytest.mark.xdist_group("browser")]
 
 
 # --------------------------------------------------------------------------------------------- fixtures

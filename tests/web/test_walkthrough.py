@@ -41,7 +41,8 @@ from procs import BridgeProc, free_port
 
 sync_api = pytest.importorskip("playwright.sync_api")
 
-pytestmark = NEEDS_CHROMIUM
+# one worker for all browser tests: two software-GL pages at once crawl (pytest -n)
+pytestmark = [NEEDS_CHROMIUM, pytest.mark.xdist_group("browser")]
 
 TARGETS = (0.15, 0.0)
 DWELL_S = 4.0
