@@ -10,9 +10,9 @@ from fastapi.responses import FileResponse
 from starlette.concurrency import run_in_threadpool
 from starlette.requests import HTTPConnection
 
-from server.schemas import ControllerIn, DisturbanceIn, JobIn, LeaseIn, RenewIn, TuningIn
-from server.security import require_token, require_write
-from server.service import Service, ServiceError
+from server.schemas import ControllerIn, DisturbanceIn, JobIn, LeaseIn, RenewIn, TuningIn, error_responses
+from server.security import LEASE_HEADER, require_token, require_write
+from server.service import LOOP_WAIT_S, Service, ServiceError
 from server.store import SIGNALS
 
 MAX_TELEMETRY_HZ = 100.0
@@ -28,8 +28,17 @@ async def require_read(conn: HTTPConnection) -> None:
         conn.app.state.security.require_token(conn)
 
 
+def _lease(request: Request) -> str | None:
+    """The lease id the request came with; the loop checks it again when it applies the change."""
+    return request.headers.get(LEASE_HEADER) or None
+
+
+#: What state changes may answer besides success (and reads: 401 with --guard-reads, 404 for unknown ids).
+WRITE_ERRORS = error_responses(401, 409, 422, 429, 503)
+
+
 def make_router() -> APIRouter:
-    r = APIRouter(dependencies=[Depends(require_read)])
+    r = APIRouter(dependencies=[Depends(require_read)], responses=error_responses(401, 404, 422, 503))
     write = [Depends(require_write)]
 
     @r.get("/status", summary="Backend, controller, job, loop health, lease holder")
@@ -49,10 +58,11 @@ def make_router() -> APIRouter:
         return {"signals": list(SIGNALS)}
 
     # ------------------------------------------------------------------------------------- jobs
-    @r.post("/jobs", status_code=201, dependencies=write, summary="Queue a pick-and-place job")
+    @r.post("/jobs", status_code=201, dependencies=write, summary="Queue a pick-and-place job",
+            responses=WRITE_ERRORS)
     async def post_job(request: Request, job: JobIn) -> dict:
         moves = [m.model_dump() for m in job.moves]
-        return await run_in_threadpool(_svc(request).submit_job, moves, job.name)
+        return await run_in_threadpool(_svc(request).submit_job, moves, job.name, _lease(request))
 
     @r.get("/jobs", summary="Jobs, newest first")
     async def get_jobs(request: Request, limit: int = Query(100, ge=1, le=1000),
@@ -69,7 +79,8 @@ def make_router() -> APIRouter:
     async def get_job(request: Request, job_id: str) -> dict:
         return await run_in_threadpool(_svc(request).job, job_id)
 
-    @r.delete("/jobs/{job_id}", dependencies=write, summary="Cancel a queued or running job")
+    @r.delete("/jobs/{job_id}", dependencies=write, summary="Cancel a queued or running job",
+              responses=WRITE_ERRORS)
     async def delete_job(request: Request, job_id: str) -> dict:
         return await run_in_threadpool(_svc(request).cancel_job, job_id)
 
@@ -78,26 +89,47 @@ def make_router() -> APIRouter:
     async def get_controller(request: Request) -> dict:
         return _svc(request).controller()
 
-    @r.put("/controller", dependencies=write, summary="Switch controller/preset (checked, bumpless)")
+    @r.put("/controller", dependencies=write, summary="Switch controller/preset (checked, bumpless)",
+           responses=WRITE_ERRORS)
     async def put_controller(request: Request, body: ControllerIn) -> dict:
-        return await run_in_threadpool(_svc(request).set_controller, body.name, body.preset, body.policy)
+        return await run_in_threadpool(_svc(request).set_controller, body.name, body.preset, body.policy,
+                                       _lease(request))
 
     @r.get("/tuning", summary="The running controller's tunable values")
     async def get_tuning(request: Request) -> dict:
         return _svc(request).tuning()
 
-    @r.patch("/tuning", dependencies=write, summary="Retune: checked over the travel, refused with 409 if unstable")
+    @r.patch("/tuning", dependencies=write, responses=WRITE_ERRORS,
+             summary="Retune: checked over the travel (stability and input headroom), 409 if refused")
     async def patch_tuning(request: Request, body: TuningIn, dry_run: bool = Query(False)) -> dict:
         changes = body.model_dump(exclude_unset=True)
-        return await run_in_threadpool(_svc(request).tune, changes, dry_run)
+        return await run_in_threadpool(_svc(request).tune, changes, dry_run, _lease(request))
 
-    @r.post("/disturbance", dependencies=write, summary="Pendulum torque pulse (simulator only)")
+    @r.post("/disturbance", dependencies=write, summary="Pendulum torque pulse (simulator only)",
+            responses=WRITE_ERRORS)
     async def disturbance(request: Request, body: DisturbanceIn) -> dict:
-        return _svc(request).disturb(body.pendulum, body.torque, body.duration_s)
+        return await run_in_threadpool(_svc(request).disturb, body.pendulum, body.torque, body.duration_s,
+                                       _lease(request))
 
-    @r.post("/stop", dependencies=write, summary="Safe stop: cancel jobs, hold the slider, pendulums to equilibrium")
+    @r.post("/stop", dependencies=write, responses=WRITE_ERRORS,
+            summary="Safe stop: cancel jobs, hold the slider, pendulums to equilibrium")
     async def stop(request: Request) -> dict:
-        return await run_in_threadpool(_svc(request).stop)
+        # Not in the thread pool: pending retunes may fill it, and a stop must never wait behind them.
+        svc = _svc(request)
+        cmd = svc.stop_command()
+        deadline = asyncio.get_running_loop().time() + LOOP_WAIT_S
+        while not cmd.done.is_set() and asyncio.get_running_loop().time() < deadline:
+            await asyncio.sleep(0.002)
+        return svc.stopped(cmd)
+
+    @r.post("/alarm/ack", dependencies=write, responses=WRITE_ERRORS,
+            summary="Acknowledge the alarm once its cause is gone (409 while it is present); then jobs run again")
+    async def ack_alarm(request: Request) -> dict:
+        return await run_in_threadpool(_svc(request).ack_alarm, _lease(request))
+
+    @r.get("/health", summary="200 while the loop runs unalarmed, else 503 naming why (for probes)")
+    async def health(request: Request) -> dict:
+        return _svc(request).health()
 
     # ------------------------------------------------------------------------------------- runs
     @r.get("/runs", summary="Recorded runs (one per job), newest first")

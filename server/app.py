@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import gc
+import json
 import math
 import sys
 from contextlib import asynccontextmanager
@@ -19,6 +20,15 @@ from server.security import Security, load_token
 from server.service import Service, ServiceConfig, ServiceError
 
 API_PREFIX = "/api/v1"
+
+
+class SafeJSONResponse(JSONResponse):
+    """JSON whatever the strings hold: a lone surrogate echoed in an error (JSON "\\ud800" is valid input, not
+    valid UTF-8) is written as the escape it came in as; plain JSONResponse raised and the answer was a 500."""
+
+    def render(self, content: object) -> bytes:
+        return json.dumps(content, ensure_ascii=False, allow_nan=False, separators=(",", ":")).encode(
+            "utf-8", "backslashreplace")
 
 
 def _where(loc: tuple | list) -> str:
@@ -56,6 +66,7 @@ def create_app(config: ServiceConfig, token: str | None = None, console_port: in
     @asynccontextmanager
     async def lifespan(app: FastAPI):
         service = Service(config)
+        service.loop.authorize = app.state.security.refusal  # the lease checked again when a change is applied
         lab = LabService(config.data_dir)
         app.state.service, app.state.lab = service, lab
         console = None
@@ -79,7 +90,7 @@ def create_app(config: ServiceConfig, token: str | None = None, console_port: in
             service.close()
             lab.close()
 
-    app = FastAPI(title="UMM Operator", version="0.1.0", lifespan=lifespan,
+    app = FastAPI(title="UMM Operator", version="0.1.0", lifespan=lifespan, default_response_class=SafeJSONResponse,
                   description="The underactuated mobile manipulator, live: pick-and-place jobs, tuning, runs, "
                               "model lab. State changes need `Authorization: Bearer <token>` (and `X-UMM-Lease` "
                               "while a control lease is held).")
@@ -93,16 +104,16 @@ def create_app(config: ServiceConfig, token: str | None = None, console_port: in
 
     @app.exception_handler(ServiceError)
     async def _service_error(request: Request, exc: ServiceError) -> JSONResponse:
-        return JSONResponse(exc.body(), status_code=exc.status)
+        return SafeJSONResponse(exc.body(), status_code=exc.status)
 
     @app.exception_handler(RequestValidationError)
     async def _validation(request: Request, exc: RequestValidationError) -> JSONResponse:
-        return JSONResponse(_validation_body(exc), status_code=422)
+        return SafeJSONResponse(_validation_body(exc), status_code=422)
 
     @app.exception_handler(StarletteHTTPException)
     async def _http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
         detail = exc.detail if isinstance(exc.detail, dict) else {"field": None, "message": str(exc.detail)}
-        return JSONResponse({"detail": detail}, status_code=exc.status_code, headers=exc.headers)
+        return SafeJSONResponse({"detail": detail}, status_code=exc.status_code, headers=exc.headers)
 
     router = make_router()
     add_telemetry(router)

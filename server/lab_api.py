@@ -16,6 +16,7 @@ from fastapi.responses import FileResponse
 from pydantic import BaseModel, ConfigDict, Field
 
 from server.lab import MAX_UPLOAD_BYTES, LabError, LabService
+from server.schemas import ErrorOut, Text
 from server.security import require_write
 from server.tasks import TaskRecord
 from umm_engine.catalog import CATALOG
@@ -25,16 +26,6 @@ _CSV_TYPES = ("text/csv", "text/plain", "application/csv", "application/octet-st
 EffectName = Literal[tuple(CATALOG)]  # type: ignore[valid-type]
 _VERSION = Field("base", min_length=1, max_length=64,
                  description="model version to start from: 'base' (Table 1) or a ledger id such as 'v2'")
-
-
-class ErrorDetail(BaseModel):
-    field: str | None = Field(description="the request field, query parameter or header at fault")
-    message: str = Field(description="what was wrong and what is allowed")
-    errors: list[dict[str, Any]] | None = Field(None, description="every validation error (422 from the schema)")
-
-
-class ErrorOut(BaseModel):
-    detail: ErrorDetail
 
 
 class GapOut(BaseModel):
@@ -68,14 +59,14 @@ class DatasetOut(BaseModel):
 
 class CompareIn(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    model: str = _VERSION
+    model: Text = _VERSION
     horizon: int | None = Field(None, ge=1, le=1000, description="K-step-ahead prediction, samples (its cost grows "
                                 "with K x the record's length); null: free run from the initial state")
 
 
 class DiagnoseIn(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    model: str = _VERSION
+    model: Text = _VERSION
     candidates: list[EffectName] | None = Field(
         None, min_length=1, max_length=32, description="catalog effects to try (GET /effects); null: all")
 
@@ -84,7 +75,7 @@ class FitIn(BaseModel):
     model_config = ConfigDict(extra="forbid")
     effects: list[EffectName] = Field(
         min_length=1, max_length=32, description="catalog effects to fit on top of the model (GET /effects)")
-    model: str = _VERSION
+    model: Text = _VERSION
 
 
 class TaskOut(BaseModel):

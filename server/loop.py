@@ -112,11 +112,16 @@ class LoopStats:
                 "window_ticks": n}
 
 
+# Commands into the loop. `lease_id` is the control lease the request came with: the loop checks it again when
+# it applies the change (`EngineLoop.authorize`), so a change accepted before someone else took the lease is
+# refused, not applied under their lease. `done` is set once the loop has acted; `error` then says why not.
 @dataclass(frozen=True)
 class SetSchedule:
     schedule: GainSchedule
     info: dict  #: what /controller reports once applied
+    lease_id: str | None = None
     done: threading.Event = field(default_factory=threading.Event)
+    error: list[str] = field(default_factory=list)
 
 
 @dataclass(frozen=True)
@@ -127,7 +132,10 @@ class CancelJob:
 
 @dataclass(frozen=True)
 class Stop:
+    """A safe stop: never refused (a stop is always allowed once the request passed its checks)."""
+
     done: threading.Event = field(default_factory=threading.Event)
+    error: list[str] = field(default_factory=list)
 
 
 @dataclass(frozen=True)
@@ -135,6 +143,33 @@ class Disturbance:
     pendulum: int  #: 1 or 2
     torque: float  #: N m
     duration_s: float
+    lease_id: str | None = None
+    done: threading.Event = field(default_factory=threading.Event)
+    error: list[str] = field(default_factory=list)
+
+
+@dataclass(frozen=True)
+class AckAlarm:
+    """The operator acknowledges the alarm: refused while its cause is still present."""
+
+    lease_id: str | None = None
+    done: threading.Event = field(default_factory=threading.Event)
+    error: list[str] = field(default_factory=list)
+    acknowledged: list[str] = field(default_factory=list)
+
+
+@dataclass(frozen=True)
+class JobView:
+    """What /status shows of the running job, published by the loop (immutable: readers never see it half-made)."""
+
+    job_id: str
+    move_index: int
+    moves: int
+    phase: str
+
+
+def _no_lease_check(lease_id: str | None) -> str | None:
+    return None
 
 
 class EngineLoop:
@@ -150,10 +185,17 @@ class EngineLoop:
         self.controller = dict(controller_info)
         self.commands: queue.SimpleQueue = queue.SimpleQueue()
         self.outbox: queue.SimpleQueue = queue.SimpleQueue()  #: (kind, seq, payload) for the recorder
-        self.jobs: deque[tuple[str, tuple[Move, ...]]] = deque()
+        self.jobs: deque[tuple[str, tuple[Move, ...], str | None]] = deque()  #: (id, moves, lease id)
         self.jobs_lock = threading.Lock()
         self.current_job: str | None = None
-        self.alarm: str | None = None
+        self.alarm: str | None = None  #: the alarm now; a lost bridge's clears when it returns, others on ack
+        self.unacknowledged: str | None = None  #: the newest alarm not yet acknowledged: no job starts meanwhile
+        self.failures = 0  #: exceptions the loop caught (each failed its command / job and put the rig on hold)
+        self.last_failure: str | None = None
+        self.job_view: JobView | None = None  #: published each tick when it changes (see JobView)
+        #: lease_id -> None if it may change the rig now, else why not (the service sets Security's check)
+        self.authorize = _no_lease_check
+        self._stepped = False
         self.k = 0  #: tick count; loop time t = k Ts
         self._pulses: list[list[float]] = []  #: [pendulum, torque, samples left]
         self._row = np.zeros(N_SIGNALS)
@@ -192,9 +234,9 @@ class EngineLoop:
     def submit(self, cmd: object) -> None:
         self.commands.put(cmd)
 
-    def enqueue_job(self, job_id: str, moves: tuple[Move, ...]) -> None:
+    def enqueue_job(self, job_id: str, moves: tuple[Move, ...], lease_id: str | None = None) -> None:
         with self.jobs_lock:
-            self.jobs.append((job_id, moves))
+            self.jobs.append((job_id, moves, lease_id))
 
     def dequeue_job(self, job_id: str) -> bool:
         """Remove a queued (not yet started) job; False if it is not in the queue."""
@@ -207,7 +249,7 @@ class EngineLoop:
 
     def queued_ids(self) -> list[str]:
         with self.jobs_lock:
-            return [j for j, _ in self.jobs]
+            return [j for j, *_ in self.jobs]
 
     # ------------------------------------------------------------------------------------ the loop
     def _run(self) -> None:
@@ -223,7 +265,7 @@ class EngineLoop:
             if now < next_t:
                 time.sleep(next_t - now)
             start = time.perf_counter()
-            self.tick()
+            self._guarded_tick()
             end = time.perf_counter()
             self.stats.record(end - start, max(0.0, start - next_t))
             deadline = next_t + period
@@ -246,7 +288,7 @@ class EngineLoop:
         while not self._stop.is_set():
             rx = self.rig.wait(next_t + grace)
             start = time.perf_counter()
-            self.tick()
+            self._guarded_tick()
             end = time.perf_counter()
             self.stats.record(end - start, max(0.0, start - (rx if rx is not None else next_t)))
             if rx is not None and end - rx > budget:
@@ -255,17 +297,78 @@ class EngineLoop:
             if end > next_t + period:
                 next_t = end
 
+    def _guarded_tick(self) -> None:
+        """`tick`, surviving anything a command or a computation raises: the loop must never die of one."""
+        k = self.k
+        try:
+            self.tick()
+        except Exception as exc:
+            self._fail(k * self.Ts, exc)
+            if self.k == k:
+                self.k += 1
+
+    def _fail(self, t: float, exc: Exception) -> None:
+        """A tick raised: its job fails with the reason, the queue is dropped, the rig holds, the alarm says why."""
+        why = f"{type(exc).__name__}: {exc}"
+        self.failures += 1
+        self.last_failure = f"t = {t:.2f} s: {why}"
+        self.raise_alarm(f"loop failure at t = {t:.2f} s ({why}); jobs cancelled, the rig holds; acknowledge "
+                         "(POST /api/v1/alarm/ack) to run jobs again")
+        self._drop_queue(self.alarm)
+        for action in (lambda: self.sup.cancel(t, f"loop failure: {why}") if self.sup.busy else None,
+                       lambda: self.sup.hold(t), lambda: self._handle(self.sup.pop_events())):
+            try:
+                action()
+            except Exception:  # keep going: the hold below does not need the supervisor
+                pass
+        self.current_job = None
+        if not self._stepped and not self._paced:  # a networked rig goes safe by itself (the bridge watchdog)
+            try:
+                self.rig.step(self.sup.schedule.law_at(self.sup.p_ref)["u_r"], 0.0, 0.0)
+            except Exception:
+                pass
+
+    def raise_alarm(self, message: str) -> None:
+        """Set the alarm; it also blocks new jobs until acknowledged (`AckAlarm`)."""
+        self.alarm = message
+        self.unacknowledged = message
+
+    def _drop_queue(self, reason: str | None) -> None:
+        with self.jobs_lock:
+            dropped = [j for j, *_ in self.jobs]
+            self.jobs.clear()
+        for j in dropped:
+            self.outbox.put(("job_dropped", self.ring.seq, {"job_id": j, "reason": reason}))
+
+    def _alarm_cause(self) -> str | None:
+        """Why an alarm cannot be acknowledged yet (its cause is still there), else None."""
+        if self._paced and self._rig_lost:
+            return self.alarm or "the bridge is lost"
+        rig_alarm = getattr(self.rig, "alarm", None) if self._paced else None
+        return rig_alarm
+
+    def _publish_job_view(self) -> None:
+        job = self.sup.job
+        view = self.job_view
+        if job is None:
+            if view is not None:
+                self.job_view = None
+            return
+        phase = job.reports[job.index].status
+        if view is None or view.job_id != job.job_id or view.move_index != job.index or view.phase != phase:
+            self.job_view = JobView(job.job_id, job.index, len(job.moves), phase)
+
     def _watch_rig(self, t: float, meas: np.ndarray) -> None:
-        """A networked rig lost -> stop jobs, alarm; back -> clear the alarm, re-anchor at the measured p_s."""
+        """A networked rig lost -> stop jobs, alarm; back -> clear the alarm (jobs wait for the operator's
+        acknowledgement: nothing starts by itself), re-anchor at the measured p_s."""
         lost = self.rig.lost
         if lost and not self._rig_lost:
             self._rig_lost = True
-            self.alarm = self.rig.alarm
-            with self.jobs_lock:
-                dropped = [j for j, _ in self.jobs]
-                self.jobs.clear()
-            for j in dropped:
-                self.outbox.put(("job_dropped", self.ring.seq, {"job_id": j, "reason": self.alarm}))
+            if self.rig.connections == 0:  # not connected yet (start-up): shown, nothing to acknowledge
+                self.alarm = self.rig.alarm or "bridge not connected yet"
+            else:
+                self.raise_alarm(self.rig.alarm or "bridge lost")
+            self._drop_queue(self.alarm)
             if self.sup.busy:
                 self.sup.cancel(t, self.alarm or "bridge lost")
                 self._handle(self.sup.pop_events())
@@ -278,12 +381,18 @@ class EngineLoop:
                 self.sup.cancel(t, "bridge reconnected")
                 self._handle(self.sup.pop_events())
             self.sup.reanchor(float(meas[10]))  # the rig stood in its safe state: hold where it is
+        if not lost and self.rig.alarm is not None and self.rig.alarm != self.alarm:
+            # connected but not obeyed alone (a second commander, the bridge bound to another engine) or held
+            # safe by the bridge's guard: the rig says why (ZenohRig.alarm); shown until cleared like any alarm
+            self.alarm = self.rig.alarm
 
     def tick(self) -> None:
         """One control period (public so tests and benchmarks can drive the loop without the clock)."""
         t = self.k * self.Ts
+        self._stepped = False
         self._apply_commands(t)
-        if not self.sup.busy and self.current_job is None and not self.sup.moving and not self._rig_lost:
+        if (not self.sup.busy and self.current_job is None and not self.sup.moving and not self._rig_lost
+                and self.unacknowledged is None):
             self._start_next(t)
         meas = self.rig.measure()
         if self._paced:
@@ -297,10 +406,12 @@ class EngineLoop:
         except SimulationDiverged as exc:
             self._diverged(t, str(exc))
             f_s = 0.0
+        self._stepped = True
         self._write_row(t, meas, u, td1, td2, f_s)
         events = self.sup.pop_events() if self.sup.events else None
         if events:
             self._handle(events)
+        self._publish_job_view()
         self.k += 1
 
     def _write_row(self, t, meas, u, td1, td2, f_s) -> None:
@@ -340,7 +451,11 @@ class EngineLoop:
         with self.jobs_lock:
             if not self.jobs:
                 return
-            job_id, moves = self.jobs.popleft()
+            job_id, moves, lease_id = self.jobs.popleft()
+        refusal = self.authorize(lease_id)
+        if refusal is not None:  # queued without the lease someone has taken since: it does not run
+            self.outbox.put(("job_dropped", self.ring.seq, {"job_id": job_id, "reason": f"not started: {refusal}"}))
+            return
         self.sup.start_job(job_id, moves, t)
         self.current_job = job_id
         self.outbox.put(("job_started", self.ring.seq, {"job_id": job_id, "t": t,
@@ -368,30 +483,50 @@ class EngineLoop:
                 cmd = self.commands.get_nowait()
             except queue.Empty:
                 return
-            if isinstance(cmd, SetSchedule):
-                self.sup.set_schedule(cmd.schedule)
-                self.controller = dict(cmd.info)
-                cmd.done.set()
-            elif isinstance(cmd, CancelJob):
-                if self.current_job == cmd.job_id and self.sup.busy:
-                    self.sup.cancel(t, cmd.reason)
-                    self._handle(self.sup.pop_events())
-            elif isinstance(cmd, Stop):
-                with self.jobs_lock:
-                    dropped = [j for j, _ in self.jobs]
-                    self.jobs.clear()
-                for j in dropped:
-                    self.outbox.put(("job_dropped", self.ring.seq, {"job_id": j, "reason": "stopped"}))
-                self._pulses.clear()
-                self.sup.hold(t)
+            try:
+                self._apply(t, cmd)
+            except Exception as exc:  # the command fails with its reason; the tick guard holds the rig, alarms
+                err = getattr(cmd, "error", None)
+                if err is not None:
+                    err.append(f"{type(exc).__name__}: {exc}")
+                raise
+            finally:
+                done = getattr(cmd, "done", None)
+                if done is not None:
+                    done.set()
+
+    def _apply(self, t: float, cmd: object) -> None:
+        refusal = self.authorize(cmd.lease_id) if hasattr(cmd, "lease_id") else None
+        if refusal is not None:
+            cmd.error.append(refusal)
+            return
+        if isinstance(cmd, SetSchedule):
+            self.sup.set_schedule(cmd.schedule)
+            self.controller = dict(cmd.info)
+        elif isinstance(cmd, CancelJob):
+            if self.current_job == cmd.job_id and self.sup.busy:
+                self.sup.cancel(t, cmd.reason)
                 self._handle(self.sup.pop_events())
-                cmd.done.set()
-            elif isinstance(cmd, Disturbance):
-                self._pulses.append([cmd.pendulum, cmd.torque, max(1, round(cmd.duration_s / self.Ts))])
+        elif isinstance(cmd, Stop):
+            self._drop_queue("stopped")
+            self._pulses.clear()
+            self.sup.hold(t)
+            self._handle(self.sup.pop_events())
+        elif isinstance(cmd, Disturbance):
+            self._pulses.append([cmd.pendulum, cmd.torque, max(1, round(cmd.duration_s / self.Ts))])
+        elif isinstance(cmd, AckAlarm):
+            cause = self._alarm_cause()
+            if cause is not None:
+                cmd.error.append(f"the alarm's cause is still present: {cause}")
+            elif self.unacknowledged is None and self.alarm is None:
+                cmd.error.append("no alarm to acknowledge")
+            else:
+                cmd.acknowledged.append(self.unacknowledged or self.alarm or "")
+                self.alarm = self.unacknowledged = None
 
     def _diverged(self, t: float, why: str) -> None:
         """The simulated plant left its envelope: cancel, put the rig back at rest at the reference, alarm."""
-        self.alarm = f"t = {t:.2f} s: {why}; the simulator was reset to rest"
+        self.raise_alarm(f"t = {t:.2f} s: {why}; the simulator was reset to rest")
         if self.sup.busy:
             self.sup.cancel(t, why)
             self._handle(self.sup.pop_events())

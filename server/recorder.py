@@ -69,7 +69,7 @@ class Recorder:
                     last_flush = time.monotonic()
             except Exception as exc:  # the recorder must outlive one bad write; count and go on
                 self.errors += 1
-                self.loop.alarm = f"recorder: {type(exc).__name__}: {exc}"
+                self.loop.raise_alarm(f"recorder: {type(exc).__name__}: {exc}")
         self._drain_on_stop()
 
     def _drain_on_stop(self) -> None:

@@ -95,6 +95,18 @@ class Security:
             self._lease = None
         return self._lease
 
+    def refusal(self, lease_id: str | None) -> str | None:
+        """Why a change made under `lease_id` may not be applied now (another holder's lease), else None.
+
+        Lock-free (the engine loop calls it when it applies a change): one read of the immutable current lease.
+        """
+        lease = self._lease
+        if lease is None or lease.expires_at <= self._clock():
+            return None
+        if lease_id is not None and hmac.compare_digest(lease_id.encode(), lease.lease_id.encode()):
+            return None
+        return f"the control lease is held by {lease.holder!r} now (taken after this request was accepted)"
+
     def _busy(self, lease: Lease) -> HTTPException:
         return HTTPException(409, detail={"field": LEASE_HEADER, "holder": lease.holder,
                                           "expires_at": lease.expires_at,

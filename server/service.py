@@ -15,7 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from server.designs import Designer
-from server.loop import CancelJob, Disturbance, EngineLoop, SetSchedule, Stop
+from server.loop import AckAlarm, CancelJob, Disturbance, EngineLoop, SetSchedule, Stop
 from server.recorder import Recorder
 from server.rig import SimRig
 from server.store import SIGNALS, Store
@@ -24,13 +24,17 @@ from umm_engine.model import Model
 from umm_engine.mpc import MPCDesignError
 from umm_engine.params import Params, table1
 from umm_engine.presets import get_preset
-from umm_engine.schedule import GainSchedule, build_schedule, operating_points
-from umm_engine.supervisor import Move, Supervisor
+from umm_engine.schedule import GainSchedule, build_schedule, headroom_shortfalls, operating_points
+from umm_engine.supervisor import Move, Supervisor, SupervisorSettings
 from umm_engine.tuning import accepted_fields, apply_tuning, tuning_of
 
 #: Where the simulated rig starts, and where the slider rests after a restart: the middle of the rail, m.
 HOME_P_S = 0.0
 MAX_QUEUED_JOBS = 100
+#: Controller changes (each designs 49 points in the worker, ~0.5 s) waiting at once; more get 429.
+MAX_PENDING_DESIGNS = 4
+#: How long a request waits for the loop to act on its command, s (it acts within a tick when alive).
+LOOP_WAIT_S = 2.0
 
 
 class ServiceError(Exception):
@@ -75,6 +79,19 @@ def _clean(v: object) -> object:
     return v
 
 
+class _Release:
+    """Context manager releasing a semaphore slot already taken."""
+
+    def __init__(self, sem: threading.BoundedSemaphore) -> None:
+        self.sem = sem
+
+    def __enter__(self) -> None:
+        return None
+
+    def __exit__(self, *exc: object) -> None:
+        self.sem.release()
+
+
 class Service:
     """Owns the loop, the recorder, the store and the controller configuration."""
 
@@ -91,6 +108,7 @@ class Service:
         self.store = Store(config.data_dir)
         self.recovered = self.store.recover()
         self._lock = threading.Lock()  # one controller change at a time
+        self._pending = threading.BoundedSemaphore(MAX_PENDING_DESIGNS)  # changes waiting or designing
         schedule = self._schedule(config.controller, get_preset(config.controller, config.preset), None)
         if not schedule.stable:
             raise ServiceError(422, "controller", f"{config.controller}/{config.preset} is not stable across "
@@ -168,6 +186,13 @@ class Service:
     def _judge(self, s: GainSchedule) -> dict[str, object]:
         report = {"stable": s.stable, "max_spectral_radius": s.max_spectral_radius,
                   "spectral_radius": _clean(s.rho.tolist()), "p_sr": s.p.tolist()}
+        move = SupervisorSettings()
+        short = headroom_shortfalls(s, self.params.m_s, self.params.slider_drag, Move(0.0).max_speed,
+                                    move.max_accel)
+        if short:
+            raise ServiceError(409, "u_max", "refused: the input bounds cannot hold the rig over the travel: "
+                               + "; ".join(str(x["message"]) for x in short) + "; the running controller is "
+                               "unchanged", saturation=short)
         if not s.stable:
             bad = s.unstable_points()
             raise ServiceError(409, "tuning", f"refused: the closed loop is unstable at {len(bad)} of {len(s.p)} "
@@ -176,12 +201,27 @@ class Service:
                                max_spectral_radius=s.max_spectral_radius)
         return report
 
-    def _apply(self, s: GainSchedule) -> None:
-        cmd = SetSchedule(s, self._info(s))
+    def _in_loop(self, cmd, what: str, status: int = 409, field: str = "X-UMM-Lease"):
+        """Hand `cmd` to the loop and wait until it acted; its refusal (the lease checked again when applied, a
+        failure) becomes a ServiceError. A loop that does not act in LOOP_WAIT_S is a 503 naming why."""
         self.loop.submit(cmd)
-        if not cmd.done.wait(2.0):
-            raise ServiceError(503, "loop", "the engine loop did not take the change within 2 s")
+        if not cmd.done.wait(LOOP_WAIT_S):
+            why = "is not running" if not self.loop.running else f"did not act within {LOOP_WAIT_S:g} s"
+            raise ServiceError(503, "loop", f"the engine loop {why}: {what} not applied")
+        if cmd.error:
+            raise ServiceError(status, field, f"{what} refused when applied: {cmd.error[0]}")
+        return cmd
+
+    def _apply(self, s: GainSchedule, lease_id: str | None) -> None:
+        self._in_loop(SetSchedule(s, self._info(s), lease_id), "the controller change")
         self.schedule = s
+
+    def _designing(self):
+        """A slot for one controller change (design + check + apply), else 429: design work is bounded."""
+        if not self._pending.acquire(blocking=False):
+            raise ServiceError(429, "body", f"{MAX_PENDING_DESIGNS} controller changes are being designed "
+                               "already; retry when they are done")
+        return _Release(self._pending)
 
     def _commanding(self, field: str) -> None:
         """Refuse a command on a read-only watcher (409): the robot is driven by another engine."""
@@ -190,16 +230,17 @@ class Service:
                                "--read-only): jobs, stops, controller changes and disturbances go to the engine "
                                "that drives it")
 
-    def set_controller(self, name: str, preset: str, policy: str | None) -> dict[str, object]:
+    def set_controller(self, name: str, preset: str, policy: str | None,
+                       lease_id: str | None = None) -> dict[str, object]:
         self._commanding("name")
         try:
             pre = get_preset(name, preset)
         except ValueError as exc:
             raise ServiceError(422, "preset", str(exc)) from None
-        with self._lock:
+        with self._designing(), self._lock:
             s = self._design(name, pre, policy)
             self._judge(s)
-            self._apply(s)
+            self._apply(s, lease_id)
         return self.controller()
 
     def tuning(self) -> dict[str, object]:
@@ -207,13 +248,14 @@ class Service:
         return {"controller": s.name, "preset": s.preset.name, "values": tuning_of(s.preset),
                 "fields": list(accepted_fields(s.preset)), "max_spectral_radius": s.max_spectral_radius}
 
-    def tune(self, changes: dict[str, object], dry_run: bool = False) -> dict[str, object]:
+    def tune(self, changes: dict[str, object], dry_run: bool = False,
+             lease_id: str | None = None) -> dict[str, object]:
         """Check a change over the whole travel; apply it (bumplessly) unless dry_run or refused."""
         self._commanding("body")
         if not changes:
             raise ServiceError(422, "body", "no field to change; tunable: "
                                f"{list(accepted_fields(self.schedule.preset))}")
-        with self._lock:
+        with self._designing(), self._lock:
             current = self.schedule
             try:
                 pre = apply_tuning(current.preset, changes)
@@ -223,12 +265,16 @@ class Service:
             s = self._design(current.name, pre, current.policy.value)
             report = self._judge(s)
             if not dry_run:
-                self._apply(s)
+                self._apply(s, lease_id)
         return {"applied": not dry_run, "check": report, "values": tuning_of(pre)}
 
     # ---------------------------------------------------------------------------------- jobs
-    def submit_job(self, moves: list[dict], name: str | None) -> dict:
+    def submit_job(self, moves: list[dict], name: str | None, lease_id: str | None = None) -> dict:
         self._commanding("moves")
+        alarm = self.loop.alarm or self.loop.unacknowledged
+        if alarm is not None:
+            raise ServiceError(409, "moves", f"the rig is alarmed ({alarm}): no job is accepted until the cause "
+                               "is gone and the alarm acknowledged (POST /api/v1/alarm/ack)", alarm=alarm)
         parsed = []
         for i, m in enumerate(moves):
             mv = Move(float(m["target_ps"]), float(m["dwell_s"]), float(m["max_speed"]))
@@ -240,7 +286,7 @@ class Service:
         if len(self.loop.queued_ids()) >= MAX_QUEUED_JOBS:
             raise ServiceError(429, "moves", f"{MAX_QUEUED_JOBS} jobs are queued already; wait or cancel some")
         job = self.store.new_job(name, moves, self._info(self.schedule))
-        self.loop.enqueue_job(job["id"], tuple(parsed))
+        self.loop.enqueue_job(job["id"], tuple(parsed), lease_id)
         return job
 
     def job(self, jid: str) -> dict:
@@ -269,20 +315,51 @@ class Service:
                 time.sleep(0.02)
         return self.job(jid)
 
-    def stop(self) -> dict:
+    def stop_command(self) -> Stop:
+        """The safe stop, handed to the loop at once (the caller waits on `done` as it likes: never in a pool
+        shared with design work, so a stop never queues behind retunes)."""
         self._commanding("stop")
         cmd = Stop()
         self.loop.submit(cmd)
-        if not cmd.done.wait(2.0):
-            raise ServiceError(503, "loop", "the engine loop did not stop within 2 s")
-        return {"stopped": True, "hold_p_s": self.supervisor.rest_position}
+        return cmd
 
-    def disturb(self, pendulum: int, torque: float, duration_s: float) -> dict:
+    def stopped(self, cmd: Stop) -> dict:
+        """The answer to a stop once the loop acted (`done`); a failure while stopping still leaves the rig on
+        hold (the loop's guard), and the answer says so."""
+        if not cmd.done.is_set():
+            why = "is not running" if not self.loop.running else f"did not act within {LOOP_WAIT_S:g} s"
+            raise ServiceError(503, "loop", f"the engine loop {why}: the stop was not applied")
+        out: dict[str, object] = {"stopped": True, "hold_p_s": self.supervisor.rest_position}
+        if cmd.error:
+            out["note"] = f"the stop raised ({cmd.error[0]}); the loop put the rig on hold and raised the alarm"
+        return out
+
+    def stop(self) -> dict:
+        cmd = self.stop_command()
+        cmd.done.wait(LOOP_WAIT_S)
+        return self.stopped(cmd)
+
+    def disturb(self, pendulum: int, torque: float, duration_s: float, lease_id: str | None = None) -> dict:
         self._commanding("pendulum")
         if not self.rig.supports_disturbance:
             raise ServiceError(409, "backend", f"backend {self.rig.name!r}: disturbances are simulator-only")
-        self.loop.submit(Disturbance(pendulum, torque, duration_s))
+        self._in_loop(Disturbance(pendulum, torque, duration_s, lease_id), "the disturbance")
         return {"pendulum": pendulum, "torque": torque, "duration_s": duration_s, "at_t": self.loop.t}
+
+    def ack_alarm(self, lease_id: str | None = None) -> dict:
+        """The operator acknowledges the alarm once its cause is gone; then jobs are accepted again."""
+        self._commanding("alarm")
+        cmd = self._in_loop(AckAlarm(lease_id), "the acknowledgement", field="alarm")
+        return {"acknowledged": cmd.acknowledged[0], "alarm": self.loop.alarm}
+
+    def health(self) -> dict:
+        """200 when the loop runs and nothing is alarmed; else 503 naming why (for probes and watchdogs)."""
+        if not self.loop.running:
+            raise ServiceError(503, "loop", "the engine loop is not running", last_failure=self.loop.last_failure)
+        alarm = self.loop.alarm or self.loop.unacknowledged
+        if alarm is not None:
+            raise ServiceError(503, "alarm", f"alarmed: {alarm}", alarm=alarm)
+        return {"ok": True, "t": self.loop.t, "ticks": self.loop.stats.ticks}
 
     # ---------------------------------------------------------------------------------- reads
     def state(self) -> dict[str, object]:
@@ -293,17 +370,18 @@ class Service:
         return _clean({"seq": seq, **{n: float(v) for n, v in zip(SIGNALS, row, strict=True)}})
 
     def status(self) -> dict[str, object]:
-        sup = self.supervisor
-        job = None
-        if sup.job is not None:
-            job = {"id": sup.job.job_id, "move_index": sup.job.index, "moves": len(sup.job.moves),
-                   "phase": sup.job.reports[sup.job.index].status}
+        view = self.loop.job_view  # one immutable snapshot the loop publishes (never the live job)
+        job = None if view is None else {"id": view.job_id, "move_index": view.move_index, "moves": view.moves,
+                                         "phase": view.phase}
         return _clean({
             "backend": self.rig.name, "read_only": self.config.read_only, "controller": self.loop.controller,
             "job": job,
             "queued_jobs": self.loop.queued_ids(), "t": self.loop.t,
-            "loop": {"running": self.loop.running, "scheduling": self.loop.scheduling, **self.loop.stats.summary()},
-            "alarm": self.loop.alarm, "recorder_errors": self.recorder.errors,
+            "loop": {"running": self.loop.running, "scheduling": self.loop.scheduling,
+                     "failures": self.loop.failures, "last_failure": self.loop.last_failure,
+                     **self.loop.stats.summary()},
+            "alarm": self.loop.alarm, "alarm_unacknowledged": self.loop.unacknowledged,
+            "recorder_errors": self.recorder.errors,
             "lease": None, "console_url": None, "uptime_s": time.time() - self.started_at,
             "bridge": self.rig.bridge_status() if hasattr(self.rig, "bridge_status") else None,
             "recovered_after_restart": self.recovered,

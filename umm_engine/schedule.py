@@ -126,6 +126,41 @@ def build_schedule(name: str, model: Model, preset: str | Preset = "ours", polic
                         rho=np.array([d.spectral_radius for d in designs]), Ts=float(laws[0].Ts))
 
 
+#: Share of each input bound a schedule must leave free beyond holding the equilibrium (and, on the slider,
+#: the fastest move's feed-forward): the stability gate's saturation check (`headroom_shortfalls`).
+HEADROOM = 0.25
+INPUTS = ("tau_p1", "tau_p2", "f_s")
+_INPUT_UNITS = ("N m", "N m", "N")
+
+
+def headroom_shortfalls(s: GainSchedule, m_s: float, slider_drag: float, max_speed: float, max_accel: float,
+                        margin: float = HEADROOM) -> list[dict[str, object]]:
+    """Where the input bounds cannot hold the loop the rig will run: per input, the worst grid point whose need
+    exceeds (1 - margin) of its bound on either side.
+
+    The need is the equilibrium input |u_r| over the travel; on the slider force it also carries a move at
+    `max_speed` and `max_accel` (m_s a + c v, eq 10). Spectral radii judge the unsaturated law only: bounds of
+    1e-9 passed them as stable while the open-loop-unstable slider drifted to the end of the rail (issue 11).
+    """
+    extra = np.array([0.0, 0.0, m_s * max_accel + slider_drag * max_speed])
+    need = np.abs(s.u_r) + extra  # (N, 3)
+    room = (1.0 - margin) * np.minimum(s.u_max, -s.u_min)  # the smaller side counts
+    out: list[dict[str, object]] = []
+    for j, name in enumerate(INPUTS):
+        if np.all(need[:, j] == 0.0) and np.all(s.u_max[:, j] == 0.0):
+            continue  # an input the controller does not use (the open loop's passive pendulums)
+        short = need[:, j] - room[:, j]
+        i = int(np.argmax(short))
+        if short[i] > 0.0:
+            out.append({"input": name, "p_sr": float(s.p[i]), "need": float(need[i, j]),
+                        "bounds": [float(s.u_min[i, j]), float(s.u_max[i, j])], "units": _INPUT_UNITS[j],
+                        "message": f"u_max[{j}] ({name}) = {float(s.u_max[i, j]):.4g} {_INPUT_UNITS[j]}: holding "
+                                   f"p_s = {float(s.p[i]):+.3f} m needs {float(need[i, j]):.4g} {_INPUT_UNITS[j]}"
+                                   f"{' with the fastest move' if j == 2 else ''}, and {margin:.0%} of the bound "
+                                   f"must stay free: at least {float(need[i, j]) / (1 - margin):.4g}"})
+    return out
+
+
 def finite_or_none(v: float) -> float | None:
     """JSON has no infinity: an infinite time constant (a mode on the unit circle) is reported as null."""
     return v if math.isfinite(v) else None

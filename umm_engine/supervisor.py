@@ -21,6 +21,13 @@ from umm_engine.model import Model
 from umm_engine.schedule import GainSchedule
 from umm_engine.trajectory import Quintic, plan_move, plan_stop
 
+#: Slowest reference speed a move may ask for, m/s: the whole travel in under 10 minutes. Slower is a typo (a
+#: 1e-100 m/s move overflowed the planner and killed the engine loop, issue 11).
+MIN_SPEED = 1e-3
+#: The rig's top slider speed, m/s (Sec. 4.2).
+MAX_SPEED = 0.3
+MAX_DWELL_S = 3600.0
+
 
 @dataclass(frozen=True)
 class Move:
@@ -28,16 +35,16 @@ class Move:
 
     target_ps: float  #: slider target, m
     dwell_s: float = 0.0  #: wait after arrival, s
-    max_speed: float = 0.3  #: reference speed limit, m/s (the rig's top slider speed, Sec. 4.2)
+    max_speed: float = MAX_SPEED  #: reference speed limit, m/s
 
     def check(self, travel: float, where: str = "move") -> None:
         """ValueError naming the field, the value and what is allowed."""
         if not (math.isfinite(self.target_ps) and abs(self.target_ps) <= travel):
             raise ValueError(f"{where}.target_ps = {self.target_ps!r} m: must be within +-{travel} m (slider travel)")
-        if not (math.isfinite(self.dwell_s) and 0.0 <= self.dwell_s <= 3600.0):
-            raise ValueError(f"{where}.dwell_s = {self.dwell_s!r} s: must be in [0, 3600]")
-        if not (math.isfinite(self.max_speed) and 0.0 < self.max_speed <= 0.3):
-            raise ValueError(f"{where}.max_speed = {self.max_speed!r} m/s: must be in (0, 0.3]")
+        if not (math.isfinite(self.dwell_s) and 0.0 <= self.dwell_s <= MAX_DWELL_S):
+            raise ValueError(f"{where}.dwell_s = {self.dwell_s!r} s: must be in [0, {MAX_DWELL_S:g}]")
+        if not (math.isfinite(self.max_speed) and MIN_SPEED <= self.max_speed <= MAX_SPEED):
+            raise ValueError(f"{where}.max_speed = {self.max_speed!r} m/s: must be in [{MIN_SPEED:g}, {MAX_SPEED:g}]")
 
 
 @dataclass(frozen=True)

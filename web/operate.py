@@ -210,6 +210,11 @@ class OperatePanel:
         finally:
             self._busy.release()
 
+    def _lease_id(self) -> str | None:
+        """This browser's lease id: the engine loop checks it again when it applies the change."""
+        lease = self.session.lease
+        return None if lease is None else lease.lease_id
+
     def _go(self) -> str:
         targets = [t for t in self.targets.value.replace(";", ",").split(",") if t.strip()]
         if not targets:
@@ -221,7 +226,7 @@ class OperatePanel:
         body = JobIn(name=f"console ({self.session.lease.holder if self.session.lease else 'console'})",
                      moves=[{"target_ps": v, "dwell_s": float(self.dwell.value), "max_speed": float(self.speed.value)}
                             for v in values])
-        job = self.svc.submit_job([m.model_dump() for m in body.moves], body.name)
+        job = self.svc.submit_job([m.model_dump() for m in body.moves], body.name, self._lease_id())
         return f"Job **{job['id']}** queued: {len(values)} move(s) to " + ", ".join(f"{v:+.3f} m" for v in values)
 
     def _stop(self) -> str:
@@ -231,13 +236,13 @@ class OperatePanel:
     def _pulse(self) -> str:
         body = DisturbanceIn(pendulum=int(self.pendulum.value), torque=float(self.torque.value),
                              duration_s=float(self.duration.value))
-        out = self.svc.disturb(body.pendulum, body.torque, body.duration_s)
+        out = self.svc.disturb(body.pendulum, body.torque, body.duration_s, self._lease_id())
         return f"Pulse of {out['torque']:+.3g} N m for {out['duration_s']:.3g} s on pendulum {out['pendulum']}"
 
     def _switch(self) -> str:
         body = ControllerIn(name=self.ctrl.value, preset=self.preset.value)
         t0 = time.perf_counter()
-        info = self.svc.set_controller(body.name, body.preset, body.policy)
+        info = self.svc.set_controller(body.name, body.preset, body.policy, self._lease_id())
         self.sync_tuning(self.svc.tuning())
         return (f"Running **{info['name']} / {info['preset']}**: max spectral radius "
                 f"{info['max_spectral_radius']:.6f} over {info['grid_points']} slider positions "
@@ -280,7 +285,7 @@ class OperatePanel:
             self._checked = None
             self.refresh_lock()
             raise ValueError("the fields changed since the last check: check them again first")
-        report = self.svc.tune(changes, dry_run=False)
+        report = self.svc.tune(changes, dry_run=False, lease_id=self._lease_id())
         self._checked = None
         self.sync_tuning(self.svc.tuning())
         self.check_note.content = ""
