@@ -7,6 +7,13 @@ REAL_TIME, congestion control DROP, express: no batching), waits a bounded time 
 instant on, until valid commands return. It declares the liveliness token umm/<robot>/alive/bridge and
 publishes a JSON status on umm/<robot>/status twice a second. SIGTERM/SIGINT: safe state, then the Zenoh
 entities are undeclared and the session closed, in order.
+
+It obeys one commander (`authority.CommandAuthority`): the engine whose liveliness token
+umm/<robot>/alive/engine/<epoch> it bound to; commands of any other epoch, for another sensor epoch or with a
+stale `answers` are refused and counted by reason, would-be second commanders are reported in the status. And
+it guards the machine whatever it is told (`guard.Guard`, before every `backend.apply`): torques and speed
+within the rig's limits, the stepper never driven towards an end stop closer than its braking distance, and
+pendulum angles outside the envelope hold the rig in its safe state with the reason.
 """
 
 from __future__ import annotations
@@ -25,6 +32,8 @@ from typing import Protocol
 import numpy as np
 
 from hardware_bridge import protocol as P
+from hardware_bridge.authority import CommandAuthority
+from hardware_bridge.guard import Guard, GuardSettings
 
 #: SCHED_FIFO priority of the bridge loop and of the Zenoh threads (the engine loop uses the same, 20).
 REALTIME_PRIORITY = 20
@@ -154,6 +163,9 @@ class BridgeConfig:
     noise: bool = True
     seed: int = 0
     status_period_s: float = 0.5
+    theta_envelope: float = 2.5  #: |theta_p1|, |theta_p2| beyond this (rad) -> safe state (the guard)
+    travel_margin: float = 0.005  #: the guard stops the slider at least this short of the travel (m)
+    answers_window: int = 5  #: a command must answer one of the newest this many + 1 sensor frames
     extra: dict = field(default_factory=dict)  #: backend options (twincat: symbol map, AMS address)
 
 
@@ -182,6 +194,11 @@ class Bridge:
         self.seq = 0
         self._rng = random.Random(cfg.seed + 1)
         self.started = time.time()
+        self.authority = CommandAuthority(cfg.answers_window)
+        self.guard = Guard(GuardSettings(theta_max=cfg.theta_envelope, margin=cfg.travel_margin,
+                                         hysteresis=min(0.1, cfg.theta_envelope / 2)))
+        self._sampled = -1  #: seq of the newest sensor frame sampled (published or dropped on purpose)
+        self.safe_reason: str | None = "no command yet"  #: why the rig is in its safe state now
         # Zenoh's runtime threads and the Python thread that runs our callbacks (zenoh-python's pyo3 closure
         # thread, made at declare_subscriber) inherit SCHED_FIFO: a normal-priority callback thread holding the
         # GIL, preempted by some busy process, stalled this loop for 80-200 ms (priority inversion).
@@ -190,6 +207,9 @@ class Bridge:
             self.pub = realtime_publisher(self.session, P.key_sensors(self.robot))
             self.pub_truth = realtime_publisher(self.session, P.key_truth(self.robot)) if cfg.truth else None
             self.pub_status = self.session.declare_publisher(P.key_status(self.robot))
+            # the engines' tokens first (history: those already there), so the commander is known before its frames
+            self.engines_sub = self.session.liveliness().declare_subscriber(
+                P.key_alive(self.robot, "engine") + "/*", self._on_engine_token, history=True)
             self.sub = self.session.declare_subscriber(P.key_commands(self.robot), self._on_command)
             self.token = self.session.liveliness().declare_token(P.key_alive(self.robot, "bridge"))
         self._closed = False
@@ -202,6 +222,8 @@ class Bridge:
         except P.FrameError as exc:
             self.cmd_counters.refuse(exc)
             return
+        if self.authority.check(cmd, self.epoch, self._sampled) is not None:
+            return  # not the bound commander, or not an answer to a recent frame of ours: refused, counted
         verdict = self._seq.check(cmd.epoch, cmd.seq)
         if verdict in ("duplicate", "reordered"):
             return
@@ -215,6 +237,16 @@ class Bridge:
             self._cmd_rx = time.perf_counter()
             self._cond.notify_all()
 
+    def _on_engine_token(self, sample) -> None:
+        """Zenoh callback: an engine's liveliness token appeared or went (binds and unbinds the commander)."""
+        import zenoh
+
+        key = str(sample.key_expr)
+        if sample.kind == zenoh.SampleKind.PUT:
+            self.authority.token_put(key)
+        else:
+            self.authority.token_delete(key)
+
     # ------------------------------------------------------------------------------------ the loop
     def run(self, stop: threading.Event) -> None:
         cfg = self.cfg
@@ -227,6 +259,8 @@ class Bridge:
                 break
             t_k = time.perf_counter()
             frame = self.backend.sample(self.seq, self.epoch)
+            self._sampled = self.seq
+            tripped = self.guard.envelope(frame)
             if cfg.drop_rate > 0 and self._rng.random() < cfg.drop_rate:
                 self.dropped += 1
             else:
@@ -244,7 +278,7 @@ class Bridge:
             if cmd is None or cmd.sensor_epoch != self.epoch or cmd.answers < k:
                 self.late_commands += 1
             silence_end = rx + cfg.watchdog_s  # safe from here on unless a newer command arrives
-            enabled = cmd is not None and bool(cmd.flags & P.CMD_ENABLE)
+            enabled = cmd is not None and bool(cmd.flags & P.CMD_ENABLE) and tripped is None
             if not enabled:
                 safe_after: float | None = 0.0
             else:
@@ -254,9 +288,15 @@ class Bridge:
                 self.safe_entries += 1
                 self.safe_at = time.monotonic() - (time.perf_counter() - (t_k + safe_after))  # when it began
                 self.safe_after_command_s = (t_k + safe_after) - rx if math.isfinite(rx) else None
+            if safe_after is not None:
+                self.safe_reason = (f"guard: {tripped}" if tripped is not None else "no command yet" if cmd is None
+                                    else "commanded (enable off)" if not cmd.flags & P.CMD_ENABLE
+                                    else f"watchdog: no valid command for {cfg.watchdog_s * 1e3:.0f} ms")
+            else:
+                self.safe_reason = None
             self.safe = safe_after is not None
             if enabled:
-                self.backend.apply(cmd.tau_p1, cmd.tau_p2, cmd.v_s, safe_after)
+                self.backend.apply(*self.guard.limit(cmd.tau_p1, cmd.tau_p2, cmd.v_s, frame.p_s), safe_after)
             else:
                 self.backend.apply(0.0, 0.0, 0.0, 0.0)
             self.seq += 1
@@ -271,12 +311,16 @@ class Bridge:
         self.backend.apply(0.0, 0.0, 0.0, 0.0)  # leave the rig in its safe state
 
     def status(self) -> dict[str, object]:
+        """The status document (PROTOCOL.md); command refusals by reason include the authority's."""
+        commands = self.cmd_counters.as_dict()
+        commands["refused"] = {**commands["refused"], **self.authority.status()["refused"]}
         return {"robot": self.robot, "backend": self.backend.name, "epoch": self.epoch, "seq": self.seq,
                 "safe_state": self.safe, "safe_entries": self.safe_entries, "safe_at_monotonic": self.safe_at,
                 "safe_after_command_s": self.safe_after_command_s, "sensor_frames_sent": self.sent,
                 "sensor_frames_dropped_on_purpose": self.dropped, "late_commands": self.late_commands,
-                "overruns": self.overruns, "commands": self.cmd_counters.as_dict(), "rtt_us": self.rtt_summary(),
-                "uptime_s": time.time() - self.started}
+                "overruns": self.overruns, "commands": commands, "rtt_us": self.rtt_summary(),
+                "uptime_s": time.time() - self.started, "safe_reason": self.safe_reason,
+                "authority": {**self.authority.status(), "now_unix": time.time()}, "guard": self.guard.status()}
 
     def rtt_summary(self) -> dict[str, float | int | None]:
         """Sensor frame published -> its command received, over the last RTT_WINDOW cycles, us."""
@@ -298,7 +342,7 @@ class Bridge:
         if self._closed:
             return
         self._closed = True
-        for ent in (self.token, self.sub, self.pub, self.pub_truth, self.pub_status):
+        for ent in (self.token, self.sub, self.engines_sub, self.pub, self.pub_truth, self.pub_status):
             if ent is not None:
                 try:
                     ent.undeclare()

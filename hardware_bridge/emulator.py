@@ -5,6 +5,8 @@
 - encoders: pendulum angles 2 pi / 2^17 rad, slider 10 um;
 - the slider as a velocity-mode stepper (`SliderDrive(mode="stepper")`: first-order tracking, a_max), speed
   limit v_max; pendulum servo torque limits +-tau_max;
+- the rail's hard end stops at +-(travel + end_stop): the slider cannot pass them, it stops dead there
+  (its velocity zeroed, checked every 1 ms RK4 step near a stop; status bit ST_END_STOP);
 - optionally hidden effects from the model lab's catalog (`umm_engine.catalog`): parameter effects
   (payload_mass_error, stiffness_scale) and the cable coupling change the plant, force-type and user effects
   add generalised forces at every RK4 stage, input effects (torque_gain_error, actuator_lag, input_delay)
@@ -24,7 +26,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from hardware_bridge.protocol import ST_EMULATED, ST_SAFE, ST_SPEED_LIMIT, ST_TORQUE_LIMIT, SensorFrame
+from hardware_bridge.protocol import ST_EMULATED, ST_END_STOP, ST_SAFE, ST_SPEED_LIMIT, ST_TORQUE_LIMIT, SensorFrame
 from umm_engine import _kernels as _k
 from umm_engine.catalog import LabModel
 from umm_engine.effects import Effect, ExtraStiffness
@@ -42,6 +44,7 @@ class EmulatorSettings:
     dt: float = 0.001  #: RK4 step, s
     slider: SliderDrive = field(default_factory=lambda: SliderDrive(mode="stepper"))
     tau_max: float = 3.0  #: pendulum servo torque limit, N m
+    end_stop: float = 0.005  #: the rail's hard stops sit this far beyond +-travel, m
     imu: ImuModel = field(default_factory=ImuModel)
     encoders: EncoderModel = field(default_factory=EncoderModel)
     noise: bool = True  #: sensor noise on (bias and quantisation stay)
@@ -52,6 +55,8 @@ class EmulatorSettings:
             raise ValueError("emulator: the rig's slider is a velocity-mode stepper (SliderDrive(mode='stepper'))")
         if not (self.tau_max > 0 and self.Ts > 0 and 0 < self.dt <= self.Ts):
             raise ValueError("emulator: tau_max, Ts and dt must be > 0, dt <= Ts")
+        if not 0 <= self.end_stop < TRAVEL_MARGIN:
+            raise ValueError(f"emulator: end_stop = {self.end_stop!r} m: allowed [0, {TRAVEL_MARGIN})")
 
 
 class _LabForces(Effect):
@@ -103,6 +108,8 @@ class RigEmulator:
         self.status = ST_EMULATED | ST_SAFE
         self.f_s = 0.0  #: the slider force the stepper exerted over the last period (mean), N
         self.faults = 0  #: times the emulated rig left its envelope and was reset to rest
+        self.at_end_stop = False  #: the slider is against an end stop (after the last advance)
+        self.end_stop_hits = 0  #: RK4 steps that ended with the slider pushed back to a stop
         # input effects at the sample rate
         lab_ = lab
         self._gain = lab_.value("torque_gain_error", "gain") if lab_ else 1.0
@@ -170,6 +177,10 @@ class RigEmulator:
         if n_cmd < self._n_sub:
             f_sum += self._integrate(0.0, 0.0, 0.0, self._n_sub - n_cmd) * (self._n_sub - n_cmd)
             status |= ST_SAFE
+        stop = self.model.params.travel + s.end_stop
+        self.at_end_stop = abs(self.x[10]) >= stop - 1e-9
+        if self.at_end_stop:
+            status |= ST_END_STOP
         self.safe = bool(status & ST_SAFE)
         self.status = status
         self.f_s = f_sum / self._n_sub
@@ -178,6 +189,23 @@ class RigEmulator:
             self._fault()
 
     def _integrate(self, tau1: float, tau2: float, v: float, n: int) -> float:
+        """n RK4 steps under the input; near an end stop one step at a time, each followed by the stop."""
+        stop = self.model.params.travel + self.s.end_stop
+        reach = (abs(self.x[11]) + abs(v)) * n * self.s.dt + 1e-3  # the farthest the slider can get in n steps
+        if abs(self.x[10]) + reach < stop:
+            return self._integrate_free(tau1, tau2, v, n)
+        f = 0.0
+        for _ in range(n):
+            f += self._integrate_free(tau1, tau2, v, 1)
+            x = self.x
+            if abs(x[10]) > stop:  # against the stop: it cannot pass, it stops dead (a plastic impact)
+                x[10] = math.copysign(stop, x[10])
+                if x[11] * x[10] > 0:
+                    x[11] = 0.0
+                self.end_stop_hits += 1
+        return f / n
+
+    def _integrate_free(self, tau1: float, tau2: float, v: float, n: int) -> float:
         self._u[0], self._u[1], self._u[2] = tau1, tau2, 0.0
         self._v = v
         d = self.s.slider

@@ -32,6 +32,7 @@ ST_SAFE = 1 << 0  #: the rig is in its safe state (torques 0, stepper velocity 0
 ST_EMULATED = 1 << 1  #: the rig is the emulator
 ST_TORQUE_LIMIT = 1 << 2  #: a pendulum torque command was limited
 ST_SPEED_LIMIT = 1 << 3  #: the stepper velocity command was limited
+ST_END_STOP = 1 << 4  #: the slider is against an end stop of the rail (emulator)
 # command flags
 CMD_ENABLE = 1 << 0  #: 0 asks the rig for its safe state
 
@@ -43,6 +44,9 @@ SENSOR_RANGES = {
     "gyro": (-math.radians(300.0), math.radians(300.0)),  # rad/s: the ENC-03R full scale (+-300 deg/s)
 }
 COMMAND_RANGES = {"tau": (-10.0, 10.0), "v_s": (-1.0, 1.0)}  #: N m, m/s: beyond is garbage, not a command
+#: Why the bridge refuses a well-formed command frame (`authority.CommandAuthority`): no engine bound, not the
+#: bound engine's epoch, another bridge epoch, an `answers` that is not the current or a recent sensor seq.
+AUTHORITY_REASONS = ("no_commander", "epoch", "sensor_epoch", "answers")
 
 
 #: Where `umm bridge` listens and `umm serve --backend zenoh` connects when given no endpoint (loopback, one host).

@@ -17,6 +17,12 @@ A read-only rig (`read_only`, `umm serve --read-only`) watches a robot another e
 commands, and its estimator predicts with the commands it sees on umm/<robot>/commands (the newest enabled
 one, from whichever engine; none seen or not enabled: the rig's safe state, zero torque and velocity), so its
 states and recorded inputs are those of the rig, not of its own idle controller.
+
+Command authority (PROTOCOL.md): the bridge obeys only the engine whose liveliness token it bound to. A driving
+engine also subscribes to its robot's command key and counts, by epoch, every frame it did not send itself
+(another engine, a rogue peer, or one forging its own epoch), and reads the bridge's status (whom it is bound
+to, the would-be second commanders it refused, its guard). Any of these makes `alarm` name the cause, e.g.
+"bridge r1: second commander engine 1a2b3c4d ...", while it lasts (`foreign_hold_s` after the last sign).
 """
 
 from __future__ import annotations
@@ -34,6 +40,8 @@ from hardware_bridge.bridge import realtime_publisher, realtime_threads, zenoh_c
 from umm_engine.estimator import EstimatorSettings, KalmanEstimator, stepper_velocity
 from umm_engine.model import Model
 
+SENT_KEPT = 256  #: own command frames remembered, to tell them from foreign ones when they loop back
+
 
 @dataclass(frozen=True)
 class ZenohRigConfig:
@@ -47,6 +55,7 @@ class ZenohRigConfig:
     frame_grace_s: float = 0.005  #: a tick waits this long past its nominal time for a late frame
     deadline_s: float = 0.005  #: a command must leave within this of its sensor frame (the bridge waits 6 ms)
     read_only: bool = False  #: watch only: estimate and report, never command
+    foreign_hold_s: float = 3.0  #: a would-be second commander is alarmed until this long after its last sign
 
 
 class ZenohRig:
@@ -80,7 +89,7 @@ class ZenohRig:
         self.sensor_epoch = 0
         self.commands_sent = 0
         self.lost = True
-        self.alarm: str | None = f"bridge {self.robot}: no sensor frame yet"
+        self._link_alarm: str | None = f"bridge {self.robot}: no sensor frame yet"  #: lost / not yet connected
         self.connections = 0  #: times the bridge (re)appeared
         self.lost_at: float | None = None  #: time.monotonic() when the bridge was last judged lost
         self.frame_rx: float | None = None  #: arrival time of the frame the last measure() used
@@ -95,13 +104,19 @@ class ZenohRig:
         self._measuring = False  #: gaps count once the loop runs (start-up pauses before it are harmless)
         self.observed: P.CommandFrame | None = None  #: read-only: the newest command seen on the wire
         self.commands_seen = 0
+        self._sent: dict[int, bytes] = {}  #: cmd seq -> the frame this engine sent (the last SENT_KEPT)
+        self.foreign: dict[int, dict[str, float]] = {}  #: epoch -> frames, first/last seen (time.time())
+        self._foreign_rx = -math.inf  #: time.monotonic() of the newest foreign command frame
+        self._bridge_authority: dict | None = None  #: "authority" and "guard" of the newest bridge status
+        self._bridge_status_rx = -math.inf  #: time.monotonic() it arrived
         # the callback threads too (zenoh-python makes one per declare_*): see hardware_bridge.bridge
         with realtime_threads():
             self.session = zenoh.open(zenoh_config(cfg.connect, cfg.listen, cfg.lease_ms))
             self.pub = None if cfg.read_only else realtime_publisher(self.session, P.key_commands(self.robot))
             self.sub = self.session.declare_subscriber(P.key_sensors(self.robot), self._on_sensors)
-            self.cmd_sub = (self.session.declare_subscriber(P.key_commands(self.robot), self._on_command)
-                            if cfg.read_only else None)
+            self.cmd_sub = self.session.declare_subscriber(P.key_commands(self.robot), self._on_command)
+            self.status_sub = (None if cfg.read_only else
+                               self.session.declare_subscriber(P.key_status(self.robot), self._on_bridge_status))
             self.alive_sub = self.session.liveliness().declare_subscriber(P.key_alive(self.robot, "bridge"),
                                                                           self._on_alive, history=True)
             role_id = f"{self.epoch:08x}" + ("-ro" if cfg.read_only else "")
@@ -131,14 +146,83 @@ class ZenohRig:
             self._cond.notify_all()
 
     def _on_command(self, sample) -> None:
-        """Read-only: keep the newest valid command of whichever engine drives the robot."""
+        """Read-only: keep the newest valid command of whichever engine drives the robot. Driving: count every
+        frame on the command key this engine did not send (by epoch; its own epoch too, if forged)."""
+        raw = sample.payload.to_bytes()
         try:
-            cmd = P.decode_command(sample.payload.to_bytes())
+            cmd = P.decode_command(raw)
+        except P.FrameError:
+            cmd = None
+        if self.cfg.read_only:
+            if cmd is not None:
+                with self._cond:
+                    self.observed = cmd
+                    self.commands_seen += 1
+            return
+        if cmd is not None and cmd.epoch == self.epoch and self._sent.get(cmd.seq) == raw:
+            return  # our own frame, looped back by the session
+        with self._cond:
+            self.commands_seen += 1
+            epoch = cmd.epoch if cmd is not None else -1  # -1: not even a well-formed command frame
+            now = time.time()
+            f = self.foreign.get(epoch)
+            if f is None:
+                if len(self.foreign) >= 32:
+                    epoch = -2  # too many epochs: lumped together
+                    f = self.foreign.get(epoch)
+                if f is None:
+                    f = self.foreign[epoch] = {"frames": 0, "first_seen_unix": now, "last_seen_unix": now}
+            f["frames"] += 1
+            f["last_seen_unix"] = now
+            self._foreign_rx = time.monotonic()
+
+    def _on_bridge_status(self, sample) -> None:
+        """Keep what the bridge says about command authority and its guard (2 Hz)."""
+        try:
+            doc = P.decode_status(sample.payload.to_bytes())
         except P.FrameError:
             return
-        with self._cond:
-            self.observed = cmd
-            self.commands_seen += 1
+        auth, guard = doc.get("authority"), doc.get("guard")
+        if isinstance(auth, dict):
+            self._bridge_authority = {"authority": auth, "guard": guard if isinstance(guard, dict) else {}}
+            self._bridge_status_rx = time.monotonic()
+
+    @property
+    def alarm(self) -> str | None:
+        """Why this engine cannot rely on the rig now: the link (lost, no frame yet), else command authority
+        (a second commander, the bridge bound to another engine) or the bridge's guard holding the rig safe."""
+        return self._link_alarm if self._link_alarm is not None else self.authority_alarm()
+
+    def authority_alarm(self) -> str | None:
+        """The command-authority / guard alarm of a driving engine, or None (see the module docstring)."""
+        if self.cfg.read_only:
+            return None
+        hold = self.cfg.foreign_hold_s
+        mine = f"{self.epoch:08x}"
+        if time.monotonic() - self._foreign_rx < hold:
+            with self._cond:
+                epoch, f = max(self.foreign.items(), key=lambda kv: kv[1]["last_seen_unix"])
+            who = {-1: "malformed frames", -2: "many engines"}.get(epoch, f"engine {epoch:08x}")
+            forged = " (forging this engine's epoch)" if epoch == self.epoch else ""
+            return (f"bridge {self.robot}: second commander {who}{forged} on {P.key_commands(self.robot)}: "
+                    f"{int(f['frames'])} frames this engine ({mine}) did not send")
+        doc = self._bridge_authority
+        if doc is None or time.monotonic() - self._bridge_status_rx > 2.0:
+            return None
+        auth, guard = doc["authority"], doc["guard"]
+        tokens = auth.get("engine_tokens") or []
+        if mine in tokens and auth.get("bound") != mine:
+            whom = f"engine {auth['bound']}" if auth.get("bound") else f"no engine ({len(tokens)} engines claim it)"
+            return f"bridge {self.robot} obeys {whom}, not this engine ({mine}): its commands are refused"
+        now = auth.get("now_unix", time.time())
+        for r in auth.get("rivals") or []:
+            if r.get("engine") != mine and (r.get("token") or now - (r.get("last_seen_unix") or -math.inf) < hold):
+                token = "with a liveliness token" if r.get("token") else "no liveliness token"
+                return (f"bridge {self.robot}: second commander engine {r.get('engine')} refused by the bridge "
+                        f"({r.get('frames')} frames, {token})")
+        if guard.get("tripped"):
+            return f"bridge {self.robot}: guard holds the rig safe: {guard['tripped']}"
+        return None
 
     def observed_input(self) -> tuple[float, float, float]:
         """Read-only: (tau_p1 N m, tau_p2 N m, v_s m/s) the rig is applying as far as the wire shows."""
@@ -186,7 +270,7 @@ class ZenohRig:
         lost = (silent > self.cfg.lost_after_s and self._empty_ticks >= 3) or not alive
         if lost and not self.lost:
             why = "its liveliness token is gone" if not alive else f"no valid sensor frame for {silent * 1e3:.0f} ms"
-            self.alarm = f"bridge {self.robot} lost: {why}"
+            self._link_alarm = f"bridge {self.robot} lost: {why}"
             self.lost_at = time.monotonic()
             self._restart = True
         self.lost = lost
@@ -195,10 +279,10 @@ class ZenohRig:
             y[0], y[1], y[2] = frame.theta_p1, frame.theta_p2, frame.p_s
             y[3:6] = frame.acc
             y[6:9] = frame.gyro
-            if restart or self.alarm is not None:
+            if restart or self._link_alarm is not None:
                 self.est.reset(frame.theta_p1, frame.theta_p2, frame.p_s)
                 self.connections += 1
-                self.alarm = None
+                self._link_alarm = None
             elif self.cfg.read_only:
                 self._watch_predict()
             self.est.update(y)
@@ -223,8 +307,11 @@ class ZenohRig:
         v = stepper_velocity(float(u[2]), float(self.est.x[11]), self.model, self.Ts, self.v_max)
         if not self.lost and self.pub is not None:
             self.cmd_seq += 1
-            self.pub.put(P.CommandFrame(self.cmd_seq, self.answers, float(u[0]), float(u[1]), v, P.CMD_ENABLE,
-                                        self.epoch, self.sensor_epoch).encode())
+            frame = P.CommandFrame(self.cmd_seq, self.answers, float(u[0]), float(u[1]), v, P.CMD_ENABLE,
+                                   self.epoch, self.sensor_epoch).encode()
+            self._sent[self.cmd_seq] = frame  # before the put: the looped-back copy may arrive at once
+            self._sent.pop(self.cmd_seq - SENT_KEPT, None)
+            self.pub.put(frame)
             self.commands_sent += 1
         self.last_v_cmd = v
         self.est.predict(float(u[0]), float(u[1]), v)
@@ -244,6 +331,10 @@ class ZenohRig:
                 "max_frame_gap": {"ms": self.max_gap_s * 1e3, "frames": self.max_gap_seq,
                                   "at_monotonic": self.max_gap_at},
                 "lost_at_monotonic": self.lost_at,
+                "authority": {"engine": f"{self.epoch:08x}", "alarm": self.authority_alarm(),
+                              "foreign_commands": {("malformed" if e == -1 else "other" if e == -2 else f"{e:08x}"):
+                                                   dict(f) for e, f in list(self.foreign.items())},
+                              "bridge": (self._bridge_authority or {}).get("authority")},
                 "estimator": {"bias": self.est.b.tolist(),
                               "innovation": self.est.innovation.tolist()}}
 
@@ -254,7 +345,7 @@ class ZenohRig:
         with self._cond:
             self._closed = True
             self._cond.notify_all()
-        for ent in (self.token, self.alive_sub, self.sub, self.cmd_sub, self.pub):
+        for ent in (self.token, self.alive_sub, self.sub, self.cmd_sub, self.status_sub, self.pub):
             if ent is not None:
                 try:
                     ent.undeclare()

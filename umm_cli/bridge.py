@@ -26,6 +26,11 @@ def add_parser(sub) -> None:
     br.add_argument("--seed", type=int, default=0, help="emulator noise seed")
     br.add_argument("--drop-rate", type=float, default=0.0, help="fault injection: drop this share of sensor frames")
     br.add_argument("--truth", action="store_true", help="emulator: publish the true state on umm/ROBOT/truth")
+    br.add_argument("--theta-envelope", type=float, default=2.5, metavar="RAD",
+                    help="guard: a pendulum angle beyond +-RAD puts the rig in its safe state (default 2.5)")
+    br.add_argument("--travel-margin", type=float, default=0.005, metavar="M",
+                    help="guard: the slider is stopped at least M short of the rail's travel +-0.295 m "
+                         "(default 0.005)")
     br.add_argument("--symbols", help="twincat: TOML symbol map: PLC symbol, scale, offset per signal (default: "
                     "hardware_bridge/twincat_symbols.toml; format: hardware_bridge/PROTOCOL.md)")
     br.add_argument("--ams-net-id", help="twincat: AMS net id of the CX2040, e.g. 5.12.34.56.1.1")
@@ -53,12 +58,19 @@ def cmd_bridge(args: argparse.Namespace) -> int:
     if args.backend == "twincat" and (args.truth or args.effect):
         print("umm bridge: error: --truth and --effect are emulator options (--backend emulator)", file=sys.stderr)
         return 2
+    if not 0.0 < args.theta_envelope <= 6.0:
+        print(f"umm bridge: error: --theta-envelope {args.theta_envelope}: must be in (0, 6] rad", file=sys.stderr)
+        return 2
+    if not 0.0 <= args.travel_margin < 0.2:
+        print(f"umm bridge: error: --travel-margin {args.travel_margin}: must be in [0, 0.2) m", file=sys.stderr)
+        return 2
     from hardware_bridge.protocol import DEFAULT_ENDPOINT
 
     listen = tuple(args.listen) or (() if args.connect else (DEFAULT_ENDPOINT,))
     cfg = BridgeConfig(robot=args.robot, backend=args.backend, connect=tuple(args.connect),
                        listen=listen, drop_rate=args.drop_rate, truth=args.truth,
                        effects=tuple(args.effect), noise=not args.no_noise, seed=args.seed,
+                       theta_envelope=args.theta_envelope, travel_margin=args.travel_margin,
                        extra={"symbols": args.symbols, "ams_net_id": args.ams_net_id, "ams_port": args.ams_port,
                               "ip": args.ip})
     try:

@@ -363,6 +363,8 @@ def test_the_bridge_loop_publishes_plc_frames_applies_commands_and_goes_safe_wit
     commanding = threading.Event()
     commanding.set()
     pub = engine.declare_publisher(P.key_commands("tc1"))
+    # the commander the bridge binds to: the engine token of epoch 99 (command authority, PROTOCOL.md)
+    token = engine.liveliness().declare_token(P.key_alive("tc1", "engine", f"{99:08x}"))
 
     def on_frame(sample) -> None:
         f = P.decode_sensors(sample.payload.to_bytes())  # raises (and the test fails) on garbage
@@ -396,6 +398,7 @@ def test_the_bridge_loop_publishes_plc_frames_applies_commands_and_goes_safe_wit
         loop.join(2.0)
         sub.undeclare()
         pub.undeclare()
+        token.undeclare()
         engine.close()
         bridge.close()
         plc.close()

@@ -1,0 +1,161 @@
+"""Command authority over real Zenoh (issue 11, parts 3 and 7): a rogue peer cannot move the rig.
+
+`umm bridge --truth` (the emulator) and `umm serve --backend zenoh` as two processes on loopback, and an
+independent rogue Zenoh session in the test process that publishes well-formed command frames: answering
+every sensor frame (torques +3/-3 N m, stepper 0.3 m/s, and enable-off frames), then blind ones (answers 0,
+sensor_epoch 0) with the engine gone. The rig's motion is measured on the emulator's truth key (the true
+state, not the engine's estimate); the bridge's status and the engine's /status must name the rogue.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import pytest
+from bridge_procs import Watcher
+from procs import BridgeProc, LiveServer, free_port
+
+from hardware_bridge import protocol as P
+
+pytestmark = [pytest.mark.two_process, pytest.mark.xdist_group("authority")]
+
+ROBOT = "r1"
+ROGUE = 0x0BADF00D
+
+
+@pytest.fixture(scope="module")
+def pair(tmp_path_factory):
+    root = tmp_path_factory.mktemp("authority")
+    bridge = BridgeProc(ROBOT, free_port(), root / "bridge.log", "--truth").start()
+    srv = LiveServer(root / "data", "--backend", "zenoh", "--robot", ROBOT, "--connect", bridge.endpoint,
+                     "--console-port", "0", "--noise", "0")
+    try:
+        srv.start()
+        yield bridge, srv
+    finally:
+        if srv.proc is not None and srv.proc.poll() is None:
+            srv.terminate()
+        bridge.terminate()
+
+
+class Rogue:
+    """A plain Zenoh peer: reads sensors and truth, puts command frames of its own epoch on the command key."""
+
+    def __init__(self, endpoint: str) -> None:
+        import zenoh
+
+        from hardware_bridge.bridge import zenoh_config
+
+        self.session = zenoh.open(zenoh_config(connect=(endpoint,)))
+        self.pub = self.session.declare_publisher(P.key_commands(ROBOT))
+        self.mode = "off"  # "answer": answer each frame (+3/-3 N m, 0.3 m/s, plus enable off); "blind"
+        self.seq = self.sent = 0
+        self.truth: list[tuple[float, ...]] = []
+        self._lock = threading.Lock()
+        self.token = None
+        self.sub = self.session.declare_subscriber(P.key_sensors(ROBOT), self._on_frame)
+        self.truth_sub = self.session.declare_subscriber(P.key_truth(ROBOT), self._on_truth)
+
+    def claim(self) -> None:
+        """Also declare a commanding engine liveliness token (a would-be second engine)."""
+        self.token = self.session.liveliness().declare_token(P.key_alive(ROBOT, "engine", f"{ROGUE:08x}"))
+
+    def _put(self, answers: int, sensor_epoch: int, flags: int = P.CMD_ENABLE) -> None:
+        self.seq += 1
+        self.pub.put(P.CommandFrame(self.seq, answers, 3.0, -3.0, 0.3, flags, ROGUE, sensor_epoch).encode())
+        self.sent += 1
+
+    def _on_frame(self, sample) -> None:
+        f = P.decode_sensors(sample.payload.to_bytes())
+        if self.mode == "answer":
+            self._put(f.seq, f.epoch)
+            self._put(f.seq, f.epoch, flags=0)  # asks for the safe state
+        elif self.mode == "blind":
+            self._put(0, 0)
+
+    def _on_truth(self, sample) -> None:
+        _, _, x = P.decode_truth(sample.payload.to_bytes())
+        with self._lock:
+            self.truth.append((time.monotonic(), x[10], x[6], x[8]))  # t, p_s, theta_p1, theta_p2
+
+    def window(self, t0: float, t1: float) -> list[tuple[float, ...]]:
+        with self._lock:
+            return [s for s in self.truth if t0 <= s[0] <= t1]
+
+    def close(self) -> None:
+        for e in (self.token, self.sub, self.truth_sub, self.pub):
+            if e is not None:
+                e.undeclare()
+        self.session.close()
+
+
+def _spread(samples: list[tuple[float, ...]], i: int) -> float:
+    vals = [s[i] for s in samples]
+    return max(vals) - min(vals)
+
+
+def test_a_rogue_answering_every_frame_moves_the_rig_by_nothing_and_is_named(pair):
+    bridge, srv = pair
+    srv.wait_status(lambda s: s["bridge"]["connected"] and s["alarm"] is None, 30, "engine connected")
+    watcher = Watcher(bridge.endpoint, ROBOT)
+    rogue = Rogue(bridge.endpoint)
+    try:
+        before = watcher.wait_status(lambda s: s["authority"]["bound"] is not None and not s["safe_state"], 10)
+        engine = srv.status()["bridge"]["authority"]["engine"]
+        assert before["authority"]["bound"] == engine  # the bridge obeys the engine's token
+        time.sleep(0.5)
+        t0 = time.monotonic()
+        rogue.mode = "answer"
+        time.sleep(1.5)
+        rogue.claim()  # ... and now also claims the robot with an engine token
+        time.sleep(0.5)
+        rogue.mode = "off"
+        t1 = time.monotonic()
+        during = rogue.window(t0, t1)
+        # the rig at rest under its engine: 2 s of +-3 N m and 0.3 m/s would have spun the pendulums by tens of
+        # rad and run the slider to the end of the rail; at rest the truth stays within sensor-noise feedback
+        assert len(during) > 100, len(during)
+        assert _spread(during, 1) < 1e-3, ("p_s", _spread(during, 1))
+        assert _spread(during, 2) < 0.02 and _spread(during, 3) < 0.02, (_spread(during, 2), _spread(during, 3))
+        assert rogue.sent > 200
+        st = watcher.wait_status(lambda s: s["authority"]["rivals"], 3)
+        refused = st["commands"]["refused"]
+        assert refused["epoch"] > 150, refused  # every rogue frame: refused for its epoch
+        (r,) = [r for r in st["authority"]["rivals"] if r["engine"] == f"{ROGUE:08x}"]
+        assert r["frames"] > 150 and r["token"] and r["first_seen_unix"] < r["last_seen_unix"]
+        assert st["authority"]["bound"] == engine and not st["safe_state"]
+        assert st["safe_entries"] == before["safe_entries"]  # the enable-off frames forced nothing
+        # the engine: an alarm naming the rogue, and the frames it did not send counted by epoch
+        status = srv.wait_status(lambda s: s["alarm"] and f"second commander engine {ROGUE:08x}" in s["alarm"], 5,
+                                 "alarm naming the rogue")
+        foreign = status["bridge"]["authority"]["foreign_commands"]
+        assert foreign[f"{ROGUE:08x}"]["frames"] > 150 and engine not in foreign, foreign
+        assert status["bridge"]["connected"]
+    finally:
+        rogue.close()
+        watcher.close()
+
+
+def test_blind_commands_with_the_engine_gone_move_nothing(pair):
+    bridge, srv = pair
+    watcher = Watcher(bridge.endpoint, ROBOT)
+    rogue = Rogue(bridge.endpoint)
+    try:
+        srv.terminate()  # the engine's token goes: the bridge unbinds and goes safe
+        watcher.wait_status(lambda s: s["authority"]["bound"] is None and s["safe_state"], 5)
+        n0 = watcher.wait_status(lambda s: True, 1)["commands"]["refused"]["no_commander"]
+        time.sleep(0.3)
+        t0 = time.monotonic()
+        rogue.mode = "blind"
+        time.sleep(1.0)
+        rogue.mode = "off"
+        t1 = time.monotonic()
+        during = rogue.window(t0, t1)
+        assert len(during) > 50 and rogue.sent > 50
+        assert _spread(during, 1) < 1e-4, ("p_s", _spread(during, 1))  # 1 s at 0.3 m/s would be 0.3 m
+        st = watcher.wait_status(lambda s: s["commands"]["refused"]["no_commander"] - n0 > 50, 3)
+        assert st["safe_state"] and st["commands"]["accepted"] > 0  # (the engine's, before)
+    finally:
+        rogue.close()
+        watcher.close()
