@@ -38,7 +38,7 @@ WRITE_ERRORS = error_responses(401, 409, 422, 429, 503)
 
 
 def make_router() -> APIRouter:
-    r = APIRouter(dependencies=[Depends(require_read)], responses=error_responses(401, 404, 422, 503))
+    r = APIRouter(dependencies=[Depends(require_read)], responses=error_responses(400, 401, 404, 422, 503))
     write = [Depends(require_write)]
 
     @r.get("/status", summary="Backend, controller, job, loop health, lease holder")
@@ -154,15 +154,18 @@ def make_router() -> APIRouter:
         lease = request.app.state.security.current()
         return {"lease": None if lease is None else {"holder": lease.holder, "expires_at": lease.expires_at}}
 
-    @r.post("/lease", status_code=201, dependencies=[Depends(require_token)], summary="Take the control lease")
+    @r.post("/lease", status_code=201, dependencies=[Depends(require_token)], summary="Take the control lease",
+            responses=WRITE_ERRORS)
     async def post_lease(request: Request, body: LeaseIn) -> dict:
         return request.app.state.security.acquire(body.holder, body.ttl_s).as_dict()
 
-    @r.post("/lease/{lease_id}/renew", dependencies=[Depends(require_token)], summary="Extend the lease")
+    @r.post("/lease/{lease_id}/renew", dependencies=[Depends(require_token)], summary="Extend the lease",
+            responses=WRITE_ERRORS)
     async def renew_lease(request: Request, lease_id: str, body: RenewIn) -> dict:
         return request.app.state.security.renew(lease_id, body.ttl_s).as_dict()
 
-    @r.delete("/lease/{lease_id}", dependencies=[Depends(require_token)], summary="Release the lease")
+    @r.delete("/lease/{lease_id}", dependencies=[Depends(require_token)], summary="Release the lease",
+            responses=WRITE_ERRORS)
     async def release_lease(request: Request, lease_id: str) -> dict:
         request.app.state.security.release(lease_id)
         return {"released": lease_id}

@@ -128,7 +128,7 @@ class EffectOut(BaseModel):
     params: list[dict[str, Any]] = Field(description="name, unit, lower, upper, off, typical")
 
 
-_ERRORS: dict[int | str, dict[str, Any]] = {s: {"model": ErrorOut} for s in (401, 404, 409, 422, 429)}
+_ERRORS: dict[int | str, dict[str, Any]] = {s: {"model": ErrorOut} for s in (400, 401, 404, 409, 422, 429)}
 
 
 def _lab(request: Request) -> LabService:

@@ -383,8 +383,9 @@ class EngineLoop:
             self.sup.reanchor(float(meas[10]))  # the rig stood in its safe state: hold where it is
         if not lost and self.rig.alarm is not None and self.rig.alarm != self.alarm:
             # connected but not obeyed alone (a second commander, the bridge bound to another engine) or held
-            # safe by the bridge's guard: the rig says why (ZenohRig.alarm); shown until cleared like any alarm
-            self.alarm = self.rig.alarm
+            # safe by the bridge's guard: the rig says why (ZenohRig.alarm); latched like any alarm (jobs wait
+            # for the acknowledgement, refused while the cause lasts)
+            self.raise_alarm(self.rig.alarm)
 
     def tick(self) -> None:
         """One control period (public so tests and benchmarks can drive the loop without the clock)."""

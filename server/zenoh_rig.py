@@ -102,6 +102,7 @@ class ZenohRig:
         self.max_gap_seq = 0
         self.max_gap_at: float | None = None  #: time.monotonic() when that gap ended
         self._measuring = False  #: gaps count once the loop runs (start-up pauses before it are harmless)
+        self.last_refusal: tuple[float, str] = (-math.inf, "")  #: (perf_counter, reason: message) of the newest
         self.observed: P.CommandFrame | None = None  #: read-only: the newest command seen on the wire
         self.commands_seen = 0
         self._sent: dict[int, bytes] = {}  #: cmd seq -> the frame this engine sent (the last SENT_KEPT)
@@ -128,6 +129,7 @@ class ZenohRig:
             f = P.decode_sensors(sample.payload.to_bytes())
         except P.FrameError as exc:
             self.counters.refuse(exc)
+            self.last_refusal = (time.perf_counter(), f"{exc.reason}: {exc}")  # the alarm names the check
             return
         with self._cond:
             verdict = self._seq.check(f.epoch, f.seq)
@@ -269,7 +271,13 @@ class ZenohRig:
         # engine itself (a GC pause, a first-use compile) must not pass for a lost bridge
         lost = (silent > self.cfg.lost_after_s and self._empty_ticks >= 3) or not alive
         if lost and not self.lost:
-            why = "its liveliness token is gone" if not alive else f"no valid sensor frame for {silent * 1e3:.0f} ms"
+            refused_at, refusal = self.last_refusal
+            if not alive:
+                why = "its liveliness token is gone"
+            elif now - refused_at < silent:  # frames kept coming, and were refused: say which check
+                why = f"its sensor frames are refused ({refusal}) for {silent * 1e3:.0f} ms"
+            else:
+                why = f"no sensor frame for {silent * 1e3:.0f} ms" if math.isfinite(silent) else "no sensor frame yet"
             self._link_alarm = f"bridge {self.robot} lost: {why}"
             self.lost_at = time.monotonic()
             self._restart = True

@@ -117,7 +117,9 @@ def test_a_rogue_answering_every_frame_moves_the_rig_by_nothing_and_is_named(pai
         # rad and run the slider to the end of the rail; at rest the truth stays within sensor-noise feedback
         assert len(during) > 100, len(during)
         assert _spread(during, 1) < 1e-3, ("p_s", _spread(during, 1))
-        assert _spread(during, 2) < 0.02 and _spread(during, 3) < 0.02, (_spread(during, 2), _spread(during, 3))
+        # pendulums: the engine's own regulation moved them by up to 29 mrad here (loaded machine); the attack
+        # moves them by tens of rad, so 0.1 rad still separates the two by two orders of magnitude
+        assert _spread(during, 2) < 0.1 and _spread(during, 3) < 0.1, (_spread(during, 2), _spread(during, 3))
         assert rogue.sent > 200
         st = watcher.wait_status(lambda s: s["authority"]["rivals"], 3)
         refused = st["commands"]["refused"]

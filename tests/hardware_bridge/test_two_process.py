@@ -65,6 +65,13 @@ def _sim_reference() -> tuple[float, float]:
     return float(rig.x[10]), float(model.end_effector(rig.x)[2])
 
 
+def _ack(srv) -> None:
+    """The operator acknowledges the alarm once its cause is gone (POST /alarm/ack): jobs run again."""
+    r = httpx.post(f"{srv.api}/alarm/ack", headers=srv.headers, timeout=5)
+    assert r.status_code == 200, r.text
+    assert srv.status()["alarm_unacknowledged"] is None
+
+
 def test_pick_and_place_through_the_bridge_matches_the_simulator(zenoh_pair):
     _, srv = zenoh_pair
     st = srv.wait_status(lambda s: s["bridge"]["connected"], 20, "bridge connected")
@@ -165,6 +172,11 @@ def test_kill9_of_the_bridge_alarms_and_stops_jobs_then_resumes(zenoh_pair):
     bridge.start()
     st = srv.wait_status(lambda s: s["bridge"]["connected"] and s["alarm"] is None, 20, "resumed")
     assert st["bridge"]["connections"] >= 2 and st["bridge"]["sensor_frames"]["epochs"] >= 1
+    # nothing starts by itself after an alarm: a job is refused until the operator acknowledges
+    assert st["alarm_unacknowledged"] is not None and "bridge r1 lost" in st["alarm_unacknowledged"], st
+    refused = httpx.post(f"{srv.api}/jobs", json={"moves": [{"target_ps": 0.1}]}, headers=srv.headers, timeout=5)
+    assert refused.status_code == 409 and "acknowledge" in refused.json()["detail"]["message"], refused.text
+    _ack(srv)
     job = _run_job(srv)
     assert job["status"] == "done", (job.get("error"), [r.get("reason") for r in job["reports"]])
 
@@ -190,6 +202,7 @@ def test_five_percent_frame_loss_keeps_the_loop_stable(zenoh_pair):
     bridge.terminate()
     bridge.start("--drop-rate", "0.05", "--seed", "3")
     srv.wait_status(lambda s: s["bridge"]["connected"] and s["alarm"] is None, 20, "bridge with loss")
+    _ack(srv)
     job = _run_job(srv)
     assert job["status"] == "done", (job.get("error"), [r.get("reason") for r in job["reports"]])
     st = srv.status()
@@ -208,7 +221,7 @@ def test_a_frozen_bridge_is_noticed_by_its_missing_frames_within_100_ms_and_resu
     try:
         st = srv.wait_status(lambda s: s["alarm"] is not None, 2, "alarm")
         detect = st["bridge"]["lost_at_monotonic"] - t_stop
-        assert "no valid sensor frame" in st["alarm"], st["alarm"]
+        assert "no sensor frame for" in st["alarm"], st["alarm"]
         # 80 ms of silence + the tick that sees it (ticks every 10 ms, 5 ms grace): 75-90 ms after SIGSTOP
         # (the last frame left up to 10 ms before it). Wall-clock waiting, not computation: a 3x slower machine
         # adds ~3 ms of tick work (SCHED_FIFO), inside the 10 ms left to the issue's 100 ms.
@@ -217,6 +230,7 @@ def test_a_frozen_bridge_is_noticed_by_its_missing_frames_within_100_ms_and_resu
         bridge.thaw()
     st = srv.wait_status(lambda s: s["bridge"]["connected"] and s["alarm"] is None, 20, "resumed after SIGCONT")
     assert st["bridge"]["connections"] == before + 1  # the estimator restarted from the returning frames
+    _ack(srv)
 
 
 def test_sigterm_exits_promptly(zenoh_pair):

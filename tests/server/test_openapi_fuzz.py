@@ -12,10 +12,9 @@ at once; the routes naming a lease id run while a lease is held (else they only 
 time with the real id. Bounded and reproducible: fixed seed, derandomized Hypothesis, `MAX_EXAMPLES` per
 operation, no deadline.
 
-Only `not_a_server_error` is checked: the core routes document 200/422 only, while they also answer 401/404/409/
-429, and their 422 body is the service's `{"detail": {"field", "message", "errors"}}`, not FastAPI's default
-`HTTPValidationError`, so status-code and response-schema conformance would fail on gaps of the OpenAPI
-document, not on crashes.
+Checked on every answer: no 5xx, and conformance to the document itself (issue 11): the status code is one the
+operation documents, the content type is the documented one, and the body matches its documented schema (the
+error answers are `ErrorOut`: `{"detail": {"field", "message", "errors"}}`).
 """
 
 from __future__ import annotations
@@ -28,7 +27,12 @@ import httpx
 import pytest
 import schemathesis
 from hypothesis import HealthCheck, settings
-from schemathesis.checks import not_a_server_error
+from schemathesis.checks import (
+    content_type_conformance,
+    not_a_server_error,
+    response_schema_conformance,
+    status_code_conformance,
+)
 from schemathesis.config import SchemathesisConfig
 
 pytestmark = pytest.mark.xdist_group("fuzz")  # one worker: the module shares one server (pytest -n)
@@ -37,7 +41,7 @@ MAX_EXAMPLES = 20
 SEED = 20240514
 REQUEST_TIMEOUT_S = 30.0
 REAL_ID_PROBABILITY = 0.5
-CHECKS = [not_a_server_error]
+CHECKS = [not_a_server_error, status_code_conformance, content_type_conformance, response_schema_conformance]
 _lease_turn = itertools.count()
 
 
@@ -117,7 +121,7 @@ def _release(srv, lease_id: str) -> None:
 @schema.parametrize()
 @settings(max_examples=MAX_EXAMPLES, deadline=None, derandomize=True, database=None,
           suppress_health_check=list(HealthCheck))
-def test_no_server_error(case: schemathesis.Case, shared_server, real_ids: dict[str, list[str]]) -> None:
+def test_every_answer_is_documented_and_never_a_5xx(case: schemathesis.Case, shared_server, real_ids: dict[str, list[str]]) -> None:
     """Whatever the input, the answer is never a 5xx (and no lease outlives the case)."""
     op = case.operation
     method = op.method.upper()
