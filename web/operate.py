@@ -110,6 +110,8 @@ class OperatePanel:
                 self.speed = gui.add_number("max speed (m/s)", 0.3, min=0.01, max=0.3, step=0.01, disabled=True)
                 self.go = gui.add_button("Go", icon=viser.Icon.PLAYER_PLAY, color="green", disabled=True)
                 self.stop = gui.add_button("Stop", icon=viser.Icon.PLAYER_STOP, color="red", disabled=True)
+                self.ack = gui.add_button("Acknowledge alarm", icon=viser.Icon.ALERT_TRIANGLE, disabled=True,
+                                          hint="once the alarm's cause is gone: jobs are accepted again")
             with gui.add_folder("Disturbance", order=12):
                 self.pendulum = gui.add_dropdown("pendulum", ("1", "2"), initial_value="1", disabled=True)
                 self.torque = gui.add_number("torque (N m)", 0.5, min=-3.0, max=3.0, step=0.05, disabled=True)
@@ -129,7 +131,7 @@ class OperatePanel:
                 self.apply = gui.add_button("Apply", icon=viser.Icon.CHECK, disabled=True)
                 self.check_note = gui.add_markdown("")
             self.result = gui.add_markdown("", order=15)
-        self.controls = [self.targets, self.dwell, self.speed, self.go, self.stop, self.pendulum, self.torque,
+        self.controls = [self.targets, self.dwell, self.speed, self.go, self.stop, self.ack, self.pendulum, self.torque,
                          self.duration, self.pulse, self.ctrl, self.preset, self.switch, self.check,
                          *self.fields.values()]
         self._wire()
@@ -142,6 +144,7 @@ class OperatePanel:
         self.release.on_click(lambda _: self._release())
         self.go.on_click(lambda _: self._command("pick-and-place", self._go))
         self.stop.on_click(lambda _: self._command("stop", self._stop))
+        self.ack.on_click(lambda _: self._command("acknowledge alarm", self._ack))
         self.pulse.on_click(lambda _: self._command("disturbance", self._pulse))
         self.switch.on_click(lambda _: self._command("switch controller", self._switch))
         self.check.on_click(lambda _: self._command("stability check", self._check))
@@ -232,6 +235,10 @@ class OperatePanel:
     def _stop(self) -> str:
         out = self.svc.stop()
         return f"**Stopped**: jobs cancelled, slider holding at {out['hold_p_s']:+.4f} m"
+
+    def _ack(self) -> str:
+        out = self.svc.ack_alarm(self._lease_id())
+        return f"**Alarm acknowledged:** {out['acknowledged']}; jobs are accepted again"
 
     def _pulse(self) -> str:
         body = DisturbanceIn(pendulum=int(self.pendulum.value), torque=float(self.torque.value),

@@ -215,6 +215,12 @@ def test_the_bridge_alarm_is_visible_in_the_console(browser, tmp_path: Path, art
         sync_api.expect(connected).to_be_visible()
         st = srv.status()
         assert st["alarm"] is None and st["bridge"]["connected"] and st["bridge"]["connections"] >= 2, st["bridge"]
+        # nothing starts by itself: jobs wait until the operator acknowledges, here from the console
+        assert st["alarm_unacknowledged"] and st["alarm_unacknowledged"].startswith("bridge rc lost"), st
+        take_control(page, srv, "ops")
+        button(page, "Acknowledge alarm").click()
+        sync_api.expect(page.get_by_text(re.compile(r"Alarm acknowledged: bridge rc lost"))).to_be_visible()
+        assert srv.status()["alarm_unacknowledged"] is None
         shoot(page, "bridge-back.png", artifacts)
         ctx.close()
         ctx = None
