@@ -121,8 +121,9 @@ def _release(srv, lease_id: str) -> None:
 @schema.parametrize()
 @settings(max_examples=MAX_EXAMPLES, deadline=None, derandomize=True, database=None,
           suppress_health_check=list(HealthCheck))
-def test_every_answer_is_documented_and_never_a_5xx(case: schemathesis.Case, shared_server, real_ids: dict[str, list[str]]) -> None:
-    """Whatever the input, the answer is never a 5xx (and no lease outlives the case)."""
+def test_every_answer_is_documented_and_never_a_5xx(case: schemathesis.Case, shared_server,
+                                                    real_ids: dict[str, list[str]]) -> None:
+    """Whatever the input, the answer is documented and never a 5xx (and no lease outlives the case)."""
     op = case.operation
     method = op.method.upper()
     held = None
