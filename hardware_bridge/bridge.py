@@ -18,7 +18,6 @@ pendulum angles outside the envelope hold the rig in its safe state with the rea
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import random
@@ -34,6 +33,7 @@ import numpy as np
 from hardware_bridge import protocol as P
 from hardware_bridge.authority import CommandAuthority
 from hardware_bridge.guard import Guard, GuardSettings
+from hardware_bridge.zenoh_config import merged_config, open_session, session_report
 
 #: SCHED_FIFO priority of the bridge loop and of the Zenoh threads (the engine loop uses the same, 20).
 REALTIME_PRIORITY = 20
@@ -68,23 +68,18 @@ def realtime_threads(priority: int = REALTIME_PRIORITY) -> Iterator[bool]:
             pass
 
 
-def zenoh_config(connect: tuple[str, ...] = (), listen: tuple[str, ...] = (), lease_ms: int = 1000):
-    """A peer-mode Zenoh config: explicit endpoints, multicast scouting off, a short link lease.
+def zenoh_config(connect: tuple[str, ...] = (), listen: tuple[str, ...] = (), lease_ms: int = 1000,
+                 config_file: str | os.PathLike | None = None, mode: str | None = None):
+    """A Zenoh config (zenoh.Config): explicit endpoints, multicast scouting off, a short link lease, under the
+    user's Zenoh file if given (`hardware_bridge.zenoh_config`: the merge rule). No listener unless `listen`
+    asks for one; `mode` None: peer if it listens, else a client of what it connects to.
 
     The lease (transport/link/tx/lease, both ends) bounds how long a frozen peer goes unnoticed by
     liveliness; lost frames are caught much sooner by the frame watchdogs.
     """
-    import zenoh
+    from hardware_bridge.zenoh_config import merged_config
 
-    c = zenoh.Config()
-    c.insert_json5("mode", '"peer"')
-    c.insert_json5("scouting/multicast/enabled", "false")
-    c.insert_json5("transport/link/tx/lease", str(int(lease_ms)))
-    if connect:
-        c.insert_json5("connect/endpoints", json.dumps(list(connect)))
-    if listen:
-        c.insert_json5("listen/endpoints", json.dumps(list(listen)))
-    return c
+    return merged_config(connect, listen, lease_ms, config_file, mode=mode).config
 
 
 def realtime_publisher(session, key: str):
@@ -159,6 +154,9 @@ class BridgeConfig:
     drop_rate: float = 0.0  #: share of sensor frames dropped on purpose (fault injection)
     truth: bool = False  #: emulator: also publish the true state on umm/<robot>/truth
     lease_ms: int = 1000
+    zenoh_config: str | None = None  #: the user's Zenoh JSON5 file (--zenoh-config / ZENOH_CONFIG), merged over ours
+    zenoh_config_source: str | None = None  #: where it was named: "--zenoh-config" or "ZENOH_CONFIG"
+    default_endpoint: str | None = None  #: listened on when neither the endpoints above nor the file name one
     effects: tuple[str, ...] = ()  #: emulator: hidden catalog effects, "NAME:param=value"
     noise: bool = True
     seed: int = 0
@@ -173,8 +171,6 @@ class Bridge:
     """The bridge loop (module docstring). `run(stop)` until `stop` is set; `close()` releases Zenoh."""
 
     def __init__(self, cfg: BridgeConfig, backend: Backend) -> None:
-        import zenoh
-
         self.cfg = cfg
         self.backend = backend
         self.robot = P.check_robot_id(cfg.robot)
@@ -202,8 +198,10 @@ class Bridge:
         # Zenoh's runtime threads and the Python thread that runs our callbacks (zenoh-python's pyo3 closure
         # thread, made at declare_subscriber) inherit SCHED_FIFO: a normal-priority callback thread holding the
         # GIL, preempted by some busy process, stalled this loop for 80-200 ms (priority inversion).
+        self.zenoh = merged_config(cfg.connect, cfg.listen, cfg.lease_ms, cfg.zenoh_config, cfg.zenoh_config_source,
+                                   mode=None, default_endpoint=cfg.default_endpoint, default_role="listen")
         with realtime_threads():
-            self.session = zenoh.open(zenoh_config(cfg.connect, cfg.listen, cfg.lease_ms))
+            self.session, self.bound = open_session(self.zenoh)  # bound: the locators it really listens on
             self.pub = realtime_publisher(self.session, P.key_sensors(self.robot))
             self.pub_truth = realtime_publisher(self.session, P.key_truth(self.robot)) if cfg.truth else None
             self.pub_status = self.session.declare_publisher(P.key_status(self.robot))
@@ -331,9 +329,13 @@ class Bridge:
         return {"n": n, "p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)),
                 "max": float(a.max())}
 
+    def zenoh_status(self) -> dict[str, object]:
+        """The Zenoh session: config file, mode, configured endpoints, locators listened on, open links."""
+        return session_report(self.session, self.zenoh, self.bound)
+
     def _status(self) -> None:
         try:
-            self.pub_status.put(P.encode_status(self.status()))
+            self.pub_status.put(P.encode_status({**self.status(), "zenoh": self.zenoh_status()}))
         except Exception:
             pass
 

@@ -60,6 +60,9 @@ class ServiceConfig:
     connect: tuple[str, ...] = ()  #: zenoh: endpoints to connect to, e.g. tcp/127.0.0.1:7447
     listen: tuple[str, ...] = ()  #: zenoh: endpoints to listen on
     read_only: bool = False  #: zenoh: watch a robot another engine drives (estimate, record, never command)
+    zenoh_config: str | None = None  #: zenoh: the user's Zenoh JSON5 file, merged over our defaults
+    zenoh_config_source: str | None = None  #: zenoh: where it was named: "--zenoh-config" or "ZENOH_CONFIG"
+    zenoh_default_endpoint: str | None = None  #: zenoh: connected to when no flag and no file names an endpoint
     controller: str = "mpc-pi"
     preset: str = "ours"
     noise_scale: float = 1.0  #: simulator sensor noise, x the engine's default standard deviations
@@ -116,14 +119,29 @@ class Service:
         self.schedule = schedule
         x0 = schedule.law_at(HOME_P_S)["x_r"]
         if config.backend == "zenoh":
+            from hardware_bridge.zenoh_config import ZenohConfigError
             from server.zenoh_rig import ZenohRig, ZenohRigConfig
 
             try:
                 self.rig = ZenohRig(self.model, ZenohRigConfig(config.robot, config.connect, config.listen,
-                                                               read_only=config.read_only),
+                                                               read_only=config.read_only,
+                                                               zenoh_config=config.zenoh_config,
+                                                               zenoh_config_source=config.zenoh_config_source,
+                                                               default_endpoint=config.zenoh_default_endpoint),
                                     Ts=config.Ts, policy=schedule.policy.value)
+            except ZenohConfigError as exc:
+                raise ServiceError(422, "zenoh_config", str(exc)) from None
             except ValueError as exc:
                 raise ServiceError(422, "robot", str(exc)) from None
+            except Exception as exc:  # zenoh.ZError: a listen endpoint taken, a watcher's bridge not reachable
+                raise ServiceError(503, "zenoh", f"the Zenoh session did not open: {exc}") from None
+            import sys
+
+            z = self.rig.bridge_status()["zenoh"]
+            for note in z["ignored_flags"]:
+                print(f"umm serve: warning: ignored {note}", file=sys.stderr, flush=True)
+            print(f"umm serve: Zenoh {z['mode']} {z['zid']}, config {z['config_file'] or 'built in'}, listening on "
+                  f"{z['listening']}, connecting to {z['connect']}", file=sys.stderr, flush=True)
         else:
             self.rig = SimRig(self.model, x0, noise_scale=config.noise_scale)
         self.supervisor = Supervisor(schedule, self.model, HOME_P_S)

@@ -36,7 +36,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from hardware_bridge import protocol as P
-from hardware_bridge.bridge import realtime_publisher, realtime_threads, zenoh_config
+from hardware_bridge.bridge import realtime_publisher, realtime_threads
+from hardware_bridge.zenoh_config import merged_config, open_session, session_report
 from umm_engine.estimator import EstimatorSettings, KalmanEstimator, stepper_velocity
 from umm_engine.model import Model
 
@@ -51,6 +52,9 @@ class ZenohRigConfig:
     connect: tuple[str, ...] = ()
     listen: tuple[str, ...] = ()
     lease_ms: int = 1000
+    zenoh_config: str | None = None  #: the user's Zenoh JSON5 file (--zenoh-config / ZENOH_CONFIG), merged over ours
+    zenoh_config_source: str | None = None  #: where it was named: "--zenoh-config" or "ZENOH_CONFIG"
+    default_endpoint: str | None = None  #: connected to when neither the endpoints above nor the file name one
     lost_after_s: float = 0.08  #: no valid sensor frame this long -> the bridge is lost (noticed <= 95 ms)
     frame_grace_s: float = 0.005  #: a tick waits this long past its nominal time for a late frame
     deadline_s: float = 0.005  #: a command must leave within this of its sensor frame (the bridge waits 6 ms)
@@ -66,8 +70,6 @@ class ZenohRig:
     paced = True  #: the loop ticks on sensor frames (`wait`), not on its own clock
 
     def __init__(self, model: Model, cfg: ZenohRigConfig, Ts: float = 0.01, policy: str = "least-tilt") -> None:
-        import zenoh
-
         self.cfg = cfg
         self.robot = P.check_robot_id(cfg.robot)
         self.model = model
@@ -111,8 +113,13 @@ class ZenohRig:
         self._bridge_authority: dict | None = None  #: "authority" and "guard" of the newest bridge status
         self._bridge_status_rx = -math.inf  #: time.monotonic() it arrived
         # the callback threads too (zenoh-python makes one per declare_*): see hardware_bridge.bridge
+        # a watcher is a Zenoh client of the bridge: a peer forwards the driving engine's commands only to its
+        # clients (hardware_bridge/zenoh_config.py says why); a driving engine is a peer, connected to the bridge
+        self.zenoh = merged_config(cfg.connect, cfg.listen, cfg.lease_ms, cfg.zenoh_config, cfg.zenoh_config_source,
+                                   mode="client" if cfg.read_only else "peer",
+                                   default_endpoint=cfg.default_endpoint, default_role="connect")
         with realtime_threads():
-            self.session = zenoh.open(zenoh_config(cfg.connect, cfg.listen, cfg.lease_ms))
+            self.session, self.bound = open_session(self.zenoh)  # bound: the locators it really listens on
             self.pub = None if cfg.read_only else realtime_publisher(self.session, P.key_commands(self.robot))
             self.sub = self.session.declare_subscriber(P.key_sensors(self.robot), self._on_sensors)
             self.cmd_sub = self.session.declare_subscriber(P.key_commands(self.robot), self._on_command)
@@ -333,6 +340,7 @@ class ZenohRig:
     def bridge_status(self) -> dict[str, object]:
         age = time.perf_counter() - self._rx
         return {"robot": self.robot, "connected": not self.lost, "alarm": self.alarm,
+                "zenoh": session_report(self.session, self.zenoh, self.bound),
                 "liveliness": self._alive, "last_frame_age_ms": age * 1e3 if math.isfinite(age) else None,
                 "sensor_frames": self.counters.as_dict(), "commands_sent": self.commands_sent,
                 "connections": self.connections, "read_only": self.cfg.read_only, "commands_seen": self.commands_seen,

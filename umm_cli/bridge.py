@@ -20,6 +20,9 @@ def add_parser(sub) -> None:
                     "tcp/127.0.0.1:7447 (repeatable)")
     br.add_argument("--listen", action="append", default=[], help="Zenoh endpoint to listen on (repeatable; "
                     "with neither --listen nor --connect: tcp/127.0.0.1:7447)")
+    br.add_argument("--zenoh-config", metavar="FILE", help="Zenoh config file (Zenoh's JSON5 format: TLS, "
+                    "access control, endpoints; e.g. from `umm certs init`); default: $ZENOH_CONFIG if set. What "
+                    "the file sets wins over these flags and our defaults (hardware_bridge/zenoh_config.py)")
     br.add_argument("--effect", action="append", default=[], help="emulator: a hidden catalog effect "
                     "NAME[:param=value,...] (repeatable; see `umm diagnose`)")
     br.add_argument("--no-noise", action="store_true", help="emulator: sensor noise off (bias, quantisation stay)")
@@ -65,10 +68,13 @@ def cmd_bridge(args: argparse.Namespace) -> int:
         print(f"umm bridge: error: --travel-margin {args.travel_margin}: must be in [0, 0.2) m", file=sys.stderr)
         return 2
     from hardware_bridge.protocol import DEFAULT_ENDPOINT
+    from hardware_bridge.zenoh_config import ZenohConfigError, resolve_config_file
 
-    listen = tuple(args.listen) or (() if args.connect else (DEFAULT_ENDPOINT,))
+    zfile, zsource = resolve_config_file(args.zenoh_config)
     cfg = BridgeConfig(robot=args.robot, backend=args.backend, connect=tuple(args.connect),
-                       listen=listen, drop_rate=args.drop_rate, truth=args.truth,
+                       listen=tuple(args.listen), zenoh_config=str(zfile) if zfile else None,
+                       zenoh_config_source=zsource, default_endpoint=DEFAULT_ENDPOINT,
+                       drop_rate=args.drop_rate, truth=args.truth,
                        effects=tuple(args.effect), noise=not args.no_noise, seed=args.seed,
                        theta_envelope=args.theta_envelope, travel_margin=args.travel_margin,
                        extra={"symbols": args.symbols, "ams_net_id": args.ams_net_id, "ams_port": args.ams_port,
@@ -88,10 +94,24 @@ def cmd_bridge(args: argparse.Namespace) -> int:
     from hardware_bridge.bridge import set_realtime
 
     sys.setswitchinterval(0.001)  # the Zenoh callback threads get the GIL within ~1 ms
-    bridge = Bridge(cfg, backend)
+    try:
+        bridge = Bridge(cfg, backend)
+    except ZenohConfigError as exc:
+        backend.close()
+        print(f"umm bridge: error: {exc}", file=sys.stderr)
+        return 2
+    except Exception as exc:  # zenoh.ZError: e.g. the listen endpoint is taken, a TLS file is missing
+        backend.close()
+        print(f"umm bridge: error: the Zenoh session did not open: {exc}", file=sys.stderr)
+        return 2
     sched = set_realtime()
-    print(f"umm bridge: robot {cfg.robot}, backend {backend.name}, epoch {bridge.epoch:08x}, "
-          f"listen {list(cfg.listen)}, connect {list(cfg.connect)}, {sched}", file=sys.stderr, flush=True)
+    z = bridge.zenoh_status()
+    for note in z["ignored_flags"]:
+        print(f"umm bridge: warning: ignored {note}", file=sys.stderr, flush=True)
+    print(f"umm bridge: robot {cfg.robot}, backend {backend.name}, epoch {bridge.epoch:08x}, Zenoh {z['mode']} "
+          f"{z['zid']}, config {z['config_file'] or 'built in'}"
+          f"{' (' + z['config_source'] + ')' if z['config_source'] else ''}, listening on {z['listening']}, "
+          f"connecting to {z['connect']}, {sched}", file=sys.stderr, flush=True)
     try:
         bridge.run(stop)
     except OSError as exc:  # the rig's link failed (TwinCAT: ADSLinkError): nothing stale is published

@@ -174,12 +174,14 @@ def build_parser() -> argparse.ArgumentParser:
     an.set_defaults(func=cmd_analyze)
 
     from umm_cli.bridge import add_parser as add_bridge
+    from umm_cli.certs import add_parser as add_certs
     from umm_cli.lab import add_parsers
     from umm_cli.serve import add_parser as add_serve
 
     add_parsers(sub)
     add_serve(sub)
     add_bridge(sub)
+    add_certs(sub)
     return parser
 
 

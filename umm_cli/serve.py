@@ -22,6 +22,9 @@ def add_parser(sub) -> None:
     sv.add_argument("--connect", action="append", default=[], help="zenoh: endpoint to connect to (repeatable; "
                     "with neither --connect nor --listen: tcp/127.0.0.1:7447, where `umm bridge` listens by default)")
     sv.add_argument("--listen", action="append", default=[], help="zenoh: endpoint to listen on (repeatable)")
+    sv.add_argument("--zenoh-config", metavar="FILE", help="zenoh: Zenoh config file (Zenoh's JSON5 format: TLS, "
+                    "access control, endpoints; e.g. from `umm certs init`); default: $ZENOH_CONFIG if set. What "
+                    "the file sets wins over --connect/--listen and our defaults (hardware_bridge/zenoh_config.py)")
     sv.add_argument("--read-only", action="store_true", help="zenoh: only watch the robot another engine drives "
                     "(estimate, record, show; jobs and commands refused)")
     sv.add_argument("--data-dir", default="umm-data", help="runs, datasets, ledger, token (default ./umm-data)")
@@ -62,16 +65,20 @@ def cmd_serve(args: argparse.Namespace) -> int:
         print(f"umm serve: error: --noise {args.noise}: must be >= 0", file=sys.stderr)
         return 2
     sched = service_priority()  # before any thread starts: they all inherit it (server/loop.py says why)
-    connect = tuple(args.connect)
-    if args.backend == "zenoh" and not args.connect and not args.listen:
-        from hardware_bridge.protocol import DEFAULT_ENDPOINT
+    from hardware_bridge.protocol import DEFAULT_ENDPOINT
+    from hardware_bridge.zenoh_config import resolve_config_file
 
-        connect = (DEFAULT_ENDPOINT,)
+    zfile, zsource = resolve_config_file(args.zenoh_config) if args.backend == "zenoh" else (None, None)
+    if args.zenoh_config and args.backend != "zenoh":
+        print("umm serve: error: --zenoh-config configures the Zenoh link: needs --backend zenoh", file=sys.stderr)
+        return 2
     config = ServiceConfig(data_dir=Path(args.data_dir), host=args.host, port=args.port, backend=args.backend,
                            controller=args.controller, preset=args.preset, noise_scale=args.noise,
                            guard_reads=args.guard_reads, cors_origins=tuple(args.cors_origin),
-                           robot=args.robot, connect=connect, listen=tuple(args.listen),
-                           read_only=args.read_only)
+                           robot=args.robot, connect=tuple(args.connect), listen=tuple(args.listen),
+                           read_only=args.read_only, zenoh_config=str(zfile) if zfile else None,
+                           zenoh_config_source=zsource,
+                           zenoh_default_endpoint=DEFAULT_ENDPOINT if args.backend == "zenoh" else None)
     try:
         app = create_app(config, console_port=args.console_port)
     except ServiceError as exc:
