@@ -104,6 +104,9 @@ class ZenohRig:
         self.max_gap_seq = 0
         self.max_gap_at: float | None = None  #: time.monotonic() when that gap ended
         self._measuring = False  #: gaps count once the loop runs (start-up pauses before it are harmless)
+        self._bridge_new = True  #: the next frame may start a new epoch (none yet, or the bridge reappeared)
+        self.forged_sensors = 0  #: sensor frames refused for a foreign epoch
+        self._forged: tuple[float, int] = (-math.inf, 0)  #: (monotonic, epoch) of the newest
         self.last_refusal: tuple[float, str] = (-math.inf, "")  #: (perf_counter, reason: message) of the newest
         self.observed: P.CommandFrame | None = None  #: read-only: the newest command seen on the wire
         self.commands_seen = 0
@@ -139,15 +142,23 @@ class ZenohRig:
             self.last_refusal = (time.perf_counter(), f"{exc.reason}: {exc}")  # the alarm names the check
             return
         with self._cond:
+            now = time.perf_counter()
+            if (self._seq.epoch is not None and f.epoch != self._seq.epoch and not self._bridge_new
+                    and now - self._rx <= self.cfg.lost_after_s):
+                # another epoch while the bridge we follow is alive and was not replaced: forged, refused
+                self.counters.refused["epoch"] = self.counters.refused.get("epoch", 0) + 1
+                self.forged_sensors += 1
+                self._forged = (time.monotonic(), f.epoch)
+                return
             verdict = self._seq.check(f.epoch, f.seq)
             if verdict in ("duplicate", "reordered"):
                 return
             if verdict == "restart":
                 self._restart = True
+            self._bridge_new = False
             if self._given_up is not None and f.seq <= self._given_up:
                 self.counters.late += 1
             self.counters.accepted += 1
-            now = time.perf_counter()
             if self._measuring and verdict != "restart" and now - self._rx > self.max_gap_s:
                 self.max_gap_s, self.max_gap_seq = now - self._rx, f.seq - self._frame.seq
                 self.max_gap_at = time.monotonic()
@@ -200,7 +211,17 @@ class ZenohRig:
     def alarm(self) -> str | None:
         """Why this engine cannot rely on the rig now: the link (lost, no frame yet), else command authority
         (a second commander, the bridge bound to another engine) or the bridge's guard holding the rig safe."""
-        return self._link_alarm if self._link_alarm is not None else self.authority_alarm()
+        if self._link_alarm is not None:
+            return self._link_alarm
+        return self.forged_alarm() or self.authority_alarm()
+
+    def forged_alarm(self) -> str | None:
+        """Sensor frames of another epoch while the bridge this engine follows is alive: someone forges them."""
+        at, epoch = self._forged
+        if time.monotonic() - at >= self.cfg.foreign_hold_s:
+            return None
+        return (f"bridge {self.robot}: forged sensor frames on {P.key_sensors(self.robot)} (epoch {epoch:08x}, "
+                f"{self.forged_sensors} refused; the bridge's epoch is {self._seq.epoch:08x})")
 
     def authority_alarm(self) -> str | None:
         """The command-authority / guard alarm of a driving engine, or None (see the module docstring)."""
@@ -244,7 +265,10 @@ class ZenohRig:
         import zenoh
 
         with self._cond:
-            self._alive = sample.kind == zenoh.SampleKind.PUT
+            alive = sample.kind == zenoh.SampleKind.PUT
+            if alive and not self._alive:
+                self._bridge_new = True  # a bridge (re)appeared: its frames may carry a new epoch
+            self._alive = alive
             self._cond.notify_all()
 
     # ------------------------------------------------------------------------------------ the rig interface

@@ -59,11 +59,11 @@ class Watcher:
         self.session.close()
 
 
-def zenoh_pair_of(tmp_path_factory: pytest.TempPathFactory):
-    """Yields (bridge, server): the emulator bridge and `umm serve --backend zenoh` connected to it."""
+def zenoh_pair_of(tmp_path_factory: pytest.TempPathFactory, *bridge_args: str, robot: str = "r1"):
+    """Yields (bridge, server): the emulator bridge (`umm bridge ... bridge_args`) and `umm serve --backend
+    zenoh` connected to it."""
     root = tmp_path_factory.mktemp("zenoh")
-    robot = "r1"
-    bridge = BridgeProc(robot, free_port(), root / "bridge.log").start()
+    bridge = BridgeProc(robot, free_port(), root / "bridge.log", *bridge_args).start()
     srv = LiveServer(root / "data", "--backend", "zenoh", "--robot", robot, "--connect", bridge.endpoint,
                      "--console-port", "0", "--noise", "0")
     try:

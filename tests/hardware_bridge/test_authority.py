@@ -13,8 +13,7 @@ import threading
 import time
 
 import pytest
-from bridge_procs import Watcher
-from procs import BridgeProc, LiveServer, free_port
+from bridge_procs import Watcher, zenoh_pair_of
 
 from hardware_bridge import protocol as P
 
@@ -26,17 +25,7 @@ ROGUE = 0x0BADF00D
 
 @pytest.fixture(scope="module")
 def pair(tmp_path_factory):
-    root = tmp_path_factory.mktemp("authority")
-    bridge = BridgeProc(ROBOT, free_port(), root / "bridge.log", "--truth").start()
-    srv = LiveServer(root / "data", "--backend", "zenoh", "--robot", ROBOT, "--connect", bridge.endpoint,
-                     "--console-port", "0", "--noise", "0")
-    try:
-        srv.start()
-        yield bridge, srv
-    finally:
-        if srv.proc is not None and srv.proc.poll() is None:
-            srv.terminate()
-        bridge.terminate()
+    yield from zenoh_pair_of(tmp_path_factory, "--truth", robot=ROBOT)
 
 
 class Rogue:
@@ -137,6 +126,32 @@ def test_a_rogue_answering_every_frame_moves_the_rig_by_nothing_and_is_named(pai
     finally:
         rogue.close()
         watcher.close()
+
+
+def test_forged_sensor_frames_are_refused_by_the_engine_and_alarmed(pair):
+    """A stranger publishing well-formed sensor frames of its own epoch restarted the engine's estimator (58
+    times for 30 frames): now they are refused while the bridge the engine follows is alive, and alarmed."""
+    import zenoh
+
+    from hardware_bridge.bridge import zenoh_config
+
+    _, srv = pair
+    before = srv.wait_status(lambda s: s["bridge"]["connected"], 30, "engine connected")["bridge"]
+    session = zenoh.open(zenoh_config(connect=(pair[0].endpoint,)))
+    pub = session.declare_publisher(P.key_sensors(ROBOT))
+    try:
+        for k in range(30):  # plausible values (at rest, gravity on the accelerometer), another epoch
+            pub.put(P.SensorFrame(k, 0.01 * k, 0.0, 0.0, 0.2, (0.0, 0.0, 9.81), (0.0, 0.0, 0.0), 0, ROGUE).encode())
+            time.sleep(0.01)
+        st = srv.wait_status(lambda s: s["bridge"]["sensor_frames"]["refused"].get("epoch", 0) >= 30, 5,
+                             "forged frames refused")
+        assert st["bridge"]["connections"] == before["connections"], (before, st["bridge"])  # no restart
+        assert st["bridge"]["connected"] and st["bridge"]["sensor_frames"]["epochs"] == before["sensor_frames"][
+            "epochs"]
+        assert st["alarm"] and "forged sensor frames" in st["alarm"] and f"{ROGUE:08x}" in st["alarm"], st["alarm"]
+    finally:
+        pub.undeclare()
+        session.close()
 
 
 def test_blind_commands_with_the_engine_gone_move_nothing(pair):
