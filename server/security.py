@@ -23,6 +23,8 @@ from starlette.requests import HTTPConnection
 TOKEN_ENV = "UMM_TOKEN"
 TOKEN_FILE = "token"
 LEASE_HEADER = "X-UMM-Lease"
+#: How a change refused at apply time for another holder's lease begins (`Security.refusal`).
+LEASE_REFUSAL = "the control lease is held by"
 #: Lease lifetimes a client may ask for, s.
 LEASE_TTL_MIN, LEASE_TTL_MAX, LEASE_TTL_DEFAULT = 1.0, 3600.0, 60.0
 
@@ -105,7 +107,7 @@ class Security:
             return None
         if lease_id is not None and hmac.compare_digest(lease_id.encode(), lease.lease_id.encode()):
             return None
-        return f"the control lease is held by {lease.holder!r} now (taken after this request was accepted)"
+        return f"{LEASE_REFUSAL} {lease.holder!r} now (taken after this request was accepted)"
 
     def _busy(self, lease: Lease) -> HTTPException:
         return HTTPException(409, detail={"field": LEASE_HEADER, "holder": lease.holder,

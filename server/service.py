@@ -18,6 +18,7 @@ from server.designs import Designer
 from server.loop import AckAlarm, CancelJob, Disturbance, EngineLoop, SetSchedule, Stop
 from server.recorder import Recorder
 from server.rig import SimRig
+from server.security import LEASE_HEADER, LEASE_REFUSAL
 from server.store import SIGNALS, Store
 from umm_engine.equilibrium import EquilibriumError, Policy
 from umm_engine.model import Model
@@ -219,15 +220,17 @@ class Service:
                                max_spectral_radius=s.max_spectral_radius)
         return report
 
-    def _in_loop(self, cmd, what: str, status: int = 409, field: str = "X-UMM-Lease"):
-        """Hand `cmd` to the loop and wait until it acted; its refusal (the lease checked again when applied, a
-        failure) becomes a ServiceError. A loop that does not act in LOOP_WAIT_S is a 503 naming why."""
+    def _in_loop(self, cmd, what: str, field: str = "loop"):
+        """Hand `cmd` to the loop and wait until it acted; its refusal becomes a 409 naming the lease header (the
+        lease checked again when applied) or `field` (a failure, a state that forbids it). A loop that does not
+        act in LOOP_WAIT_S is a 503 naming why."""
         self.loop.submit(cmd)
         if not cmd.done.wait(LOOP_WAIT_S):
             why = "is not running" if not self.loop.running else f"did not act within {LOOP_WAIT_S:g} s"
             raise ServiceError(503, "loop", f"the engine loop {why}: {what} not applied")
         if cmd.error:
-            raise ServiceError(status, field, f"{what} refused when applied: {cmd.error[0]}")
+            lease = cmd.error[0].startswith(LEASE_REFUSAL)
+            raise ServiceError(409, LEASE_HEADER if lease else field, f"{what} refused when applied: {cmd.error[0]}")
         return cmd
 
     def _apply(self, s: GainSchedule, lease_id: str | None) -> None:

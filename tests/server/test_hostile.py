@@ -131,6 +131,7 @@ def test_a_change_sent_before_someone_took_the_lease_is_not_applied_under_it(sha
         th.join(60)
         r = out["r"]
         assert r.status_code == 409 and "alice" in r.json()["detail"]["message"], r.text
+        assert r.json()["detail"]["field"] == "X-UMM-Lease", r.text
         assert httpx.get(f"{srv.api}/tuning").json()["values"]["R"] == before["tuning"]["values"]["R"]
     finally:
         httpx.delete(f"{srv.api}/lease/{lease['lease_id']}", headers=srv.headers)
