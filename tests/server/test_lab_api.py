@@ -31,7 +31,12 @@ def _meta_params(path: Path) -> dict[str, object]:
     return json.loads(path.with_name(path.stem + ".meta.json").read_text())
 
 
-def _wait(client: httpx.Client, task_id: str, timeout_s: float = 60.0, seen: list | None = None) -> dict:
+#: How long a lab task may take before the test calls it stuck: a bound on waiting, not on speed (a diagnose that
+#: takes ~10 s here exceeded 60 s on a loaded machine with a CPU hog: issue 17).
+TASK_WAIT_S = 300.0
+
+
+def _wait(client: httpx.Client, task_id: str, timeout_s: float = TASK_WAIT_S, seen: list | None = None) -> dict:
     """Poll a task until it finishes (bounded by count and time); `seen` collects (progress, message) while running."""
     deadline = time.monotonic() + timeout_s
     for _ in range(int(timeout_s / 0.05)):
@@ -47,7 +52,7 @@ def _wait(client: httpx.Client, task_id: str, timeout_s: float = 60.0, seen: lis
     return task
 
 
-def _wait_running(client: httpx.Client, task_id: str, timeout_s: float = 30.0) -> dict:
+def _wait_running(client: httpx.Client, task_id: str, timeout_s: float = 120.0) -> dict:
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         task = client.get(f"/tasks/{task_id}").json()

@@ -39,7 +39,7 @@ pytestmark = pytest.mark.xdist_group("fuzz")  # one worker: the module shares on
 
 MAX_EXAMPLES = 20
 SEED = 20240514
-REQUEST_TIMEOUT_S = 30.0
+REQUEST_TIMEOUT_S = 60.0  # a wait bound: one POST /jobs exceeded 30 s under a CPU hog at load average 9
 REAL_ID_PROBABILITY = 0.5
 CHECKS = [not_a_server_error, status_code_conformance, content_type_conformance, response_schema_conformance]
 _lease_turn = itertools.count()

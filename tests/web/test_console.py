@@ -229,17 +229,21 @@ def test_tuning_shows_the_spectral_radius_before_apply(page, console: LiveServer
     release(page)
 
 
+#: A diagnosis or refit in the lab's worker: ~10 s here, beyond 120 s with a CPU hog (issue 17); a wait bound.
+LAB_WAIT_MS = 300_000
+
+
 def test_uploading_a_dataset_shows_a_diagnosis_and_add_effect_refits(page, console: LiveServer, artifacts: Path,
                                                                      hidden_friction_csv: Path) -> None:
     take_control(page, console, "modeller")
     page.get_by_role("tab", name="Lab").click()
     page.locator("input[type=file]").set_input_files(str(hidden_friction_csv))
     sync_api.expect(page.get_by_text(re.compile("missing effect: pendulum_coulomb_friction")).first).to_be_visible(
-        timeout=120_000)
+        timeout=LAB_WAIT_MS)
     sync_api.expect(page.get_by_text(re.compile(r"theta_p1 \(deg\): fit"))).to_be_visible()  # measured vs model
     shoot(page, "console-lab-diagnosis.png", artifacts)
     button(page, "Add effect and refit").click()
-    sync_api.expect(page.get_by_text("Diagnosis (model v1)")).to_be_visible(timeout=120_000)
+    sync_api.expect(page.get_by_text("Diagnosis (model v1)")).to_be_visible(timeout=LAB_WAIT_MS)
     ds = httpx.get(f"{console.api}/datasets").json()[-1]["id"]
     history = httpx.get(f"{console.api}/ledger", params={"dataset": ds}).json()["history"]
     assert [h["version"] for h in history] == ["base", "v1"]
