@@ -384,8 +384,12 @@ class EngineLoop:
         if not lost and self.rig.alarm is not None and self.rig.alarm != self.alarm:
             # connected but not obeyed alone (a second commander, the bridge bound to another engine) or held
             # safe by the bridge's guard: the rig says why (ZenohRig.alarm); latched like any alarm (jobs wait
-            # for the acknowledgement, refused while the cause lasts)
+            # for the acknowledgement, refused while the cause lasts). A running job is cancelled: held safe by
+            # the guard, the rig would otherwise resume the move by itself once the guard lets go.
             self.raise_alarm(self.rig.alarm)
+            if self.sup.busy:
+                self.sup.cancel(t, self.rig.alarm)
+                self._handle(self.sup.pop_events())
 
     def tick(self) -> None:
         """One control period (public so tests and benchmarks can drive the loop without the clock)."""

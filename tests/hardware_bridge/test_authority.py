@@ -154,6 +154,38 @@ def test_forged_sensor_frames_are_refused_by_the_engine_and_alarmed(pair):
         session.close()
 
 
+def test_a_second_commander_cancels_the_running_job_and_jobs_wait_for_the_acknowledgement(pair):
+    import httpx
+
+    bridge, srv = pair
+    h = srv.headers
+    srv.wait_status(lambda s: s["bridge"]["connected"], 30, "engine connected")
+    if srv.status()["alarm_unacknowledged"]:  # an earlier test's alarm, its cause gone by now
+        srv.wait_status(lambda s: httpx.post(f"{srv.api}/alarm/ack", headers=h, timeout=5).status_code == 200
+                        or s["alarm_unacknowledged"] is None, 10, "earlier alarm acknowledged")
+    job = httpx.post(f"{srv.api}/jobs", json={"moves": [{"target_ps": 0.05, "dwell_s": 30.0}]}, headers=h,
+                     timeout=5).json()
+    srv.wait_status(lambda s: s["job"] is not None and s["job"]["id"] == job["id"], 10, "job running")
+    rogue = Rogue(bridge.endpoint)
+    try:
+        rogue.claim()  # a second engine token on the robot
+        st = srv.wait_status(lambda s: s["job"] is None, 5, "the job stopped")
+        ended = httpx.get(f"{srv.api}/jobs/{job['id']}", timeout=5).json()
+        assert ended["status"] == "cancelled" and "second commander" in (ended["error"] or ""), ended
+        assert "second commander" in st["alarm_unacknowledged"], st
+        refused = httpx.post(f"{srv.api}/jobs", json={"moves": [{"target_ps": 0.0}]}, headers=h, timeout=5)
+        assert refused.status_code == 409, refused.text
+        ack = httpx.post(f"{srv.api}/alarm/ack", headers=h, timeout=5)
+        assert ack.status_code == 409 and "still present" in ack.json()["detail"]["message"], ack.text
+    finally:
+        rogue.close()
+    # the rival gone (its token withdrawn; the alarm holds 3 s after its last sign): acknowledged, jobs again
+    srv.wait_status(lambda s: httpx.post(f"{srv.api}/alarm/ack", headers=h, timeout=5).status_code == 200, 15,
+                    "acknowledged once the rival is gone")
+    r = httpx.post(f"{srv.api}/jobs", json={"moves": [{"target_ps": 0.0}]}, headers=h, timeout=5)
+    assert r.status_code == 201, r.text
+
+
 def test_blind_commands_with_the_engine_gone_move_nothing(pair):
     bridge, srv = pair
     watcher = Watcher(bridge.endpoint, ROBOT)
