@@ -229,8 +229,9 @@ def test_tuning_shows_the_spectral_radius_before_apply(page, console: LiveServer
     release(page)
 
 
-#: A diagnosis or refit in the lab's worker: ~10 s here, beyond 120 s with a CPU hog (issue 17); a wait bound.
-LAB_WAIT_MS = 300_000
+#: A diagnosis or refit in the lab's worker: ~10 s here, beyond 120 s with a CPU hog and 265 s with the whole
+#: suite on one core (issue 17); a wait bound.
+LAB_WAIT_MS = 600_000
 
 
 def test_uploading_a_dataset_shows_a_diagnosis_and_add_effect_refits(page, console: LiveServer, artifacts: Path,
