@@ -340,12 +340,16 @@ class EngineLoop:
         for j in dropped:
             self.outbox.put(("job_dropped", self.ring.seq, {"job_id": j, "reason": reason}))
 
+    @property
+    def blocking_alarm(self) -> str | None:
+        """The alarm that keeps jobs out: the one now, else the one awaiting acknowledgement."""
+        return self.alarm or self.unacknowledged
+
     def _alarm_cause(self) -> str | None:
         """Why an alarm cannot be acknowledged yet (its cause is still there), else None."""
-        if self._paced and self._rig_lost:
-            return self.alarm or "the bridge is lost"
-        rig_alarm = getattr(self.rig, "alarm", None) if self._paced else None
-        return rig_alarm
+        if not self._paced:
+            return None
+        return (self.alarm or "the bridge is lost") if self._rig_lost else self.rig.alarm
 
     def _publish_job_view(self) -> None:
         job = self.sup.job
@@ -523,10 +527,10 @@ class EngineLoop:
             cause = self._alarm_cause()
             if cause is not None:
                 cmd.error.append(f"the alarm's cause is still present: {cause}")
-            elif self.unacknowledged is None and self.alarm is None:
+            elif self.blocking_alarm is None:
                 cmd.error.append("no alarm to acknowledge")
             else:
-                cmd.acknowledged.append(self.unacknowledged or self.alarm or "")
+                cmd.acknowledged.append(self.unacknowledged or self.alarm)
                 self.alarm = self.unacknowledged = None
 
     def _diverged(self, t: float, why: str) -> None:

@@ -11,6 +11,8 @@ from __future__ import annotations
 import math
 import threading
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -81,19 +83,6 @@ def _clean(v: object) -> object:
     if isinstance(v, (list, tuple)):
         return [_clean(x) for x in v]
     return v
-
-
-class _Release:
-    """Context manager releasing a semaphore slot already taken."""
-
-    def __init__(self, sem: threading.BoundedSemaphore) -> None:
-        self.sem = sem
-
-    def __enter__(self) -> None:
-        return None
-
-    def __exit__(self, *exc: object) -> None:
-        self.sem.release()
 
 
 class Service:
@@ -237,12 +226,16 @@ class Service:
         self._in_loop(SetSchedule(s, self._info(s), lease_id), "the controller change")
         self.schedule = s
 
-    def _designing(self):
+    @contextmanager
+    def _designing(self) -> Iterator[None]:
         """A slot for one controller change (design + check + apply), else 429: design work is bounded."""
         if not self._pending.acquire(blocking=False):
             raise ServiceError(429, "body", f"{MAX_PENDING_DESIGNS} controller changes are being designed "
                                "already; retry when they are done")
-        return _Release(self._pending)
+        try:
+            yield
+        finally:
+            self._pending.release()
 
     def _commanding(self, field: str) -> None:
         """Refuse a command on a read-only watcher (409): the robot is driven by another engine."""
@@ -292,7 +285,7 @@ class Service:
     # ---------------------------------------------------------------------------------- jobs
     def submit_job(self, moves: list[dict], name: str | None, lease_id: str | None = None) -> dict:
         self._commanding("moves")
-        alarm = self.loop.alarm or self.loop.unacknowledged
+        alarm = self.loop.blocking_alarm
         if alarm is not None:
             raise ServiceError(409, "moves", f"the rig is alarmed ({alarm}): no job is accepted until the cause "
                                "is gone and the alarm acknowledged (POST /api/v1/alarm/ack)", alarm=alarm)
@@ -377,7 +370,7 @@ class Service:
         """200 when the loop runs and nothing is alarmed; else 503 naming why (for probes and watchdogs)."""
         if not self.loop.running:
             raise ServiceError(503, "loop", "the engine loop is not running", last_failure=self.loop.last_failure)
-        alarm = self.loop.alarm or self.loop.unacknowledged
+        alarm = self.loop.blocking_alarm
         if alarm is not None:
             raise ServiceError(503, "alarm", f"alarmed: {alarm}", alarm=alarm)
         return {"ok": True, "t": self.loop.t, "ticks": self.loop.stats.ticks}
