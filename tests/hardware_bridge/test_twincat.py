@@ -219,7 +219,7 @@ def test_a_missing_plc_symbol_fails_at_start_naming_key_and_symbol():
         t0 = time.monotonic()
         with pytest.raises(SymbolMapError, match=r"\[sensors\] gyro_y = 'GVL_UMM.fGyroY': no such symbol"):
             TwinCATBackend(settings(plc), smap)
-        # at start, not after an ADS timeout or retries: a few ms here; 1 s holds on any machine 3x slower
+        # at start, not after an ADS timeout or retries (300 ms each here): 1 s holds on a machine 3x slower
         assert time.monotonic() - t0 < 1.0
     finally:
         plc.close()
@@ -389,8 +389,8 @@ def test_the_bridge_loop_publishes_plc_frames_applies_commands_and_goes_safe_wit
             time.sleep(0.002)
         went_safe = time.monotonic() - t_off
         assert [plc[s.symbol] for s in m.commands] == [0.0, 0.0, 0.0] and plc[m.enable] is False
-        # the 50 ms watchdog on a 10 ms cycle: 50-60 ms of waiting, ~0.3 ms of work per cycle (bench_twincat);
-        # 3x slower work adds ~1 ms, the bound leaves 90 ms for scheduling on a loaded machine
+        # the 50 ms watchdog on a 10 ms cycle: 50-60 ms of waiting and well under a millisecond of work per
+        # cycle (benchmarks/bench_twincat.py measures it); the bound leaves 90 ms for scheduling on a loaded machine
         assert 0.03 < went_safe < 0.15, went_safe
         time.sleep(0.05)
     finally:
