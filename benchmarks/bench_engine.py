@@ -33,10 +33,10 @@ def main() -> None:
     parser.add_argument("--json", action="store_true", help="print the figures as JSON")
     args = parser.parse_args()
 
-    from umm_engine import _kernels as K
-    from umm_engine import scenarios
-    from umm_engine.controllers import make_controller
-    from umm_engine.simulate import SimSettings, run_closed_loop
+    from umm_engine.control.design import make_controller
+    from umm_engine.model import kernels as K
+    from umm_engine.sim import scenarios
+    from umm_engine.sim.simulate import SimSettings, run_closed_loop
 
     sc = scenarios.build("paper-4.1")
     model = sc.nominal_model()

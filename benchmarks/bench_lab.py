@@ -25,16 +25,16 @@ def main() -> None:
     parser.add_argument("--json", action="store_true", help="print the figures as JSON")
     args = parser.parse_args()
 
-    from umm_engine.catalog import ActiveEffect
-    from umm_engine.diagnose import diagnose
-    from umm_engine.excitation import Excitation
-    from umm_engine.replay import Replayer
-    from umm_engine.synth import synthesize
+    from umm_engine.lab.catalog import ActiveEffect
+    from umm_engine.lab.diagnose import diagnose
+    from umm_engine.lab.excitation import Excitation
+    from umm_engine.lab.replay import Replayer
+    from umm_engine.lab.synth import synthesize
 
     meas, _ = synthesize([ActiveEffect("pendulum_coulomb_friction", {"torque": 0.01})], Excitation(duration=30.0),
                          seed=1)
     rp = Replayer(meas)
-    from umm_engine.catalog import LabModel
+    from umm_engine.lab.catalog import LabModel
 
     model = LabModel.for_measurement(meas)
     x0 = rp.initial_state(model)

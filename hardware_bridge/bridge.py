@@ -109,9 +109,9 @@ class EmulatorBackend:
 
     def __init__(self, effects: tuple[str, ...] = (), seed: int = 0, noise: bool = True, p_s0: float = 0.0) -> None:
         from hardware_bridge.emulator import EmulatorSettings, RigEmulator
-        from umm_engine.catalog import LabModel
-        from umm_engine.params import table1
-        from umm_engine.synth import parse_effect
+        from umm_engine.lab.catalog import LabModel
+        from umm_engine.lab.synth import parse_effect
+        from umm_engine.model.params import table1
 
         lab = LabModel(table1(), tuple(parse_effect(e) for e in effects)) if effects else None
         x0 = np.zeros(12)
@@ -131,7 +131,7 @@ class EmulatorBackend:
 
 def _rest(rig, x0: np.ndarray) -> np.ndarray:
     """The emulated rig at rest in its safe state (no torque): the plumb equilibrium at x0's slider position."""
-    from umm_engine.equilibrium import solve
+    from umm_engine.model.equilibrium import solve
 
     try:
         eq = solve(rig.model, float(x0[10]), "plumb")

@@ -1,13 +1,13 @@
 """The rig emulator: the exact nonlinear model in real time with the sensors and actuators the rig has.
 
-- the platform IMU at its mounting point (`umm_engine.imu`: specific force incl. gravity's projection, body
+- the platform IMU at its mounting point (`umm_engine.model.imu`: specific force incl. gravity's projection, body
   rates), with noise, constant bias, quantisation and full scale;
 - encoders: pendulum angles 2 pi / 2^17 rad, slider 10 um;
 - the slider as a velocity-mode stepper (`SliderDrive(mode="stepper")`: first-order tracking, a_max), speed
   limit v_max; pendulum servo torque limits +-tau_max;
 - the rail's hard end stops at +-(travel + end_stop): the slider cannot pass them, it stops dead there
   (its velocity zeroed, checked every 1 ms RK4 step near a stop; status bit ST_END_STOP);
-- optionally hidden effects from the model lab's catalog (`umm_engine.catalog`): parameter effects
+- optionally hidden effects from the model lab's catalog (`umm_engine.lab.catalog`): parameter effects
   (payload_mass_error, stiffness_scale) and the cable coupling change the plant, force-type and user effects
   add generalised forces at every RK4 stage, input effects (torque_gain_error, actuator_lag, input_delay)
   act on the commands at the rig's sample rate, sensor_bias offsets the encoders it names.
@@ -27,13 +27,13 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from hardware_bridge.protocol import ST_EMULATED, ST_END_STOP, ST_SAFE, ST_SPEED_LIMIT, ST_TORQUE_LIMIT, SensorFrame
-from umm_engine import _kernels as _k
-from umm_engine.catalog import LabModel
-from umm_engine.effects import Effect, ExtraStiffness
-from umm_engine.imu import EncoderModel, ImuModel
-from umm_engine.model import Model
-from umm_engine.params import Params, table1
-from umm_engine.simulate import TRAVEL_MARGIN, SliderDrive, _rk4_python
+from umm_engine.lab.catalog import LabModel
+from umm_engine.model import kernels as _k
+from umm_engine.model.dynamics import Model
+from umm_engine.model.effects.base import Effect, ExtraStiffness
+from umm_engine.model.imu import EncoderModel, ImuModel
+from umm_engine.model.params import Params, table1
+from umm_engine.sim.simulate import TRAVEL_MARGIN, SliderDrive, rk4_python
 
 
 @dataclass(frozen=True)
@@ -214,7 +214,7 @@ class RigEmulator:
                                 d.a_max, self.model.p, self.model.k, self.s.dt, n))
         f = 0.0
         for i in range(n):
-            self.x, fi = _rk4_python(self.model, self.t + i * self.s.dt, self.x, self._u, self.s.dt, 1, v, d)
+            self.x, fi = rk4_python(self.model, self.t + i * self.s.dt, self.x, self._u, self.s.dt, 1, v, d)
             f += fi
         return f / n
 

@@ -26,7 +26,7 @@ from hardware_bridge import protocol as P
 @dataclass(frozen=True)
 class GuardSettings:
     """The rig's limits as the guard enforces them (SI units). Defaults: the lab rig (Table 1, the stepper of
-    `umm_engine.simulate.SliderDrive(mode="stepper")`, the pendulum servos of the emulator)."""
+    `umm_engine.sim.simulate.SliderDrive(mode="stepper")`, the pendulum servos of the emulator)."""
 
     tau_max: float = 3.0  #: pendulum torque limit, N m
     v_max: float = 0.3  #: stepper speed limit, m/s

@@ -1,6 +1,6 @@
 """One place where every Zenoh session of ours gets its config: the user's Zenoh file, our defaults under it.
 
-Both ends use it (`umm bridge`: `bridge.Bridge`; `umm serve --backend zenoh`: `server.zenoh_rig.ZenohRig`), so
+Both ends use it (`umm bridge`: `bridge.Bridge`; `umm serve --backend zenoh`: `hardware_bridge.engine_link.ZenohRig`), so
 TLS, authentication and access control are set the way Zenoh sets them, in Zenoh's own JSON5 format, and the
 same file works with `zenohd`.
 

@@ -12,12 +12,12 @@ from __future__ import annotations
 from collections.abc import Callable
 
 from server.tasks import JobError, WorkerProcess
-from umm_engine.equilibrium import EquilibriumError, Policy
-from umm_engine.model import Model
-from umm_engine.mpc import MPCDesignError
-from umm_engine.params import Params
-from umm_engine.presets import Preset
-from umm_engine.schedule import GainSchedule, OperatingPoints, build_schedule, operating_points
+from umm_engine.control.mpc import MPCDesignError
+from umm_engine.control.presets import Preset
+from umm_engine.control.schedule import GainSchedule, OperatingPoints, build_schedule, operating_points
+from umm_engine.model.dynamics import Model
+from umm_engine.model.equilibrium import EquilibriumError, Policy
+from umm_engine.model.params import Params
 
 #: A design should take ~0.1-0.5 s; beyond this the worker is judged stuck and restarted.
 DESIGN_TIMEOUT_S = 60.0

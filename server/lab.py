@@ -2,7 +2,7 @@
 
 Layout in the data dir: `datasets/<id>.csv` + `<id>.meta.json` (the engine's sidecar) + `<id>.record.json`
 (what the API lists; written last, atomically, so it is the commit point of an upload), `ledger.sqlite`
-(umm_engine.ledger: one transaction per write), `tasks/` (server.tasks). Every engine call runs in a worker
+(umm_engine.lab.ledger: one transaction per write), `tasks/` (server.tasks). Every engine call runs in a worker
 process (a light one checks uploads, another runs the tasks), never in the server's process; what the
 tasks return mirrors the CLI's `--json` (umm_cli/lab.py), fit records its version in the ledger as `umm fit`.
 """
@@ -51,7 +51,7 @@ class LabService:
     """Datasets, ledger and lab tasks under one data dir; thread-safe, as HTTP handlers run in several threads."""
 
     def __init__(self, data_dir: Path, max_queued: int = 8) -> None:
-        from umm_engine.ledger import Ledger
+        from umm_engine.lab.ledger import Ledger
 
         self.data_dir = Path(data_dir)
         self._ds_dir = self.data_dir / "datasets"
@@ -156,7 +156,7 @@ class LabService:
 
     def fit(self, dataset_id: str, effects: list[str], model: str = "base") -> TaskRecord:
         """Queue a fit of `effects` on top of a model; when done, the new version is in the ledger (as `umm fit`)."""
-        from umm_engine.ledger import DatasetKey
+        from umm_engine.lab.ledger import DatasetKey
 
         record = self.dataset(dataset_id)
         _check_effects(effects, "effects", record["slider_mode"])
@@ -202,7 +202,7 @@ class LabService:
     # ------------------------------------------------------------------------------------------- ledger
     def ledger(self, dataset_id: str | None = None) -> dict:
         """Versions with their evaluations in creation order, and with a dataset how its error fell (`umm ledger`)."""
-        from umm_engine.ledger import DatasetKey
+        from umm_engine.lab.ledger import DatasetKey
 
         record = self.dataset(dataset_id) if dataset_id is not None else None
         by_sha = {r["sha256"]: r["id"] for r in self.datasets()}
@@ -221,7 +221,7 @@ class LabService:
     @staticmethod
     def effects() -> list[dict]:
         """The effect catalog: name, meaning, parameters with units and bounds, where it is visible."""
-        from umm_engine.catalog import CATALOG
+        from umm_engine.lab.catalog import CATALOG
 
         return plain_json([spec.as_dict() for spec in CATALOG.values()])
 
@@ -246,8 +246,8 @@ class LabService:
 
     def _model(self, model: str) -> tuple[str, list[list]]:
         """(version id, [[effect, params], ...]) of a ledger version; 422 naming the existing ones if none."""
-        from umm_engine.catalog import CATALOG
-        from umm_engine.ledger import LedgerError
+        from umm_engine.lab.catalog import CATALOG
+        from umm_engine.lab.ledger import LedgerError
 
         try:
             version = self._ledger.get(model)
@@ -274,7 +274,7 @@ class LabService:
 
 def _check_effects(names: list[str], field: str, slider_mode: str) -> None:
     """422 naming the allowed effects if a name is unknown, repeated or invisible in the record's slider mode."""
-    from umm_engine.catalog import CATALOG
+    from umm_engine.lab.catalog import CATALOG
 
     for name in names:
         if name not in CATALOG:

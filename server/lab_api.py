@@ -19,7 +19,7 @@ from server.lab import MAX_UPLOAD_BYTES, LabError, LabService
 from server.schemas import ErrorOut, Text
 from server.security import require_write
 from server.tasks import TaskRecord
-from umm_engine.catalog import CATALOG
+from umm_engine.lab.catalog import CATALOG
 
 _CSV_TYPES = ("text/csv", "text/plain", "application/csv", "application/octet-stream")
 #: A catalog effect's name (GET /effects describes them); unknown names get a 422 listing the allowed ones.

@@ -23,8 +23,8 @@ Progress = Callable[[float | None, str], None]
 
 def run_validate(args: dict, progress: Progress) -> dict:
     """Read a CSV (+ sidecar) with the engine's reader; summary, or {"refused": field, "message": ...}."""
-    from umm_engine.catalog import LabModel
-    from umm_engine.measurement import load_measurement
+    from umm_engine.lab.catalog import LabModel
+    from umm_engine.lab.measurement import load_measurement
 
     try:
         meas = load_measurement(args["path"])
@@ -45,8 +45,8 @@ def run_validate(args: dict, progress: Progress) -> dict:
 
 
 def _measurement_and_model(args: dict, progress: Progress):
-    from umm_engine.catalog import ActiveEffect, LabModel
-    from umm_engine.measurement import load_measurement
+    from umm_engine.lab.catalog import ActiveEffect, LabModel
+    from umm_engine.lab.measurement import load_measurement
 
     progress(0.0, f"loading dataset {args['dataset_id']} and model {args['model']}")
     meas = load_measurement(args["path"])
@@ -57,7 +57,7 @@ def _measurement_and_model(args: dict, progress: Progress):
 def _series(meas, outputs: Mapping) -> dict:
     """Measured, model and residual per output channel, every k-th sample (<= SERIES_POINTS), 6 digits."""
 
-    from umm_engine.measurement import UNITS
+    from umm_engine.lab.measurement import UNITS
 
     k = max(1, math.ceil(meas.n / SERIES_POINTS))
 
@@ -73,8 +73,8 @@ def _series(meas, outputs: Mapping) -> dict:
 
 
 def run_compare(args: dict, progress: Progress) -> bytes:
-    from umm_engine.diagnose import measurement_report
-    from umm_engine.replay import replay
+    from umm_engine.lab.diagnose import measurement_report
+    from umm_engine.lab.replay import replay
 
     meas, model = _measurement_and_model(args, progress)
     what = f"{args['horizon']}-step prediction" if args["horizon"] else "free run"
@@ -88,7 +88,7 @@ def run_compare(args: dict, progress: Progress) -> bytes:
 
 
 def run_diagnose(args: dict, progress: Progress) -> bytes:
-    from umm_engine.diagnose import diagnose
+    from umm_engine.lab.diagnose import diagnose
 
     meas, model = _measurement_and_model(args, progress)
     progress(0.02, "replaying the base model")
@@ -106,9 +106,9 @@ def run_fit(args: dict, progress: Progress) -> dict:
     """Fit as `umm fit` does; the payload goes back to the server, which records the version in the ledger."""
     import time
 
-    from umm_engine.diagnose import measurement_report
-    from umm_engine.fitting import fit_effects
-    from umm_engine.replay import Replayer, replay
+    from umm_engine.lab.diagnose import measurement_report
+    from umm_engine.lab.fitting import fit_effects
+    from umm_engine.lab.replay import Replayer, replay
 
     meas, model = _measurement_and_model(args, progress)
     n_free = 1 + sum(len(e[1]) for e in args["effects"]) + len(args["fit"])

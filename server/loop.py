@@ -19,10 +19,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from server.store import SIGNALS
-from umm_engine import _kernels as _k
-from umm_engine.schedule import GainSchedule
-from umm_engine.simulate import SimulationDiverged
-from umm_engine.supervisor import Event, Move, Supervisor
+from umm_engine.control.schedule import GainSchedule
+from umm_engine.live.supervisor import Event, Move, Supervisor
+from umm_engine.model import kernels as _k
+from umm_engine.sim.simulate import SimulationDiverged
 
 N_SIGNALS = len(SIGNALS)
 #: SCHED_FIFO priority of the loop thread when the OS allows it (1-99; kernel threads sit around 50).

@@ -2,7 +2,7 @@
 
 It reads the loop's outbox (events with the ring's sequence number at which they happened) and, at least every
 `FLUSH_S`, copies the running job's new samples from the ring to its run CSV and fsyncs it. When a job ends it
-writes the last samples, computes the run's metrics (`umm_engine.metrics.compute_metrics`) and closes the run.
+writes the last samples, computes the run's metrics (`umm_engine.sim.metrics.compute_metrics`) and closes the run.
 """
 
 from __future__ import annotations
@@ -15,9 +15,9 @@ from dataclasses import dataclass, field
 
 from server.loop import EngineLoop
 from server.store import FLUSH_S, Store, format_rows
-from umm_engine.metrics import compute_metrics
-from umm_engine.params import Params
-from umm_engine.run import read_csv_columns, run_from_columns
+from umm_engine.model.params import Params
+from umm_engine.sim.metrics import compute_metrics
+from umm_engine.sim.run import read_csv_columns, run_from_columns
 
 _TERMINAL = {"job_done": "done", "job_failed": "failed", "job_cancelled": "cancelled"}
 

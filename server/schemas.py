@@ -6,9 +6,9 @@ from typing import Annotated, Any, Literal
 
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field
 
-from umm_engine.params import table1
-from umm_engine.presets import CONTROLLER_NAMES, PRESET_NAMES
-from umm_engine.supervisor import MAX_DWELL_S, MAX_SPEED, MIN_SPEED
+from umm_engine.control.presets import CONTROLLER_NAMES, PRESET_NAMES
+from umm_engine.live.supervisor import MAX_DWELL_S, MAX_SPEED, MIN_SPEED
+from umm_engine.model.params import table1
 
 #: The slider travel of the rig's parameters (Table 1), m; the service checks moves against its plant again.
 TRAVEL = table1().travel

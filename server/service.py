@@ -19,17 +19,17 @@ from pathlib import Path
 from server.designs import Designer
 from server.loop import AckAlarm, CancelJob, Disturbance, EngineLoop, SetSchedule, Stop
 from server.recorder import Recorder
-from server.rig import SimRig
+from server.rigs.sim import SimRig
 from server.security import LEASE_HEADER, LEASE_REFUSAL
 from server.store import SIGNALS, Store
-from umm_engine.equilibrium import EquilibriumError, Policy
-from umm_engine.model import Model
-from umm_engine.mpc import MPCDesignError
-from umm_engine.params import Params, table1
-from umm_engine.presets import get_preset
-from umm_engine.schedule import GainSchedule, build_schedule, headroom_shortfalls, operating_points
-from umm_engine.supervisor import Move, Supervisor, SupervisorSettings
-from umm_engine.tuning import accepted_fields, apply_tuning, tuning_of
+from umm_engine.control.mpc import MPCDesignError
+from umm_engine.control.presets import get_preset
+from umm_engine.control.schedule import GainSchedule, build_schedule, headroom_shortfalls, operating_points
+from umm_engine.control.tuning import accepted_fields, apply_tuning, tuning_of
+from umm_engine.live.supervisor import Move, Supervisor, SupervisorSettings
+from umm_engine.model.dynamics import Model
+from umm_engine.model.equilibrium import EquilibriumError, Policy
+from umm_engine.model.params import Params, table1
 
 #: Where the simulated rig starts, and where the slider rests after a restart: the middle of the rail, m.
 HOME_P_S = 0.0
@@ -109,8 +109,8 @@ class Service:
         self.schedule = schedule
         x0 = schedule.law_at(HOME_P_S)["x_r"]
         if config.backend == "zenoh":
+            from hardware_bridge.engine_link import ZenohRig, ZenohRigConfig
             from hardware_bridge.zenoh_config import ZenohConfigError
-            from server.zenoh_rig import ZenohRig, ZenohRigConfig
 
             try:
                 self.rig = ZenohRig(self.model, ZenohRigConfig(config.robot, config.connect, config.listen,

@@ -15,15 +15,16 @@ import numpy as np
 
 def warm_sim() -> None:
     """The closed loop (`simulate`), the live controller (`supervisor`) on the simulated rig, the estimator."""
-    from umm_engine import equilibrium, scenarios
-    from umm_engine.controllers import make_controller
-    from umm_engine.estimator import EstimatorSettings, KalmanEstimator
-    from umm_engine.model import Model
-    from umm_engine.params import table1
-    from umm_engine.plant import SimPlant
-    from umm_engine.schedule import build_schedule, operating_points
-    from umm_engine.simulate import SimSettings, SliderDrive, run_closed_loop
-    from umm_engine.supervisor import Move, Supervisor
+    from umm_engine.control.design import make_controller
+    from umm_engine.control.schedule import build_schedule, operating_points
+    from umm_engine.live.kalman import EstimatorSettings, KalmanEstimator
+    from umm_engine.live.supervisor import Move, Supervisor
+    from umm_engine.model import equilibrium
+    from umm_engine.model.dynamics import Model
+    from umm_engine.model.params import table1
+    from umm_engine.sim import scenarios
+    from umm_engine.sim.plant import SimPlant
+    from umm_engine.sim.simulate import SimSettings, SliderDrive, run_closed_loop
 
     model = Model(table1())
     x, u, q = np.zeros(12), np.zeros(3), np.zeros(6)
@@ -50,10 +51,10 @@ def warm_sim() -> None:
 
 def warm_lab() -> None:
     """The replay kernels (free run, K-step, observer), the catalog's force and input effects, synthesis."""
-    from umm_engine.catalog import ActiveEffect, LabModel
-    from umm_engine.excitation import Excitation
-    from umm_engine.replay import Replayer
-    from umm_engine.synth import synthesize
+    from umm_engine.lab.catalog import ActiveEffect, LabModel
+    from umm_engine.lab.excitation import Excitation
+    from umm_engine.lab.replay import Replayer
+    from umm_engine.lab.synth import synthesize
 
     effects = [ActiveEffect("pendulum_coulomb_friction", {"torque": 0.01}), ActiveEffect("actuator_lag", {"tau": 0.02})]
     for mode in ("kinematic", "force"):

@@ -23,7 +23,7 @@ def _progress(args: argparse.Namespace):
 
 
 def _ledger(args: argparse.Namespace, data: Path):
-    from umm_engine.ledger import Ledger, default_ledger_path
+    from umm_engine.lab.ledger import Ledger, default_ledger_path
 
     return Ledger(Path(args.ledger) if args.ledger else default_ledger_path(data))
 
@@ -33,7 +33,7 @@ def _model(args: argparse.Namespace, meas, data: Path, customs: tuple = ()):
 
     customs: the user effects of --effects-module, which a version's effects may name.
     """
-    from umm_engine.catalog import CATALOG, ActiveEffect, LabModel
+    from umm_engine.lab.catalog import CATALOG, ActiveEffect, LabModel
 
     version_id = args.model or "base"
     if version_id == "base" and not args.ledger:
@@ -56,7 +56,7 @@ def _user_effects(args: argparse.Namespace) -> tuple:
     """
     import importlib.util
 
-    from umm_engine.catalog import CustomEffect
+    from umm_engine.lab.catalog import CustomEffect
 
     found: dict[str, tuple[CustomEffect, str]] = {}
     paths = list(dict.fromkeys(getattr(args, "effects_module", None) or []))  # a file given twice: once
@@ -84,7 +84,7 @@ def _user_effects(args: argparse.Namespace) -> tuple:
 
 
 def _load(path: str):
-    from umm_engine.measurement import load_measurement
+    from umm_engine.lab.measurement import load_measurement
 
     try:
         return load_measurement(path)
@@ -93,8 +93,8 @@ def _load(path: str):
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
-    from umm_engine.diagnose import measurement_report
-    from umm_engine.replay import replay
+    from umm_engine.lab.diagnose import measurement_report
+    from umm_engine.lab.replay import replay
 
     try:
         customs = _user_effects(args)
@@ -120,7 +120,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
 
 
 def cmd_diagnose(args: argparse.Namespace) -> int:
-    from umm_engine.diagnose import diagnose
+    from umm_engine.lab.diagnose import diagnose
 
     try:
         customs = _user_effects(args)
@@ -154,8 +154,8 @@ def cmd_diagnose(args: argparse.Namespace) -> int:
 
 
 def cmd_fit(args: argparse.Namespace) -> int:
-    from umm_engine.fitting import fit_effects
-    from umm_engine.replay import replay
+    from umm_engine.lab.fitting import fit_effects
+    from umm_engine.lab.replay import replay
 
     data = Path(args.data)
     try:
@@ -166,7 +166,7 @@ def cmd_fit(args: argparse.Namespace) -> int:
         result = fit_effects(meas, model, args.effect, progress=_progress(args), customs=customs)
     except ValueError as exc:
         return _fail(str(exc))
-    from umm_engine.diagnose import measurement_report
+    from umm_engine.lab.diagnose import measurement_report
 
     params = {e.name: dict(e.values) for e in result.model.effects}
     unc = {name: dict(result.uncertainty.get(name, {})) for name in params}
@@ -189,7 +189,7 @@ def cmd_fit(args: argparse.Namespace) -> int:
 
 
 def cmd_ledger(args: argparse.Namespace) -> int:
-    from umm_engine.ledger import Ledger, LedgerError
+    from umm_engine.lab.ledger import Ledger, LedgerError
 
     if not args.ledger and not args.data:
         return _fail("give the data file (the ledger lives beside it) or --ledger PATH")
@@ -217,8 +217,8 @@ def cmd_ledger(args: argparse.Namespace) -> int:
 
 
 def cmd_synth(args: argparse.Namespace) -> int:
-    from umm_engine.excitation import Excitation
-    from umm_engine.synth import parse_effect, sidecar, synthesize, to_csv
+    from umm_engine.lab.excitation import Excitation
+    from umm_engine.lab.synth import parse_effect, sidecar, synthesize, to_csv
 
     try:
         customs = _user_effects(args)

@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from umm_engine.compare import CHANNEL_UNITS, CompareReport
+from umm_engine.lab.compare import CHANNEL_UNITS, CompareReport
 
 _DISPLAY = {"m": (1e3, "mm"), "rad": (180.0 / math.pi, "deg"), "m/s": (1e3, "mm/s")}
 

@@ -17,8 +17,8 @@ def _fail(message: str) -> int:
 
 
 def _simulate_one(scenario, controller_name: str, preset: str, policy: str | None, settings, force: bool):
-    from umm_engine.controllers import make_controller
-    from umm_engine.simulate import run_closed_loop
+    from umm_engine.control.design import make_controller
+    from umm_engine.sim.simulate import run_closed_loop
 
     nominal = scenario.nominal_model()
     plant = scenario.plant_model()
@@ -29,9 +29,9 @@ def _simulate_one(scenario, controller_name: str, preset: str, policy: str | Non
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
-    from umm_engine import scenarios
-    from umm_engine.metrics import compute_metrics
-    from umm_engine.simulate import SimSettings, SliderDrive
+    from umm_engine.sim import scenarios
+    from umm_engine.sim.metrics import compute_metrics
+    from umm_engine.sim.simulate import SimSettings, SliderDrive
 
     names = [c.strip() for c in (args.compare or args.controller).split(",") if c.strip()]
     for n in names:
@@ -66,7 +66,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         print(json.dumps({"scenario": scenario.name, "preset": args.preset, **doc} if len(names) == 1
                          else {"scenario": scenario.name, "preset": args.preset, "runs": doc}, indent=2))
     else:
-        from umm_engine.metrics import metrics_summary
+        from umm_engine.sim.metrics import metrics_summary
 
         for name, doc in report.items():
             print(f"== {name}: {doc['csv']}")
@@ -77,7 +77,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
 
 def cmd_scenarios(args: argparse.Namespace) -> int:
-    from umm_engine import scenarios
+    from umm_engine.sim import scenarios
 
     rows = []
     for name in scenarios.names():
@@ -96,10 +96,10 @@ def cmd_scenarios(args: argparse.Namespace) -> int:
 
 
 def cmd_analyze(args: argparse.Namespace) -> int:
-    from umm_engine import equilibrium
-    from umm_engine.linearize import linearize, modes, stability
-    from umm_engine.model import Model
-    from umm_engine.params import table1
+    from umm_engine.model import equilibrium
+    from umm_engine.model.dynamics import Model
+    from umm_engine.model.linearize import linearize, modes, stability
+    from umm_engine.model.params import table1
 
     model = Model(table1())
     policy = args.policy or "least-tilt"
@@ -113,7 +113,7 @@ def cmd_analyze(args: argparse.Namespace) -> int:
         "open_loop_stability": stability(lin), "modes": [m.as_dict() for m in modes(lin, model)],
     }
     if args.controller:
-        from umm_engine.controllers import analyze_controller
+        from umm_engine.control.design import analyze_controller
 
         try:
             doc["controller"] = analyze_controller(args.controller, model, args.ps_ref, preset=args.preset,

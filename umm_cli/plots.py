@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from umm_engine.run import Run
+from umm_engine.sim.run import Run
 
 _PANELS = (
     ("p_mz", "p_mz [mm]", 1e3, None), ("alpha_m", "alpha_m [deg]", 57.29577951308232, None),

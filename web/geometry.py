@@ -6,7 +6,7 @@ the plane towards the shelf; the frame's centre is the origin. What is assumed (
 - Frame: a rectangle l_fl x l_fh (3.160 m x 1.000 m) centred on the origin in the plane z = 0.
 - Platform: a box l_bl x l_bh x l_bw (X, Y, Z: 0.365 x 0.096 x 0.130 m) centred on its COM p_m =
   (p_mx, p_my, p_mz), rotated by R = Rx(alpha_m) Ry(beta_m) (eq 1, gamma_m = 0).
-- Cables (as umm_engine/stiffness.py): four sets of three, each set from a frame corner (+-l_fl/2, +-l_fh/2)
+- Cables (as umm_engine/model/stiffness.py): four sets of three, each set from a frame corner (+-l_fl/2, +-l_fh/2)
   to the nearest platform corner (+-l_bl/2, +-l_bh/2) in the platform frame. The model puts a set's three
   cables at one (x, y); for display they are spread across the platform width, z = -l_bw/2, 0, +l_bw/2, at
   both ends, so all twelve are visible (a Z offset does not enter the stiffness's a_i = [1, y_i, -x_i]).
@@ -26,10 +26,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from umm_engine.params import Params
-from umm_engine.stiffness import CABLES_PER_SET
+from umm_engine.model.params import Params
+from umm_engine.model.stiffness import CABLES_PER_SET
 
-#: Frame corners / platform corners of the four cable sets (umm_engine.stiffness order), signs of (x, y).
+#: Frame corners / platform corners of the four cable sets (umm_engine.model.stiffness order), signs of (x, y).
 CORNER_SIGNS = ((-1.0, -1.0), (1.0, -1.0), (1.0, 1.0), (-1.0, 1.0))
 #: The out-of-plane coordinates in q that the exaggeration scales: p_mz, alpha_m, beta_m.
 OUT_OF_PLANE = (0, 1, 2)

@@ -21,7 +21,7 @@ import viser
 
 from server.lab import LabError, LabService
 from server.loop import service_priority
-from umm_engine.measurement import OUTPUT_CHANNELS
+from umm_engine.lab.measurement import OUTPUT_CHANNELS
 from web.lease import Locked, OperatorSession
 
 #: Every channel a compare can return (p_s only for force-driven records).

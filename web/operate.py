@@ -21,7 +21,7 @@ from pydantic import ValidationError
 from server.schemas import ControllerIn, DisturbanceIn, JobIn, TuningIn
 from server.security import Security
 from server.service import Service, ServiceError
-from umm_engine.presets import CONTROLLER_NAMES, available
+from umm_engine.control.presets import CONTROLLER_NAMES, available
 from web.lease import Locked, OperatorSession, message
 
 #: Every field any controller can tune (the running controller shows its own; the others are hidden).

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from umm_engine.run import CSV_COLUMNS, read_csv_columns
+from umm_engine.sim.run import CSV_COLUMNS, read_csv_columns
 
 
 def _umm(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:

@@ -87,7 +87,7 @@ def test_bad_model_version_names_the_existing_ones(tmp_path: Path) -> None:
 
 USER_EFFECTS = '''
 import numpy as np
-from umm_engine.catalog import ParamSpec, custom_effect
+from umm_engine.lab.catalog import ParamSpec, custom_effect
 
 @custom_effect(params=[ParamSpec("k", "N m s^3/rad^3", 0.0, 10.0, off=0.0, typical=0.1)],
                meaning="cubic damping in both pendulum joints")
@@ -133,6 +133,6 @@ def test_effects_module_user_effect_end_to_end(tmp_path: Path) -> None:
     res = _umm("compare", str(data), "--effects-module", str(empty))
     assert res.returncode == 2 and "defines no effect" in res.stderr, res.stderr
     broken = tmp_path / "broken.py"
-    broken.write_text("from umm_engine.catalog import register\n")  # the removed registry API
+    broken.write_text("from umm_engine.lab.catalog import register\n")  # the removed registry API
     res = _umm("compare", str(data), "--effects-module", str(broken))
     assert res.returncode == 2 and "ImportError" in res.stderr and "Traceback" not in res.stderr, res.stderr

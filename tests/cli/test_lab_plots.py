@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from umm_cli.lab_plots import plot_compare, plot_diagnosis, plot_ledger
-from umm_engine.compare import compare_signals
-from umm_engine.ledger import Ledger
+from umm_engine.lab.compare import compare_signals
+from umm_engine.lab.ledger import Ledger
 
 PNG = b"\x89PNG\r\n\x1a\n"
 T = np.arange(2000) / 100.0

@@ -6,8 +6,8 @@ import numpy as np
 
 from hardware_bridge import protocol as P
 from hardware_bridge.emulator import RigEmulator
-from umm_engine.catalog import ActiveEffect, LabModel
-from umm_engine.params import table1
+from umm_engine.lab.catalog import ActiveEffect, LabModel
+from umm_engine.model.params import table1
 
 
 def test_encoders_are_quantised_and_the_frame_validates():

@@ -15,8 +15,8 @@ from hardware_bridge import protocol as P
 from hardware_bridge.bridge import _rest
 from hardware_bridge.emulator import RigEmulator
 from hardware_bridge.guard import Guard, GuardSettings, stopping_speed
-from umm_engine.params import table1
-from umm_engine.simulate import SliderDrive
+from umm_engine.model.params import table1
+from umm_engine.sim.simulate import SliderDrive
 
 TRAVEL = table1().travel  # 0.295 m
 

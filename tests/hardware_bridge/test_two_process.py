@@ -42,12 +42,12 @@ def _run_job(srv, timeout: float = 30.0) -> dict:
 
 def _sim_reference() -> tuple[float, float]:
     """The same job on the in-process simulator (no noise): final p_s and z_e, m."""
-    from server.rig import SimRig
-    from umm_engine.model import Model
-    from umm_engine.params import table1
-    from umm_engine.presets import get_preset
-    from umm_engine.schedule import build_schedule
-    from umm_engine.supervisor import Move, Supervisor
+    from server.rigs.sim import SimRig
+    from umm_engine.control.presets import get_preset
+    from umm_engine.control.schedule import build_schedule
+    from umm_engine.live.supervisor import Move, Supervisor
+    from umm_engine.model.dynamics import Model
+    from umm_engine.model.params import table1
 
     model = Model(table1())
     pre = get_preset("mpc-pi", "ours")

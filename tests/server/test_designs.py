@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 
 from server.designs import Designer
-from umm_engine.model import Model
-from umm_engine.params import table1
-from umm_engine.presets import get_preset
-from umm_engine.schedule import build_schedule, operating_points
-from umm_engine.tuning import apply_tuning, tuning_of
+from umm_engine.control.presets import get_preset
+from umm_engine.control.schedule import build_schedule, operating_points
+from umm_engine.control.tuning import apply_tuning, tuning_of
+from umm_engine.model.dynamics import Model
+from umm_engine.model.params import table1
 
 pytestmark = pytest.mark.xdist_group("designs")  # one worker: the module shares one design process (pytest -n)
 

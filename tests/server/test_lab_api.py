@@ -76,9 +76,9 @@ def _edit(text: str, column: str, change) -> str:
 @pytest.fixture(scope="module")
 def hidden_friction() -> tuple[str, dict]:
     """A short synthetic record (10 s) whose pendulum joints carry 0.01 N m of Coulomb friction the model lacks."""
-    from umm_engine.catalog import ActiveEffect
-    from umm_engine.excitation import Excitation
-    from umm_engine.synth import sidecar, synthesize, to_csv
+    from umm_engine.lab.catalog import ActiveEffect
+    from umm_engine.lab.excitation import Excitation
+    from umm_engine.lab.synth import sidecar, synthesize, to_csv
 
     meas, _ = synthesize([ActiveEffect("pendulum_coulomb_friction", {"torque": 0.01})], Excitation(duration=10.0),
                          seed=11)

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import websockets
 
-from umm_engine.run import CSV_COLUMNS, read_csv_columns
+from umm_engine.sim.run import CSV_COLUMNS, read_csv_columns
 
 pytestmark = pytest.mark.xdist_group("service")  # one worker: the module shares one server (pytest -n)
 

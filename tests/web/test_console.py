@@ -54,9 +54,9 @@ pytestmark = [NEEDS_CHROMIUM, pytest.mark.xdist_group("browser")]
 @pytest.fixture(scope="module")
 def hidden_friction_csv(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A 10 s synthetic record whose pendulum joints carry 0.01 N m of Coulomb friction the model lacks."""
-    from umm_engine.catalog import ActiveEffect
-    from umm_engine.excitation import Excitation
-    from umm_engine.synth import synthesize, to_csv
+    from umm_engine.lab.catalog import ActiveEffect
+    from umm_engine.lab.excitation import Excitation
+    from umm_engine.lab.synth import synthesize, to_csv
 
     meas, _ = synthesize([ActiveEffect("pendulum_coulomb_friction", {"torque": 0.01})], Excitation(duration=10.0),
                          seed=11)

@@ -1,0 +1,386 @@
+"""The live controller: pick-and-place moves, gain-scheduled control, bumpless retuning and safe stop.
+
+`Supervisor.step(t, measurement) -> u` is what the real-time loop calls every Ts. It follows the current
+move's minimum-jerk slider reference (`trajectory.py`), evaluates the `GainSchedule` interpolated at the
+reference (eqs 24/27 as an `AffineLaw`, with integral action eq 14 and conditional-integration anti-windup),
+adds the slider's force feed-forward m_s a_ref + c v_ref, and judges each move: arrived (within tolerance and at
+rest), dwelt, done; or failed after a timeout. A new schedule (retune, another controller) is switched in
+bumplessly: the integral action carries over and the remaining jump in u fades out with time constant
+`bumpless_tau_s`. Pure computation: the caller owns threads, clocks and I/O.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numba
+import numpy as np
+
+from umm_engine.control.schedule import GainSchedule
+from umm_engine.control.trajectory import Quintic, plan_move, plan_stop
+from umm_engine.model.dynamics import Model
+
+#: Slowest reference speed a move may ask for, m/s: the whole travel in under 10 minutes. Slower is a typo (a
+#: 1e-100 m/s move overflowed the planner and killed the engine loop, issue 11).
+MIN_SPEED = 1e-3
+#: The rig's top slider speed, m/s (Sec. 4.2).
+MAX_SPEED = 0.3
+MAX_DWELL_S = 3600.0
+
+
+@dataclass(frozen=True)
+class Move:
+    """One pick-and-place move: go to target_ps, settle, wait dwell_s."""
+
+    target_ps: float  #: slider target, m
+    dwell_s: float = 0.0  #: wait after arrival, s
+    max_speed: float = MAX_SPEED  #: reference speed limit, m/s
+
+    def check(self, travel: float, where: str = "move") -> None:
+        """ValueError naming the field, the value and what is allowed."""
+        if not (math.isfinite(self.target_ps) and abs(self.target_ps) <= travel):
+            raise ValueError(f"{where}.target_ps = {self.target_ps!r} m: must be within +-{travel} m (slider travel)")
+        if not (math.isfinite(self.dwell_s) and 0.0 <= self.dwell_s <= MAX_DWELL_S):
+            raise ValueError(f"{where}.dwell_s = {self.dwell_s!r} s: must be in [0, {MAX_DWELL_S:g}]")
+        if not (math.isfinite(self.max_speed) and MIN_SPEED <= self.max_speed <= MAX_SPEED):
+            raise ValueError(f"{where}.max_speed = {self.max_speed!r} m/s: must be in [{MIN_SPEED:g}, {MAX_SPEED:g}]")
+
+
+@dataclass(frozen=True)
+class SupervisorSettings:
+    """How moves are run and judged."""
+
+    max_accel: float = 1.0  #: reference acceleration limit, m/s^2
+    settle_tol: float = 5e-4  #: arrival: |p_s - target| below this, m, ...
+    settle_hold_s: float = 0.3  #: ... continuously for this long, s (at rest: a moving slider leaves the band)
+    settle_timeout_s: float = 30.0  #: a move not arrived this long after its trajectory ends has failed, s
+    bumpless_tau_s: float = 1.0  #: fade-out time constant of the input offset left by a schedule switch, s
+    feedforward: bool = True  #: add m_s a_ref + c v_ref to the slider force
+
+
+@dataclass
+class MoveReport:
+    """Per-move metrics, filled in as the move runs (lengths mm, angles deg, times s from the move's start)."""
+
+    index: int
+    target_ps: float
+    dwell_s: float
+    max_speed: float
+    status: str = "pending"  #: pending, moving, settling, dwell, done, failed, cancelled
+    t_start: float | None = None  #: loop time at start, s
+    trajectory_s: float | None = None  #: planned reference duration, s
+    settle_time_s: float | None = None  #: from start until arrived (within tolerance for settle_hold_s)
+    duration_s: float | None = None  #: from start until done (dwell included)
+    final_error_mm: float | None = None  #: |p_s - target| when done
+    overshoot_mm: float = 0.0  #: largest excursion past the target in the direction of travel
+    max_tracking_error_mm: float = 0.0  #: largest |p_s - p_s_ref|
+    max_p_mz_mm: float = 0.0  #: largest |p_mz - p_mz_r| (out-of-plane vibration about the operating point)
+    max_alpha_m_deg: float = 0.0
+    max_beta_m_deg: float = 0.0
+    residual_p_mz_mm: float = 0.0  #: largest |p_mz - p_mz_r| after arrival (during the dwell)
+    max_abs_tau_p1: float = 0.0  #: N m
+    max_abs_tau_p2: float = 0.0  #: N m
+    max_abs_f_s: float = 0.0  #: N
+    reason: str | None = None  #: why it failed or was cancelled
+
+    def as_dict(self) -> dict[str, object]:
+        return dict(self.__dict__)
+
+
+@dataclass(frozen=True)
+class Event:
+    """Something the caller should record: kind is move_started, move_arrived, move_done, job_done,
+    job_failed or job_cancelled."""
+
+    kind: str
+    job_id: str
+    t: float
+    move_index: int | None = None
+    reason: str | None = None
+
+
+@dataclass
+class _Job:
+    job_id: str
+    moves: tuple[Move, ...]
+    reports: list[MoveReport]
+    index: int = 0
+    traj: Quintic | None = None
+    settle_count: int = 0
+    dwell_end: float = 0.0
+    sign: float = 1.0
+
+
+@numba.njit(cache=True, nogil=True)
+def _law(meas, p_ref, v_ref, ff, b, z, grid, X_r, U_r, R, KX, KZ, KE, UMIN, UMAX, out_raw, out_u, out_xr, out_r,
+         out_kz):
+    """u = sat(u_r + Kx (x - x_r) + Kz z + Ke (r - C x) + b), the schedule interpolated at p_ref.
+
+    x_r and r follow the reference (x_r[10] = p_ref, x_r[11] = v_ref, r[2] = p_ref); u_r[2] gets ff.
+    Fills out_raw, out_u, out_xr (12), out_r (3) and out_kz (3x3, the interpolated Kz).
+    """
+    n = grid.shape[0]
+    if p_ref <= grid[0]:
+        i, w = 0, 0.0
+    elif p_ref >= grid[n - 1]:
+        i, w = n - 2, 1.0
+    else:
+        i = np.searchsorted(grid, p_ref, side="right") - 1
+        i = min(max(i, 0), n - 2)
+        w = (p_ref - grid[i]) / (grid[i + 1] - grid[i])
+    a = 1.0 - w
+    for m in range(12):
+        out_xr[m] = a * X_r[i, m] + w * X_r[i + 1, m]
+    out_xr[10] = p_ref
+    out_xr[11] = v_ref
+    for m in range(3):
+        out_r[m] = a * R[i, m] + w * R[i + 1, m]
+    out_r[2] = p_ref
+    e0 = out_r[0] - meas[6]
+    e1 = out_r[1] - meas[8]
+    e2 = out_r[2] - meas[10]
+    for j in range(3):
+        acc = a * U_r[i, j] + w * U_r[i + 1, j] + b[j]
+        if j == 2:
+            acc += ff
+        for m in range(12):
+            acc += (a * KX[i, j, m] + w * KX[i + 1, j, m]) * (meas[m] - out_xr[m])
+        for m in range(3):
+            kz = a * KZ[i, j, m] + w * KZ[i + 1, j, m]
+            out_kz[j, m] = kz
+            acc += kz * z[m]
+        acc += (a * KE[i, j, 0] + w * KE[i + 1, j, 0]) * e0
+        acc += (a * KE[i, j, 1] + w * KE[i + 1, j, 1]) * e1
+        acc += (a * KE[i, j, 2] + w * KE[i + 1, j, 2]) * e2
+        out_raw[j] = acc
+        lo = a * UMIN[i, j] + w * UMIN[i + 1, j]
+        hi = a * UMAX[i, j] + w * UMAX[i + 1, j]
+        out_u[j] = min(max(acc, lo), hi)
+
+
+@numba.njit(cache=True, nogil=True)
+def _integrate(z, meas, r, raw, u, kz, anti_windup):
+    """z(k+1) = z(k) + e(k) (eq 14), freezing an integrator that would push a saturated input further out."""
+    for m in range(3):
+        e = r[m] - meas[6 + 2 * m]
+        if anti_windup:
+            push = 0.0
+            for j in range(3):
+                d = raw[j] - u[j]
+                push += kz[j, m] * (1.0 if d > 0 else (-1.0 if d < 0 else 0.0))
+            if push * e > 0:
+                continue
+        z[m] += e
+
+
+class Supervisor:
+    """Runs jobs of moves through a gain-scheduled controller; `step(t, x) -> u` once per Ts."""
+
+    def __init__(self, schedule: GainSchedule, model: Model, p0: float, settings: SupervisorSettings | None = None,
+                 anti_windup: bool = True) -> None:
+        self.model = model
+        self.settings = settings or SupervisorSettings()
+        self.anti_windup = anti_windup
+        self.schedule = schedule
+        self.Ts = schedule.Ts
+        self.travel = model.params.travel
+        if not (math.isfinite(p0) and abs(p0) <= self.travel):
+            raise ValueError(f"p0 = {p0!r} m: must be within +-{self.travel} m (slider travel)")
+        self._pending: GainSchedule | None = None
+        self.p_ref, self.v_ref, self.a_ref = float(p0), 0.0, 0.0
+        self._traj: Quintic | None = None
+        self.z = np.zeros(3)
+        self.b = np.zeros(3)  #: bumpless offset, fading
+        self.raw = np.zeros(3)
+        self.u = np.zeros(3)
+        self.x_r = np.zeros(12)
+        self.r = np.zeros(3)
+        self._kz = np.zeros((3, 3))
+        self._fade = math.exp(-self.Ts / self.settings.bumpless_tau_s)
+        self._m_s = model.params.m_s
+        self._c = model.params.slider_drag
+        self.job: _Job | None = None
+        self.last_job: _Job | None = None  #: the most recent job that ended (its reports stay readable)
+        self.events: list[Event] = []
+
+    # ------------------------------------------------------------------------------------------ commands
+    def set_schedule(self, schedule: GainSchedule) -> None:
+        """Switch to another schedule at the next step, bumplessly."""
+        if abs(schedule.Ts - self.Ts) > 1e-12:
+            raise ValueError(f"schedule Ts = {schedule.Ts} s: the loop runs at Ts = {self.Ts} s")
+        self._pending = schedule
+
+    def start_job(self, job_id: str, moves: tuple[Move, ...], t: float) -> None:
+        """Start a job now (the caller queues jobs; one runs at a time)."""
+        if self.job is not None:
+            raise RuntimeError(f"job {self.job.job_id!r} is still running")
+        if not moves:
+            raise ValueError("moves: need at least one move")
+        for i, m in enumerate(moves):
+            m.check(self.travel, f"moves[{i}]")
+        reports = [MoveReport(i, m.target_ps, m.dwell_s, m.max_speed) for i, m in enumerate(moves)]
+        self.job = _Job(job_id, tuple(moves), reports)
+        if self._traj is None:  # else the first move starts once the reference has come to rest (step())
+            self._begin_move(t)
+
+    def cancel(self, t: float, reason: str = "cancelled") -> None:
+        """End the running job (if any) and come to rest smoothly where the reference is."""
+        job = self.job
+        if job is not None:
+            rep = job.reports[job.index]
+            rep.status, rep.reason = "cancelled", reason
+            for r in job.reports[job.index + 1:]:
+                r.status, r.reason = "cancelled", reason
+            self.events.append(Event("job_cancelled", job.job_id, t, job.index, reason))
+            self.job, self.last_job = None, job
+        self._traj = plan_stop(t, self.p_ref, self.v_ref, self.a_ref, self.settings.max_accel, -self.travel,
+                               self.travel)
+
+    def hold(self, t: float) -> None:
+        """Safe stop: cancel the job, bring the reference to rest within the acceleration limit and hold it
+        there (the pendulums regulate to their equilibrium at that slider position)."""
+        self.cancel(t, "stopped")
+
+    def reanchor(self, p_s: float) -> None:
+        """Restart from rest at slider position p_s (m; clamped to the travel), integrators and offset cleared:
+        after the rig stood in its safe state without us (a lost and returned bridge), hold where it is."""
+        if self.job is not None:
+            raise RuntimeError(f"job {self.job.job_id!r} is running: cancel it first")
+        self.p_ref = float(min(max(p_s, -self.travel), self.travel))
+        self.v_ref = self.a_ref = 0.0
+        self._traj = None
+        self.z[:] = 0.0
+        self.b[:] = 0.0
+
+    def pop_events(self) -> list[Event]:
+        out, self.events = self.events, []
+        return out
+
+    @property
+    def busy(self) -> bool:
+        return self.job is not None
+
+    @property
+    def rest_position(self) -> float:
+        """Where the slider reference comes to rest: the current trajectory's end, or the reference itself, m."""
+        return self.p_ref if self._traj is None else self._traj.p1
+
+    @property
+    def moving(self) -> bool:
+        """The slider reference is still following a trajectory."""
+        return self._traj is not None
+
+    # ------------------------------------------------------------------------------------------ the loop
+    def step(self, t: float, meas: np.ndarray) -> np.ndarray:
+        """The input [tau_p1, tau_p2, f_s] for measured state `meas` (12,) at loop time t (s), held over Ts.
+
+        Returns an internal array, overwritten on the next call. `raw`, `x_r`, `r` hold this step's
+        unsaturated output, operating point and output reference.
+        """
+        if self._traj is not None:
+            p, self.v_ref, self.a_ref = self._traj.sample(t)
+            self.p_ref = min(max(p, -self.travel), self.travel)  # a safety net: plans stay inside already
+            if t >= self._traj.t_end:
+                self._traj = None
+        job = self.job
+        if job is not None and job.traj is None and self._traj is None:
+            self._begin_move(t)  # a job queued while the reference was still stopping
+        ff = self._m_s * self.a_ref + self._c * self.v_ref if self.settings.feedforward else 0.0
+        if self._pending is not None:
+            self._switch(meas, ff)
+        s = self.schedule
+        _law(meas, self.p_ref, self.v_ref, ff, self.b, self.z, s.p, s.x_r, s.u_r, s.r, s.Kx, s.Kz, s.Ke, s.u_min,
+             s.u_max, self.raw, self.u, self.x_r, self.r, self._kz)
+        _integrate(self.z, meas, self.r, self.raw, self.u, self._kz, self.anti_windup)
+        self.b *= self._fade
+        if self.job is not None and self.job.traj is not None:
+            self._judge(t, meas)
+        return self.u
+
+    def _switch(self, meas: np.ndarray, ff: float) -> None:
+        """Carry the integral action over to the pending schedule and offset the rest of the jump in u."""
+        old, new = self.schedule, self._pending
+        self._pending = None
+        u_old, raw, xr, r, kz_old = np.zeros(3), np.zeros(3), np.zeros(12), np.zeros(3), np.zeros((3, 3))
+        _law(meas, self.p_ref, self.v_ref, ff, self.b, self.z, old.p, old.x_r, old.u_r, old.r, old.Kx, old.Kz,
+             old.Ke, old.u_min, old.u_max, raw, u_old, xr, r, kz_old)
+        integral = kz_old @ self.z
+        u_new, kz_new = np.zeros(3), np.zeros((3, 3))
+        zero = np.zeros(3)
+        _law(meas, self.p_ref, self.v_ref, ff, zero, zero, new.p, new.x_r, new.u_r, new.r, new.Kx, new.Kz,
+             new.Ke, new.u_min, new.u_max, raw, u_new, xr, r, kz_new)
+        z_new = np.linalg.lstsq(kz_new, integral, rcond=1e-9)[0] if np.any(kz_new) else np.zeros(3)
+        _law(meas, self.p_ref, self.v_ref, ff, zero, z_new, new.p, new.x_r, new.u_r, new.r, new.Kx, new.Kz,
+             new.Ke, new.u_min, new.u_max, raw, u_new, xr, r, kz_new)
+        self.z[:] = z_new
+        self.b[:] = u_old - raw
+        self.schedule = new
+
+    # ------------------------------------------------------------------------------------------ moves
+    def _begin_move(self, t: float) -> None:
+        job = self.job
+        m = job.moves[job.index]
+        self._traj = plan_move(t, self.p_ref, m.target_ps, m.max_speed, self.settings.max_accel, self.v_ref,
+                               self.a_ref)
+        job.traj = self._traj
+        job.settle_count = 0
+        job.sign = 1.0 if m.target_ps >= self.p_ref else -1.0
+        rep = job.reports[job.index]
+        rep.status, rep.t_start, rep.trajectory_s = "moving", t, self._traj.T
+        self.events.append(Event("move_started", job.job_id, t, job.index))
+
+    def _judge(self, t: float, x: np.ndarray) -> None:
+        job = self.job
+        m = job.moves[job.index]
+        rep = job.reports[job.index]
+        cfg = self.settings
+        err = x[10] - m.target_ps
+        rep.overshoot_mm = max(rep.overshoot_mm, job.sign * err * 1e3)
+        rep.max_tracking_error_mm = max(rep.max_tracking_error_mm, abs(x[10] - self.p_ref) * 1e3)
+        dz = abs(x[0] - self.x_r[0]) * 1e3
+        rep.max_p_mz_mm = max(rep.max_p_mz_mm, dz)
+        rep.max_alpha_m_deg = max(rep.max_alpha_m_deg, math.degrees(abs(x[2] - self.x_r[2])))
+        rep.max_beta_m_deg = max(rep.max_beta_m_deg, math.degrees(abs(x[4] - self.x_r[4])))
+        rep.max_abs_tau_p1 = max(rep.max_abs_tau_p1, abs(self.u[0]))
+        rep.max_abs_tau_p2 = max(rep.max_abs_tau_p2, abs(self.u[1]))
+        rep.max_abs_f_s = max(rep.max_abs_f_s, abs(self.u[2]))
+        traj_end = job.traj.t_end
+        if rep.status == "moving" and t >= traj_end:
+            rep.status = "settling"
+        if rep.status == "settling":
+            if abs(err) <= cfg.settle_tol:
+                job.settle_count += 1
+            else:
+                job.settle_count = 0
+            if job.settle_count * self.Ts >= cfg.settle_hold_s - 1e-9:
+                rep.status, rep.settle_time_s = "dwell", t - rep.t_start
+                job.dwell_end = t + m.dwell_s
+                self.events.append(Event("move_arrived", job.job_id, t, job.index))
+            elif t > traj_end + cfg.settle_timeout_s:
+                rep.status = "failed"
+                rep.reason = (f"not settled within {cfg.settle_tol * 1e3:.1f} mm of {m.target_ps} m "
+                              f"{cfg.settle_timeout_s:.0f} s after the reference arrived (p_s = {x[10]:.4f} m)")
+                rep.final_error_mm = abs(err) * 1e3
+                for r in job.reports[job.index + 1:]:
+                    r.status, r.reason = "cancelled", "an earlier move failed"
+                self.events.append(Event("job_failed", job.job_id, t, job.index, rep.reason))
+                self.job, self.last_job = None, job
+                return
+        if rep.status == "dwell":
+            rep.residual_p_mz_mm = max(rep.residual_p_mz_mm, dz)
+            if t >= job.dwell_end - 1e-9:
+                rep.status, rep.duration_s, rep.final_error_mm = "done", t - rep.t_start, abs(err) * 1e3
+                self.events.append(Event("move_done", job.job_id, t, job.index))
+                job.index += 1
+                if job.index == len(job.moves):
+                    self.events.append(Event("job_done", job.job_id, t))
+                    self.job, self.last_job = None, job
+                else:
+                    self._begin_move(t)
+
+
+def reports_of(sup: Supervisor) -> list[dict[str, object]] | None:
+    """The running job's per-move reports (copies), or None when idle."""
+    return None if sup.job is None else [r.as_dict() for r in sup.job.reports]
+

@@ -1,0 +1,77 @@
+"""The simulated rig, one controller sample at a time: the nonlinear plant (RK4 at dt) under a held input.
+
+`SimPlant.step(u)` advances the state by one Ts with the input [tau_p1, tau_p2, f_s] held (ZOH), adding any
+pendulum torque disturbance, and `measure()` returns the state as the sensors see it (plus optional noise).
+The compiled path allocates nothing per step; a plant with non-compiled effects uses the reference RK4.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from umm_engine.model import kernels as _k
+from umm_engine.model.dynamics import Model
+from umm_engine.sim.simulate import DEFAULT_NOISE_STD, TRAVEL_MARGIN, SimSettings, SimulationDiverged, rk4_python
+
+
+class SimPlant:
+    """A steppable simulated rig (force-driven or stepper slider, as `SimSettings.slider` says)."""
+
+    def __init__(self, model: Model, x0: np.ndarray, settings: SimSettings | None = None) -> None:
+        self.model = model
+        self.settings = settings or SimSettings()
+        self.x = np.array(x0, dtype=float)
+        if self.x.shape != (12,) or not np.all(np.isfinite(self.x)):
+            raise ValueError(f"x0: need 12 finite states, got shape {self.x.shape}")
+        self.t = 0.0
+        self.f_s = 0.0  #: slider force that acted over the last step, N
+        self._u = np.zeros(3)
+        self._q_ext = np.zeros(6)
+        self._meas = np.empty(12)
+        self._noise = np.empty(12)
+        self._std = np.asarray(DEFAULT_NOISE_STD) * self.settings.noise_scale
+        self._rng = np.random.default_rng(self.settings.seed)
+        self._mode = 0 if self.settings.slider.mode == "force" else 1
+        self._limit = model.params.travel + TRAVEL_MARGIN
+        self._substeps = self.settings.substeps
+
+    def measure(self) -> np.ndarray:
+        """The state as measured now (a view reused on the next call: copy it to keep it)."""
+        x = self.x if self.model.compiled else self.model.measure(self.t, self.x)
+        if self.settings.noise_scale > 0:
+            self._rng.standard_normal(out=self._noise)
+            np.multiply(self._noise, self._std, out=self._noise)
+            np.add(x, self._noise, out=self._meas)
+        else:
+            self._meas[:] = x
+        return self._meas
+
+    def step(self, u: np.ndarray, tau_d1: float = 0.0, tau_d2: float = 0.0, v_cmd: float = 0.0) -> float:
+        """Advance one Ts under u (+ pendulum disturbances, N m); returns the slider force that acted, N.
+
+        v_cmd is the stepper's velocity command (m/s), used in stepper mode only. Raises SimulationDiverged
+        when the state turns non-finite or the slider leaves its rail.
+        """
+        s = self.settings
+        self._u[0] = u[0] + tau_d1
+        self._u[1] = u[1] + tau_d2
+        self._u[2] = u[2]
+        if self.model.compiled:
+            f = _k.rk4(self.x, self._u, self._q_ext, self.model.K_ext, self._mode, v_cmd, s.slider.tau_v,
+                       s.slider.a_max, self.model.p, self.model.k, s.dt, self._substeps)
+        else:
+            f_sum = 0.0
+            for i in range(s.substeps):
+                self.x, fi = rk4_python(self.model, self.t + i * s.dt, self.x, self._u, s.dt, self._mode, v_cmd,
+                                         s.slider)
+                f_sum += fi
+            f = f_sum / s.substeps
+        self.t += s.Ts
+        self.f_s = float(f)
+        if not math.isfinite(self.x.sum()):  # one NaN or inf anywhere makes the sum non-finite
+            raise SimulationDiverged(f"the plant state became non-finite at t = {self.t:.2f} s")
+        if abs(self.x[10]) > self._limit:
+            raise SimulationDiverged(f"the slider left its travel (|p_s| > {self._limit:.3f} m) at t = {self.t:.2f} s")
+        return self.f_s

@@ -1,0 +1,302 @@
+"""Closed-loop simulation: the nonlinear plant (RK4, fixed step <= 1 ms) under a sampled controller (ZOH, Ts).
+
+Two paths give the same run: a compiled loop for affine-law controllers on a compiled plant (the speed
+path: thousands of runs for tuning, robustness and fitting) and a generic loop that calls any
+controller's `step()` and any effect in Python (the reference path; tests hold the two together).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numba
+import numpy as np
+
+from umm_engine.control.law import AffineLaw
+from umm_engine.model import kernels as _k
+from umm_engine.model.dynamics import Model
+from umm_engine.sim.run import Run
+
+
+@dataclass(frozen=True)
+class Pulse:
+    """A rectangular torque pulse on one pendulum (the paper's input pulse disturbances)."""
+
+    t_start: float  #: s
+    duration: float  #: s
+    torque: float  #: N m
+    pendulum: int  #: 1 or 2
+
+    def __post_init__(self) -> None:
+        if self.pendulum not in (1, 2):
+            raise ValueError(f"pendulum = {self.pendulum!r}: allowed 1 or 2")
+        if not self.duration > 0:
+            raise ValueError(f"duration = {self.duration!r} s: must be > 0")
+
+
+@dataclass(frozen=True)
+class SliderDrive:
+    """How the slider is driven: by the force f_s (eq 10) or as on the rig, a velocity-mode stepper.
+
+    In stepper mode the controller's force command is turned into the velocity the model slider would
+    reach over one sample, v_cmd = a dp_s + (1 - a) f_s / c with c = B_s + mu_fs m_s g and
+    a = exp(-c Ts / m_s) (V(s)/F(s) = 1/(m_s s + c), the note on eq 11), limited to v_max; the stepper
+    tracks v_cmd with time constant tau_v and acceleration limit a_max, and the force it exerts is the
+    reaction of the imposed motion.
+    """
+
+    mode: str = "force"  #: "force" or "stepper"
+    tau_v: float = 0.01  #: stepper velocity time constant, s
+    a_max: float = 5.0  #: stepper acceleration limit, m/s^2
+    v_max: float = 0.3  #: stepper speed limit, m/s (the rig's top speed, Sec. 4.2)
+
+    def __post_init__(self) -> None:
+        if self.mode not in ("force", "stepper"):
+            raise ValueError(f"slider mode = {self.mode!r}: allowed 'force', 'stepper'")
+        for name in ("tau_v", "a_max", "v_max"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"slider {name} = {getattr(self, name)!r}: must be > 0")
+
+
+#: Default measurement-noise standard deviations per state (12,): encoders fine, platform estimate coarser.
+DEFAULT_NOISE_STD = (2e-5, 2e-4, 2e-5, 2e-4, 2e-5, 2e-4, 5e-5, 5e-3, 5e-5, 5e-3, 1e-5, 1e-3)
+
+
+@dataclass(frozen=True)
+class SimSettings:
+    """Integration and sampling settings of a closed-loop run."""
+
+    duration: float = 10.0  #: s
+    Ts: float = 0.01  #: controller sampling period, s
+    dt: float = 0.001  #: plant RK4 step, s (at most 1 ms; Ts must be a multiple)
+    slider: SliderDrive = field(default_factory=SliderDrive)
+    noise_scale: float = 0.0  #: multiplies DEFAULT_NOISE_STD; 0 = noise off
+    seed: int = 0  #: noise seed
+    anti_windup: bool = True
+
+    def __post_init__(self) -> None:
+        if not (0 < self.dt <= 0.001 + 1e-12):
+            raise ValueError(f"dt = {self.dt!r} s: must be in (0, 0.001]")
+        if not self.Ts > 0 or abs(self.Ts / self.dt - round(self.Ts / self.dt)) > 1e-9:
+            raise ValueError(f"Ts = {self.Ts!r} s: must be a positive multiple of dt = {self.dt} s")
+        if not (math.isfinite(self.duration) and 0 < self.duration <= 3600):
+            raise ValueError(f"duration = {self.duration!r} s: must be in (0, 3600]")
+        if not self.noise_scale >= 0:
+            raise ValueError(f"noise_scale = {self.noise_scale!r}: must be >= 0")
+
+    @property
+    def n_samples(self) -> int:
+        return round(self.duration / self.Ts)
+
+    @property
+    def substeps(self) -> int:
+        return round(self.Ts / self.dt)
+
+
+class SimulationDiverged(RuntimeError):
+    """The plant left the physical envelope (non-finite state, or the slider past its travel).
+
+    Seen with unstable gain sets run with force=True: saturation keeps the inputs bounded, so the
+    symptom is usually the slider running off its rail rather than a numerical blow-up.
+    """
+
+
+#: How far past |p_s| = travel the slider may go before a run is stopped, m (the rail's end stops).
+TRAVEL_MARGIN = 0.01
+_OK, _NONFINITE, _OFF_TRAVEL = 0, 1, 2
+
+
+def disturbance_table(pulses: tuple[Pulse, ...], n: int, Ts: float) -> np.ndarray:
+    """Pendulum torque disturbances per sample (n, 2), held over each sample (ZOH)."""
+    d = np.zeros((n, 2))
+    t = np.arange(n) * Ts
+    for p in pulses:
+        on = (t >= p.t_start - 1e-9) & (t < p.t_start + p.duration - 1e-9)
+        d[on, p.pendulum - 1] += p.torque
+    return d
+
+
+def _noise(settings: SimSettings, n: int) -> np.ndarray:
+    if settings.noise_scale == 0.0:
+        return np.zeros((n, 12))
+    rng = np.random.default_rng(settings.seed)
+    return rng.standard_normal((n, 12)) * (np.asarray(DEFAULT_NOISE_STD) * settings.noise_scale)
+
+
+def _stack(laws: list[AffineLaw]) -> tuple[np.ndarray, ...]:
+    return tuple(np.ascontiguousarray(np.stack([getattr(w, f) for w in laws]), dtype=float)
+                 for f in ("x_r", "u_r", "r", "Kx", "Kz", "Ke", "u_min", "u_max"))
+
+
+@numba.njit(cache=True, nogil=True)
+def _fast_loop(x0, law_index, x_r, u_r, r, Kx, Kz, Ke, u_min, u_max, anti_windup, dist, noise,
+               mode, tau_v, a_max, v_max, drive_a, drive_b, p, k, K_ext, dt, n_sub, p_s_limit,
+               out_x, out_u, out_cmd, out_v, out_ref):
+    """The closed loop of `_generic_loop`, compiled; returns (samples completed, status)."""
+    n = law_index.shape[0]
+    x = x0.copy()
+    z = np.zeros(3)
+    q_ext = np.zeros(6)
+    meas = np.empty(12)
+    e = np.empty(3)
+    raw = np.empty(3)
+    u = np.empty(3)
+    for s in range(n):
+        j = law_index[s]
+        for i in range(12):
+            out_x[s, i] = x[i]
+            meas[i] = x[i] + noise[s, i]
+        e[0] = r[j, 0] - meas[6]
+        e[1] = r[j, 1] - meas[8]
+        e[2] = r[j, 2] - meas[10]
+        for i in range(3):
+            acc = u_r[j, i]
+            for m in range(12):
+                acc += Kx[j, i, m] * (meas[m] - x_r[j, m])
+            for m in range(3):
+                acc += Kz[j, i, m] * z[m] + Ke[j, i, m] * e[m]
+            raw[i] = acc
+            u[i] = min(max(acc, u_min[j, i]), u_max[j, i])
+            out_cmd[s, i] = acc
+        for m in range(3):
+            freeze = False
+            if anti_windup:
+                push = 0.0
+                for i in range(3):
+                    d = raw[i] - u[i]
+                    sgn = 1.0 if d > 0 else (-1.0 if d < 0 else 0.0)
+                    push += Kz[j, i, m] * sgn
+                freeze = push * e[m] > 0
+            if not freeze:
+                z[m] += e[m]
+        u[0] += dist[s, 0]
+        u[1] += dist[s, 1]
+        v_cmd = np.nan
+        if mode == 1:
+            v_cmd = drive_a * meas[11] + drive_b * u[2]
+            v_cmd = min(max(v_cmd, -v_max), v_max)
+        f = _k.rk4(x, u, q_ext, K_ext, mode, 0.0 if mode == 0 else v_cmd, tau_v, a_max, p, k, dt, n_sub)
+        out_u[s, 0] = u[0]
+        out_u[s, 1] = u[1]
+        out_u[s, 2] = f
+        out_v[s] = v_cmd
+        out_ref[s, 0] = r[j, 2]
+        out_ref[s, 1] = r[j, 0]
+        out_ref[s, 2] = r[j, 1]
+        for i in range(12):
+            if not np.isfinite(x[i]):
+                return s + 1, _NONFINITE
+        if abs(x[10]) > p_s_limit:
+            return s + 1, _OFF_TRAVEL
+    return n, _OK
+
+
+def _drive_coefficients(nominal: Model, settings: SimSettings) -> tuple[float, float]:
+    """(a, b) of v_cmd = a dp_s + b f_s from the controller's model of the slider."""
+    c = nominal.params.slider_drag
+    a = math.exp(-c * settings.Ts / nominal.params.m_s)
+    return a, (1.0 - a) / c
+
+
+def run_closed_loop(plant: Model, nominal: Model, controller, moves: tuple[tuple[float, float], ...],
+                    pulses: tuple[Pulse, ...] = (), settings: SimSettings | None = None,
+                    x0: np.ndarray | None = None, fast: bool | None = None) -> Run:
+    """Simulate `controller` (a `controllers.ScheduledController`) on `plant` through the slider `moves`.
+
+    `nominal` is the model the controller believes (it sets the stepper's force-to-velocity
+    conversion). `fast=None` picks the compiled loop whenever the plant allows it.
+    """
+    settings = settings or SimSettings()
+    n = settings.n_samples
+    if not moves or moves[0][0] != 0.0:
+        raise ValueError(f"moves = {moves!r}: the first move must be at t = 0")
+    t = np.arange(n) * settings.Ts
+    law_index = np.zeros(n, dtype=np.int64)
+    laws: list[AffineLaw] = []
+    for i, (t_move, target) in enumerate(moves):
+        controller.set_target(target)
+        laws.append(controller.law)
+        law_index[t >= t_move - 1e-9] = i
+    controller.set_target(moves[0][1])
+    controller.reset()
+    x0 = laws[0].x_r.copy() if x0 is None else np.asarray(x0, dtype=float).copy()
+    dist = disturbance_table(pulses, n, settings.Ts)
+    noise = _noise(settings, n)
+    drive_a, drive_b = _drive_coefficients(nominal, settings)
+    mode = 0 if settings.slider.mode == "force" else 1
+    use_fast = plant.compiled if fast is None else fast
+    if use_fast and not plant.compiled:
+        raise ValueError("fast=True: the plant has effects outside the compiled kernels")
+    out_x = np.zeros((n, 12))
+    out_u = np.zeros((n, 3))
+    out_cmd = np.zeros((n, 3))
+    out_v = np.full(n, np.nan)
+    out_ref = np.zeros((n, 3))
+    p_s_limit = plant.params.travel + TRAVEL_MARGIN
+    if use_fast:
+        done, status = _fast_loop(x0, law_index, *_stack(laws), settings.anti_windup, dist, noise, mode,
+                                  settings.slider.tau_v, settings.slider.a_max, settings.slider.v_max, drive_a,
+                                  drive_b, plant.p, plant.k, plant.K_ext, settings.dt, settings.substeps, p_s_limit,
+                                  out_x, out_u, out_cmd, out_v, out_ref)
+    else:
+        done, status = _generic_loop(plant, controller, moves, law_index, x0, dist, noise, mode, settings,
+                                     drive_a, drive_b, p_s_limit, out_x, out_u, out_cmd, out_v, out_ref)
+    if status == _NONFINITE:
+        raise SimulationDiverged(f"the plant state became non-finite at t = {t[done - 1]:.2f} s")
+    if status == _OFF_TRAVEL:
+        raise SimulationDiverged(f"the slider left its travel (|p_s| > {p_s_limit:.3f} m) at t = {t[done - 1]:.2f} s")
+    p_e = _k.end_effector_path(out_x, plant.p, np.empty((n, 3)))  # = plant.end_effector(x) per sample
+    u_min, u_max = laws[0].u_min.copy(), laws[0].u_max.copy()
+    return Run(t=t, x=out_x, u=out_u, ref=out_ref, p_e=p_e, u_cmd=out_cmd, tau_d=dist, v_cmd=out_v,
+               u_min=u_min, u_max=u_max, moves=[(float(a), float(b)) for a, b in moves],
+               meta={"Ts": settings.Ts, "dt": settings.dt, "slider": settings.slider.mode,
+                     "noise_scale": settings.noise_scale, "compiled": bool(use_fast), "params": plant.params})
+
+
+def _generic_loop(plant: Model, controller, moves, law_index, x0, dist, noise, mode, settings,
+                  drive_a, drive_b, p_s_limit, out_x, out_u, out_cmd, out_v, out_ref) -> tuple[int, int]:
+    """Reference path: `controller.step()` each sample, the plant (with any effects) by RK4."""
+    x = x0.copy()
+    current = 0
+    dt, n_sub, drive = settings.dt, settings.substeps, settings.slider
+    for s in range(len(law_index)):
+        if law_index[s] != current:
+            current = int(law_index[s])
+            controller.set_target(moves[current][1])
+        out_x[s] = x
+        meas = plant.measure(s * settings.Ts, x) + noise[s]
+        u = np.array(controller.step(meas), dtype=float)
+        out_cmd[s] = getattr(controller, "last_raw", u)
+        u[:2] += dist[s]
+        v_cmd = math.nan
+        if mode == 1:
+            v_cmd = min(max(drive_a * meas[11] + drive_b * u[2], -drive.v_max), drive.v_max)
+        f_sum = 0.0
+        for i in range(n_sub):
+            x, f = rk4_python(plant, (s * n_sub + i) * dt, x, u, dt, mode, v_cmd, drive)
+            f_sum += f
+        out_u[s] = (u[0], u[1], f_sum / n_sub)
+        out_v[s] = v_cmd
+        law = controller.law
+        out_ref[s] = (law.r[2], law.r[0], law.r[1])
+        if not np.all(np.isfinite(x)):
+            return s + 1, _NONFINITE
+        if abs(x[10]) > p_s_limit:
+            return s + 1, _OFF_TRAVEL
+    return len(law_index), _OK
+
+
+def rk4_python(plant: Model, t: float, x: np.ndarray, u: np.ndarray, dt: float, mode: int,
+                v_cmd: float, drive: SliderDrive) -> tuple[np.ndarray, float]:
+    def f(tt: float, xx: np.ndarray) -> tuple[np.ndarray, float]:
+        if mode == 0:
+            return plant.rhs(tt, xx, u), float(plant.acting_input(tt, u)[2])
+        acc = _k.stepper_acceleration(xx[11], v_cmd, drive.tau_v, drive.a_max)
+        return plant.rhs_kinematic(tt, xx, u, acc)
+
+    k1, f1 = f(t, x)
+    k2, f2 = f(t + dt / 2, x + dt / 2 * k1)
+    k3, f3 = f(t + dt / 2, x + dt / 2 * k2)
+    k4, f4 = f(t + dt, x + dt * k3)
+    return x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4), (f1 + 2 * f2 + 2 * f3 + f4) / 6
