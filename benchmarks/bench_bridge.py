@@ -50,12 +50,32 @@ def one_run(cycles: int) -> dict:
     tmp = Path(tempfile.mkdtemp(prefix="bench-bridge-"))
     zport, hport, token = _port(), _port(), secrets.token_urlsafe(8)
     ep = f"tcp/127.0.0.1:{zport}"
-    bridge = subprocess.Popen([*umm, "bridge", "--robot", "bench", "--listen", ep], stdout=subprocess.DEVNULL,
-                              stderr=open(tmp / "bridge.log", "wb"))
-    serve = subprocess.Popen([*umm, "serve", "--backend", "zenoh", "--robot", "bench", "--connect", ep, "--port",
-                              str(hport), "--console-port", "0", "--data-dir", str(tmp / "data")],
-                             stdout=subprocess.DEVNULL, stderr=open(tmp / "serve.log", "wb"),
-                             env={**os.environ, "UMM_TOKEN": token})
+    bridge = subprocess.Popen(
+        [*umm, "bridge", "--robot", "bench", "--listen", ep],
+        stdout=subprocess.DEVNULL,
+        stderr=open(tmp / "bridge.log", "wb"),
+    )
+    serve = subprocess.Popen(
+        [
+            *umm,
+            "serve",
+            "--backend",
+            "zenoh",
+            "--robot",
+            "bench",
+            "--connect",
+            ep,
+            "--port",
+            str(hport),
+            "--console-port",
+            "0",
+            "--data-dir",
+            str(tmp / "data"),
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=open(tmp / "serve.log", "wb"),
+        env={**os.environ, "UMM_TOKEN": token},
+    )
     api = f"http://127.0.0.1:{hport}/api/v1"
     status: dict = {}
     lock = threading.Lock()
@@ -86,8 +106,9 @@ def one_run(cycles: int) -> dict:
         while time.monotonic() < t_end:
             st = httpx.get(f"{api}/status", timeout=2).json()
             if st["job"] is None and not st["queued_jobs"]:
-                httpx.post(f"{api}/jobs", json={"moves": [{"target_ps": targets[0], "dwell_s": 0.5}]}, headers=auth,
-                           timeout=2)
+                httpx.post(
+                    f"{api}/jobs", json={"moves": [{"target_ps": targets[0], "dwell_s": 0.5}]}, headers=auth, timeout=2
+                )
                 targets.reverse()
             time.sleep(0.5)
         time.sleep(0.6)
@@ -103,8 +124,8 @@ def one_run(cycles: int) -> dict:
             "rig_late_ratio": (end["late_commands"] - late0) / max(n_cycles, 1),
             "engine_ticks": loop["ticks"] - s0["ticks"],
             "engine_deadline_misses": loop["deadline_misses"] - s0["deadline_misses"],
-            "engine_miss_ratio": (loop["deadline_misses"] - s0["deadline_misses"]) / max(loop["ticks"] - s0["ticks"],
-                                                                                       1),
+            "engine_miss_ratio": (loop["deadline_misses"] - s0["deadline_misses"])
+            / max(loop["ticks"] - s0["ticks"], 1),
             "engine_step_us": loop["step_us"],
             "sensor_frames": s1["bridge"]["sensor_frames"],
             "round_trips_measured": end["rtt_us"]["n"] - n0 if end["rtt_us"]["n"] < 10_000 else 10_000,
@@ -132,26 +153,35 @@ def main() -> int:
     ap.add_argument("--repeat", type=int, default=1, help="runs; medians are reported (default 1)")
     ap.add_argument("--json", action="store_true", help="print one JSON document")
     args = ap.parse_args()
-    machine = {"platform": platform.platform(), "cpus": os.cpu_count(), "python": platform.python_version(),
-               "loadavg_1m_at_start": round(os.getloadavg()[0], 2)}
+    machine = {
+        "platform": platform.platform(),
+        "cpus": os.cpu_count(),
+        "python": platform.python_version(),
+        "loadavg_1m_at_start": round(os.getloadavg()[0], 2),
+    }
     runs = []
     for i in range(args.repeat):
         r = one_run(args.cycles)
         runs.append(r)
         if not args.json:
             rt = r["round_trip_us"]
-            print(f"run {i + 1}: round trip p50 {rt['p50'] / 1e3:.2f} ms, p99 {rt['p99'] / 1e3:.2f} ms, max "
-                  f"{rt['max'] / 1e3:.1f} ms over {rt['n']} cycles; deadline misses {r['engine_deadline_misses']} of "
-                  f"{r['engine_ticks']} ticks; commands past the bridge's 6 ms wait {r['rig_late_commands']} of "
-                  f"{r['cycles']}; sensor frames lost {r['sensor_frames']['lost']}", flush=True)
+            print(
+                f"run {i + 1}: round trip p50 {rt['p50'] / 1e3:.2f} ms, p99 {rt['p99'] / 1e3:.2f} ms, max "
+                f"{rt['max'] / 1e3:.1f} ms over {rt['n']} cycles; deadline misses {r['engine_deadline_misses']} of "
+                f"{r['engine_ticks']} ticks; commands past the bridge's 6 ms wait {r['rig_late_commands']} of "
+                f"{r['cycles']}; sensor frames lost {r['sensor_frames']['lost']}",
+                flush=True,
+            )
     med = {k: statistics.median(r["round_trip_us"][k] for r in runs) / 1e3 for k in ("p50", "p99", "max")}
     med["miss_ratio"] = statistics.median(r["engine_miss_ratio"] for r in runs)
     if args.json:
         print(json.dumps({"machine": machine, "runs": runs, "median_ms": med}, indent=2))
     else:
         print(f"machine: {machine}")
-        print(f"median of {len(runs)}: round trip p50 {med['p50']:.2f} ms, p99 {med['p99']:.2f} ms (target < 2), "
-              f"max {med['max']:.1f} ms; deadline misses {100 * med['miss_ratio']:.3f} % (target < 0.1 %)")
+        print(
+            f"median of {len(runs)}: round trip p50 {med['p50']:.2f} ms, p99 {med['p99']:.2f} ms (target < 2), "
+            f"max {med['max']:.1f} ms; deadline misses {100 * med['miss_ratio']:.3f} % (target < 0.1 %)"
+        )
     return 0
 
 

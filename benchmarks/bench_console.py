@@ -36,8 +36,14 @@ from bench_service import Server
 
 TARGET_MISS_RATIO = 1e-3
 CHROMIUM = "/usr/bin/chromium"
-CHROMIUM_FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
-                  "--disable-component-update", "--no-first-run"]
+CHROMIUM_FLAGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--no-first-run",
+]
 
 
 # --------------------------------------------------------------------------------------------- children
@@ -48,7 +54,7 @@ def _decode(frame: bytes) -> tuple[list[dict], float]:
 
     raw_size = int.from_bytes(frame[0:8], "little")
     comp_size = int.from_bytes(frame[8:16], "little")
-    inner = zstandard.ZstdDecompressor().decompress(frame[16:16 + comp_size], max_output_size=raw_size)
+    inner = zstandard.ZstdDecompressor().decompress(frame[16 : 16 + comp_size], max_output_size=raw_size)
     doc = msgspec.msgpack.decode(inner)
     return doc["messages"], float(doc["timestampSec"])
 
@@ -56,10 +62,20 @@ def _decode(frame: bytes) -> tuple[list[dict], float]:
 def _camera_message() -> bytes:
     import msgspec
 
-    return msgspec.msgpack.encode({"type": "ViewerCameraMessage", "wxyz": [1.0, 0.0, 0.0, 0.0],
-                                   "position": [1.0, 0.5, 1.5], "fov": 0.9, "near": 0.01, "far": 100.0,
-                                   "image_height": 900, "image_width": 1400, "look_at": [0.0, 0.0, 0.0],
-                                   "up_direction": [0.0, 1.0, 0.0]})
+    return msgspec.msgpack.encode(
+        {
+            "type": "ViewerCameraMessage",
+            "wxyz": [1.0, 0.0, 0.0, 0.0],
+            "position": [1.0, 0.5, 1.5],
+            "fov": 0.9,
+            "near": 0.01,
+            "far": 100.0,
+            "image_height": 900,
+            "image_width": 1400,
+            "look_at": [0.0, 0.0, 0.0],
+            "up_direction": [0.0, 1.0, 0.0],
+        }
+    )
 
 
 def clients_main(url: str, clients: int, duration: float, ready: Any, start_at: Any, out: Any) -> None:
@@ -70,9 +86,17 @@ def clients_main(url: str, clients: int, duration: float, ready: Any, start_at: 
     async def client(i: int, counts: list[dict[str, Any]], started: asyncio.Event) -> None:
         c = counts[i]
         try:
-            async with connect(url, subprotocols=[f"viser-v{viser.__version__}"], open_timeout=10, close_timeout=2,
-                               max_size=None, max_queue=None, compression=None, ping_interval=None,
-                               proxy=None) as ws:
+            async with connect(
+                url,
+                subprotocols=[f"viser-v{viser.__version__}"],
+                open_timeout=10,
+                close_timeout=2,
+                max_size=None,
+                max_queue=None,
+                compression=None,
+                ping_interval=None,
+                proxy=None,
+            ) as ws:
                 await ws.send(_camera_message())
                 c["connected"] = True
                 started.set()
@@ -96,8 +120,18 @@ def clients_main(url: str, clients: int, duration: float, ready: Any, start_at: 
             c["error"] = f"{type(exc).__name__}: {exc}"
 
     async def run() -> list[dict[str, Any]]:
-        counts = [{"connected": False, "frames": 0, "pose_frames": 0, "plot_frames": 0, "bytes": 0, "age_ms": [],
-                   "error": None} for _ in range(clients)]
+        counts = [
+            {
+                "connected": False,
+                "frames": 0,
+                "pose_frames": 0,
+                "plot_frames": 0,
+                "bytes": 0,
+                "age_ms": [],
+                "error": None,
+            }
+            for _ in range(clients)
+        ]
         events = [asyncio.Event() for _ in range(clients)]
         tasks = [asyncio.create_task(client(i, counts, events[i])) for i in range(clients)]
         await asyncio.wait_for(asyncio.gather(*(e.wait() for e in events)), 60.0)
@@ -106,9 +140,21 @@ def clients_main(url: str, clients: int, duration: float, ready: Any, start_at: 
         return counts
 
     counts = asyncio.run(run())
-    out.put(("clients", [{**c, "age_ms": [float(np.percentile(c["age_ms"], 50)) if c["age_ms"] else None,
-                                          float(np.percentile(c["age_ms"], 99)) if c["age_ms"] else None]}
-                         for c in counts]))
+    out.put(
+        (
+            "clients",
+            [
+                {
+                    **c,
+                    "age_ms": [
+                        float(np.percentile(c["age_ms"], 50)) if c["age_ms"] else None,
+                        float(np.percentile(c["age_ms"], 99)) if c["age_ms"] else None,
+                    ],
+                }
+                for c in counts
+            ],
+        )
+    )
 
 
 def browsers_main(url: str, browsers: int, duration: float, ready: Any, start_at: Any, out: Any) -> None:
@@ -143,8 +189,13 @@ def jobs_main(api: str, token: str, duration: float, ready: Any, start_at: Any, 
         while time.monotonic() < end:
             st = c.get("/status").json()
             if st["job"] is None and not st["queued_jobs"]:
-                r = c.post("/jobs", json={"name": "bench", "moves": [{"target_ps": 0.2, "dwell_s": 0.3},
-                                                                       {"target_ps": -0.15, "dwell_s": 0.3}]})
+                r = c.post(
+                    "/jobs",
+                    json={
+                        "name": "bench",
+                        "moves": [{"target_ps": 0.2, "dwell_s": 0.3}, {"target_ps": -0.15, "dwell_s": 0.3}],
+                    },
+                )
                 jobs += r.status_code == 201
             time.sleep(0.25)
     out.put(("jobs", jobs))
@@ -163,13 +214,17 @@ def measure(srv: Server, duration: float, clients: int, browsers: int) -> dict[s
     out = ctx.Queue()
     start_at = ctx.Value("d", 0.0)
     ws_url = srv.console_url.replace("http://", "ws://")
-    plan = [("bench-clients", clients_main, (ws_url, clients, duration)),
-            ("bench-jobs", jobs_main, (srv.api, srv.token, duration))]
+    plan = [
+        ("bench-clients", clients_main, (ws_url, clients, duration)),
+        ("bench-jobs", jobs_main, (srv.api, srv.token, duration)),
+    ]
     if browsers:
         plan.append(("bench-browsers", browsers_main, (srv.console_url, browsers, duration)))
     readies = [ctx.Event() for _ in plan]
-    children = [ctx.Process(target=f, args=(*a, ev, start_at, out), name=n, daemon=True)
-                for (n, f, a), ev in zip(plan, readies, strict=True)]
+    children = [
+        ctx.Process(target=f, args=(*a, ev, start_at, out), name=n, daemon=True)
+        for (n, f, a), ev in zip(plan, readies, strict=True)
+    ]
     results: dict[str, Any] = {}
     try:
         for p in children:
@@ -199,8 +254,9 @@ def measure(srv: Server, duration: float, clients: int, browsers: int) -> dict[s
     return _figures(results["clients"], results["jobs"], before, after, window_s, duration, browsers)
 
 
-def _figures(counts: list[dict], jobs: int, before: dict, after: dict, window_s: float, duration: float,
-             browsers: int) -> dict[str, Any]:
+def _figures(
+    counts: list[dict], jobs: int, before: dict, after: dict, window_s: float, duration: float, browsers: int
+) -> dict[str, Any]:
     ok = [c for c in counts if c["connected"] and not c["error"]]
 
     def per_s(key: str) -> list[float]:
@@ -211,21 +267,35 @@ def _figures(counts: list[dict], jobs: int, before: dict, after: dict, window_s:
     misses = la["deadline_misses"] - lb["deadline_misses"]
     ages50 = [c["age_ms"][0] for c in ok if c["age_ms"][0] is not None]
     ages99 = [c["age_ms"][1] for c in ok if c["age_ms"][1] is not None]
-    return {"window_s": round(window_s, 3), "jobs_started": jobs, "browsers": browsers,
-            "clients": {"n": len(counts), "ok": len(ok), "errors": [c["error"] for c in counts if c["error"]],
-                        "pose_hz_min": min(per_s("pose_frames"), default=None),
-                        "pose_hz_median": statistics.median(per_s("pose_frames")) if ok else None,
-                        "plot_hz_min": min(per_s("plot_frames"), default=None),
-                        "plot_hz_median": statistics.median(per_s("plot_frames")) if ok else None,
-                        "frames_per_s_median": statistics.median(per_s("frames")) if ok else None,
-                        "kB_per_s_median": statistics.median(per_s("bytes")) / 1e3 if ok else None,
-                        "frame_age_ms_p50_median": statistics.median(ages50) if ages50 else None,
-                        "frame_age_ms_p99_max": max(ages99) if ages99 else None},
-            "loop": {"ticks": ticks, "deadline_misses": misses, "miss_ratio": misses / ticks if ticks else None,
-                     "skipped_ticks": la["skipped_ticks"] - lb["skipped_ticks"],
-                     "step_us_p99": la["step_us"]["p99"], "wake_late_us_p99": la["wake_late_us"]["p99"],
-                     "wake_late_us_max": la["wake_late_us"]["max"], "stats_window_ticks": la["window_ticks"],
-                     "scheduling": la["scheduling"]}}
+    return {
+        "window_s": round(window_s, 3),
+        "jobs_started": jobs,
+        "browsers": browsers,
+        "clients": {
+            "n": len(counts),
+            "ok": len(ok),
+            "errors": [c["error"] for c in counts if c["error"]],
+            "pose_hz_min": min(per_s("pose_frames"), default=None),
+            "pose_hz_median": statistics.median(per_s("pose_frames")) if ok else None,
+            "plot_hz_min": min(per_s("plot_frames"), default=None),
+            "plot_hz_median": statistics.median(per_s("plot_frames")) if ok else None,
+            "frames_per_s_median": statistics.median(per_s("frames")) if ok else None,
+            "kB_per_s_median": statistics.median(per_s("bytes")) / 1e3 if ok else None,
+            "frame_age_ms_p50_median": statistics.median(ages50) if ages50 else None,
+            "frame_age_ms_p99_max": max(ages99) if ages99 else None,
+        },
+        "loop": {
+            "ticks": ticks,
+            "deadline_misses": misses,
+            "miss_ratio": misses / ticks if ticks else None,
+            "skipped_ticks": la["skipped_ticks"] - lb["skipped_ticks"],
+            "step_us_p99": la["step_us"]["p99"],
+            "wake_late_us_p99": la["wake_late_us"]["p99"],
+            "wake_late_us_max": la["wake_late_us"]["max"],
+            "stats_window_ticks": la["window_ticks"],
+            "scheduling": la["scheduling"],
+        },
+    }
 
 
 def median_of(runs: list[dict[str, Any]]) -> dict[str, Any]:
@@ -233,11 +303,31 @@ def median_of(runs: list[dict[str, Any]]) -> dict[str, Any]:
         vals = [r[path[0]][path[1]] for r in runs if r[path[0]][path[1]] is not None]
         return statistics.median(vals) if vals else None
 
-    keys = [("clients", k) for k in ("pose_hz_min", "pose_hz_median", "plot_hz_min", "plot_hz_median",
-                                     "frames_per_s_median", "kB_per_s_median", "frame_age_ms_p50_median",
-                                     "frame_age_ms_p99_max")]
-    keys += [("loop", k) for k in ("ticks", "deadline_misses", "miss_ratio", "skipped_ticks", "step_us_p99",
-                                   "wake_late_us_p99", "wake_late_us_max")]
+    keys = [
+        ("clients", k)
+        for k in (
+            "pose_hz_min",
+            "pose_hz_median",
+            "plot_hz_min",
+            "plot_hz_median",
+            "frames_per_s_median",
+            "kB_per_s_median",
+            "frame_age_ms_p50_median",
+            "frame_age_ms_p99_max",
+        )
+    ]
+    keys += [
+        ("loop", k)
+        for k in (
+            "ticks",
+            "deadline_misses",
+            "miss_ratio",
+            "skipped_ticks",
+            "step_us_p99",
+            "wake_late_us_p99",
+            "wake_late_us_max",
+        )
+    ]
     out: dict[str, Any] = {"clients": {}, "loop": {}}
     for k in keys:
         out[k[0]][k[1]] = med(k)
@@ -254,25 +344,37 @@ def report(fig: dict[str, Any], title: str) -> str:
     c, lp = fig["clients"], fig["loop"]
     lines = [title]
     if "n" in c:
-        lines.append(f"  clients {c['ok']}/{c['n']} streaming" + (f" (errors: {c['errors']})" if c["errors"] else "")
-                     + (f", plus {fig['browsers']} Chromium viewer(s)" if fig.get("browsers") else "")
-                     + f"; {fig['jobs_started']} jobs started during the window")
-    lines.append(f"  received per client: scene poses {_fmt(c['pose_hz_median'], 1)} Hz "
-                 f"(min {_fmt(c['pose_hz_min'], 1)}), plot frames {_fmt(c['plot_hz_median'], 1)} Hz "
-                 f"(min {_fmt(c['plot_hz_min'], 1)}), {_fmt(c['frames_per_s_median'], 1)} frames/s, "
-                 f"{_fmt(c['kB_per_s_median'], 0)} kB/s; frame age p50 {_fmt(c['frame_age_ms_p50_median'])} ms, "
-                 f"p99 (worst client) {_fmt(c['frame_age_ms_p99_max'])} ms")
+        lines.append(
+            f"  clients {c['ok']}/{c['n']} streaming"
+            + (f" (errors: {c['errors']})" if c["errors"] else "")
+            + (f", plus {fig['browsers']} Chromium viewer(s)" if fig.get("browsers") else "")
+            + f"; {fig['jobs_started']} jobs started during the window"
+        )
+    lines.append(
+        f"  received per client: scene poses {_fmt(c['pose_hz_median'], 1)} Hz "
+        f"(min {_fmt(c['pose_hz_min'], 1)}), plot frames {_fmt(c['plot_hz_median'], 1)} Hz "
+        f"(min {_fmt(c['plot_hz_min'], 1)}), {_fmt(c['frames_per_s_median'], 1)} frames/s, "
+        f"{_fmt(c['kB_per_s_median'], 0)} kB/s; frame age p50 {_fmt(c['frame_age_ms_p50_median'])} ms, "
+        f"p99 (worst client) {_fmt(c['frame_age_ms_p99_max'])} ms"
+    )
     ratio = lp["miss_ratio"]
-    lines.append(f"  loop: {_fmt(lp['ticks'], 0)} ticks, {_fmt(lp['deadline_misses'], 0)} deadline misses (ratio "
-                 f"{_fmt(ratio * 100 if ratio is not None else None, 3)} %), {_fmt(lp['skipped_ticks'], 0)} skipped; "
-                 f"step p99 {_fmt(lp['step_us_p99'], 0)} us, wake late p99 {_fmt(lp['wake_late_us_p99'], 0)} us, "
-                 f"max {_fmt(lp['wake_late_us_max'], 0)} us")
+    lines.append(
+        f"  loop: {_fmt(lp['ticks'], 0)} ticks, {_fmt(lp['deadline_misses'], 0)} deadline misses (ratio "
+        f"{_fmt(ratio * 100 if ratio is not None else None, 3)} %), {_fmt(lp['skipped_ticks'], 0)} skipped; "
+        f"step p99 {_fmt(lp['step_us_p99'], 0)} us, wake late p99 {_fmt(lp['wake_late_us_p99'], 0)} us, "
+        f"max {_fmt(lp['wake_late_us_max'], 0)} us"
+    )
     return "\n".join(lines)
 
 
 def machine() -> dict[str, Any]:
-    return {"platform": platform.platform(), "machine": platform.machine(), "cpus": os.cpu_count(),
-            "python": platform.python_version(), "loadavg_1m_at_start": round(os.getloadavg()[0], 2)}
+    return {
+        "platform": platform.platform(),
+        "machine": platform.machine(),
+        "cpus": os.cpu_count(),
+        "python": platform.python_version(),
+        "loadavg_1m_at_start": round(os.getloadavg()[0], 2),
+    }
 
 
 def main() -> None:
@@ -283,8 +385,9 @@ def main() -> None:
     parser.add_argument("--browsers", type=int, default=0, help="extra headless Chromium viewers (default 0)")
     parser.add_argument("--json", action="store_true", help="print one JSON object instead of text")
     args = parser.parse_args()
-    if not (0 < args.duration <= 600 and 1 <= args.repeat <= 20 and 1 <= args.clients <= 100
-            and 0 <= args.browsers <= 4):
+    if not (
+        0 < args.duration <= 600 and 1 <= args.repeat <= 20 and 1 <= args.clients <= 100 and 0 <= args.browsers <= 4
+    ):
         parser.error("bounds: 0 < duration <= 600, 1 <= repeat <= 20, 1 <= clients <= 100, 0 <= browsers <= 4")
     host = machine()
     with tempfile.TemporaryDirectory(prefix="bench-console-") as tmp:
@@ -302,23 +405,37 @@ def main() -> None:
         finally:
             srv.stop()
     med = median_of(runs)
-    result = {"machine": host, "config": {"duration_s": args.duration, "repeat": args.repeat,
-                                          "clients": args.clients, "browsers": args.browsers},
-              "median": med, "since_start": {k: since_start[k] for k in ("ticks", "deadline_misses", "miss_ratio")},
-              "target_miss_ratio": TARGET_MISS_RATIO,
-              "misses_below_target": med["loop"]["miss_ratio"] is not None
-              and med["loop"]["miss_ratio"] < TARGET_MISS_RATIO, "runs": runs}
+    result = {
+        "machine": host,
+        "config": {
+            "duration_s": args.duration,
+            "repeat": args.repeat,
+            "clients": args.clients,
+            "browsers": args.browsers,
+        },
+        "median": med,
+        "since_start": {k: since_start[k] for k in ("ticks", "deadline_misses", "miss_ratio")},
+        "target_miss_ratio": TARGET_MISS_RATIO,
+        "misses_below_target": med["loop"]["miss_ratio"] is not None and med["loop"]["miss_ratio"] < TARGET_MISS_RATIO,
+        "runs": runs,
+    }
     if args.json:
         print(json.dumps(result, indent=2))
         return
     m = result["machine"]
     print(f"machine: {m['platform']}, {m['cpus']} CPUs, Python {m['python']}, load {m['loadavg_1m_at_start']}")
-    print(report({**med, "clients": med["clients"], "loop": med["loop"]},
-                 f"median of {args.repeat} runs of {args.duration:g} s, {args.clients} console clients"
-                 + (f" + {args.browsers} Chromium" if args.browsers else "")))
+    print(
+        report(
+            {**med, "clients": med["clients"], "loop": med["loop"]},
+            f"median of {args.repeat} runs of {args.duration:g} s, {args.clients} console clients"
+            + (f" + {args.browsers} Chromium" if args.browsers else ""),
+        )
+    )
     lp = med["loop"]
-    print(f"  over all runs: {lp['deadline_misses_total_over_runs']} misses in {lp['ticks_total_over_runs']} ticks; "
-          f"since the server started: {since_start['deadline_misses']} in {since_start['ticks']}")
+    print(
+        f"  over all runs: {lp['deadline_misses_total_over_runs']} misses in {lp['ticks_total_over_runs']} ticks; "
+        f"since the server started: {since_start['deadline_misses']} in {since_start['ticks']}"
+    )
     met = "met" if result["misses_below_target"] else "NOT met"
     print(f"  target: misses < {TARGET_MISS_RATIO * 100:.1f} % -> {met}")
 

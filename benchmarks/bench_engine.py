@@ -69,13 +69,13 @@ def main() -> None:
         ctrl.set_target(-0.15)
         meas = ctrl.law.x_r.copy()
         figures[f"{name}_step_us"] = _median_time(lambda c=ctrl, m=meas: c.step(m), args.repeat, 2000) * 1e6
-        wall = _median_time(lambda c=ctrl: run_closed_loop(model, model, c, sc.moves, sc.pulses, settings),
-                            args.repeat)
+        wall = _median_time(lambda c=ctrl: run_closed_loop(model, model, c, sc.moves, sc.pulses, settings), args.repeat)
         figures[f"{name}_10s_wall_ms"] = wall * 1e3
         figures[f"{name}_realtime_factor"] = 10.0 / wall
         wall_generic = _median_time(
             lambda c=ctrl: run_closed_loop(model, model, c, sc.moves, sc.pulses, settings, fast=False),
-            max(3, args.repeat // 2))
+            max(3, args.repeat // 2),
+        )
         figures[f"{name}_10s_generic_wall_ms"] = wall_generic * 1e3
     if args.json:
         print(json.dumps(figures, indent=2))

@@ -31,8 +31,9 @@ def main() -> None:
     from umm_engine.lab.replay import Replayer
     from umm_engine.lab.synth import synthesize
 
-    meas, _ = synthesize([ActiveEffect("pendulum_coulomb_friction", {"torque": 0.01})], Excitation(duration=30.0),
-                         seed=1)
+    meas, _ = synthesize(
+        [ActiveEffect("pendulum_coulomb_friction", {"torque": 0.01})], Excitation(duration=30.0), seed=1
+    )
     rp = Replayer(meas)
     from umm_engine.lab.catalog import LabModel
 

@@ -35,15 +35,23 @@ def one_run(calls: int, hogs: int) -> dict:
         try:
             time.sleep(3.0)  # the design worker warms up
             r0 = httpx.get(f"{srv.api}/tuning", timeout=10).json()["values"]["R"]
-            httpx.post(f"{srv.api}/jobs", headers=srv.headers, timeout=10,
-                       json={"moves": [{"target_ps": 0.2, "dwell_s": 60.0}]})
+            httpx.post(
+                f"{srv.api}/jobs",
+                headers=srv.headers,
+                timeout=10,
+                json={"moves": [{"target_ps": 0.2, "dwell_s": 60.0}]},
+            )
             procs = [subprocess.Popen([sys.executable, "-c", HOG]) for _ in range(hogs)]
             before = httpx.get(f"{srv.api}/status", timeout=10).json()["loop"]
             lat = []
             for i in range(calls):
                 t = time.perf_counter()
-                r = httpx.patch(f"{srv.api}/tuning", headers=srv.headers, timeout=60,
-                                json={"R": [v * (1.0 + 0.1 * (i % 2)) for v in r0]})
+                r = httpx.patch(
+                    f"{srv.api}/tuning",
+                    headers=srv.headers,
+                    timeout=60,
+                    json={"R": [v * (1.0 + 0.1 * (i % 2)) for v in r0]},
+                )
                 lat.append(time.perf_counter() - t)
                 if r.status_code != 200:
                     raise RuntimeError(f"PATCH /tuning answered {r.status_code}: {r.text[:300]}")
@@ -56,9 +64,15 @@ def one_run(calls: int, hogs: int) -> dict:
     ticks = after["ticks"] - before["ticks"]
     misses = after["deadline_misses"] - before["deadline_misses"]
     a = np.array(lat) * 1e3
-    return {"calls": calls, "hogs": hogs, "ticks": ticks, "misses": misses, "miss_ratio": misses / max(ticks, 1),
-            "retune_ms": {"p50": float(np.percentile(a, 50)), "max": float(a.max())},
-            "scheduling": after.get("scheduling")}
+    return {
+        "calls": calls,
+        "hogs": hogs,
+        "ticks": ticks,
+        "misses": misses,
+        "miss_ratio": misses / max(ticks, 1),
+        "retune_ms": {"p50": float(np.percentile(a, 50)), "max": float(a.max())},
+        "scheduling": after.get("scheduling"),
+    }
 
 
 def main() -> int:
@@ -73,17 +87,24 @@ def main() -> int:
         runs.append(one_run(args.calls, args.hogs))
         if not args.json:
             r = runs[-1]
-            print(f"run {i + 1}: {r['misses']} misses in {r['ticks']} ticks ({100 * r['miss_ratio']:.3f} %), "
-                  f"retune p50 {r['retune_ms']['p50']:.0f} ms, max {r['retune_ms']['max']:.0f} ms "
-                  f"({r['scheduling']})", flush=True)
-    med = {"miss_ratio": statistics.median(r["miss_ratio"] for r in runs),
-           "retune_p50_ms": statistics.median(r["retune_ms"]["p50"] for r in runs)}
+            print(
+                f"run {i + 1}: {r['misses']} misses in {r['ticks']} ticks ({100 * r['miss_ratio']:.3f} %), "
+                f"retune p50 {r['retune_ms']['p50']:.0f} ms, max {r['retune_ms']['max']:.0f} ms "
+                f"({r['scheduling']})",
+                flush=True,
+            )
+    med = {
+        "miss_ratio": statistics.median(r["miss_ratio"] for r in runs),
+        "retune_p50_ms": statistics.median(r["retune_ms"]["p50"] for r in runs),
+    }
     if args.json:
         print(json.dumps({"machine": machine(), "runs": runs, "median": med}, indent=2))
     else:
         print(f"machine: {machine()}")
-        print(f"median of {len(runs)}: misses {100 * med['miss_ratio']:.3f} % (target < 0.1 %), "
-              f"retune {med['retune_p50_ms']:.0f} ms, {args.calls} retunes with {args.hogs} CPU hogs")
+        print(
+            f"median of {len(runs)}: misses {100 * med['miss_ratio']:.3f} % (target < 0.1 %), "
+            f"retune {med['retune_p50_ms']:.0f} ms, {args.calls} retunes with {args.hogs} CPU hogs"
+        )
     return 0
 
 

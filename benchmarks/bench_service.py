@@ -74,10 +74,24 @@ class Server:
         cmd = [exe] if exe else [sys.executable, "-m", "umm_cli.main"]
         env = {**os.environ, "UMM_TOKEN": self.token}
         with self.log.open("ab") as log:
-            self.proc = subprocess.Popen([*cmd, "serve", "--host", "127.0.0.1", "--port", str(self.port),
-                                          "--console-port", str(self.console_port), "--data-dir",
-                                          str(self.data_dir)], stdout=log, stderr=subprocess.STDOUT, env=env,
-                                         cwd=REPO)
+            self.proc = subprocess.Popen(
+                [
+                    *cmd,
+                    "serve",
+                    "--host",
+                    "127.0.0.1",
+                    "--port",
+                    str(self.port),
+                    "--console-port",
+                    str(self.console_port),
+                    "--data-dir",
+                    str(self.data_dir),
+                ],
+                stdout=log,
+                stderr=subprocess.STDOUT,
+                env=env,
+                cwd=REPO,
+            )
         deadline = time.monotonic() + START_TIMEOUT_S
         while time.monotonic() < deadline:
             if self.proc.poll() is not None:
@@ -123,8 +137,9 @@ def telemetry_main(url: str, clients: int, duration: float, ready: Any, start_at
     async def client(i: int, started: asyncio.Event, counts: list[dict[str, Any]]) -> None:
         c = counts[i]
         try:
-            async with connect(url, open_timeout=10, close_timeout=2, proxy=None, max_queue=None,
-                               compression=None, ping_interval=None) as ws:
+            async with connect(
+                url, open_timeout=10, close_timeout=2, proxy=None, max_queue=None, compression=None, ping_interval=None
+            ) as ws:
                 json.loads(await asyncio.wait_for(ws.recv(), 10.0))  # the header: signal names, rate
                 c["connected"] = True
                 started.set()
@@ -156,8 +171,9 @@ def telemetry_main(url: str, clients: int, duration: float, ready: Any, start_at
     out.put(("telemetry", asyncio.run(run())))
 
 
-def load_main(api: str, token: str, rate: float, duration: float, seed: int, ready: Any, start_at: Any,
-              out: Any) -> None:
+def load_main(
+    api: str, token: str, rate: float, duration: float, seed: int, ready: Any, start_at: Any, out: Any
+) -> None:
     """Child process: open-loop paced requests (the schedule never waits for answers); per request its endpoint,
     status (or exception name), latency from send to answer, and how late it was sent."""
     rng = random.Random(seed)
@@ -169,8 +185,9 @@ def load_main(api: str, token: str, rate: float, duration: float, seed: int, rea
             if kind == "GET /state":
                 r = await client.get("/state")
             elif kind == "POST /jobs":
-                r = await client.post("/jobs", headers=headers, json={"moves": [
-                    {"target_ps": rng.uniform(-0.2, 0.2), "dwell_s": 0}]})
+                r = await client.post(
+                    "/jobs", headers=headers, json={"moves": [{"target_ps": rng.uniform(-0.2, 0.2), "dwell_s": 0}]}
+                )
             else:
                 r = await client.post("/stop", headers=headers)
             status: int | str = r.status_code
@@ -182,8 +199,7 @@ def load_main(api: str, token: str, rate: float, duration: float, seed: int, rea
         limits = httpx.Limits(max_connections=MAX_IN_FLIGHT, max_keepalive_connections=MAX_IN_FLIGHT)
         rows: list[tuple[str, int | str, float, float]] = []
         not_sent = 0
-        async with httpx.AsyncClient(base_url=api, timeout=REQUEST_TIMEOUT_S, limits=limits,
-                                     trust_env=False) as client:
+        async with httpx.AsyncClient(base_url=api, timeout=REQUEST_TIMEOUT_S, limits=limits, trust_env=False) as client:
             for _ in range(3):  # open the keep-alive connection outside the window
                 await client.get("/signals")
             ready.set()
@@ -228,10 +244,20 @@ def measure(srv: Server, duration: float, rate: float, clients: int, seed: int) 
     start_at = ctx.Value("d", 0.0)
     tel_ready, load_ready = ctx.Event(), ctx.Event()
     ws_url = f"ws://127.0.0.1:{srv.port}/api/v1/telemetry?rate={TELEMETRY_HZ}"
-    children = [ctx.Process(target=telemetry_main, args=(ws_url, clients, duration, tel_ready, start_at, out),
-                            name="bench-telemetry", daemon=True),
-                ctx.Process(target=load_main, args=(srv.api, srv.token, rate, duration, seed, load_ready, start_at,
-                                                    out), name="bench-load", daemon=True)]
+    children = [
+        ctx.Process(
+            target=telemetry_main,
+            args=(ws_url, clients, duration, tel_ready, start_at, out),
+            name="bench-telemetry",
+            daemon=True,
+        ),
+        ctx.Process(
+            target=load_main,
+            args=(srv.api, srv.token, rate, duration, seed, load_ready, start_at, out),
+            name="bench-load",
+            daemon=True,
+        ),
+    ]
     results: dict[str, Any] = {}
     try:
         for p in children:
@@ -261,15 +287,21 @@ def measure(srv: Server, duration: float, rate: float, clients: int, seed: int) 
     return _figures(results["load"], results["telemetry"], before, after, window_s, duration)
 
 
-def _figures(load: dict, telemetry: list[dict], before: dict, after: dict, window_s: float,
-             duration: float) -> dict[str, Any]:
+def _figures(
+    load: dict, telemetry: list[dict], before: dict, after: dict, window_s: float, duration: float
+) -> dict[str, Any]:
     rows = load["rows"]
     endpoints: dict[str, dict[str, Any]] = {}
     for ep in ENDPOINTS:
         lat = [r[2] * 1e3 for r in rows if r[0] == ep]
         ok = [r[2] * 1e3 for r in rows if r[0] == ep and isinstance(r[1], int) and r[1] < 400]
-        endpoints[ep] = {"n": len(lat), "p50_ms": _pct(lat, 50), "p99_ms": _pct(lat, 99),
-                         "max_ms": max(lat) if lat else None, "ok_p99_ms": _pct(ok, 99)}
+        endpoints[ep] = {
+            "n": len(lat),
+            "p50_ms": _pct(lat, 50),
+            "p99_ms": _pct(lat, 99),
+            "max_ms": max(lat) if lat else None,
+            "ok_p99_ms": _pct(ok, 99),
+        }
     failed = Counter(f"{r[0]} {r[1]}" for r in rows if not (isinstance(r[1], int) and 200 <= r[1] < 300))
     errors = dict(sorted(failed.items()))
     lags = [r[3] * 1e3 for r in rows]
@@ -282,18 +314,28 @@ def _figures(load: dict, telemetry: list[dict], before: dict, after: dict, windo
         "requests": len(rows),
         "achieved_rate_rps": len(rows) / load["send_span_s"] if load["send_span_s"] > 0 else None,
         "not_sent": load["not_sent"],
-        "send_lag_p99_ms": _pct(lags, 99), "send_lag_max_ms": max(lags) if lags else None,
+        "send_lag_p99_ms": _pct(lags, 99),
+        "send_lag_max_ms": max(lags) if lags else None,
         "endpoints": endpoints,
         "errors": errors,
-        "telemetry": {"clients": len(telemetry), "connected": sum(bool(c["connected"]) for c in telemetry),
-                      "frames_per_s_min": min(frames) if frames else None,
-                      "frames_per_s_median": statistics.median(frames) if frames else None,
-                      "skipped_samples_total": sum(c["skipped"] for c in telemetry),
-                      "client_errors": [c["error"] for c in telemetry if c["error"]]},
-        "loop": {"ticks": ticks, "deadline_misses": misses, "miss_ratio": misses / ticks if ticks else None,
-                 "skipped_ticks": la["skipped_ticks"] - lb["skipped_ticks"],
-                 "step_us_p50": la["step_us"]["p50"], "step_us_p99": la["step_us"]["p99"],
-                 "wake_late_us_p99": la["wake_late_us"]["p99"], "stats_window_ticks": la["window_ticks"]},
+        "telemetry": {
+            "clients": len(telemetry),
+            "connected": sum(bool(c["connected"]) for c in telemetry),
+            "frames_per_s_min": min(frames) if frames else None,
+            "frames_per_s_median": statistics.median(frames) if frames else None,
+            "skipped_samples_total": sum(c["skipped"] for c in telemetry),
+            "client_errors": [c["error"] for c in telemetry if c["error"]],
+        },
+        "loop": {
+            "ticks": ticks,
+            "deadline_misses": misses,
+            "miss_ratio": misses / ticks if ticks else None,
+            "skipped_ticks": la["skipped_ticks"] - lb["skipped_ticks"],
+            "step_us_p50": la["step_us"]["p50"],
+            "step_us_p99": la["step_us"]["p99"],
+            "wake_late_us_p99": la["wake_late_us"]["p99"],
+            "stats_window_ticks": la["window_ticks"],
+        },
     }
 
 
@@ -333,9 +375,14 @@ def median_of(runs: list[dict[str, Any]]) -> dict[str, Any]:
 
 
 def machine() -> dict[str, Any]:
-    return {"platform": platform.platform(), "machine": platform.machine(), "processor": platform.processor(),
-            "cpus": os.cpu_count(), "python": platform.python_version(),
-            "loadavg_1m_at_start": round(os.getloadavg()[0], 2)}
+    return {
+        "platform": platform.platform(),
+        "machine": platform.machine(),
+        "processor": platform.processor(),
+        "cpus": os.cpu_count(),
+        "python": platform.python_version(),
+        "loadavg_1m_at_start": round(os.getloadavg()[0], 2),
+    }
 
 
 def _fmt(v: Any, digits: int = 2) -> str:
@@ -345,32 +392,42 @@ def _fmt(v: Any, digits: int = 2) -> str:
 def report(fig: dict[str, Any], title: str) -> str:
     lines = [title]
     for ep, e in fig["endpoints"].items():
-        lines.append(f"  {ep:11s} n={_fmt(e['n'], 0):>5s}  p50 {_fmt(e['p50_ms'])} ms  p99 {_fmt(e['p99_ms'])} ms  "
-                     f"max {_fmt(e['max_ms'])} ms")
-    lines.append(f"  achieved rate {_fmt(fig['achieved_rate_rps'], 1)} req/s  ({_fmt(fig['requests'], 0)} requests, "
-                 f"{_fmt(fig['not_sent'], 0)} not sent; send lag p99 {_fmt(fig['send_lag_p99_ms'])} ms, "
-                 f"max {_fmt(fig['send_lag_max_ms'])} ms)")
+        lines.append(
+            f"  {ep:11s} n={_fmt(e['n'], 0):>5s}  p50 {_fmt(e['p50_ms'])} ms  p99 {_fmt(e['p99_ms'])} ms  "
+            f"max {_fmt(e['max_ms'])} ms"
+        )
+    lines.append(
+        f"  achieved rate {_fmt(fig['achieved_rate_rps'], 1)} req/s  ({_fmt(fig['requests'], 0)} requests, "
+        f"{_fmt(fig['not_sent'], 0)} not sent; send lag p99 {_fmt(fig['send_lag_p99_ms'])} ms, "
+        f"max {_fmt(fig['send_lag_max_ms'])} ms)"
+    )
     errs = fig.get("errors_total_over_runs", fig.get("errors"))
     lines.append(f"  non-2xx / errors by status: {errs or 'none'}")
     t = fig["telemetry"]
-    lines.append(f"  telemetry {_fmt(t['connected'], 0)}/{_fmt(t['clients'], 0)} clients: frames/s min "
-                 f"{_fmt(t['frames_per_s_min'], 1)}, median {_fmt(t['frames_per_s_median'], 1)}; samples skipped by "
-                 f"the server {_fmt(t['skipped_samples_total'], 0)}" + (f"; errors {t['client_errors']}"
-                                                                        if t.get("client_errors") else ""))
+    lines.append(
+        f"  telemetry {_fmt(t['connected'], 0)}/{_fmt(t['clients'], 0)} clients: frames/s min "
+        f"{_fmt(t['frames_per_s_min'], 1)}, median {_fmt(t['frames_per_s_median'], 1)}; samples skipped by "
+        f"the server {_fmt(t['skipped_samples_total'], 0)}"
+        + (f"; errors {t['client_errors']}" if t.get("client_errors") else "")
+    )
     lp = fig["loop"]
-    lines.append(f"  loop: {_fmt(lp['ticks'], 0)} ticks, {_fmt(lp['deadline_misses'], 0)} deadline misses "
-                 f"(ratio {_fmt(lp['miss_ratio'] * 100 if lp['miss_ratio'] is not None else None, 3)} %), "
-                 f"{_fmt(lp['skipped_ticks'], 0)} skipped; step_us p50 {_fmt(lp['step_us_p50'], 1)}, "
-                 f"p99 {_fmt(lp['step_us_p99'], 1)} (last {_fmt(lp['stats_window_ticks'], 0)} ticks); "
-                 f"wake late p99 {_fmt(lp['wake_late_us_p99'], 0)} us")
+    lines.append(
+        f"  loop: {_fmt(lp['ticks'], 0)} ticks, {_fmt(lp['deadline_misses'], 0)} deadline misses "
+        f"(ratio {_fmt(lp['miss_ratio'] * 100 if lp['miss_ratio'] is not None else None, 3)} %), "
+        f"{_fmt(lp['skipped_ticks'], 0)} skipped; step_us p50 {_fmt(lp['step_us_p50'], 1)}, "
+        f"p99 {_fmt(lp['step_us_p99'], 1)} (last {_fmt(lp['stats_window_ticks'], 0)} ticks); "
+        f"wake late p99 {_fmt(lp['wake_late_us_p99'], 0)} us"
+    )
     return "\n".join(lines)
 
 
 def verdict(fig: dict[str, Any]) -> dict[str, Any]:
     p99 = {ep: fig["endpoints"][ep]["p99_ms"] for ep in ("GET /state", "POST /jobs")}
     ratio = fig["loop"]["miss_ratio"]
-    return {"p99_below_20ms": all(v is not None and v < TARGET_P99_MS for v in p99.values()),
-            "misses_below_0.1pct": ratio is not None and ratio < TARGET_MISS_RATIO}
+    return {
+        "p99_below_20ms": all(v is not None and v < TARGET_P99_MS for v in p99.values()),
+        "misses_below_0.1pct": ratio is not None and ratio < TARGET_MISS_RATIO,
+    }
 
 
 def _warm_up(srv: Server) -> None:
@@ -393,8 +450,7 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=1, help="seed of the job targets")
     parser.add_argument("--json", action="store_true", help="print one JSON object instead of text")
     args = parser.parse_args()
-    if not (0 < args.duration <= 600 and 1 <= args.repeat <= 20 and 0 < args.rate <= 1000
-            and 0 <= args.clients <= 100):
+    if not (0 < args.duration <= 600 and 1 <= args.repeat <= 20 and 0 < args.rate <= 1000 and 0 <= args.clients <= 100):
         parser.error("bounds: 0 < duration <= 600, 1 <= repeat <= 20, 0 < rate <= 1000, 0 <= clients <= 100")
 
     host = machine()  # before our own processes load the machine
@@ -408,29 +464,44 @@ def main() -> None:
                 runs.append(measure(srv, args.duration, args.rate, args.clients, args.seed + i))
                 httpx.post(f"{srv.api}/stop", headers=srv.headers, timeout=REQUEST_TIMEOUT_S, trust_env=False)
                 if not args.json:
-                    print(report(runs[-1], f"run {i + 1}/{args.repeat} ({runs[-1]['window_s']:.1f} s)"),
-                          flush=True)
+                    print(report(runs[-1], f"run {i + 1}/{args.repeat} ({runs[-1]['window_s']:.1f} s)"), flush=True)
         finally:
             srv.stop()
     med = median_of(runs)
-    result = {"machine": host,
-              "config": {"duration_s": args.duration, "repeat": args.repeat, "rate_rps": args.rate,
-                         "telemetry_clients": args.clients, "telemetry_hz": TELEMETRY_HZ,
-                         "mix": {"GET /state": 0.89, "POST /jobs": 0.10, "POST /stop": 0.01}},
-              "median": med, "targets": {"p99_ms": TARGET_P99_MS, "miss_ratio": TARGET_MISS_RATIO,
-                                         **verdict(med)},
-              "runs": runs}
+    result = {
+        "machine": host,
+        "config": {
+            "duration_s": args.duration,
+            "repeat": args.repeat,
+            "rate_rps": args.rate,
+            "telemetry_clients": args.clients,
+            "telemetry_hz": TELEMETRY_HZ,
+            "mix": {"GET /state": 0.89, "POST /jobs": 0.10, "POST /stop": 0.01},
+        },
+        "median": med,
+        "targets": {"p99_ms": TARGET_P99_MS, "miss_ratio": TARGET_MISS_RATIO, **verdict(med)},
+        "runs": runs,
+    }
     if args.json:
         print(json.dumps(result, indent=2))
         return
     m = result["machine"]
-    print(f"machine: {m['platform']} ({m['processor'] or m['machine']}), {m['cpus']} CPUs, python {m['python']}, "
-          f"load average {m['loadavg_1m_at_start']} at start")
-    print(report(med, f"median of {args.repeat} runs of {args.duration:g} s at {args.rate:g} req/s, "
-                      f"{args.clients} telemetry clients at {TELEMETRY_HZ} Hz"))
+    print(
+        f"machine: {m['platform']} ({m['processor'] or m['machine']}), {m['cpus']} CPUs, python {m['python']}, "
+        f"load average {m['loadavg_1m_at_start']} at start"
+    )
+    print(
+        report(
+            med,
+            f"median of {args.repeat} runs of {args.duration:g} s at {args.rate:g} req/s, "
+            f"{args.clients} telemetry clients at {TELEMETRY_HZ} Hz",
+        )
+    )
     v = result["targets"]
-    print(f"  targets: p99 < {TARGET_P99_MS:g} ms: {'met' if v['p99_below_20ms'] else 'NOT met'}; "
-          f"deadline misses < {TARGET_MISS_RATIO * 100:g} %: {'met' if v['misses_below_0.1pct'] else 'NOT met'}")
+    print(
+        f"  targets: p99 < {TARGET_P99_MS:g} ms: {'met' if v['p99_below_20ms'] else 'NOT met'}; "
+        f"deadline misses < {TARGET_MISS_RATIO * 100:g} %: {'met' if v['misses_below_0.1pct'] else 'NOT met'}"
+    )
 
 
 if __name__ == "__main__":

@@ -26,17 +26,25 @@ sys.path.insert(0, str(REPO))
 def machine() -> dict:
     import pyads
 
-    return {"platform": platform.platform(), "machine": platform.machine(), "cpus": os.cpu_count(),
-            "python": platform.python_version(), "pyads": pyads.__version__ if hasattr(pyads, "__version__") else "?",
-            "loadavg_1m_at_start": round(os.getloadavg()[0], 2)}
+    return {
+        "platform": platform.platform(),
+        "machine": platform.machine(),
+        "cpus": os.cpu_count(),
+        "python": platform.python_version(),
+        "pyads": pyads.__version__ if hasattr(pyads, "__version__") else "?",
+        "loadavg_1m_at_start": round(os.getloadavg()[0], 2),
+    }
 
 
 def summary(a: list[float]) -> dict[str, float]:
     import numpy as np
 
     us = np.asarray(a) * 1e6
-    return {"p50": round(float(np.percentile(us, 50)), 1), "p99": round(float(np.percentile(us, 99)), 1),
-            "max": round(float(us.max()), 1)}
+    return {
+        "p50": round(float(np.percentile(us, 50)), 1),
+        "p99": round(float(np.percentile(us, 99)), 1),
+        "max": round(float(us.max()), 1),
+    }
 
 
 def main() -> int:
@@ -77,8 +85,12 @@ def main() -> int:
                 calls = (len(server.request_history) - n0) / args.cycles
             finally:
                 b.close()
-            out[mode] = {"ads_calls_per_cycle": calls, "cycle_us": summary(t_c), "sample_us": summary(t_s),
-                         "apply_us": summary(t_a)}
+            out[mode] = {
+                "ads_calls_per_cycle": calls,
+                "cycle_us": summary(t_c),
+                "sample_us": summary(t_s),
+                "apply_us": summary(t_a),
+            }
     finally:
         server.close()
     print(json.dumps(out, indent=2))

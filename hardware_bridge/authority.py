@@ -48,8 +48,13 @@ class Rival:
     last_seen: float = 0.0
 
     def as_dict(self) -> dict[str, object]:
-        return {"engine": f"{self.epoch:08x}", "token": self.token, "frames": self.frames,
-                "first_seen_unix": self.first_seen, "last_seen_unix": self.last_seen}
+        return {
+            "engine": f"{self.epoch:08x}",
+            "token": self.token,
+            "frames": self.frames,
+            "first_seen_unix": self.first_seen,
+            "last_seen_unix": self.last_seen,
+        }
 
 
 class CommandAuthority:
@@ -140,10 +145,15 @@ class CommandAuthority:
     def status(self) -> dict[str, object]:
         """For the bridge's status: who is bound, the rivals, the refusals by reason."""
         with self._lock:
-            return {"bound": None if self.bound is None else f"{self.bound:08x}",
-                    "bound_since_unix": self.bound_since, "binds": self.binds, "unbinds": self.unbinds,
-                    "contended": self.bound is None and len(self.tokens) > 1,
-                    "engine_tokens": sorted(f"{e:08x}" for e in self.tokens),
-                    "rivals": [r.as_dict() for r in self.rivals.values()],
-                    "other_rival_frames": self.other_rival_frames, "refused": dict(self.refused),
-                    "answers_window": self.answers_window}
+            return {
+                "bound": None if self.bound is None else f"{self.bound:08x}",
+                "bound_since_unix": self.bound_since,
+                "binds": self.binds,
+                "unbinds": self.unbinds,
+                "contended": self.bound is None and len(self.tokens) > 1,
+                "engine_tokens": sorted(f"{e:08x}" for e in self.tokens),
+                "rivals": [r.as_dict() for r in self.rivals.values()],
+                "other_rival_frames": self.other_rival_frames,
+                "refused": dict(self.refused),
+                "answers_window": self.answers_window,
+            }

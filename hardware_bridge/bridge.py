@@ -68,8 +68,13 @@ def realtime_threads(priority: int = REALTIME_PRIORITY) -> Iterator[bool]:
             pass
 
 
-def zenoh_config(connect: tuple[str, ...] = (), listen: tuple[str, ...] = (), lease_ms: int = 1000,
-                 config_file: str | os.PathLike | None = None, mode: str | None = None):
+def zenoh_config(
+    connect: tuple[str, ...] = (),
+    listen: tuple[str, ...] = (),
+    lease_ms: int = 1000,
+    config_file: str | os.PathLike | None = None,
+    mode: str | None = None,
+):
     """A Zenoh config (zenoh.Config): explicit endpoints, multicast scouting off, a short link lease, under the
     user's Zenoh file if given (`hardware_bridge.zenoh_config`: the merge rule). No listener unless `listen`
     asks for one; `mode` None: peer if it listens, else a client of what it connects to.
@@ -86,8 +91,9 @@ def realtime_publisher(session, key: str):
     """A publisher for real-time traffic: Priority.REAL_TIME, CongestionControl.DROP, express (no batching)."""
     import zenoh
 
-    return session.declare_publisher(key, priority=zenoh.Priority.REAL_TIME,
-                                     congestion_control=zenoh.CongestionControl.DROP, express=True)
+    return session.declare_publisher(
+        key, priority=zenoh.Priority.REAL_TIME, congestion_control=zenoh.CongestionControl.DROP, express=True
+    )
 
 
 class Backend(Protocol):
@@ -191,15 +197,26 @@ class Bridge:
         self._rng = random.Random(cfg.seed + 1)
         self.started = time.time()
         self.authority = CommandAuthority(cfg.answers_window)
-        self.guard = Guard(GuardSettings(theta_max=cfg.theta_envelope, margin=cfg.travel_margin,
-                                         hysteresis=min(0.1, cfg.theta_envelope / 2)))
+        self.guard = Guard(
+            GuardSettings(
+                theta_max=cfg.theta_envelope, margin=cfg.travel_margin, hysteresis=min(0.1, cfg.theta_envelope / 2)
+            )
+        )
         self._sampled = -1  #: seq of the newest sensor frame sampled (published or dropped on purpose)
         self.safe_reason: str | None = "no command yet"  #: why the rig is in its safe state now
         # Zenoh's runtime threads and the Python thread that runs our callbacks (zenoh-python's pyo3 closure
         # thread, made at declare_subscriber) inherit SCHED_FIFO: a normal-priority callback thread holding the
         # GIL, preempted by some busy process, stalled this loop for 80-200 ms (priority inversion).
-        self.zenoh = merged_config(cfg.connect, cfg.listen, cfg.lease_ms, cfg.zenoh_config, cfg.zenoh_config_source,
-                                   mode=None, default_endpoint=cfg.default_endpoint, default_role="listen")
+        self.zenoh = merged_config(
+            cfg.connect,
+            cfg.listen,
+            cfg.lease_ms,
+            cfg.zenoh_config,
+            cfg.zenoh_config_source,
+            mode=None,
+            default_endpoint=cfg.default_endpoint,
+            default_role="listen",
+        )
         with realtime_threads():
             self.session, self.bound = open_session(self.zenoh)  # bound: the locators it really listens on
             self.pub = realtime_publisher(self.session, P.key_sensors(self.robot))
@@ -207,7 +224,8 @@ class Bridge:
             self.pub_status = self.session.declare_publisher(P.key_status(self.robot))
             # the engines' tokens first (history: those already there), so the commander is known before its frames
             self.engines_sub = self.session.liveliness().declare_subscriber(
-                P.key_alive(self.robot, "engine") + "/*", self._on_engine_token, history=True)
+                P.key_alive(self.robot, "engine") + "/*", self._on_engine_token, history=True
+            )
             self.sub = self.session.declare_subscriber(P.key_commands(self.robot), self._on_command)
             self.token = self.session.liveliness().declare_token(P.key_alive(self.robot, "bridge"))
         self._closed = False
@@ -269,9 +287,13 @@ class Bridge:
                 self.pub_truth.put(P.encode_truth(self.epoch, self.seq, self.backend.rig.x))
             k = self.seq
             with self._cond:
-                self._cond.wait_for(lambda k=k: (self._cmd is not None and self._cmd.sensor_epoch == self.epoch
-                                             and self._cmd.answers >= k) or stop.is_set(),
-                                    timeout=max(0.0, t_k + cfg.command_wait_s - time.perf_counter()))
+                self._cond.wait_for(
+                    lambda k=k: (
+                        (self._cmd is not None and self._cmd.sensor_epoch == self.epoch and self._cmd.answers >= k)
+                        or stop.is_set()
+                    ),
+                    timeout=max(0.0, t_k + cfg.command_wait_s - time.perf_counter()),
+                )
                 cmd, rx = self._cmd, self._cmd_rx
             if cmd is None or cmd.sensor_epoch != self.epoch or cmd.answers < k:
                 self.late_commands += 1
@@ -287,9 +309,15 @@ class Bridge:
                 self.safe_at = time.monotonic() - (time.perf_counter() - (t_k + safe_after))  # when it began
                 self.safe_after_command_s = (t_k + safe_after) - rx if math.isfinite(rx) else None
             if safe_after is not None:
-                self.safe_reason = (f"guard: {tripped}" if tripped is not None else "no command yet" if cmd is None
-                                    else "commanded (enable off)" if not cmd.flags & P.CMD_ENABLE
-                                    else f"watchdog: no valid command for {cfg.watchdog_s * 1e3:.0f} ms")
+                self.safe_reason = (
+                    f"guard: {tripped}"
+                    if tripped is not None
+                    else "no command yet"
+                    if cmd is None
+                    else "commanded (enable off)"
+                    if not cmd.flags & P.CMD_ENABLE
+                    else f"watchdog: no valid command for {cfg.watchdog_s * 1e3:.0f} ms"
+                )
             else:
                 self.safe_reason = None
             self.safe = safe_after is not None
@@ -312,13 +340,26 @@ class Bridge:
         """The status document (PROTOCOL.md); command refusals by reason include the authority's."""
         commands = self.cmd_counters.as_dict()
         commands["refused"] = {**commands["refused"], **self.authority.status()["refused"]}
-        return {"robot": self.robot, "backend": self.backend.name, "epoch": self.epoch, "seq": self.seq,
-                "safe_state": self.safe, "safe_entries": self.safe_entries, "safe_at_monotonic": self.safe_at,
-                "safe_after_command_s": self.safe_after_command_s, "sensor_frames_sent": self.sent,
-                "sensor_frames_dropped_on_purpose": self.dropped, "late_commands": self.late_commands,
-                "overruns": self.overruns, "commands": commands, "rtt_us": self.rtt_summary(),
-                "uptime_s": time.time() - self.started, "safe_reason": self.safe_reason,
-                "authority": {**self.authority.status(), "now_unix": time.time()}, "guard": self.guard.status()}
+        return {
+            "robot": self.robot,
+            "backend": self.backend.name,
+            "epoch": self.epoch,
+            "seq": self.seq,
+            "safe_state": self.safe,
+            "safe_entries": self.safe_entries,
+            "safe_at_monotonic": self.safe_at,
+            "safe_after_command_s": self.safe_after_command_s,
+            "sensor_frames_sent": self.sent,
+            "sensor_frames_dropped_on_purpose": self.dropped,
+            "late_commands": self.late_commands,
+            "overruns": self.overruns,
+            "commands": commands,
+            "rtt_us": self.rtt_summary(),
+            "uptime_s": time.time() - self.started,
+            "safe_reason": self.safe_reason,
+            "authority": {**self.authority.status(), "now_unix": time.time()},
+            "guard": self.guard.status(),
+        }
 
     def rtt_summary(self) -> dict[str, float | int | None]:
         """Sensor frame published -> its command received, over the last RTT_WINDOW cycles, us."""
@@ -326,8 +367,7 @@ class Bridge:
         if n == 0:
             return {"n": 0, "p50": None, "p99": None, "max": None}
         a = self.rtt[:n] * 1e6
-        return {"n": n, "p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)),
-                "max": float(a.max())}
+        return {"n": n, "p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "max": float(a.max())}
 
     def zenoh_status(self) -> dict[str, object]:
         """The Zenoh session: config file, mode, configured endpoints, locators listened on, open links."""

@@ -77,17 +77,22 @@ def _key():
 def _key_pem(key) -> bytes:
     from cryptography.hazmat.primitives import serialization
 
-    return key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
-                             serialization.NoEncryption())
+    return key.private_bytes(
+        serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()
+    )
 
 
 def _name(cn: str, robot: str):
     from cryptography import x509
     from cryptography.x509.oid import NameOID
 
-    return x509.Name([x509.NameAttribute(NameOID.ORGANIZATION_NAME, "UMM Operator"),
-                      x509.NameAttribute(NameOID.ORGANIZATIONAL_UNIT_NAME, f"robot {robot}"),
-                      x509.NameAttribute(NameOID.COMMON_NAME, cn)])
+    return x509.Name(
+        [
+            x509.NameAttribute(NameOID.ORGANIZATION_NAME, "UMM Operator"),
+            x509.NameAttribute(NameOID.ORGANIZATIONAL_UNIT_NAME, f"robot {robot}"),
+            x509.NameAttribute(NameOID.COMMON_NAME, cn),
+        ]
+    )
 
 
 def _sans(hosts: tuple[str, ...]):
@@ -110,16 +115,32 @@ def make_ca(robot: str, days: int):
     key = _key()
     now = dt.datetime.now(dt.UTC)
     name = _name(f"umm-{robot}-ca", robot)
-    cert = (x509.CertificateBuilder().subject_name(name).issuer_name(name).public_key(key.public_key())
-            .serial_number(x509.random_serial_number())
-            .not_valid_before(now - dt.timedelta(minutes=5)).not_valid_after(now + dt.timedelta(days=days))
-            .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
-            .add_extension(x509.KeyUsage(digital_signature=True, key_cert_sign=True, crl_sign=True,
-                                         content_commitment=False, key_encipherment=False,
-                                         data_encipherment=False, key_agreement=False, encipher_only=False,
-                                         decipher_only=False), critical=True)
-            .add_extension(x509.SubjectKeyIdentifier.from_public_key(key.public_key()), critical=False)
-            .sign(key, hashes.SHA256()))
+    cert = (
+        x509.CertificateBuilder()
+        .subject_name(name)
+        .issuer_name(name)
+        .public_key(key.public_key())
+        .serial_number(x509.random_serial_number())
+        .not_valid_before(now - dt.timedelta(minutes=5))
+        .not_valid_after(now + dt.timedelta(days=days))
+        .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
+        .add_extension(
+            x509.KeyUsage(
+                digital_signature=True,
+                key_cert_sign=True,
+                crl_sign=True,
+                content_commitment=False,
+                key_encipherment=False,
+                data_encipherment=False,
+                key_agreement=False,
+                encipher_only=False,
+                decipher_only=False,
+            ),
+            critical=True,
+        )
+        .add_extension(x509.SubjectKeyIdentifier.from_public_key(key.public_key()), critical=False)
+        .sign(key, hashes.SHA256())
+    )
     return key, cert
 
 
@@ -132,19 +153,36 @@ def make_leaf(ca_key, ca_cert, cn: str, robot: str, hosts: tuple[str, ...], days
 
     key = _key()
     now = dt.datetime.now(dt.UTC)
-    cert = (x509.CertificateBuilder().subject_name(_name(cn, robot)).issuer_name(ca_cert.subject)
-            .public_key(key.public_key()).serial_number(x509.random_serial_number())
-            .not_valid_before(now - dt.timedelta(minutes=5)).not_valid_after(now + dt.timedelta(days=days))
-            .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
-            .add_extension(x509.KeyUsage(digital_signature=True, key_cert_sign=False, crl_sign=False,
-                                         content_commitment=False, key_encipherment=False,
-                                         data_encipherment=False, key_agreement=False, encipher_only=False,
-                                         decipher_only=False), critical=True)
-            .add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH,
-                                                  ExtendedKeyUsageOID.CLIENT_AUTH]), critical=False)
-            .add_extension(x509.SubjectAlternativeName(_sans(hosts)), critical=False)
-            .add_extension(x509.AuthorityKeyIdentifier.from_issuer_public_key(ca_key.public_key()), critical=False)
-            .sign(ca_key, hashes.SHA256()))
+    cert = (
+        x509.CertificateBuilder()
+        .subject_name(_name(cn, robot))
+        .issuer_name(ca_cert.subject)
+        .public_key(key.public_key())
+        .serial_number(x509.random_serial_number())
+        .not_valid_before(now - dt.timedelta(minutes=5))
+        .not_valid_after(now + dt.timedelta(days=days))
+        .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
+        .add_extension(
+            x509.KeyUsage(
+                digital_signature=True,
+                key_cert_sign=False,
+                crl_sign=False,
+                content_commitment=False,
+                key_encipherment=False,
+                data_encipherment=False,
+                key_agreement=False,
+                encipher_only=False,
+                decipher_only=False,
+            ),
+            critical=True,
+        )
+        .add_extension(
+            x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH]), critical=False
+        )
+        .add_extension(x509.SubjectAlternativeName(_sans(hosts)), critical=False)
+        .add_extension(x509.AuthorityKeyIdentifier.from_issuer_public_key(ca_key.public_key()), critical=False)
+        .sign(ca_key, hashes.SHA256())
+    )
     return key, cert
 
 
@@ -163,8 +201,12 @@ def access_control(role: str, robot: str, ids: list[Identity]) -> dict:
     neighbour is the bridge, which forwards to them what it accepted (so they accept from it what it relays).
     """
     base = f"umm/{robot}"
-    sensors, status, truth, commands = (P.key_sensors(robot), P.key_status(robot), P.key_truth(robot),
-                                        P.key_commands(robot))
+    sensors, status, truth, commands = (
+        P.key_sensors(robot),
+        P.key_status(robot),
+        P.key_truth(robot),
+        P.key_commands(robot),
+    )
     alive_bridge, engine_tokens = P.key_alive(robot, "bridge"), P.key_alive(robot, "engine") + "/*"
     watcher_tokens = P.key_alive(robot, "engine") + "/$*-ro"
     cns = {r: [i.cn for i in ids if i.role == r] for r in ("bridge", "engine", "watcher")}
@@ -179,9 +221,13 @@ def access_control(role: str, robot: str, ids: list[Identity]) -> dict:
             _rule("data-out", ["put"], ["egress"], [sensors, status, truth, commands]),
             _rule("tokens-out", ["liveliness_token"], ["egress"], [f"{base}/alive/**"]),
         ]
-        policies = [{"rules": ["read", "engine-commands-in", "engine-token-in", "data-out", "tokens-out"],
-                     "subjects": ["engine"]},
-                    {"rules": ["read", "watcher-token-in", "data-out", "tokens-out"], "subjects": ["watcher"]}]
+        policies = [
+            {
+                "rules": ["read", "engine-commands-in", "engine-token-in", "data-out", "tokens-out"],
+                "subjects": ["engine"],
+            },
+            {"rules": ["read", "watcher-token-in", "data-out", "tokens-out"], "subjects": ["watcher"]},
+        ]
     else:
         own_tokens = engine_tokens if role == "engine" else watcher_tokens
         rules = [
@@ -197,12 +243,12 @@ def access_control(role: str, robot: str, ids: list[Identity]) -> dict:
             mine.append("commands-out")
         policies = [{"rules": mine, "subjects": ["bridge"]}]
     policies = [p for p in policies if all(s in have for s in p["subjects"])]
-    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
-            "policies": policies}
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
 
 
-def zenoh_json5(role: str, ident: Identity, robot: str, ids: list[Identity], directory: Path, endpoint: str,
-                ca_stem: str = "ca") -> str:
+def zenoh_json5(
+    role: str, ident: Identity, robot: str, ids: list[Identity], directory: Path, endpoint: str, ca_stem: str = "ca"
+) -> str:
     """The Zenoh JSON5 config of one identity: mode, endpoints, mutual TLS with its key, access control."""
     d = directory.resolve()
     doc = {
@@ -210,25 +256,40 @@ def zenoh_json5(role: str, ident: Identity, robot: str, ids: list[Identity], dir
         "connect": {"endpoints": [] if role == "bridge" else [endpoint]},
         "listen": {"endpoints": [endpoint] if role == "bridge" else []},
         "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
-        "transport": {"link": {
-            "tx": {"lease": LEASE_MS},
-            "tls": {"root_ca_certificate": str(d / f"{ca_stem}.crt"),
+        "transport": {
+            "link": {
+                "tx": {"lease": LEASE_MS},
+                "tls": {
+                    "root_ca_certificate": str(d / f"{ca_stem}.crt"),
                     "listen_private_key": str(d / f"{ident.stem}.key"),
                     "listen_certificate": str(d / f"{ident.stem}.crt"),
                     "connect_private_key": str(d / f"{ident.stem}.key"),
                     "connect_certificate": str(d / f"{ident.stem}.crt"),
-                    "enable_mtls": True, "verify_name_on_connect": True}}},
+                    "enable_mtls": True,
+                    "verify_name_on_connect": True,
+                },
+            }
+        },
         "access_control": access_control(role, robot, ids),
     }
-    head = (f"// Zenoh config of {ident.cn} ({role} of robot {robot}), written by `umm certs init`.\n"
-            f"// Mutual TLS with the CA {d / (ca_stem + '.crt')}; access control by certificate common name\n"
-            "// (hardware_bridge/PROTOCOL.md, security). Zenoh's own format: edit freely; what this file sets\n"
-            "// wins over umm's defaults and flags (hardware_bridge/zenoh_config.py).\n")
+    head = (
+        f"// Zenoh config of {ident.cn} ({role} of robot {robot}), written by `umm certs init`.\n"
+        f"// Mutual TLS with the CA {d / (ca_stem + '.crt')}; access control by certificate common name\n"
+        "// (hardware_bridge/PROTOCOL.md, security). Zenoh's own format: edit freely; what this file sets\n"
+        "// wins over umm's defaults and flags (hardware_bridge/zenoh_config.py).\n"
+    )
     return head + json.dumps(doc, indent=2) + "\n"
 
 
-def init_certs(directory: Path, robot: str, watchers: int = 1, days: int = 365, force: bool = False,
-               endpoint: str = DEFAULT_TLS_ENDPOINT, hosts: tuple[str, ...] = DEFAULT_HOSTS) -> list[Path]:
+def init_certs(
+    directory: Path,
+    robot: str,
+    watchers: int = 1,
+    days: int = 365,
+    force: bool = False,
+    endpoint: str = DEFAULT_TLS_ENDPOINT,
+    hosts: tuple[str, ...] = DEFAULT_HOSTS,
+) -> list[Path]:
     """Write the CA, the certificates and the Zenoh configs of `robot` into `directory`; the files written.
 
     `hosts` are the names and addresses the bridge's certificate is valid for (a connecting engine verifies the
@@ -252,14 +313,19 @@ def init_certs(directory: Path, robot: str, watchers: int = 1, days: int = 365, 
     if directory.exists() and not directory.is_dir():
         raise CertsError(f"{directory}: exists and is not a directory")
     if directory.is_dir() and any(directory.iterdir()) and not force:
-        raise CertsError(f"{directory}: exists and is not empty; choose a new directory or pass --force to "
-                         "overwrite (every certificate, key and config is made anew: restart every process)")
+        raise CertsError(
+            f"{directory}: exists and is not empty; choose a new directory or pass --force to "
+            "overwrite (every certificate, key and config is made anew: restart every process)"
+        )
     directory.mkdir(parents=True, exist_ok=True)
     os.chmod(directory, 0o700)
     if force:  # the files of an earlier run (another CA: useless now), e.g. watchers no longer issued
         for old in directory.iterdir():
-            if old.is_file() and old.suffix in (".key", ".crt", ".json5") and (
-                    old.stem in ("ca", "bridge", "engine") or old.stem.startswith("watcher")):
+            if (
+                old.is_file()
+                and old.suffix in (".key", ".crt", ".json5")
+                and (old.stem in ("ca", "bridge", "engine") or old.stem.startswith("watcher"))
+            ):
                 old.unlink()
     from cryptography.hazmat.primitives import serialization
 

@@ -116,8 +116,9 @@ class RigEmulator:
         self._lag_tau = lab_.value("actuator_lag", "tau") if lab_ else 0.0
         delay = lab_.value("input_delay", "delay") if lab_ else 0.0
         self._delay_n = delay / self.s.Ts
-        self._fifo: deque[tuple[float, float, float]] = deque([(0.0, 0.0, 0.0)] * (int(self._delay_n) + 2),
-                                                              maxlen=int(self._delay_n) + 2)
+        self._fifo: deque[tuple[float, float, float]] = deque(
+            [(0.0, 0.0, 0.0)] * (int(self._delay_n) + 2), maxlen=int(self._delay_n) + 2
+        )
         self._lagged = np.zeros(2)
         self._bias = lab_.bias() if lab_ else {}
 
@@ -136,8 +137,9 @@ class RigEmulator:
         th2 = x[8] + self._bias.get("theta_p2", 0.0)
         p_s = x[10] + self._bias.get("p_s", 0.0)
         th1, th2, p_s = self.s.encoders.measure(th1, th2, p_s)
-        return SensorFrame(seq, self.t, th1, th2, p_s, tuple(float(a) for a in acc), tuple(float(g) for g in gyro),
-                           self.status, epoch)
+        return SensorFrame(
+            seq, self.t, th1, th2, p_s, tuple(float(a) for a in acc), tuple(float(g) for g in gyro), self.status, epoch
+        )
 
     # ------------------------------------------------------------------------------------ actuators
     def _shape(self, tau1: float, tau2: float, v: float) -> tuple[float, float, float]:
@@ -168,8 +170,7 @@ class RigEmulator:
             status |= ST_SPEED_LIMIT
         tau1, tau2 = min(max(tau1, -lim), lim), min(max(tau2, -lim), lim)
         v_cmd = min(max(v_cmd, -s.slider.v_max), s.slider.v_max)
-        n_cmd = self._n_sub if safe_after_s is None else min(self._n_sub, max(0, math.ceil(safe_after_s / s.dt
-                                                                                             - 1e-9)))
+        n_cmd = self._n_sub if safe_after_s is None else min(self._n_sub, max(0, math.ceil(safe_after_s / s.dt - 1e-9)))
         a1, a2, av = self._shape(tau1, tau2, v_cmd)
         f_sum = 0.0
         if n_cmd > 0:
@@ -210,8 +211,22 @@ class RigEmulator:
         self._v = v
         d = self.s.slider
         if self.model.compiled:
-            return float(_k.rk4(self.x, self._u, self._q_ext, self.model.K_ext, _k.SLIDER_KINEMATIC, v, d.tau_v,
-                                d.a_max, self.model.p, self.model.k, self.s.dt, n))
+            return float(
+                _k.rk4(
+                    self.x,
+                    self._u,
+                    self._q_ext,
+                    self.model.K_ext,
+                    _k.SLIDER_KINEMATIC,
+                    v,
+                    d.tau_v,
+                    d.a_max,
+                    self.model.p,
+                    self.model.k,
+                    self.s.dt,
+                    n,
+                )
+            )
         f = 0.0
         for i in range(n):
             self.x, fi = rk4_python(self.model, self.t + i * self.s.dt, self.x, self._u, self.s.dt, 1, v, d)

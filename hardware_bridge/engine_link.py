@@ -118,18 +118,29 @@ class ZenohRig:
         # the callback threads too (zenoh-python makes one per declare_*): see hardware_bridge.bridge
         # a watcher is a Zenoh client of the bridge: a peer forwards the driving engine's commands only to its
         # clients (hardware_bridge/zenoh_config.py says why); a driving engine is a peer, connected to the bridge
-        self.zenoh = merged_config(cfg.connect, cfg.listen, cfg.lease_ms, cfg.zenoh_config, cfg.zenoh_config_source,
-                                   mode="client" if cfg.read_only else "peer",
-                                   default_endpoint=cfg.default_endpoint, default_role="connect")
+        self.zenoh = merged_config(
+            cfg.connect,
+            cfg.listen,
+            cfg.lease_ms,
+            cfg.zenoh_config,
+            cfg.zenoh_config_source,
+            mode="client" if cfg.read_only else "peer",
+            default_endpoint=cfg.default_endpoint,
+            default_role="connect",
+        )
         with realtime_threads():
             self.session, self.bound = open_session(self.zenoh)  # bound: the locators it really listens on
             self.pub = None if cfg.read_only else realtime_publisher(self.session, P.key_commands(self.robot))
             self.sub = self.session.declare_subscriber(P.key_sensors(self.robot), self._on_sensors)
             self.cmd_sub = self.session.declare_subscriber(P.key_commands(self.robot), self._on_command)
-            self.status_sub = (None if cfg.read_only else
-                               self.session.declare_subscriber(P.key_status(self.robot), self._on_bridge_status))
-            self.alive_sub = self.session.liveliness().declare_subscriber(P.key_alive(self.robot, "bridge"),
-                                                                          self._on_alive, history=True)
+            self.status_sub = (
+                None
+                if cfg.read_only
+                else self.session.declare_subscriber(P.key_status(self.robot), self._on_bridge_status)
+            )
+            self.alive_sub = self.session.liveliness().declare_subscriber(
+                P.key_alive(self.robot, "bridge"), self._on_alive, history=True
+            )
             role_id = f"{self.epoch:08x}" + ("-ro" if cfg.read_only else "")
             self.token = self.session.liveliness().declare_token(P.key_alive(self.robot, "engine", role_id))
 
@@ -143,8 +154,12 @@ class ZenohRig:
             return
         with self._cond:
             now = time.perf_counter()
-            if (self._seq.epoch is not None and f.epoch != self._seq.epoch and not self._bridge_new
-                    and now - self._rx <= self.cfg.lost_after_s):
+            if (
+                self._seq.epoch is not None
+                and f.epoch != self._seq.epoch
+                and not self._bridge_new
+                and now - self._rx <= self.cfg.lost_after_s
+            ):
                 # another epoch while the bridge we follow is alive and was not replaced: forged, refused
                 self.counters.refused["epoch"] = self.counters.refused.get("epoch", 0) + 1
                 self.forged_sensors += 1
@@ -220,8 +235,10 @@ class ZenohRig:
         at, epoch = self._forged
         if time.monotonic() - at >= self.cfg.foreign_hold_s:
             return None
-        return (f"bridge {self.robot}: forged sensor frames on {P.key_sensors(self.robot)} (epoch {epoch:08x}, "
-                f"{self.forged_sensors} refused; the bridge's epoch is {self._seq.epoch:08x})")
+        return (
+            f"bridge {self.robot}: forged sensor frames on {P.key_sensors(self.robot)} (epoch {epoch:08x}, "
+            f"{self.forged_sensors} refused; the bridge's epoch is {self._seq.epoch:08x})"
+        )
 
     def authority_alarm(self) -> str | None:
         """The command-authority / guard alarm of a driving engine, or None (see the module docstring)."""
@@ -234,8 +251,10 @@ class ZenohRig:
                 epoch, f = max(self.foreign.items(), key=lambda kv: kv[1]["last_seen_unix"])
             who = {-1: "malformed frames", -2: "many engines"}.get(epoch, f"engine {epoch:08x}")
             forged = " (forging this engine's epoch)" if epoch == self.epoch else ""
-            return (f"bridge {self.robot}: second commander {who}{forged} on {P.key_commands(self.robot)}: "
-                    f"{int(f['frames'])} frames this engine ({mine}) did not send")
+            return (
+                f"bridge {self.robot}: second commander {who}{forged} on {P.key_commands(self.robot)}: "
+                f"{int(f['frames'])} frames this engine ({mine}) did not send"
+            )
         doc = self._bridge_authority
         if doc is None or time.monotonic() - self._bridge_status_rx > 2.0:
             return None
@@ -248,8 +267,10 @@ class ZenohRig:
         for r in auth.get("rivals") or []:
             if r.get("engine") != mine and (r.get("token") or now - (r.get("last_seen_unix") or -math.inf) < hold):
                 token = "with a liveliness token" if r.get("token") else "no liveliness token"
-                return (f"bridge {self.robot}: second commander engine {r.get('engine')} refused by the bridge "
-                        f"({r.get('frames')} frames, {token})")
+                return (
+                    f"bridge {self.robot}: second commander engine {r.get('engine')} refused by the bridge "
+                    f"({r.get('frames')} frames, {token})"
+                )
         if guard.get("tripped"):
             return f"bridge {self.robot}: guard holds the rig safe: {guard['tripped']}"
         return None
@@ -346,8 +367,9 @@ class ZenohRig:
         v = stepper_velocity(float(u[2]), float(self.est.x[11]), self.model, self.Ts, self.v_max)
         if not self.lost and self.pub is not None:
             self.cmd_seq += 1
-            frame = P.CommandFrame(self.cmd_seq, self.answers, float(u[0]), float(u[1]), v, P.CMD_ENABLE,
-                                   self.epoch, self.sensor_epoch).encode()
+            frame = P.CommandFrame(
+                self.cmd_seq, self.answers, float(u[0]), float(u[1]), v, P.CMD_ENABLE, self.epoch, self.sensor_epoch
+            ).encode()
             self._sent[self.cmd_seq] = frame  # before the put: the looped-back copy may arrive at once
             self._sent.pop(self.cmd_seq - SENT_KEPT, None)
             self.pub.put(frame)
@@ -363,20 +385,31 @@ class ZenohRig:
     # ------------------------------------------------------------------------------------ reporting
     def bridge_status(self) -> dict[str, object]:
         age = time.perf_counter() - self._rx
-        return {"robot": self.robot, "connected": not self.lost, "alarm": self.alarm,
-                "zenoh": session_report(self.session, self.zenoh, self.bound),
-                "liveliness": self._alive, "last_frame_age_ms": age * 1e3 if math.isfinite(age) else None,
-                "sensor_frames": self.counters.as_dict(), "commands_sent": self.commands_sent,
-                "connections": self.connections, "read_only": self.cfg.read_only, "commands_seen": self.commands_seen,
-                "max_frame_gap": {"ms": self.max_gap_s * 1e3, "frames": self.max_gap_seq,
-                                  "at_monotonic": self.max_gap_at},
-                "lost_at_monotonic": self.lost_at,
-                "authority": {"engine": f"{self.epoch:08x}", "alarm": self.authority_alarm(),
-                              "foreign_commands": {("malformed" if e == -1 else "other" if e == -2 else f"{e:08x}"):
-                                                   dict(f) for e, f in list(self.foreign.items())},
-                              "bridge": (self._bridge_authority or {}).get("authority")},
-                "estimator": {"bias": self.est.b.tolist(),
-                              "innovation": self.est.innovation.tolist()}}
+        return {
+            "robot": self.robot,
+            "connected": not self.lost,
+            "alarm": self.alarm,
+            "zenoh": session_report(self.session, self.zenoh, self.bound),
+            "liveliness": self._alive,
+            "last_frame_age_ms": age * 1e3 if math.isfinite(age) else None,
+            "sensor_frames": self.counters.as_dict(),
+            "commands_sent": self.commands_sent,
+            "connections": self.connections,
+            "read_only": self.cfg.read_only,
+            "commands_seen": self.commands_seen,
+            "max_frame_gap": {"ms": self.max_gap_s * 1e3, "frames": self.max_gap_seq, "at_monotonic": self.max_gap_at},
+            "lost_at_monotonic": self.lost_at,
+            "authority": {
+                "engine": f"{self.epoch:08x}",
+                "alarm": self.authority_alarm(),
+                "foreign_commands": {
+                    ("malformed" if e == -1 else "other" if e == -2 else f"{e:08x}"): dict(f)
+                    for e, f in list(self.foreign.items())
+                },
+                "bridge": (self._bridge_authority or {}).get("authority"),
+            },
+            "estimator": {"bias": self.est.b.tolist(), "innovation": self.est.innovation.tolist()},
+        }
 
     def close(self) -> None:
         """Undeclare in order (token, subscribers, publisher), then close the session."""

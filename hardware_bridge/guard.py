@@ -124,7 +124,17 @@ class Guard:
 
     def status(self) -> dict[str, object]:
         s = self.s
-        return {"tripped": self.tripped, "trips": self.trips, "last_trip": self.last_trip,
-                "last_trip_unix": self.last_trip_unix, "clamps": dict(self.clamps),
-                "limits": {"tau_max": s.tau_max, "v_max": s.v_max, "soft_limit_m": s.soft_limit,
-                           "decel_m_s2": s.decel, "theta_max": s.theta_max}}
+        return {
+            "tripped": self.tripped,
+            "trips": self.trips,
+            "last_trip": self.last_trip,
+            "last_trip_unix": self.last_trip_unix,
+            "clamps": dict(self.clamps),
+            "limits": {
+                "tau_max": s.tau_max,
+                "v_max": s.v_max,
+                "soft_limit_m": s.soft_limit,
+                "decel_m_s2": s.decel,
+                "theta_max": s.theta_max,
+            },
+        }

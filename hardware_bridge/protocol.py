@@ -38,7 +38,8 @@ CMD_ENABLE = 1 << 0  #: 0 asks the rig for its safe state
 
 #: Plausible ranges of the signals; a value outside is refused (a broken sensor, a garbled frame).
 SENSOR_RANGES = {
-    "theta_p1": (-2 * math.pi, 2 * math.pi), "theta_p2": (-2 * math.pi, 2 * math.pi),  # rad, multi-turn guard
+    "theta_p1": (-2 * math.pi, 2 * math.pi),
+    "theta_p2": (-2 * math.pi, 2 * math.pi),  # rad, multi-turn guard
     "p_s": (-0.35, 0.35),  # m: the rail (+-0.295 m) plus its end stops
     "acc": (-3.6 * 9.81, 3.6 * 9.81),  # m/s^2: the ADXL335 full scale (+-3.6 g typical)
     "gyro": (-math.radians(300.0), math.radians(300.0)),  # rad/s: the ENC-03R full scale (+-300 deg/s)
@@ -104,8 +105,19 @@ class SensorFrame:
     epoch: int = 0  #: the bridge's run id: sequence numbers restart when it changes
 
     def encode(self) -> bytes:
-        return SENSORS.pack(VERSION, KIND_SENSORS, self.status, self.epoch, self.seq, self.t_rig, self.theta_p1,
-                            self.theta_p2, self.p_s, *self.acc, *self.gyro)
+        return SENSORS.pack(
+            VERSION,
+            KIND_SENSORS,
+            self.status,
+            self.epoch,
+            self.seq,
+            self.t_rig,
+            self.theta_p1,
+            self.theta_p2,
+            self.p_s,
+            *self.acc,
+            *self.gyro,
+        )
 
 
 @dataclass(frozen=True)
@@ -122,8 +134,18 @@ class CommandFrame:
     sensor_epoch: int = 0  #: the bridge epoch of the sensor frame answered
 
     def encode(self) -> bytes:
-        return COMMAND.pack(VERSION, KIND_COMMAND, self.flags, self.epoch, self.seq, self.answers,
-                            self.sensor_epoch, self.tau_p1, self.tau_p2, self.v_s)
+        return COMMAND.pack(
+            VERSION,
+            KIND_COMMAND,
+            self.flags,
+            self.epoch,
+            self.seq,
+            self.answers,
+            self.sensor_epoch,
+            self.tau_p1,
+            self.tau_p2,
+            self.v_s,
+        )
 
 
 def _header(buf: bytes, kind: int, size: int) -> None:
@@ -218,8 +240,15 @@ class Counters:
         self.refused[err.reason] = self.refused.get(err.reason, 0) + 1
 
     def as_dict(self) -> dict[str, object]:
-        return {"accepted": self.accepted, "refused": dict(self.refused), "lost": self.lost,
-                "duplicated": self.duplicated, "reordered": self.reordered, "late": self.late, "epochs": self.epochs}
+        return {
+            "accepted": self.accepted,
+            "refused": dict(self.refused),
+            "lost": self.lost,
+            "duplicated": self.duplicated,
+            "reordered": self.reordered,
+            "late": self.late,
+            "epochs": self.epochs,
+        }
 
 
 class SequenceTracker:

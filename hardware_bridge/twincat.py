@@ -26,8 +26,19 @@ TAU_MAX = 3.0  #: pendulum torque limit, N m (EmulatorSettings.tau_max)
 V_MAX = 0.3  #: stepper speed limit, m/s (SliderDrive.v_max)
 READ_MODES = ("sum", "per_symbol")
 #: integer PLC types (heartbeat) and where the counter wraps: it counts 0 .. wrap - 1, inside the type's range
-COUNTERS = {"SINT": 2**7, "USINT": 2**8, "BYTE": 2**8, "INT": 2**15, "UINT": 2**16, "WORD": 2**16, "DINT": 2**31,
-            "UDINT": 2**32, "DWORD": 2**32, "LINT": 2**63, "ULINT": 2**64}
+COUNTERS = {
+    "SINT": 2**7,
+    "USINT": 2**8,
+    "BYTE": 2**8,
+    "INT": 2**15,
+    "UINT": 2**16,
+    "WORD": 2**16,
+    "DINT": 2**31,
+    "UDINT": 2**32,
+    "DWORD": 2**32,
+    "LINT": 2**63,
+    "ULINT": 2**64,
+}
 NUMERIC = {"LREAL", "REAL", *COUNTERS}  #: sensor types
 _NET_ID = re.compile(r"^(\d{1,3})(\.\d{1,3}){5}$")
 
@@ -90,8 +101,14 @@ class SymbolMap:
             if sym in seen:
                 raise SymbolMapError(f"{source}: {key} = {sym!r}: the same PLC symbol as {seen[sym]}")
             seen[sym] = key
-        return cls(tuple(sensors[n] for n in SENSORS), tuple(commands[n] for n in COMMANDS), sensors.get("t_rig"),
-                   control.get("enable"), control.get("heartbeat"), source)
+        return cls(
+            tuple(sensors[n] for n in SENSORS),
+            tuple(commands[n] for n in COMMANDS),
+            sensors.get("t_rig"),
+            control.get("enable"),
+            control.get("heartbeat"),
+            source,
+        )
 
 
 def _keys(source: str, where: str, doc: object, allowed: set[str]) -> None:
@@ -99,8 +116,10 @@ def _keys(source: str, where: str, doc: object, allowed: set[str]) -> None:
         raise SymbolMapError(f"{source}: {where} = {doc!r}: must be a table")
     unknown = sorted(set(doc) - allowed)
     if unknown:
-        raise SymbolMapError(f"{source}: {where}: unknown key {unknown[0]!r} (= {doc[unknown[0]]!r}); "
-                             f"allowed: {', '.join(sorted(allowed))}")
+        raise SymbolMapError(
+            f"{source}: {where}: unknown key {unknown[0]!r} (= {doc[unknown[0]]!r}); "
+            f"allowed: {', '.join(sorted(allowed))}"
+        )
 
 
 def _is_symbol(v: object) -> bool:
@@ -120,8 +139,10 @@ def _signals(source: str, table: str, doc: object, required: tuple[str, ...], op
         entry = {"symbol": v} if isinstance(v, str) else v
         _keys(source, key, entry, {"symbol", "scale", "offset"})
         if not _is_symbol(entry.get("symbol")):
-            raise SymbolMapError(f"{source}: {key}.symbol = {entry.get('symbol')!r}: must be a PLC symbol name "
-                                 "(a non-empty string without spaces)")
+            raise SymbolMapError(
+                f"{source}: {key}.symbol = {entry.get('symbol')!r}: must be a PLC symbol name "
+                "(a non-empty string without spaces)"
+            )
         scale, offset = entry.get("scale", 1.0), entry.get("offset", 0.0)
         for f, x in (("scale", scale), ("offset", offset)):
             bad = isinstance(x, bool) or not isinstance(x, int | float) or not math.isfinite(x)
@@ -147,8 +168,11 @@ class TwinCATSettings:
     state_every: int = 10
 
     def __post_init__(self) -> None:
-        if not isinstance(self.ams_net_id, str) or not _NET_ID.match(self.ams_net_id) or any(
-                int(b) > 255 for b in self.ams_net_id.split(".")):
+        if (
+            not isinstance(self.ams_net_id, str)
+            or not _NET_ID.match(self.ams_net_id)
+            or any(int(b) > 255 for b in self.ams_net_id.split("."))
+        ):
             raise ValueError(f"ams_net_id = {self.ams_net_id!r}: need six bytes 0-255 like 5.12.34.56.1.1")
         if not (isinstance(self.ams_port, int) and 0 < self.ams_port < 65536):
             raise ValueError(f"ams_port = {self.ams_port!r}: need 1-65535 (PLC runtime 1: 851)")
@@ -221,8 +245,9 @@ class TwinCATBackend:
                     raise SymbolMapError(f"{m.source}: {key} = {sym!r}: no such symbol on {self.where}") from None
                 raise ADSLinkError(f"{self.where}: looking up {key} = {sym!r}: {exc}") from exc
             if typ not in allowed:
-                raise SymbolMapError(f"{m.source}: {key} = {sym!r}: PLC type {typ}, allowed "
-                                     f"{', '.join(sorted(allowed))}")
+                raise SymbolMapError(
+                    f"{m.source}: {key} = {sym!r}: PLC type {typ}, allowed {', '.join(sorted(allowed))}"
+                )
             mod = COUNTERS.get(typ, mod) if key.endswith("heartbeat") else mod
         return mod
 
@@ -242,16 +267,32 @@ class TwinCATBackend:
         v = [s.scale * float(raw[s.symbol]) + s.offset for s in self.map.sensors]
         t = self.map.t_rig
         t_rig = t.scale * float(raw[t.symbol]) + t.offset if t else time.monotonic() - self._t0
-        return SensorFrame(seq, t_rig, v[0], v[1], v[2], (v[3], v[4], v[5]), (v[6], v[7], v[8]),
-                           (ST_SAFE if self.safe else 0) | self._bits, epoch)
+        return SensorFrame(
+            seq,
+            t_rig,
+            v[0],
+            v[1],
+            v[2],
+            (v[3], v[4], v[5]),
+            (v[6], v[7], v[8]),
+            (ST_SAFE if self.safe else 0) | self._bits,
+            epoch,
+        )
 
     def apply(self, tau_p1: float, tau_p2: float, v_s: float, safe_after_s: float | None) -> None:
         """Write the limited command (one ADS sum-write); the safe state from this cycle when safe_after_s is set."""
         bits = ST_TORQUE_LIMIT if abs(tau_p1) > TAU_MAX or abs(tau_p2) > TAU_MAX else 0
         bits |= ST_SPEED_LIMIT if abs(v_s) > V_MAX else 0
         safe = safe_after_s is not None or not all(map(math.isfinite, (tau_p1, tau_p2, v_s)))
-        u = (0.0, 0.0, 0.0) if safe else (min(max(tau_p1, -TAU_MAX), TAU_MAX), min(max(tau_p2, -TAU_MAX), TAU_MAX),
-                                          min(max(v_s, -V_MAX), V_MAX))
+        u = (
+            (0.0, 0.0, 0.0)
+            if safe
+            else (
+                min(max(tau_p1, -TAU_MAX), TAU_MAX),
+                min(max(tau_p2, -TAU_MAX), TAU_MAX),
+                min(max(v_s, -V_MAX), V_MAX),
+            )
+        )
         self._write(u, not safe)
         self.safe, self._bits = safe, bits
 

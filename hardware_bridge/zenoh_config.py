@@ -1,6 +1,6 @@
 """One place where every Zenoh session of ours gets its config: the user's Zenoh file, our defaults under it.
 
-Both ends use it (`umm bridge`: `bridge.Bridge`; `umm serve --backend zenoh`: `hardware_bridge.engine_link.ZenohRig`), so
+Both ends use it (`umm bridge`: `bridge.Bridge`; `umm serve --backend zenoh`: `engine_link.ZenohRig`), so
 TLS, authentication and access control are set the way Zenoh sets them, in Zenoh's own JSON5 format, and the
 same file works with `zenohd`.
 
@@ -48,8 +48,9 @@ class ZenohConfigError(ValueError):
     """A Zenoh config file that cannot be read, parsed or validated (the message names the file)."""
 
 
-def resolve_config_file(flag: str | os.PathLike | None,
-                        environ: Mapping[str, str] | None = None) -> tuple[Path | None, str | None]:
+def resolve_config_file(
+    flag: str | os.PathLike | None, environ: Mapping[str, str] | None = None
+) -> tuple[Path | None, str | None]:
     """The config file to use and where it was named: (path, "--zenoh-config" | "ZENOH_CONFIG"), or (None, None).
 
     The flag wins over the environment variable; an empty flag or variable counts as not given.
@@ -102,16 +103,28 @@ class MergedConfig:
 
     def describe(self) -> dict[str, object]:
         """The merge as JSON-able data (status reports)."""
-        return {"config_file": str(self.file) if self.file else None, "config_source": self.source,
-                "mode": self.mode, "listen": list(self.listen), "connect": list(self.connect),
-                "defaults_applied": sorted(self.defaults), "set_by_file": list(self.from_file),
-                "ignored_flags": list(self.ignored)}
+        return {
+            "config_file": str(self.file) if self.file else None,
+            "config_source": self.source,
+            "mode": self.mode,
+            "listen": list(self.listen),
+            "connect": list(self.connect),
+            "defaults_applied": sorted(self.defaults),
+            "set_by_file": list(self.from_file),
+            "ignored_flags": list(self.ignored),
+        }
 
 
-def merged_config(connect: tuple[str, ...] = (), listen: tuple[str, ...] = (), lease_ms: int = LEASE_MS,
-                  config_file: str | os.PathLike | None = None, source: str | None = None,
-                  mode: str | None = None, default_endpoint: str | None = None,
-                  default_role: str = "connect") -> MergedConfig:
+def merged_config(
+    connect: tuple[str, ...] = (),
+    listen: tuple[str, ...] = (),
+    lease_ms: int = LEASE_MS,
+    config_file: str | os.PathLike | None = None,
+    source: str | None = None,
+    mode: str | None = None,
+    default_endpoint: str | None = None,
+    default_role: str = "connect",
+) -> MergedConfig:
     """Our Zenoh config merged under the user's file (module docstring: the rule).
 
     `connect`/`listen` are the explicit endpoints (flags); `mode` the caller's default mode (None: peer if it
@@ -136,8 +149,7 @@ def merged_config(connect: tuple[str, ...] = (), listen: tuple[str, ...] = (), l
         except ValueError as exc:
             raise ZenohConfigError(f"Zenoh config {path}: not valid JSON5: {exc}") from None
         if not isinstance(doc, dict):
-            raise ZenohConfigError(f"Zenoh config {path}: the top level must be an object, not "
-                                   f"{type(doc).__name__}")
+            raise ZenohConfigError(f"Zenoh config {path}: the top level must be an object, not {type(doc).__name__}")
         try:
             cfg = zenoh.Config.from_json5(text)
         except Exception as exc:  # zenoh.ZError: unknown key, wrong type
@@ -160,16 +172,21 @@ def merged_config(connect: tuple[str, ...] = (), listen: tuple[str, ...] = (), l
         return _endpoints(_get(doc, key), m) if _has(doc, key) else wanted
 
     m0 = file_mode or mode or "peer"
-    if default_endpoint and not (configured("listen/endpoints", want_listen, m0)
-                                 or configured("connect/endpoints", want_connect, m0)):
+    if default_endpoint and not (
+        configured("listen/endpoints", want_listen, m0) or configured("connect/endpoints", want_connect, m0)
+    ):
         (want_listen if default_role == "listen" else want_connect).append(default_endpoint)
     eff_mode = file_mode or mode or ("peer" if configured("listen/endpoints", want_listen, "peer") else "client")
     eff_listen = configured("listen/endpoints", want_listen, eff_mode)
     eff_connect = configured("connect/endpoints", want_connect, eff_mode)
 
-    ours: dict[str, Any] = {"mode": eff_mode, "scouting/multicast/enabled": False,
-                            "transport/link/tx/lease": int(lease_ms), "connect/endpoints": want_connect,
-                            "listen/endpoints": want_listen}
+    ours: dict[str, Any] = {
+        "mode": eff_mode,
+        "scouting/multicast/enabled": False,
+        "transport/link/tx/lease": int(lease_ms),
+        "connect/endpoints": want_connect,
+        "listen/endpoints": want_listen,
+    }
     if eff_mode == "client":
         ours["connect/timeout_ms"] = CLIENT_CONNECT_TIMEOUT_MS
     inserted, kept = {}, []
@@ -179,8 +196,9 @@ def merged_config(connect: tuple[str, ...] = (), listen: tuple[str, ...] = (), l
             continue
         cfg.insert_json5(key, json.dumps(value))
         inserted[key] = value
-    return MergedConfig(cfg, path, source, eff_mode, tuple(eff_listen), tuple(eff_connect), inserted,
-                        tuple(kept), tuple(ignored))
+    return MergedConfig(
+        cfg, path, source, eff_mode, tuple(eff_listen), tuple(eff_connect), inserted, tuple(kept), tuple(ignored)
+    )
 
 
 # ------------------------------------------------------------------------------------------------ reporting
@@ -210,7 +228,7 @@ def _decode_addr(hexaddr: str) -> tuple[str, int]:
     if len(raw) == 4:
         ip = ipaddress.IPv4Address(raw[::-1])
     else:  # four 32-bit words, each in host (little-endian) order
-        ip = ipaddress.IPv6Address(b"".join(raw[i:i + 4][::-1] for i in range(0, 16, 4)))
+        ip = ipaddress.IPv6Address(b"".join(raw[i : i + 4][::-1] for i in range(0, 16, 4)))
     return str(ip), int(port, 16)
 
 
@@ -219,8 +237,12 @@ def listening_sockets(pid: int | str = "self") -> list[tuple[str, str, int]]:
     unconnected. Read from /proc (Linux); empty where /proc is not there. Tests use it on other pids too."""
     inodes = _proc_inodes(str(pid))
     out = []
-    for name, proto, state in (("tcp", "tcp", "0A"), ("tcp6", "tcp", "0A"), ("udp", "udp", "07"),
-                               ("udp6", "udp", "07")):
+    for name, proto, state in (
+        ("tcp", "tcp", "0A"),
+        ("tcp6", "tcp", "0A"),
+        ("udp", "udp", "07"),
+        ("udp6", "udp", "07"),
+    ):
         try:
             lines = Path(f"/proc/{pid}/net/{name}").read_text().splitlines()[1:]
         except OSError:
@@ -270,8 +292,9 @@ def session_report(session, merged: MergedConfig, bound: tuple[str, ...]) -> dic
     links = []
     try:
         for link in session.info.links():
-            links.append({"src": str(link.src), "dst": str(link.dst), "remote_zid": str(link.zid),
-                          "auth": link.auth_identifier})
+            links.append(
+                {"src": str(link.src), "dst": str(link.dst), "remote_zid": str(link.zid), "auth": link.auth_identifier}
+            )
     except Exception:  # a closed session
         pass
     try:

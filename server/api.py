@@ -58,15 +58,15 @@ def make_router() -> APIRouter:
         return {"signals": list(SIGNALS)}
 
     # ------------------------------------------------------------------------------------- jobs
-    @r.post("/jobs", status_code=201, dependencies=write, summary="Queue a pick-and-place job",
-            responses=WRITE_ERRORS)
+    @r.post("/jobs", status_code=201, dependencies=write, summary="Queue a pick-and-place job", responses=WRITE_ERRORS)
     async def post_job(request: Request, job: JobIn) -> dict:
         moves = [m.model_dump() for m in job.moves]
         return await run_in_threadpool(_svc(request).submit_job, moves, job.name, _lease(request))
 
     @r.get("/jobs", summary="Jobs, newest first")
-    async def get_jobs(request: Request, limit: int = Query(100, ge=1, le=1000),
-                       offset: int = Query(0, ge=0, le=10**9)) -> list[dict]:
+    async def get_jobs(
+        request: Request, limit: int = Query(100, ge=1, le=1000), offset: int = Query(0, ge=0, le=10**9)
+    ) -> list[dict]:
         svc = _svc(request)
 
         def listing() -> list[dict]:
@@ -79,8 +79,7 @@ def make_router() -> APIRouter:
     async def get_job(request: Request, job_id: str) -> dict:
         return await run_in_threadpool(_svc(request).job, job_id)
 
-    @r.delete("/jobs/{job_id}", dependencies=write, summary="Cancel a queued or running job",
-              responses=WRITE_ERRORS)
+    @r.delete("/jobs/{job_id}", dependencies=write, summary="Cancel a queued or running job", responses=WRITE_ERRORS)
     async def delete_job(request: Request, job_id: str) -> dict:
         return await run_in_threadpool(_svc(request).cancel_job, job_id)
 
@@ -89,30 +88,45 @@ def make_router() -> APIRouter:
     async def get_controller(request: Request) -> dict:
         return _svc(request).controller()
 
-    @r.put("/controller", dependencies=write, summary="Switch controller/preset (checked, bumpless)",
-           responses=WRITE_ERRORS)
+    @r.put(
+        "/controller",
+        dependencies=write,
+        summary="Switch controller/preset (checked, bumpless)",
+        responses=WRITE_ERRORS,
+    )
     async def put_controller(request: Request, body: ControllerIn) -> dict:
-        return await run_in_threadpool(_svc(request).set_controller, body.name, body.preset, body.policy,
-                                       _lease(request))
+        return await run_in_threadpool(
+            _svc(request).set_controller, body.name, body.preset, body.policy, _lease(request)
+        )
 
     @r.get("/tuning", summary="The running controller's tunable values")
     async def get_tuning(request: Request) -> dict:
         return _svc(request).tuning()
 
-    @r.patch("/tuning", dependencies=write, responses=WRITE_ERRORS,
-             summary="Retune: checked over the travel (stability and input headroom), 409 if refused")
+    @r.patch(
+        "/tuning",
+        dependencies=write,
+        responses=WRITE_ERRORS,
+        summary="Retune: checked over the travel (stability and input headroom), 409 if refused",
+    )
     async def patch_tuning(request: Request, body: TuningIn, dry_run: bool = Query(False)) -> dict:
         changes = body.model_dump(exclude_unset=True)
         return await run_in_threadpool(_svc(request).tune, changes, dry_run, _lease(request))
 
-    @r.post("/disturbance", dependencies=write, summary="Pendulum torque pulse (simulator only)",
-            responses=WRITE_ERRORS)
+    @r.post(
+        "/disturbance", dependencies=write, summary="Pendulum torque pulse (simulator only)", responses=WRITE_ERRORS
+    )
     async def disturbance(request: Request, body: DisturbanceIn) -> dict:
-        return await run_in_threadpool(_svc(request).disturb, body.pendulum, body.torque, body.duration_s,
-                                       _lease(request))
+        return await run_in_threadpool(
+            _svc(request).disturb, body.pendulum, body.torque, body.duration_s, _lease(request)
+        )
 
-    @r.post("/stop", dependencies=write, responses=WRITE_ERRORS,
-            summary="Safe stop: cancel jobs, hold the slider, pendulums to equilibrium")
+    @r.post(
+        "/stop",
+        dependencies=write,
+        responses=WRITE_ERRORS,
+        summary="Safe stop: cancel jobs, hold the slider, pendulums to equilibrium",
+    )
     async def stop(request: Request) -> dict:
         # Not in the thread pool: pending retunes may fill it, and a stop must never wait behind them.
         svc = _svc(request)
@@ -122,8 +136,12 @@ def make_router() -> APIRouter:
             await asyncio.sleep(0.002)
         return svc.stopped(cmd)
 
-    @r.post("/alarm/ack", dependencies=write, responses=WRITE_ERRORS,
-            summary="Acknowledge the alarm once its cause is gone (409 while it is present); then jobs run again")
+    @r.post(
+        "/alarm/ack",
+        dependencies=write,
+        responses=WRITE_ERRORS,
+        summary="Acknowledge the alarm once its cause is gone (409 while it is present); then jobs run again",
+    )
     async def ack_alarm(request: Request) -> dict:
         return await run_in_threadpool(_svc(request).ack_alarm, _lease(request))
 
@@ -133,16 +151,20 @@ def make_router() -> APIRouter:
 
     # ------------------------------------------------------------------------------------- runs
     @r.get("/runs", summary="Recorded runs (one per job), newest first")
-    async def get_runs(request: Request, limit: int = Query(100, ge=1, le=1000),
-                       offset: int = Query(0, ge=0, le=10**9)) -> list[dict]:
+    async def get_runs(
+        request: Request, limit: int = Query(100, ge=1, le=1000), offset: int = Query(0, ge=0, le=10**9)
+    ) -> list[dict]:
         return await run_in_threadpool(_svc(request).store.runs, limit, offset)
 
     @r.get("/runs/{run_id}", summary="One run with its metrics")
     async def get_run(request: Request, run_id: str) -> dict:
         return await run_in_threadpool(_svc(request).run, run_id)
 
-    @r.get("/runs/{run_id}/data.csv", summary="The run's samples (the engine's run CSV format)",
-           response_class=FileResponse)
+    @r.get(
+        "/runs/{run_id}/data.csv",
+        summary="The run's samples (the engine's run CSV format)",
+        response_class=FileResponse,
+    )
     async def get_run_csv(request: Request, run_id: str) -> FileResponse:
         svc = _svc(request)
         svc.run(run_id)
@@ -154,18 +176,28 @@ def make_router() -> APIRouter:
         lease = request.app.state.security.current()
         return {"lease": None if lease is None else {"holder": lease.holder, "expires_at": lease.expires_at}}
 
-    @r.post("/lease", status_code=201, dependencies=[Depends(require_token)], summary="Take the control lease",
-            responses=WRITE_ERRORS)
+    @r.post(
+        "/lease",
+        status_code=201,
+        dependencies=[Depends(require_token)],
+        summary="Take the control lease",
+        responses=WRITE_ERRORS,
+    )
     async def post_lease(request: Request, body: LeaseIn) -> dict:
         return request.app.state.security.acquire(body.holder, body.ttl_s).as_dict()
 
-    @r.post("/lease/{lease_id}/renew", dependencies=[Depends(require_token)], summary="Extend the lease",
-            responses=WRITE_ERRORS)
+    @r.post(
+        "/lease/{lease_id}/renew",
+        dependencies=[Depends(require_token)],
+        summary="Extend the lease",
+        responses=WRITE_ERRORS,
+    )
     async def renew_lease(request: Request, lease_id: str, body: RenewIn) -> dict:
         return request.app.state.security.renew(lease_id, body.ttl_s).as_dict()
 
-    @r.delete("/lease/{lease_id}", dependencies=[Depends(require_token)], summary="Release the lease",
-            responses=WRITE_ERRORS)
+    @r.delete(
+        "/lease/{lease_id}", dependencies=[Depends(require_token)], summary="Release the lease", responses=WRITE_ERRORS
+    )
     async def release_lease(request: Request, lease_id: str) -> dict:
         request.app.state.security.release(lease_id)
         return {"released": lease_id}
@@ -198,8 +230,9 @@ def add_telemetry(r: APIRouter) -> None:
                     skipped = 0 if last < 0 else seq - last - 1
                     last = seq
                     frame = {"seq": seq, "skipped": skipped}
-                    frame.update({n: (float(v) if math.isfinite(v) else None) for n, v in zip(SIGNALS, row,
-                                                                                              strict=True)})
+                    frame.update(
+                        {n: (float(v) if math.isfinite(v) else None) for n, v in zip(SIGNALS, row, strict=True)}
+                    )
                     await asyncio.wait_for(ws.send_json(frame), timeout=5.0)
                     sent += 1
                 due = max(due + period, loop.time() - period)  # a fixed cadence; no burst after a stall

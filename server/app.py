@@ -28,7 +28,8 @@ class SafeJSONResponse(JSONResponse):
 
     def render(self, content: object) -> bytes:
         return json.dumps(content, ensure_ascii=False, allow_nan=False, separators=(",", ":")).encode(
-            "utf-8", "backslashreplace")
+            "utf-8", "backslashreplace"
+        )
 
 
 def _where(loc: tuple | list) -> str:
@@ -48,9 +49,14 @@ def _validation_body(exc: RequestValidationError) -> dict:
         value = e.get("input")
         msg = e.get("msg", "invalid")
         plain = isinstance(value, (int, str, bool)) or (isinstance(value, float) and math.isfinite(value))
-        errors.append({"field": field, "value": value if plain else (repr(value) if isinstance(value, float) else None),
-                       "message": f"{field} = {value!r}: {msg}" if not isinstance(value, (dict, list)) else
-                       f"{field}: {msg}", "type": e.get("type")})
+        errors.append(
+            {
+                "field": field,
+                "value": value if plain else (repr(value) if isinstance(value, float) else None),
+                "message": f"{field} = {value!r}: {msg}" if not isinstance(value, (dict, list)) else f"{field}: {msg}",
+                "type": e.get("type"),
+            }
+        )
     first = errors[0] if errors else {"field": "body", "message": "invalid request"}
     return {"detail": {"field": first["field"], "message": first["message"], "errors": errors}}
 
@@ -60,8 +66,11 @@ def create_app(config: ServiceConfig, token: str | None = None, console_port: in
     if token is None:
         token, generated = load_token(config.data_dir)
         if generated:
-            print(f"umm serve: generated a new API token in {config.data_dir / 'token'}: {token}", file=sys.stderr,
-                  flush=True)
+            print(
+                f"umm serve: generated a new API token in {config.data_dir / 'token'}: {token}",
+                file=sys.stderr,
+                flush=True,
+            )
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
@@ -77,8 +86,11 @@ def create_app(config: ServiceConfig, token: str | None = None, console_port: in
             console.start()
             app.state.console_url = console.url
             if console.url != f"http://{config.host}:{console_port}/":
-                print(f"umm serve: console port {console_port} is busy; the console is at {console.url}",
-                      file=sys.stderr, flush=True)
+                print(
+                    f"umm serve: console port {console_port} is busy; the console is at {console.url}",
+                    file=sys.stderr,
+                    flush=True,
+                )
         gc.collect()  # what start-up built lives on: keep it out of later full collections (100 ms pauses)
         gc.freeze()
         service.start()
@@ -90,17 +102,23 @@ def create_app(config: ServiceConfig, token: str | None = None, console_port: in
             service.close()
             lab.close()
 
-    app = FastAPI(title="UMM Operator", version="0.1.0", lifespan=lifespan, default_response_class=SafeJSONResponse,
-                  description="The underactuated mobile manipulator, live: pick-and-place jobs, tuning, runs, "
-                              "model lab. State changes need `Authorization: Bearer <token>` (and `X-UMM-Lease` "
-                              "while a control lease is held).")
+    app = FastAPI(
+        title="UMM Operator",
+        version="0.1.0",
+        lifespan=lifespan,
+        default_response_class=SafeJSONResponse,
+        description="The underactuated mobile manipulator, live: pick-and-place jobs, tuning, runs, "
+        "model lab. State changes need `Authorization: Bearer <token>` (and `X-UMM-Lease` "
+        "while a control lease is held).",
+    )
     app.state.security = Security(token)
     app.state.config = config
     if config.cors_origins:
         from fastapi.middleware.cors import CORSMiddleware
 
-        app.add_middleware(CORSMiddleware, allow_origins=list(config.cors_origins), allow_methods=["*"],
-                           allow_headers=["*"])
+        app.add_middleware(
+            CORSMiddleware, allow_origins=list(config.cors_origins), allow_methods=["*"], allow_headers=["*"]
+        )
 
     @app.exception_handler(ServiceError)
     async def _service_error(request: Request, exc: ServiceError) -> JSONResponse:
@@ -124,7 +142,9 @@ def create_app(config: ServiceConfig, token: str | None = None, console_port: in
     async def front(request: Request) -> str:
         console = getattr(request.app.state, "console_url", None)
         link = f'<li><a href="{console}">3D console</a></li>' if console else ""
-        return (f"<!doctype html><title>UMM Operator</title><h1>UMM Operator</h1><ul>{link}"
-                f'<li><a href="/docs">API (OpenAPI)</a></li><li><a href="{API_PREFIX}/status">status</a></li></ul>')
+        return (
+            f"<!doctype html><title>UMM Operator</title><h1>UMM Operator</h1><ul>{link}"
+            f'<li><a href="/docs">API (OpenAPI)</a></li><li><a href="{API_PREFIX}/status">status</a></li></ul>'
+        )
 
     return app

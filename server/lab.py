@@ -68,8 +68,9 @@ class LabService:
         self._validator.stop(polite=True)
 
     # ----------------------------------------------------------------------------------------- datasets
-    def add_dataset(self, body: bytes | bytearray, name: str | None = None,
-                    meta: Mapping[str, object] | None = None) -> dict:
+    def add_dataset(
+        self, body: bytes | bytearray, name: str | None = None, meta: Mapping[str, object] | None = None
+    ) -> dict:
         """Check an uploaded CSV with the engine's reader and store it; LabError (nothing stored) if refused."""
         if len(body) > MAX_UPLOAD_BYTES:
             raise LabError(413, "body", f"the upload has {len(body)} bytes; at most {MAX_UPLOAD_BYTES} allowed")
@@ -92,8 +93,14 @@ class LabService:
             if "refused" in summary:
                 text = str(summary["message"]).replace(str(csv_tmp), label).replace("upload.meta.json", "query")
                 raise LabError(422, str(summary["refused"]), text)
-            record = {"id": ds_id, "name": name or f"{ds_id}.csv", "created_at": now_iso(),
-                      "sha256": hashlib.sha256(body).hexdigest(), "size_bytes": len(body), **summary}
+            record = {
+                "id": ds_id,
+                "name": name or f"{ds_id}.csv",
+                "created_at": now_iso(),
+                "sha256": hashlib.sha256(body).hexdigest(),
+                "size_bytes": len(body),
+                **summary,
+            }
             os.replace(csv_tmp, self._ds_dir / f"{ds_id}.csv")
             os.replace(staging / "upload.meta.json", self._ds_dir / f"{ds_id}.meta.json")
             atomic_write(self._ds_dir / f"{ds_id}.record.json", json.dumps(record, allow_nan=False).encode())
@@ -125,8 +132,11 @@ class LabService:
         record = self.dataset(dataset_id)
         busy = self._tasks.active_for(record["id"])
         if busy:
-            raise LabError(409, "dataset_id", f"dataset {dataset_id} is in use by task(s) {busy}; "
-                                              "wait for them or cancel them first")
+            raise LabError(
+                409,
+                "dataset_id",
+                f"dataset {dataset_id} is in use by task(s) {busy}; wait for them or cancel them first",
+            )
         with self._lock:
             self._datasets.pop(record["id"], None)
             (self._ds_dir / f"{record['id']}.record.json").unlink(missing_ok=True)
@@ -139,8 +149,12 @@ class LabService:
         """Queue a compare of the dataset against a model version (free run, or `horizon`-step prediction)."""
         record = self.dataset(dataset_id)
         if horizon is not None and not 1 <= horizon < record["n_samples"]:
-            raise LabError(422, "horizon", f"horizon = {horizon}: allowed 1 .. {record['n_samples'] - 1} samples "
-                                           "(the record's length), or null for a free run")
+            raise LabError(
+                422,
+                "horizon",
+                f"horizon = {horizon}: allowed 1 .. {record['n_samples'] - 1} samples "
+                "(the record's length), or null for a free run",
+            )
         vid, effects = self._model(model)
         args = {**self._job_args(record, vid, effects), "horizon": horizon}
         return self._submit("compare", record, {"model": vid, "horizon": horizon}, lab_jobs.run_compare, args)
@@ -167,12 +181,23 @@ class LabService:
         def finish(payload: object) -> bytes:
             assert isinstance(payload, dict)
             version = self._ledger.add_version(
-                vid, payload["effects"], payload["params"], payload["uncertainty"], {key: payload["after"]},
-                notes=f"service fit on dataset {record['id']} ({record['name']}): effects {', '.join(effects)}")
+                vid,
+                payload["effects"],
+                payload["params"],
+                payload["uncertainty"],
+                {key: payload["after"]},
+                notes=f"service fit on dataset {record['id']} ({record['name']}): effects {', '.join(effects)}",
+            )
             self._ledger.evaluate(vid, key, payload["before"])
-            doc = {"version": version.id, "parent": vid, "dataset": record["id"],
-                   **{k: payload[k] for k in ("effects", "params", "uncertainty", "nrmse_before", "nrmse_after",
-                                              "fit_percent")}}
+            doc = {
+                "version": version.id,
+                "parent": vid,
+                "dataset": record["id"],
+                **{
+                    k: payload[k]
+                    for k in ("effects", "params", "uncertainty", "nrmse_before", "nrmse_after", "fit_percent")
+                },
+            }
             return json_bytes(doc)
 
         return self._submit("fit", record, {"model": vid, "effects": list(effects)}, lab_jobs.run_fit, args, finish)
@@ -252,20 +277,39 @@ class LabService:
         try:
             version = self._ledger.get(model)
         except LedgerError:
-            raise LabError(422, "model", f"model = {model!r}: no such version; allowed: "
-                                         f"{', '.join(self._ledger.ids())} ('base' is the Table 1 model)") from None
+            raise LabError(
+                422,
+                "model",
+                f"model = {model!r}: no such version; allowed: "
+                f"{', '.join(self._ledger.ids())} ('base' is the Table 1 model)",
+            ) from None
         user = [e.name for e in version.effects if e.name not in CATALOG]
         if user:
-            raise LabError(422, "model", f"model {version.id} uses user effects {user}, which the service cannot "
-                                         "load (catalog effects only); use the CLI with --effects-module")
+            raise LabError(
+                422,
+                "model",
+                f"model {version.id} uses user effects {user}, which the service cannot "
+                "load (catalog effects only); use the CLI with --effects-module",
+            )
         return version.id, [[e.name, dict(e.params)] for e in version.effects]
 
     def _job_args(self, record: dict, vid: str, effects: list[list]) -> dict:
-        return {"path": str(self.dataset_file(record["id"])), "dataset_id": record["id"], "model": vid,
-                "effects": effects}
+        return {
+            "path": str(self.dataset_file(record["id"])),
+            "dataset_id": record["id"],
+            "model": vid,
+            "effects": effects,
+        }
 
-    def _submit(self, kind: str, record: dict, params: dict, func: Callable, args: dict,
-                finish: Callable[[object], bytes] | None = None) -> TaskRecord:
+    def _submit(
+        self,
+        kind: str,
+        record: dict,
+        params: dict,
+        func: Callable,
+        args: dict,
+        finish: Callable[[object], bytes] | None = None,
+    ) -> TaskRecord:
         try:
             return self._tasks.submit(kind, record["id"], params, func, args, finish)
         except QueueFull as exc:
@@ -280,7 +324,11 @@ def _check_effects(names: list[str], field: str, slider_mode: str) -> None:
         if name not in CATALOG:
             raise LabError(422, field, f"{field}: effect {name!r} is unknown; allowed: {', '.join(CATALOG)}")
         if not CATALOG[name].visible(slider_mode):
-            raise LabError(422, field, f"{field}: effect {name!r} cannot show in a {slider_mode} record (it needs "
-                                       f"slider_mode {' or '.join(CATALOG[name].visible_in)})")
+            raise LabError(
+                422,
+                field,
+                f"{field}: effect {name!r} cannot show in a {slider_mode} record (it needs "
+                f"slider_mode {' or '.join(CATALOG[name].visible_in)})",
+            )
     if len(set(names)) != len(names):
         raise LabError(422, field, f"{field}: {names} names an effect twice; give each once")

@@ -24,8 +24,12 @@ from umm_engine.lab.catalog import CATALOG
 _CSV_TYPES = ("text/csv", "text/plain", "application/csv", "application/octet-stream")
 #: A catalog effect's name (GET /effects describes them); unknown names get a 422 listing the allowed ones.
 EffectName = Literal[tuple(CATALOG)]  # type: ignore[valid-type]
-_VERSION = Field("base", min_length=1, max_length=64,
-                 description="model version to start from: 'base' (Table 1) or a ledger id such as 'v2'")
+_VERSION = Field(
+    "base",
+    min_length=1,
+    max_length=64,
+    description="model version to start from: 'base' (Table 1) or a ledger id such as 'v2'",
+)
 
 
 class GapOut(BaseModel):
@@ -60,21 +64,28 @@ class DatasetOut(BaseModel):
 class CompareIn(BaseModel):
     model_config = ConfigDict(extra="forbid")
     model: Text = _VERSION
-    horizon: int | None = Field(None, ge=1, le=1000, description="K-step-ahead prediction, samples (its cost grows "
-                                "with K x the record's length); null: free run from the initial state")
+    horizon: int | None = Field(
+        None,
+        ge=1,
+        le=1000,
+        description="K-step-ahead prediction, samples (its cost grows "
+        "with K x the record's length); null: free run from the initial state",
+    )
 
 
 class DiagnoseIn(BaseModel):
     model_config = ConfigDict(extra="forbid")
     model: Text = _VERSION
     candidates: list[EffectName] | None = Field(
-        None, min_length=1, max_length=32, description="catalog effects to try (GET /effects); null: all")
+        None, min_length=1, max_length=32, description="catalog effects to try (GET /effects); null: all"
+    )
 
 
 class FitIn(BaseModel):
     model_config = ConfigDict(extra="forbid")
     effects: list[EffectName] = Field(
-        min_length=1, max_length=32, description="catalog effects to fit on top of the model (GET /effects)")
+        min_length=1, max_length=32, description="catalog effects to fit on top of the model (GET /effects)"
+    )
     model: Text = _VERSION
 
 
@@ -97,9 +108,11 @@ class TaskOut(BaseModel):
 
 class TaskDetailOut(TaskOut):
     result: dict[str, Any] | None = Field(
-        None, description="compare: the report (as `umm compare --json`) plus `series` (measured, model, residual "
-                          "per channel, <= 2000 points); diagnose: as `umm diagnose --json`; fit: as `umm fit --json` "
-                          "with the new ledger version")
+        None,
+        description="compare: the report (as `umm compare --json`) plus `series` (measured, model, residual "
+        "per channel, <= 2000 points); diagnose: as `umm diagnose --json`; fit: as `umm fit --json` "
+        "with the new ledger version",
+    )
 
 
 class TaskAccepted(BaseModel):
@@ -114,9 +127,11 @@ class LedgerOut(BaseModel):
 
     versions: list[dict[str, Any]] = Field(
         description="id, parent, created, base_model, effects [{name, params, uncertainty}], notes, evaluations "
-                    "[{dataset_id, sha256, nrmse, fit_percent {channel: %}, channel_nrmse, metrics, created}]")
+        "[{dataset_id, sha256, nrmse, fit_percent {channel: %}, channel_nrmse, metrics, created}]"
+    )
     history: list[dict[str, Any]] = Field(
-        description="with ?dataset: per version evaluated on it, {version, parent, effects, nrmse, fit_percent}")
+        description="with ?dataset: per version evaluated on it, {version, parent, effects, nrmse, fit_percent}"
+    )
 
 
 class EffectOut(BaseModel):
@@ -150,32 +165,57 @@ def make_lab_router() -> APIRouter:
     router = APIRouter(tags=["model lab"], responses=_ERRORS)
     write = [Depends(require_write)]
 
-    @router.post("/datasets", status_code=201, response_model=DatasetOut, dependencies=write,
-                 responses={413: {"model": ErrorOut}, 415: {"model": ErrorOut}},
-                 openapi_extra={"requestBody": {"required": True, "description": "the measurement CSV (header row, "
-                                "SI units; see the README's model lab section)",
-                                "content": {"text/csv": {"schema": {"type": "string"}}}}})
+    @router.post(
+        "/datasets",
+        status_code=201,
+        response_model=DatasetOut,
+        dependencies=write,
+        responses={413: {"model": ErrorOut}, 415: {"model": ErrorOut}},
+        openapi_extra={
+            "requestBody": {
+                "required": True,
+                "description": "the measurement CSV (header row, SI units; see the README's model lab section)",
+                "content": {"text/csv": {"schema": {"type": "string"}}},
+            }
+        },
+    )
     async def upload_dataset(
         request: Request,
         name: Annotated[str | None, Query(min_length=1, max_length=200, description="label")] = None,
-        slider_mode: Annotated[Literal["kinematic", "force"] | None,
-                               Query(description="kinematic (default): p_s imposed; force: f_s is the input")] = None,
-        load_mass_kg: Annotated[float | None, Query(ge=0, le=1000, allow_inf_nan=False,
-                                                    description="load on the slider, kg")] = None,
-        p_mx: Annotated[float | None, Query(ge=-10, le=10, allow_inf_nan=False,
-                                            description="in-plane position X, m")] = None,
-        p_my: Annotated[float | None, Query(ge=-10, le=10, allow_inf_nan=False,
-                                            description="in-plane position Y, m")] = None,
+        slider_mode: Annotated[
+            Literal["kinematic", "force"] | None,
+            Query(description="kinematic (default): p_s imposed; force: f_s is the input"),
+        ] = None,
+        load_mass_kg: Annotated[
+            float | None, Query(ge=0, le=1000, allow_inf_nan=False, description="load on the slider, kg")
+        ] = None,
+        p_mx: Annotated[
+            float | None, Query(ge=-10, le=10, allow_inf_nan=False, description="in-plane position X, m")
+        ] = None,
+        p_my: Annotated[
+            float | None, Query(ge=-10, le=10, allow_inf_nan=False, description="in-plane position Y, m")
+        ] = None,
         notes: Annotated[str | None, Query(max_length=2000, description="free text")] = None,
     ) -> DatasetOut:
         """Upload a measurement CSV (body, Content-Type text/csv); checked by the engine's reader, then stored."""
         ctype = request.headers.get("content-type", "text/csv").split(";")[0].strip().lower()
         if ctype not in _CSV_TYPES:
-            raise HTTPException(415, detail={"field": "Content-Type", "message": f"Content-Type {ctype!r}: send the "
-                                             f"CSV as the body with one of {', '.join(_CSV_TYPES)}"})
+            raise HTTPException(
+                415,
+                detail={
+                    "field": "Content-Type",
+                    "message": f"Content-Type {ctype!r}: send the CSV as the body with one of {', '.join(_CSV_TYPES)}",
+                },
+            )
         declared = request.headers.get("content-length", "")
-        too_big = HTTPException(413, detail={"field": "body", "message": f"the upload is larger than "
-                                             f"{MAX_UPLOAD_BYTES} bytes ({MAX_UPLOAD_BYTES // 2**20} MiB), the limit"})
+        too_big = HTTPException(
+            413,
+            detail={
+                "field": "body",
+                "message": f"the upload is larger than "
+                f"{MAX_UPLOAD_BYTES} bytes ({MAX_UPLOAD_BYTES // 2**20} MiB), the limit",
+            },
+        )
         if declared.isdigit() and int(declared) > MAX_UPLOAD_BYTES:
             raise too_big
         body = bytearray()
@@ -203,14 +243,18 @@ def make_lab_router() -> APIRouter:
         except LabError as exc:
             raise _http(exc) from None
 
-    @router.get("/datasets/{dataset_id}/data.csv", response_class=FileResponse,
-                responses={200: {"content": {"text/csv": {"schema": {"type": "string"}}}}})
+    @router.get(
+        "/datasets/{dataset_id}/data.csv",
+        response_class=FileResponse,
+        responses={200: {"content": {"text/csv": {"schema": {"type": "string"}}}}},
+    )
     def get_dataset_csv(request: Request, dataset_id: str) -> FileResponse:
         """The stored CSV, byte for byte as uploaded."""
         try:
             lab = _lab(request)
-            return FileResponse(lab.dataset_file(dataset_id), media_type="text/csv",
-                                filename=lab.dataset(dataset_id)["name"])
+            return FileResponse(
+                lab.dataset_file(dataset_id), media_type="text/csv", filename=lab.dataset(dataset_id)["name"]
+            )
         except LabError as exc:
             raise _http(exc) from None
 
@@ -223,8 +267,9 @@ def make_lab_router() -> APIRouter:
             raise _http(exc) from None
 
     @router.post("/datasets/{dataset_id}/compare", status_code=202, response_model=TaskAccepted, dependencies=write)
-    def compare(request: Request, response: Response, dataset_id: str,
-                body: Annotated[CompareIn | None, Body()] = None) -> TaskAccepted:
+    def compare(
+        request: Request, response: Response, dataset_id: str, body: Annotated[CompareIn | None, Body()] = None
+    ) -> TaskAccepted:
         """Replay the measured inputs through a model version: fit % per channel, residual analysis, series."""
         body = body or CompareIn()
         try:
@@ -233,8 +278,9 @@ def make_lab_router() -> APIRouter:
             raise _http(exc) from None
 
     @router.post("/datasets/{dataset_id}/diagnose", status_code=202, response_model=TaskAccepted, dependencies=write)
-    def diagnose(request: Request, response: Response, dataset_id: str,
-                 body: Annotated[DiagnoseIn | None, Body()] = None) -> TaskAccepted:
+    def diagnose(
+        request: Request, response: Response, dataset_id: str, body: Annotated[DiagnoseIn | None, Body()] = None
+    ) -> TaskAccepted:
         """Fit every candidate effect, rank them on held-out data and say which one is missing."""
         body = body or DiagnoseIn()
         try:
@@ -277,9 +323,13 @@ def make_lab_router() -> APIRouter:
             raise _http(exc) from None
 
     @router.get("/ledger", response_model=LedgerOut)
-    def ledger(request: Request, dataset: Annotated[str | None, Query(
-            max_length=64, description="dataset id: also give how the error on it fell, version by version")] = None,
-               ) -> LedgerOut:
+    def ledger(
+        request: Request,
+        dataset: Annotated[
+            str | None,
+            Query(max_length=64, description="dataset id: also give how the error on it fell, version by version"),
+        ] = None,
+    ) -> LedgerOut:
         """The model versions with their evaluations, in creation order (as `umm ledger --json`)."""
         try:
             return LedgerOut(**_lab(request).ledger(dataset))

@@ -37,11 +37,21 @@ def run_validate(args: dict, progress: Progress) -> dict:
     except ValueError as exc:
         field = next((k for k in META_FIELDS if str(exc).startswith(k)), "query")
         return {"refused": field, "message": str(exc) if field != "query" else f"the stated load or position: {exc}"}
-    return {"n_samples": meas.n, "duration_s": meas.duration, "Ts": meas.Ts, "t_start": float(meas.t[0]),
-            "slider_mode": meas.slider_mode, "load_mass_kg": meas.load_mass_kg, "p_mx": meas.p_mx,
-            "p_my": meas.p_my, "notes": meas.notes, "channels": list(meas.columns),
-            "output_channels": list(meas.output_channels), "input_channels": list(meas.input_channels),
-            "gaps": [{"first_sample": g0, "length": n, "column": c} for g0, n, c in meas.gaps]}
+    return {
+        "n_samples": meas.n,
+        "duration_s": meas.duration,
+        "Ts": meas.Ts,
+        "t_start": float(meas.t[0]),
+        "slider_mode": meas.slider_mode,
+        "load_mass_kg": meas.load_mass_kg,
+        "p_mx": meas.p_mx,
+        "p_my": meas.p_my,
+        "notes": meas.notes,
+        "channels": list(meas.columns),
+        "output_channels": list(meas.output_channels),
+        "input_channels": list(meas.input_channels),
+        "gaps": [{"first_sample": g0, "length": n, "column": c} for g0, n, c in meas.gaps],
+    }
 
 
 def _measurement_and_model(args: dict, progress: Progress):
@@ -83,8 +93,15 @@ def run_compare(args: dict, progress: Progress) -> bytes:
     progress(0.6, "residual analysis")
     report = measurement_report(meas, rep.outputs)
     progress(0.95, "writing the report")
-    return json_bytes({"dataset": args["dataset_id"], "model": args["model"], "horizon": args["horizon"],
-                   **report.as_dict(), "series": _series(meas, rep.outputs)})
+    return json_bytes(
+        {
+            "dataset": args["dataset_id"],
+            "model": args["model"],
+            "horizon": args["horizon"],
+            **report.as_dict(),
+            "series": _series(meas, rep.outputs),
+        }
+    )
 
 
 def run_diagnose(args: dict, progress: Progress) -> bytes:
@@ -130,6 +147,13 @@ def run_fit(args: dict, progress: Progress) -> dict:
     progress(0.9, "evaluating the fitted and the starting model")
     after = measurement_report(meas, replay(meas, result.model).outputs)
     before = measurement_report(meas, replay(meas, model).outputs)
-    return {"effects": [e.name for e in result.model.effects], "params": params, "uncertainty": unc,
-            "after": after.metrics(), "before": before.metrics(), "nrmse_before": before.mean_nrmse,
-            "nrmse_after": after.mean_nrmse, "fit_percent": after.fit_percent}
+    return {
+        "effects": [e.name for e in result.model.effects],
+        "params": params,
+        "uncertainty": unc,
+        "after": after.metrics(),
+        "before": before.metrics(),
+        "nrmse_before": before.mean_nrmse,
+        "nrmse_after": after.mean_nrmse,
+        "fit_percent": after.fit_percent,
+    }

@@ -104,12 +104,16 @@ class LoopStats:
         def pct(a: np.ndarray, q: float) -> float | None:
             return float(np.percentile(a, q)) if len(a) else None
 
-        return {"period_s": self.period, "ticks": self.ticks, "deadline_misses": self.misses,
-                "skipped_ticks": self.skipped,
-                "miss_ratio": self.misses / self.ticks if self.ticks else 0.0,
-                "step_us": {"p50": pct(step, 50), "p99": pct(step, 99), "max": float(self.max_step * 1e6)},
-                "wake_late_us": {"p50": pct(late, 50), "p99": pct(late, 99), "max": pct(late, 100)},
-                "window_ticks": n}
+        return {
+            "period_s": self.period,
+            "ticks": self.ticks,
+            "deadline_misses": self.misses,
+            "skipped_ticks": self.skipped,
+            "miss_ratio": self.misses / self.ticks if self.ticks else 0.0,
+            "step_us": {"p50": pct(step, 50), "p99": pct(step, 99), "max": float(self.max_step * 1e6)},
+            "wake_late_us": {"p50": pct(late, 50), "p99": pct(late, 99), "max": pct(late, 100)},
+            "window_ticks": n,
+        }
 
 
 # Commands into the loop. `lease_id` is the control lease the request came with: the loop checks it again when
@@ -175,8 +179,15 @@ def _no_lease_check(lease_id: str | None) -> str | None:
 class EngineLoop:
     """Runs `supervisor` on `rig` every Ts in its own thread; `submit()` commands from any thread."""
 
-    def __init__(self, rig, supervisor: Supervisor, controller_info: dict, Ts: float = 0.01,
-                 ring: SampleRing | None = None, realtime: bool = True) -> None:
+    def __init__(
+        self,
+        rig,
+        supervisor: Supervisor,
+        controller_info: dict,
+        Ts: float = 0.01,
+        ring: SampleRing | None = None,
+        realtime: bool = True,
+    ) -> None:
         self.rig = rig
         self.sup = supervisor
         self.Ts = Ts
@@ -312,11 +323,16 @@ class EngineLoop:
         why = f"{type(exc).__name__}: {exc}"
         self.failures += 1
         self.last_failure = f"t = {t:.2f} s: {why}"
-        self.raise_alarm(f"loop failure at t = {t:.2f} s ({why}); jobs cancelled, the rig holds; acknowledge "
-                         "(POST /api/v1/alarm/ack) to run jobs again")
+        self.raise_alarm(
+            f"loop failure at t = {t:.2f} s ({why}); jobs cancelled, the rig holds; acknowledge "
+            "(POST /api/v1/alarm/ack) to run jobs again"
+        )
         self._drop_queue(self.alarm)
-        for action in (lambda: self.sup.cancel(t, f"loop failure: {why}") if self.sup.busy else None,
-                       lambda: self.sup.hold(t), lambda: self._handle(self.sup.pop_events())):
+        for action in (
+            lambda: self.sup.cancel(t, f"loop failure: {why}") if self.sup.busy else None,
+            lambda: self.sup.hold(t),
+            lambda: self._handle(self.sup.pop_events()),
+        ):
             try:
                 action()
             except Exception:  # keep going: the hold below does not need the supervisor
@@ -400,8 +416,13 @@ class EngineLoop:
         t = self.k * self.Ts
         self._stepped = False
         self._apply_commands(t)
-        if (not self.sup.busy and self.current_job is None and not self.sup.moving and not self._rig_lost
-                and self.unacknowledged is None):
+        if (
+            not self.sup.busy
+            and self.current_job is None
+            and not self.sup.moving
+            and not self._rig_lost
+            and self.unacknowledged is None
+        ):
             self._start_next(t)
         meas = self.rig.measure()
         if self._paced:
@@ -467,8 +488,7 @@ class EngineLoop:
             return
         self.sup.start_job(job_id, moves, t)
         self.current_job = job_id
-        self.outbox.put(("job_started", self.ring.seq, {"job_id": job_id, "t": t,
-                                                        "controller": dict(self.controller)}))
+        self.outbox.put(("job_started", self.ring.seq, {"job_id": job_id, "t": t, "controller": dict(self.controller)}))
         self._handle(self.sup.pop_events())
 
     def _handle(self, events: list[Event]) -> None:

@@ -87,8 +87,9 @@ class Recorder:
         if kind == "job_started":
             self._begin(payload["job_id"], seq, payload["t"], payload["controller"])
         elif kind == "job_dropped":
-            self.store.update_job(payload["job_id"], status="cancelled", finished_at=time.time(),
-                                  error=payload["reason"])
+            self.store.update_job(
+                payload["job_id"], status="cancelled", finished_at=time.time(), error=payload["reason"]
+            )
         elif kind in ("move_started", "move_arrived", "move_done"):
             ev = payload["event"]
             if kind == "move_started" and self.active is not None:
@@ -99,8 +100,9 @@ class Recorder:
         elif kind in _TERMINAL:
             ev = payload["event"]
             status = _TERMINAL[kind]
-            self.store.update_job(ev.job_id, status=status, finished_at=time.time(),
-                                  reports=payload["reports"] or [], error=ev.reason)
+            self.store.update_job(
+                ev.job_id, status=status, finished_at=time.time(), reports=payload["reports"] or [], error=ev.reason
+            )
             if self.active is not None and self.active.job_id == ev.job_id:
                 self._flush(stop=seq)
                 self._close(status, payload["reports"], seq)

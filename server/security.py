@@ -57,8 +57,13 @@ class Lease:
     expires_at: float  #: unix time, s
 
     def as_dict(self) -> dict[str, object]:
-        return {"lease_id": self.lease_id, "holder": self.holder, "acquired_at": self.acquired_at,
-                "expires_at": self.expires_at, "remaining_s": max(0.0, self.expires_at - time.time())}
+        return {
+            "lease_id": self.lease_id,
+            "holder": self.holder,
+            "acquired_at": self.acquired_at,
+            "expires_at": self.expires_at,
+            "remaining_s": max(0.0, self.expires_at - time.time()),
+        }
 
 
 class Security:
@@ -82,10 +87,15 @@ class Security:
 
     def require_token(self, request: HTTPConnection) -> None:
         if not self.token_ok(request):
-            raise HTTPException(401, detail={"field": "Authorization", "message":
-                                             "state changes need the header 'Authorization: Bearer <token>' "
-                                             "(UMM_TOKEN, or the token file in the data dir)"},
-                                headers={"WWW-Authenticate": "Bearer"})
+            raise HTTPException(
+                401,
+                detail={
+                    "field": "Authorization",
+                    "message": "state changes need the header 'Authorization: Bearer <token>' "
+                    "(UMM_TOKEN, or the token file in the data dir)",
+                },
+                headers={"WWW-Authenticate": "Bearer"},
+            )
 
     # ----------------------------------------------------------------------------------- lease
     def current(self) -> Lease | None:
@@ -110,11 +120,17 @@ class Security:
         return f"{LEASE_REFUSAL} {lease.holder!r} now (taken after this request was accepted)"
 
     def _busy(self, lease: Lease) -> HTTPException:
-        return HTTPException(409, detail={"field": LEASE_HEADER, "holder": lease.holder,
-                                          "expires_at": lease.expires_at,
-                                          "message": f"the control lease is held by {lease.holder!r} until "
-                                                     f"{time.strftime('%H:%M:%S', time.localtime(lease.expires_at))}"
-                                                     f"; send its lease id in {LEASE_HEADER} or wait"})
+        return HTTPException(
+            409,
+            detail={
+                "field": LEASE_HEADER,
+                "holder": lease.holder,
+                "expires_at": lease.expires_at,
+                "message": f"the control lease is held by {lease.holder!r} until "
+                f"{time.strftime('%H:%M:%S', time.localtime(lease.expires_at))}"
+                f"; send its lease id in {LEASE_HEADER} or wait",
+            },
+        )
 
     def acquire(self, holder: str, ttl_s: float) -> Lease:
         with self._lock:
@@ -128,8 +144,9 @@ class Security:
     def _own(self, lease_id: str) -> Lease:
         lease = self._live()
         if lease is None:
-            raise HTTPException(404, detail={"field": "lease_id", "message": f"lease {lease_id!r} is not held "
-                                             "(released or expired)"})
+            raise HTTPException(
+                404, detail={"field": "lease_id", "message": f"lease {lease_id!r} is not held (released or expired)"}
+            )
         if not hmac.compare_digest(lease.lease_id.encode(), lease_id.encode()):
             raise self._busy(lease)
         return lease
@@ -159,8 +176,13 @@ class Security:
         """`require_write` for in-process callers (the console): 401 unless the token matches, then 409 if a
         lease is held under another id (no lease held: the token suffices)."""
         if not self.token_matches(token):
-            raise HTTPException(401, detail={"field": "token", "message": "state changes need the service token "
-                                             "(UMM_TOKEN, or the token file in the data dir)"})
+            raise HTTPException(
+                401,
+                detail={
+                    "field": "token",
+                    "message": "state changes need the service token (UMM_TOKEN, or the token file in the data dir)",
+                },
+            )
         with self._lock:
             lease = self._live()
             if lease is not None and not hmac.compare_digest((lease_id or "").encode(), lease.lease_id.encode()):

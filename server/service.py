@@ -104,8 +104,9 @@ class Service:
         self._pending = threading.BoundedSemaphore(MAX_PENDING_DESIGNS)  # changes waiting or designing
         schedule = self._schedule(config.controller, get_preset(config.controller, config.preset), None)
         if not schedule.stable:
-            raise ServiceError(422, "controller", f"{config.controller}/{config.preset} is not stable across "
-                               "the travel")
+            raise ServiceError(
+                422, "controller", f"{config.controller}/{config.preset} is not stable across the travel"
+            )
         self.schedule = schedule
         x0 = schedule.law_at(HOME_P_S)["x_r"]
         if config.backend == "zenoh":
@@ -113,12 +114,20 @@ class Service:
             from hardware_bridge.zenoh_config import ZenohConfigError
 
             try:
-                self.rig = ZenohRig(self.model, ZenohRigConfig(config.robot, config.connect, config.listen,
-                                                               read_only=config.read_only,
-                                                               zenoh_config=config.zenoh_config,
-                                                               zenoh_config_source=config.zenoh_config_source,
-                                                               default_endpoint=config.zenoh_default_endpoint),
-                                    Ts=config.Ts, policy=schedule.policy.value)
+                self.rig = ZenohRig(
+                    self.model,
+                    ZenohRigConfig(
+                        config.robot,
+                        config.connect,
+                        config.listen,
+                        read_only=config.read_only,
+                        zenoh_config=config.zenoh_config,
+                        zenoh_config_source=config.zenoh_config_source,
+                        default_endpoint=config.zenoh_default_endpoint,
+                    ),
+                    Ts=config.Ts,
+                    policy=schedule.policy.value,
+                )
             except ZenohConfigError as exc:
                 raise ServiceError(422, "zenoh_config", str(exc)) from None
             except ValueError as exc:
@@ -130,8 +139,12 @@ class Service:
             z = self.rig.bridge_status()["zenoh"]
             for note in z["ignored_flags"]:
                 print(f"umm serve: warning: ignored {note}", file=sys.stderr, flush=True)
-            print(f"umm serve: Zenoh {z['mode']} {z['zid']}, config {z['config_file'] or 'built in'}, listening on "
-                  f"{z['listening']}, connecting to {z['connect']}", file=sys.stderr, flush=True)
+            print(
+                f"umm serve: Zenoh {z['mode']} {z['zid']}, config {z['config_file'] or 'built in'}, listening on "
+                f"{z['listening']}, connecting to {z['connect']}",
+                file=sys.stderr,
+                flush=True,
+            )
         else:
             self.rig = SimRig(self.model, x0, noise_scale=config.noise_scale)
         self.supervisor = Supervisor(schedule, self.model, HOME_P_S)
@@ -144,8 +157,9 @@ class Service:
         self.recorder.start()
         self.loop.start()
         s = self.schedule
-        threading.Thread(target=self._warm_designer, args=(s.name, s.preset, s.policy.value), daemon=True,
-                         name="umm-design-warmup").start()
+        threading.Thread(
+            target=self._warm_designer, args=(s.name, s.preset, s.policy.value), daemon=True, name="umm-design-warmup"
+        ).start()
 
     def _warm_designer(self, name: str, preset, policy: str) -> None:
         try:
@@ -183,30 +197,52 @@ class Service:
             raise ServiceError(503, "tuning", f"{exc}; the running controller is unchanged") from None
 
     def _info(self, s: GainSchedule) -> dict[str, object]:
-        return _clean({"name": s.name, "preset": s.preset.name, "policy": s.policy.value,
-                       "max_spectral_radius": s.max_spectral_radius, "stable": s.stable,
-                       "grid_points": len(s.p), "source": s.preset.source,
-                       "bounds": {"u_min": s.u_min[0].tolist(), "u_max": s.u_max[0].tolist()}})
+        return _clean(
+            {
+                "name": s.name,
+                "preset": s.preset.name,
+                "policy": s.policy.value,
+                "max_spectral_radius": s.max_spectral_radius,
+                "stable": s.stable,
+                "grid_points": len(s.p),
+                "source": s.preset.source,
+                "bounds": {"u_min": s.u_min[0].tolist(), "u_max": s.u_max[0].tolist()},
+            }
+        )
 
     def controller(self) -> dict[str, object]:
         return {**self._info(self.schedule), "tunable": list(accepted_fields(self.schedule.preset))}
 
     def _judge(self, s: GainSchedule) -> dict[str, object]:
-        report = {"stable": s.stable, "max_spectral_radius": s.max_spectral_radius,
-                  "spectral_radius": _clean(s.rho.tolist()), "p_sr": s.p.tolist()}
+        report = {
+            "stable": s.stable,
+            "max_spectral_radius": s.max_spectral_radius,
+            "spectral_radius": _clean(s.rho.tolist()),
+            "p_sr": s.p.tolist(),
+        }
         move = SupervisorSettings()
-        short = headroom_shortfalls(s, self.params.m_s, self.params.slider_drag, Move(0.0).max_speed,
-                                    move.max_accel)
+        short = headroom_shortfalls(s, self.params.m_s, self.params.slider_drag, Move(0.0).max_speed, move.max_accel)
         if short:
-            raise ServiceError(409, "u_max", "refused: the input bounds cannot hold the rig over the travel: "
-                               + "; ".join(str(x["message"]) for x in short) + "; the running controller is "
-                               "unchanged", saturation=short)
+            raise ServiceError(
+                409,
+                "u_max",
+                "refused: the input bounds cannot hold the rig over the travel: "
+                + "; ".join(str(x["message"]) for x in short)
+                + "; the running controller is "
+                "unchanged",
+                saturation=short,
+            )
         if not s.stable:
             bad = s.unstable_points()
-            raise ServiceError(409, "tuning", f"refused: the closed loop is unstable at {len(bad)} of {len(s.p)} "
-                               f"slider positions (max spectral radius {s.max_spectral_radius:.6f} >= 1); the "
-                               "running controller is unchanged", unstable=_clean(bad),
-                               max_spectral_radius=s.max_spectral_radius)
+            raise ServiceError(
+                409,
+                "tuning",
+                f"refused: the closed loop is unstable at {len(bad)} of {len(s.p)} "
+                f"slider positions (max spectral radius {s.max_spectral_radius:.6f} >= 1); the "
+                "running controller is unchanged",
+                unstable=_clean(bad),
+                max_spectral_radius=s.max_spectral_radius,
+            )
         return report
 
     def _in_loop(self, cmd, what: str, field: str = "loop"):
@@ -230,8 +266,11 @@ class Service:
     def _designing(self) -> Iterator[None]:
         """A slot for one controller change (design + check + apply), else 429: design work is bounded."""
         if not self._pending.acquire(blocking=False):
-            raise ServiceError(429, "body", f"{MAX_PENDING_DESIGNS} controller changes are being designed "
-                               "already; retry when they are done")
+            raise ServiceError(
+                429,
+                "body",
+                f"{MAX_PENDING_DESIGNS} controller changes are being designed already; retry when they are done",
+            )
         try:
             yield
         finally:
@@ -240,12 +279,17 @@ class Service:
     def _commanding(self, field: str) -> None:
         """Refuse a command on a read-only watcher (409): the robot is driven by another engine."""
         if self.config.read_only:
-            raise ServiceError(409, field, f"this engine only watches robot {self.config.robot!r} (umm serve "
-                               "--read-only): jobs, stops, controller changes and disturbances go to the engine "
-                               "that drives it")
+            raise ServiceError(
+                409,
+                field,
+                f"this engine only watches robot {self.config.robot!r} (umm serve "
+                "--read-only): jobs, stops, controller changes and disturbances go to the engine "
+                "that drives it",
+            )
 
-    def set_controller(self, name: str, preset: str, policy: str | None,
-                       lease_id: str | None = None) -> dict[str, object]:
+    def set_controller(
+        self, name: str, preset: str, policy: str | None, lease_id: str | None = None
+    ) -> dict[str, object]:
         self._commanding("name")
         try:
             pre = get_preset(name, preset)
@@ -259,16 +303,21 @@ class Service:
 
     def tuning(self) -> dict[str, object]:
         s = self.schedule
-        return {"controller": s.name, "preset": s.preset.name, "values": tuning_of(s.preset),
-                "fields": list(accepted_fields(s.preset)), "max_spectral_radius": s.max_spectral_radius}
+        return {
+            "controller": s.name,
+            "preset": s.preset.name,
+            "values": tuning_of(s.preset),
+            "fields": list(accepted_fields(s.preset)),
+            "max_spectral_radius": s.max_spectral_radius,
+        }
 
-    def tune(self, changes: dict[str, object], dry_run: bool = False,
-             lease_id: str | None = None) -> dict[str, object]:
+    def tune(self, changes: dict[str, object], dry_run: bool = False, lease_id: str | None = None) -> dict[str, object]:
         """Check a change over the whole travel; apply it (bumplessly) unless dry_run or refused."""
         self._commanding("body")
         if not changes:
-            raise ServiceError(422, "body", "no field to change; tunable: "
-                               f"{list(accepted_fields(self.schedule.preset))}")
+            raise ServiceError(
+                422, "body", f"no field to change; tunable: {list(accepted_fields(self.schedule.preset))}"
+            )
         with self._designing(), self._lock:
             current = self.schedule
             try:
@@ -287,8 +336,13 @@ class Service:
         self._commanding("moves")
         alarm = self.loop.blocking_alarm
         if alarm is not None:
-            raise ServiceError(409, "moves", f"the rig is alarmed ({alarm}): no job is accepted until the cause "
-                               "is gone and the alarm acknowledged (POST /api/v1/alarm/ack)", alarm=alarm)
+            raise ServiceError(
+                409,
+                "moves",
+                f"the rig is alarmed ({alarm}): no job is accepted until the cause "
+                "is gone and the alarm acknowledged (POST /api/v1/alarm/ack)",
+                alarm=alarm,
+            )
         parsed = []
         for i, m in enumerate(moves):
             mv = Move(float(m["target_ps"]), float(m["dwell_s"]), float(m["max_speed"]))
@@ -324,8 +378,7 @@ class Service:
         else:
             self.loop.submit(CancelJob(jid))
             deadline = time.monotonic() + 2.0
-            while time.monotonic() < deadline and self.store.job(jid)["status"] not in ("cancelled", "done",
-                                                                                          "failed"):
+            while time.monotonic() < deadline and self.store.job(jid)["status"] not in ("cancelled", "done", "failed"):
                 time.sleep(0.02)
         return self.job(jid)
 
@@ -385,21 +438,36 @@ class Service:
 
     def status(self) -> dict[str, object]:
         view = self.loop.job_view  # one immutable snapshot the loop publishes (never the live job)
-        job = None if view is None else {"id": view.job_id, "move_index": view.move_index, "moves": view.moves,
-                                         "phase": view.phase}
-        return _clean({
-            "backend": self.rig.name, "read_only": self.config.read_only, "controller": self.loop.controller,
-            "job": job,
-            "queued_jobs": self.loop.queued_ids(), "t": self.loop.t,
-            "loop": {"running": self.loop.running, "scheduling": self.loop.scheduling,
-                     "failures": self.loop.failures, "last_failure": self.loop.last_failure,
-                     **self.loop.stats.summary()},
-            "alarm": self.loop.alarm, "alarm_unacknowledged": self.loop.unacknowledged,
-            "recorder_errors": self.recorder.errors,
-            "lease": None, "console_url": None, "uptime_s": time.time() - self.started_at,
-            "bridge": self.rig.bridge_status() if hasattr(self.rig, "bridge_status") else None,
-            "recovered_after_restart": self.recovered,
-        })
+        job = (
+            None
+            if view is None
+            else {"id": view.job_id, "move_index": view.move_index, "moves": view.moves, "phase": view.phase}
+        )
+        return _clean(
+            {
+                "backend": self.rig.name,
+                "read_only": self.config.read_only,
+                "controller": self.loop.controller,
+                "job": job,
+                "queued_jobs": self.loop.queued_ids(),
+                "t": self.loop.t,
+                "loop": {
+                    "running": self.loop.running,
+                    "scheduling": self.loop.scheduling,
+                    "failures": self.loop.failures,
+                    "last_failure": self.loop.last_failure,
+                    **self.loop.stats.summary(),
+                },
+                "alarm": self.loop.alarm,
+                "alarm_unacknowledged": self.loop.unacknowledged,
+                "recorder_errors": self.recorder.errors,
+                "lease": None,
+                "console_url": None,
+                "uptime_s": time.time() - self.started_at,
+                "bridge": self.rig.bridge_status() if hasattr(self.rig, "bridge_status") else None,
+                "recovered_after_restart": self.recovered,
+            }
+        )
 
     def run(self, rid: str) -> dict:
         r = self.store.run(rid)

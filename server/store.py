@@ -65,13 +65,17 @@ class Store:
         """After a restart: running or queued jobs -> failed, recording runs -> interrupted (samples counted)."""
         now = time.time()
         with self._db() as con:
-            jobs = con.execute("UPDATE jobs SET status='failed', finished_at=?, error='interrupted by a server "
-                               "restart' WHERE status IN ('queued', 'running')", (now,)).rowcount
+            jobs = con.execute(
+                "UPDATE jobs SET status='failed', finished_at=?, error='interrupted by a server "
+                "restart' WHERE status IN ('queued', 'running')",
+                (now,),
+            ).rowcount
             rows = con.execute("SELECT id FROM runs WHERE status='recording'").fetchall()
             for r in rows:
                 n = self._count_rows(self.run_path(r["id"]))
-                con.execute("UPDATE runs SET status='interrupted', finished_at=?, samples=? WHERE id=?",
-                            (now, n, r["id"]))
+                con.execute(
+                    "UPDATE runs SET status='interrupted', finished_at=?, samples=? WHERE id=?", (now, n, r["id"])
+                )
         return {"jobs": jobs, "runs": len(rows)}
 
     def _count_rows(self, path: Path) -> int:
@@ -90,9 +94,11 @@ class Store:
         with self._lock, self._db() as con:
             seq = self._next_seq(con, "jobs")
             jid = f"job-{seq:05d}"
-            con.execute("INSERT INTO jobs (id, seq, status, name, moves, reports, created_at, controller) "
-                        "VALUES (?, ?, 'queued', ?, ?, '[]', ?, ?)",
-                        (jid, seq, name, json.dumps(moves), time.time(), json.dumps(controller)))
+            con.execute(
+                "INSERT INTO jobs (id, seq, status, name, moves, reports, created_at, controller) "
+                "VALUES (?, ?, 'queued', ?, ?, '[]', ?, ?)",
+                (jid, seq, name, json.dumps(moves), time.time(), json.dumps(controller)),
+            )
         return self.job(jid)
 
     def update_job(self, jid: str, **fields: object) -> None:
@@ -126,16 +132,19 @@ class Store:
                 f.write(",".join(SIGNALS) + "\n")
                 f.flush()
                 os.fsync(f.fileno())
-            con.execute("INSERT INTO runs (id, seq, job_id, status, created_at, controller, moves, samples, bounds) "
-                        "VALUES (?, ?, ?, 'recording', ?, ?, ?, 0, ?)",
-                        (rid, seq, job_id, time.time(), json.dumps(controller), json.dumps(moves),
-                         json.dumps(bounds)))
+            con.execute(
+                "INSERT INTO runs (id, seq, job_id, status, created_at, controller, moves, samples, bounds) "
+                "VALUES (?, ?, ?, 'recording', ?, ?, ?, 0, ?)",
+                (rid, seq, job_id, time.time(), json.dumps(controller), json.dumps(moves), json.dumps(bounds)),
+            )
         return rid
 
     def finish_run(self, rid: str, status: str, samples: int, metrics: dict | None) -> None:
         with self._db() as con:
-            con.execute("UPDATE runs SET status=?, finished_at=?, samples=?, metrics=? WHERE id=?",
-                        (status, time.time(), samples, json.dumps(metrics), rid))
+            con.execute(
+                "UPDATE runs SET status=?, finished_at=?, samples=?, metrics=? WHERE id=?",
+                (status, time.time(), samples, json.dumps(metrics), rid),
+            )
 
     def run(self, rid: str) -> dict | None:
         with self._db() as con:

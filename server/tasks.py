@@ -167,8 +167,9 @@ class WorkerProcess:
         if self._proc is not None and self._proc.is_alive():
             return
         self._inbox, self._outbox = self._ctx.Queue(), self._ctx.Queue()  # fresh: a killed child may break old ones
-        self._proc = self._ctx.Process(target=_child_main, name=self._name, daemon=True,
-                                       args=(self._inbox, self._outbox, os.getpid(), self._nice))
+        self._proc = self._ctx.Process(
+            target=_child_main, name=self._name, daemon=True, args=(self._inbox, self._outbox, os.getpid(), self._nice)
+        )
         self._proc.start()
 
     def send(self, task_id: str, func: Job, args: dict) -> None:
@@ -278,15 +279,18 @@ class TaskRunner:
             return [t.id for t in self._tasks.values() if t.dataset_id == dataset_id and t.status in ACTIVE]
 
     # ------------------------------------------------------------------------------------- writes
-    def submit(self, kind: str, dataset_id: str, params: dict, func: Job, args: dict,
-               finish: Finish | None = None) -> TaskRecord:
+    def submit(
+        self, kind: str, dataset_id: str, params: dict, func: Job, args: dict, finish: Finish | None = None
+    ) -> TaskRecord:
         """Queue a job; QueueFull when `max_queued` tasks are already waiting."""
         with self._lock:
             if self._stopping:
                 raise QueueFull("the lab is shutting down")
             if len(self._queue) >= self._max_queued:
-                raise QueueFull(f"{len(self._queue)} lab tasks are already waiting (at most {self._max_queued}); "
-                                "wait for one to finish or cancel one (DELETE /tasks/{id})")
+                raise QueueFull(
+                    f"{len(self._queue)} lab tasks are already waiting (at most {self._max_queued}); "
+                    "wait for one to finish or cancel one (DELETE /tasks/{id})"
+                )
             task = TaskRecord(f"t{uuid.uuid4().hex[:12]}", kind, dataset_id, params)
             self._tasks[task.id] = task
             self._persist(task)
@@ -385,8 +389,9 @@ class TaskRunner:
                 stop = task.status != "running" or self._stopping  # cancelled, or shutting down
                 died = msg is None and not stop and not self._worker.alive
                 if died:
-                    self._finish(task, "failed", error=f"the lab worker process died (exit code "
-                                                       f"{self._worker.exitcode})")
+                    self._finish(
+                        task, "failed", error=f"the lab worker process died (exit code {self._worker.exitcode})"
+                    )
                 if msg is not None and not stop and msg[1] == task_id:
                     if msg[0] == "progress":
                         if msg[2] is not None:

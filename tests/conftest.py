@@ -18,8 +18,15 @@ def pytest_configure(config: pytest.Config) -> None:
     if hasattr(config, "workerinput") or not getattr(config.option, "numprocesses", None):
         return
     t0 = time.monotonic()
-    parts = [subprocess.Popen([sys.executable, str(HERE / "warm_numba.py"), part], cwd=HERE.parent,
-                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT) for part in ("sim", "lab")]
+    parts = [
+        subprocess.Popen(
+            [sys.executable, str(HERE / "warm_numba.py"), part],
+            cwd=HERE.parent,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+        )
+        for part in ("sim", "lab")
+    ]
     for part in parts:
         out, _ = part.communicate(timeout=900)
         if part.returncode != 0:  # not fatal: the tests compile what they use, and say what is broken

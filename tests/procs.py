@@ -91,9 +91,23 @@ class LiveServer(_Process):
         log = self.log.open("ab")
         # no 3D console unless the test asks for one (building its scene costs each server ~1 s of CPU)
         console = () if "--console-port" in self.extra else ("--console-port", "0")
-        self.proc = subprocess.Popen([*umm_cmd(), "serve", "--host", "127.0.0.1", "--port", str(self.port),
-                                      "--data-dir", str(self.data_dir), *console, *self.extra],
-                                     stdout=log, stderr=subprocess.STDOUT, env=env)
+        self.proc = subprocess.Popen(
+            [
+                *umm_cmd(),
+                "serve",
+                "--host",
+                "127.0.0.1",
+                "--port",
+                str(self.port),
+                "--data-dir",
+                str(self.data_dir),
+                *console,
+                *self.extra,
+            ],
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            env=env,
+        )
         deadline = time.monotonic() + START_TIMEOUT_S
         while time.monotonic() < deadline:
             if self.proc.poll() is not None:
@@ -137,6 +151,9 @@ class BridgeProc(_Process):
     def start(self, *extra: str) -> BridgeProc:
         args = extra or self.extra
         with self.log.open("ab") as log:
-            self.proc = subprocess.Popen([*umm_cmd(), "bridge", "--robot", self.robot, "--listen", self.endpoint,
-                                          *args], stdout=log, stderr=subprocess.STDOUT)
+            self.proc = subprocess.Popen(
+                [*umm_cmd(), "bridge", "--robot", self.robot, "--listen", self.endpoint, *args],
+                stdout=log,
+                stderr=subprocess.STDOUT,
+            )
         return self

@@ -34,8 +34,14 @@ def warm_sim() -> None:
     sc = scenarios.build("paper-4.1")
     for name in ("open-loop", "mpc-pi"):
         for mode in ("force", "stepper"):
-            run_closed_loop(sc.plant_model(), sc.nominal_model(), make_controller(name, sc.nominal_model(), 0.0),
-                            sc.moves, sc.pulses, SimSettings(duration=0.2, slider=SliderDrive(mode=mode)))
+            run_closed_loop(
+                sc.plant_model(),
+                sc.nominal_model(),
+                make_controller(name, sc.nominal_model(), 0.0),
+                sc.moves,
+                sc.pulses,
+                SimSettings(duration=0.2, slider=SliderDrive(mode=mode)),
+            )
     ops = operating_points(model, "least-tilt")
     sched = build_schedule("mpc-pi", model, "ours", ops=ops)
     eq = equilibrium.solve(model, 0.0, sched.policy)

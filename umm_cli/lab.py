@@ -42,8 +42,10 @@ def _model(args: argparse.Namespace, meas, data: Path, customs: tuple = ()):
     known = {c.name for c in customs}
     missing = [e.name for e in version.effects if e.name not in CATALOG and e.name not in known]
     if missing:
-        raise ValueError(f"model {version.id} uses user effect(s) {missing}: give the file defining them with "
-                         f"--effects-module FILE.py" + (f" (loaded: {sorted(known)})" if known else ""))
+        raise ValueError(
+            f"model {version.id} uses user effect(s) {missing}: give the file defining them with "
+            f"--effects-module FILE.py" + (f" (loaded: {sorted(known)})" if known else "")
+        )
     effects = [ActiveEffect.of(e.name, dict(e.params), customs) for e in version.effects]
     return LabModel.for_measurement(meas, effects=effects), version.id
 
@@ -71,14 +73,15 @@ def _user_effects(args: argparse.Namespace) -> tuple:
             raise ValueError(f"--effects-module {path!r}: importing it failed: {type(exc).__name__}: {exc}") from None
         mine = [v for v in vars(module).values() if isinstance(v, CustomEffect)]
         if not mine:
-            raise ValueError(f"--effects-module {path!r}: defines no effect (decorate a function with "
-                             "@custom_effect at module level)")
+            raise ValueError(
+                f"--effects-module {path!r}: defines no effect (decorate a function with "
+                "@custom_effect at module level)"
+            )
         for eff in mine:
             seen = found.get(eff.name)
             if seen is not None and seen[0] is not eff:
                 where = f"both in {path!r}" if seen[1] == path else f"in {seen[1]!r} and in {path!r}"
-                raise ValueError(f"--effects-module: user effect {eff.name!r} is defined twice, {where}; "
-                                 "rename one")
+                raise ValueError(f"--effects-module: user effect {eff.name!r} is defined twice, {where}; rename one")
             found.setdefault(eff.name, (eff, path))
     return tuple(eff for eff, _ in found.values())
 
@@ -107,8 +110,14 @@ def cmd_compare(args: argparse.Namespace) -> int:
     if args.plot:
         from umm_cli.lab_plots import plot_compare
 
-        plot_compare(meas.t, {c: meas.columns[c] for c in meas.output_channels}, rep.outputs, report, args.plot,
-                     title=f"{Path(args.data).name}: model {vid}" + (f", {args.horizon}-step" if args.horizon else ""))
+        plot_compare(
+            meas.t,
+            {c: meas.columns[c] for c in meas.output_channels},
+            rep.outputs,
+            report,
+            args.plot,
+            title=f"{Path(args.data).name}: model {vid}" + (f", {args.horizon}-step" if args.horizon else ""),
+        )
     if args.json:
         print(json.dumps({"data": args.data, "model": vid, "horizon": args.horizon, **report.as_dict()}, indent=2))
     else:
@@ -134,14 +143,19 @@ def cmd_diagnose(args: argparse.Namespace) -> int:
     if args.plot:
         from umm_cli.lab_plots import plot_diagnosis
 
-        plot_diagnosis([c.as_dict() for c in result.candidates], args.plot,
-                       title=f"{Path(args.data).name}: what each effect explains (model {vid})",
-                       baseline_nrmse=result.baseline_nrmse)
+        plot_diagnosis(
+            [c.as_dict() for c in result.candidates],
+            args.plot,
+            title=f"{Path(args.data).name}: what each effect explains (model {vid})",
+            baseline_nrmse=result.baseline_nrmse,
+        )
     if args.json:
         print(json.dumps(doc, indent=2))
         return 0
-    print(f"{args.data}: model {vid}, baseline NRMSE {result.baseline_nrmse:.4f} "
-          f"(fit {', '.join(f'{c} {v:.2f} %' for c, v in result.baseline_fit_percent.items())})")
+    print(
+        f"{args.data}: model {vid}, baseline NRMSE {result.baseline_nrmse:.4f} "
+        f"(fit {', '.join(f'{c} {v:.2f} %' for c, v in result.baseline_fit_percent.items())})"
+    )
     for c in result.candidates:
         mark = "*" if c.significant else " "
         print(f" {mark} {c.effect:26s} held-out {c.improvement_percent:+7.2f} %  {c.params}")
@@ -171,13 +185,27 @@ def cmd_fit(args: argparse.Namespace) -> int:
     params = {e.name: dict(e.values) for e in result.model.effects}
     unc = {name: dict(result.uncertainty.get(name, {})) for name in params}
     report = measurement_report(meas, replay(meas, result.model).outputs)
-    version = ledger.add_version(vid, [e.name for e in result.model.effects], params, unc,
-                                 {data: report}, notes=f"umm fit --effect {' --effect '.join(args.effect)}")
+    version = ledger.add_version(
+        vid,
+        [e.name for e in result.model.effects],
+        params,
+        unc,
+        {data: report},
+        notes=f"umm fit --effect {' --effect '.join(args.effect)}",
+    )
     before = measurement_report(meas, replay(meas, model).outputs)
     ledger.evaluate(vid, data, before)
-    doc = {"version": version.id, "parent": vid, "effects": [e.name for e in result.model.effects],
-           "params": params, "uncertainty": unc, "nrmse_before": before.mean_nrmse,
-           "nrmse_after": report.mean_nrmse, "fit_percent": report.fit_percent, "ledger": str(ledger.path)}
+    doc = {
+        "version": version.id,
+        "parent": vid,
+        "effects": [e.name for e in result.model.effects],
+        "params": params,
+        "uncertainty": unc,
+        "nrmse_before": before.mean_nrmse,
+        "nrmse_after": report.mean_nrmse,
+        "fit_percent": report.fit_percent,
+        "ledger": str(ledger.path),
+    }
     if args.json:
         print(json.dumps(doc, indent=2))
     else:
@@ -201,11 +229,22 @@ def cmd_ledger(args: argparse.Namespace) -> int:
     if args.plot:
         from umm_cli.lab_plots import plot_ledger
 
-        plot_ledger(history, args.plot, title=f"model ledger {ledger.path.name}"
-                    + (f" on {Path(args.data).name}" if args.data else ""))
+        plot_ledger(
+            history,
+            args.plot,
+            title=f"model ledger {ledger.path.name}" + (f" on {Path(args.data).name}" if args.data else ""),
+        )
     if args.json:
-        print(json.dumps({"ledger": str(ledger.path), "versions": [v.as_dict() for v in ledger.versions()],
-                          "history": [h.as_dict() for h in history]}, indent=2))
+        print(
+            json.dumps(
+                {
+                    "ledger": str(ledger.path),
+                    "versions": [v.as_dict() for v in ledger.versions()],
+                    "history": [h.as_dict() for h in history],
+                },
+                indent=2,
+            )
+        )
         return 0
     for v in ledger.versions():
         print(f"{v.id:6s} parent {v.parent or '-':6s} {v.created}  {', '.join(v.effect_names) or '(Table 1)'}")
@@ -244,48 +283,79 @@ def add_parsers(sub) -> None:
             p.add_argument("--model", help="ledger version to start from (default: base, the Table 1 model)")
         p.add_argument("--ledger", help="ledger file (default: umm-ledger.sqlite beside the data)")
         p.add_argument("--json", action="store_true", help="print one JSON object")
-        p.add_argument("--effects-module", action="append", metavar="FILE.py",
-                       help="Python file defining your own effects with @custom_effect (repeatable)")
+        p.add_argument(
+            "--effects-module",
+            action="append",
+            metavar="FILE.py",
+            help="Python file defining your own effects with @custom_effect (repeatable)",
+        )
 
-    p = sub.add_parser("compare", help="how far the model is from a measurement, and where",
-                       description="Replay the measured inputs through the model; fit %, residual analysis.")
+    p = sub.add_parser(
+        "compare",
+        help="how far the model is from a measurement, and where",
+        description="Replay the measured inputs through the model; fit %, residual analysis.",
+    )
     common(p)
     p.add_argument("--horizon", type=int, help="K-step-ahead prediction instead of a free run")
     p.add_argument("--plot", help="PNG: measured vs model, residuals, residual spectrum")
     p.set_defaults(func=cmd_compare)
 
-    p = sub.add_parser("diagnose", help="which physical effect is missing",
-                       description="Fit every catalog effect, rank them on held-out data, give a verdict.")
+    p = sub.add_parser(
+        "diagnose",
+        help="which physical effect is missing",
+        description="Fit every catalog effect, rank them on held-out data, give a verdict.",
+    )
     common(p)
     p.add_argument("--plot", help="PNG: what each candidate explains")
     p.add_argument("--workers", type=int, default=2, help="candidates fitted in parallel (default 2)")
     p.set_defaults(func=cmd_diagnose)
 
-    p = sub.add_parser("fit", help="fit effects and record a new model version in the ledger",
-                       description="Fit the named effects on top of --model and record the result in the ledger.")
+    p = sub.add_parser(
+        "fit",
+        help="fit effects and record a new model version in the ledger",
+        description="Fit the named effects on top of --model and record the result in the ledger.",
+    )
     common(p)
-    p.add_argument("--effect", action="append", required=True,
-                   help="catalog effect name, or a user effect of --effects-module (repeatable)")
+    p.add_argument(
+        "--effect",
+        action="append",
+        required=True,
+        help="catalog effect name, or a user effect of --effects-module (repeatable)",
+    )
     p.set_defaults(func=cmd_fit)
 
-    p = sub.add_parser("ledger", help="the model versions and how the error fell",
-                       description="List the ledger's versions; with a data file, the error on it per version.")
+    p = sub.add_parser(
+        "ledger",
+        help="the model versions and how the error fell",
+        description="List the ledger's versions; with a data file, the error on it per version.",
+    )
     p.add_argument("data", nargs="?", help="measurement CSV whose history to show")
     p.add_argument("--ledger", help="ledger file (default: beside the data)")
     p.add_argument("--plot", help="PNG: the error falling version by version")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_ledger)
 
-    p = sub.add_parser("synth", help="write a measurement file from the simulator with hidden effects",
-                       description="Simulate a validation experiment (impulses, multisine, slider moves) with "
-                                   "hidden effects, sensor noise and encoder quantisation.")
+    p = sub.add_parser(
+        "synth",
+        help="write a measurement file from the simulator with hidden effects",
+        description="Simulate a validation experiment (impulses, multisine, slider moves) with "
+        "hidden effects, sensor noise and encoder quantisation.",
+    )
     p.add_argument("--effect", action="append", default=[], help="NAME:param=value,... (repeatable)")
     p.add_argument("--seed", type=int, default=0, help="excitation and noise seed")
     p.add_argument("--duration", type=float, default=30.0, help="seconds (default 30)")
-    p.add_argument("--slider", default="kinematic", choices=("kinematic", "force"),
-                   help="kinematic: p_s imposed, as the rig's stepper (default); force: f_s recorded as the input")
+    p.add_argument(
+        "--slider",
+        default="kinematic",
+        choices=("kinematic", "force"),
+        help="kinematic: p_s imposed, as the rig's stepper (default); force: f_s recorded as the input",
+    )
     p.add_argument("--out", required=True, help="CSV path (the sidecar goes beside it)")
     p.add_argument("--json", action="store_true", help="print a JSON summary")
-    p.add_argument("--effects-module", action="append", metavar="FILE.py",
-                   help="Python file defining your own effects with @custom_effect (repeatable)")
+    p.add_argument(
+        "--effects-module",
+        action="append",
+        metavar="FILE.py",
+        help="Python file defining your own effects with @custom_effect (repeatable)",
+    )
     p.set_defaults(func=cmd_synth)

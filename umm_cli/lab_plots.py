@@ -41,8 +41,14 @@ def _save(fig: Any, path: str | Path, plt: Any) -> Path:
     return path
 
 
-def plot_compare(t: np.ndarray, measured: Mapping[str, np.ndarray], predicted: Mapping[str, np.ndarray],
-                 report: CompareReport, path: str | Path, title: str = "") -> Path:
+def plot_compare(
+    t: np.ndarray,
+    measured: Mapping[str, np.ndarray],
+    predicted: Mapping[str, np.ndarray],
+    report: CompareReport,
+    path: str | Path,
+    title: str = "",
+) -> Path:
     """One row per channel of the report: measured vs model, residual (worst windows shaded), residual PSD.
 
     The PSD panel marks the model's modes (dotted grey lines, `report.modes_hz`) and the residual's
@@ -53,8 +59,13 @@ def plot_compare(t: np.ndarray, measured: Mapping[str, np.ndarray], predicted: M
     names = [k for k in report.channels if k in measured and k in predicted]
     if not names:
         raise ValueError(f"plot_compare: no channel of the report {list(report.channels)} in the data")
-    fig, axes = plt.subplots(len(names), 3, figsize=(16, 2.5 * len(names) + 1.2), squeeze=False,
-                             gridspec_kw={"width_ratios": [2.2, 2.2, 1.3]})
+    fig, axes = plt.subplots(
+        len(names),
+        3,
+        figsize=(16, 2.5 * len(names) + 1.2),
+        squeeze=False,
+        gridspec_kw={"width_ratios": [2.2, 2.2, 1.3]},
+    )
     for row, name in zip(axes, names, strict=True):
         ch = report.channels[name]
         scale, unit = _display(name)
@@ -69,12 +80,21 @@ def plot_compare(t: np.ndarray, measured: Mapping[str, np.ndarray], predicted: M
         ax = row[1]
         ax.plot(t, y - yh, color="C3", lw=0.7)
         for i, w in enumerate(report.windows):
-            ax.axvspan(w.start_s, w.end_s, color="C0", alpha=0.12 if w.channel != name else 0.25, lw=0,
-                       label="worst windows" if i == 0 else None)
+            ax.axvspan(
+                w.start_s,
+                w.end_s,
+                color="C0",
+                alpha=0.12 if w.channel != name else 0.25,
+                lw=0,
+                label="worst windows" if i == 0 else None,
+            )
         ax.axhline(0, color="grey", lw=0.5)
         ax.set_ylabel(f"residual [{unit}]" if unit else "residual")
-        ax.set_title(f"residual y - y_hat: RMS {ch.rms * scale:.3g}, peak {ch.peak * scale:.3g} {unit}; "
-                     f"{ch.whiteness.verdict.split(';')[0]}", fontsize=9)
+        ax.set_title(
+            f"residual y - y_hat: RMS {ch.rms * scale:.3g}, peak {ch.peak * scale:.3g} {unit}; "
+            f"{ch.whiteness.verdict.split(';')[0]}",
+            fontsize=9,
+        )
         if report.windows:
             ax.legend(loc="upper right", fontsize=7)
         ax = row[2]
@@ -115,8 +135,7 @@ def _entry(e: object) -> dict[str, Any]:
     return d
 
 
-def plot_ledger(history: Sequence[object], path: str | Path, title: str = "",
-                noise_floor: float | None = None) -> Path:
+def plot_ledger(history: Sequence[object], path: str | Path, title: str = "", noise_floor: float | None = None) -> Path:
     """The error falling version by version: mean NRMSE (thick) and each channel's (thin), log scale.
 
     history: `Ledger.history(dataset)` entries (or their `as_dict()`), in order. Each tick names the
@@ -134,8 +153,12 @@ def plot_ledger(history: Sequence[object], path: str | Path, title: str = "",
     channels: list[str] = []
     for e in entries:
         channels += [k for k in e["channel_nrmse"] if k not in channels]
-    values = [v for e in entries for v in [e.get("nrmse"), *e["channel_nrmse"].values()]
-              if isinstance(v, int | float) and math.isfinite(v)]
+    values = [
+        v
+        for e in entries
+        for v in [e.get("nrmse"), *e["channel_nrmse"].values()]
+        if isinstance(v, int | float) and math.isfinite(v)
+    ]
     log = bool(values) and min(values) > 0
     for i, ch in enumerate(channels):
         y = [e["channel_nrmse"].get(ch, math.nan) for e in entries]
@@ -166,8 +189,9 @@ def plot_ledger(history: Sequence[object], path: str | Path, title: str = "",
     return _save(fig, path, plt)
 
 
-def plot_diagnosis(candidates: Sequence[Mapping[str, Any]], path: str | Path, title: str = "",
-                   baseline_nrmse: float | None = None) -> Path:
+def plot_diagnosis(
+    candidates: Sequence[Mapping[str, Any]], path: str | Path, title: str = "", baseline_nrmse: float | None = None
+) -> Path:
     """Bar chart of each candidate effect's NRMSE improvement over the baseline, best at the top.
 
     candidates: dicts {effect, nrmse, improvement_percent, significant}. The baseline is the 0 % line;
@@ -193,13 +217,22 @@ def plot_diagnosis(candidates: Sequence[Mapping[str, Any]], path: str | Path, ti
     for yi, v, c in zip(y, imp, rows, strict=True):
         nr = c.get("nrmse")
         text = f"{v:.1f} %" + (f"  (NRMSE {nr:.3g})" if isinstance(nr, int | float) else "")
-        ax.text(v + (0.01 * span if v >= 0 else -0.01 * span), yi, text, va="center",
-                ha="left" if v >= 0 else "right", fontsize=8)
+        ax.text(
+            v + (0.01 * span if v >= 0 else -0.01 * span),
+            yi,
+            text,
+            va="center",
+            ha="left" if v >= 0 else "right",
+            fontsize=8,
+        )
     ax.set_xlim(lo - 0.05 * span - (0.35 * span if lo < 0 else 0), hi + 0.35 * span)
     base = "baseline" + (f" (NRMSE {baseline_nrmse:.3g})" if baseline_nrmse is not None else "")
     ax.axvline(0.0, color="k", lw=1.2)
-    handles = [Patch(color="C2", label="significant"), Patch(color="0.65", label="not significant"),
-               plt.Line2D([], [], color="k", lw=1.2, label=base)]
+    handles = [
+        Patch(color="C2", label="significant"),
+        Patch(color="0.65", label="not significant"),
+        plt.Line2D([], [], color="k", lw=1.2, label=base),
+    ]
     ax.legend(handles=handles, loc="lower right", fontsize=8)
     ax.set_xlabel("NRMSE improvement over the baseline [%]")
     ax.grid(alpha=0.3, axis="x")

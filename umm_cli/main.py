@@ -39,8 +39,12 @@ def cmd_simulate(args: argparse.Namespace) -> int:
             return _fail(f"--controller/--compare: {n!r} is not a controller; allowed {', '.join(CONTROLLERS)}")
     try:
         scenario = scenarios.build(args.scenario)
-        settings = SimSettings(duration=args.duration or scenario.duration, slider=SliderDrive(mode=args.slider),
-                               noise_scale=args.noise, seed=args.seed)
+        settings = SimSettings(
+            duration=args.duration or scenario.duration,
+            slider=SliderDrive(mode=args.slider),
+            noise_scale=args.noise,
+            seed=args.seed,
+        )
     except ValueError as exc:
         return _fail(str(exc))
     out = Path(args.out)
@@ -63,8 +67,14 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         plot_runs(runs, args.plot, f"{scenario.name}: {scenario.description} [preset {args.preset}]")
     if args.json:
         doc = report[names[0]] if len(names) == 1 else report
-        print(json.dumps({"scenario": scenario.name, "preset": args.preset, **doc} if len(names) == 1
-                         else {"scenario": scenario.name, "preset": args.preset, "runs": doc}, indent=2))
+        print(
+            json.dumps(
+                {"scenario": scenario.name, "preset": args.preset, **doc}
+                if len(names) == 1
+                else {"scenario": scenario.name, "preset": args.preset, "runs": doc},
+                indent=2,
+            )
+        )
     else:
         from umm_engine.sim.metrics import metrics_summary
 
@@ -82,11 +92,21 @@ def cmd_scenarios(args: argparse.Namespace) -> int:
     rows = []
     for name in scenarios.names():
         s = scenarios.build(name)
-        rows.append({"name": name, "description": s.description, "duration": s.duration,
-                     "moves": [list(m) for m in s.moves],
-                     "pulses": [{"t_start": p.t_start, "duration": p.duration, "torque": p.torque,
-                                 "pendulum": p.pendulum} for p in s.pulses],
-                     "load_mass": s.plant.load_mass, "p_mx": s.plant.p_mx, "p_my": s.plant.p_my})
+        rows.append(
+            {
+                "name": name,
+                "description": s.description,
+                "duration": s.duration,
+                "moves": [list(m) for m in s.moves],
+                "pulses": [
+                    {"t_start": p.t_start, "duration": p.duration, "torque": p.torque, "pendulum": p.pendulum}
+                    for p in s.pulses
+                ],
+                "load_mass": s.plant.load_mass,
+                "p_mx": s.plant.p_mx,
+                "p_my": s.plant.p_my,
+            }
+        )
     if args.json:
         print(json.dumps(rows, indent=2))
     else:
@@ -109,15 +129,20 @@ def cmd_analyze(args: argparse.Namespace) -> int:
         return _fail(str(exc))
     lin = linearize(model, eq.x_r, eq.u_r)
     doc: dict[str, object] = {
-        **eq.as_dict(), "A": lin.A.tolist(), "B": lin.B.tolist(), "C": lin.C.tolist(),
-        "open_loop_stability": stability(lin), "modes": [m.as_dict() for m in modes(lin, model)],
+        **eq.as_dict(),
+        "A": lin.A.tolist(),
+        "B": lin.B.tolist(),
+        "C": lin.C.tolist(),
+        "open_loop_stability": stability(lin),
+        "modes": [m.as_dict() for m in modes(lin, model)],
     }
     if args.controller:
         from umm_engine.control.design import analyze_controller
 
         try:
-            doc["controller"] = analyze_controller(args.controller, model, args.ps_ref, preset=args.preset,
-                                                   policy=args.policy)
+            doc["controller"] = analyze_controller(
+                args.controller, model, args.ps_ref, preset=args.preset, policy=args.policy
+            )
         except ValueError as exc:
             return _fail(str(exc))
         doc["spectral_radius"] = doc["controller"]["spectral_radius"]
@@ -126,15 +151,19 @@ def cmd_analyze(args: argparse.Namespace) -> int:
         print(json.dumps(doc, indent=2))
     else:
         print(f"p_sr = {eq.p_sr} m, policy {eq.policy.value}: {equilibrium.POLICY_DOC[eq.policy]}")
-        print(f"  theta_r = {math.degrees(eq.theta_r):.3f} deg, alpha_r = {math.degrees(eq.alpha_r):.4f} deg, "
-              f"u_r = {[round(float(v), 5) for v in eq.u_r]}, residual {eq.residual:.1e}")
+        print(
+            f"  theta_r = {math.degrees(eq.theta_r):.3f} deg, alpha_r = {math.degrees(eq.alpha_r):.4f} deg, "
+            f"u_r = {[round(float(v), 5) for v in eq.u_r]}, residual {eq.residual:.1e}"
+        )
         print(f"  open loop: {doc['open_loop_stability']}")
         for m in modes(lin, model):
             print(f"    {m.frequency_hz:8.3f} Hz  zeta {m.damping_ratio:7.3f}  {', '.join(m.states)}")
         if args.controller:
             c = doc["controller"]
-            print(f"  {args.controller} ({args.preset}): spectral radius {c['spectral_radius']:.6f} -> "
-                  f"{'stable' if c['stable'] else 'UNSTABLE'}")
+            print(
+                f"  {args.controller} ({args.preset}): spectral radius {c['spectral_radius']:.6f} -> "
+                f"{'stable' if c['stable'] else 'UNSTABLE'}"
+            )
     return 0
 
 
@@ -142,8 +171,11 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="umm", description="UMM Operator: model, simulate and control the UMM.")
     sub = parser.add_subparsers(dest="command", required=True)
 
-    sim = sub.add_parser("simulate", help="run a scenario in closed loop; write CSV, PNG and metrics",
-                         description="Run a scenario (see `umm scenarios`) under a controller on the exact model.")
+    sim = sub.add_parser(
+        "simulate",
+        help="run a scenario in closed loop; write CSV, PNG and metrics",
+        description="Run a scenario (see `umm scenarios`) under a controller on the exact model.",
+    )
     sim.add_argument("--scenario", required=True, help="scenario name, e.g. paper-4.1")
     sim.add_argument("--controller", default="mpc-i", help=f"one of {', '.join(CONTROLLERS)} (default mpc-i)")
     sim.add_argument("--compare", help="comma-separated controllers run on the same scenario into one figure")
@@ -163,9 +195,12 @@ def build_parser() -> argparse.ArgumentParser:
     sc.add_argument("--json", action="store_true", help="print as JSON")
     sc.set_defaults(func=cmd_scenarios)
 
-    an = sub.add_parser("analyze", help="equilibrium, linearisation, modes and controller stability",
-                        description="Solve the equilibrium at a slider reference, linearise (A, B), list the modes "
-                                    "and, with --controller, the augmented closed-loop spectral radius.")
+    an = sub.add_parser(
+        "analyze",
+        help="equilibrium, linearisation, modes and controller stability",
+        description="Solve the equilibrium at a slider reference, linearise (A, B), list the modes "
+        "and, with --controller, the augmented closed-loop spectral radius.",
+    )
     an.add_argument("--ps-ref", type=float, required=True, help="slider reference p_sr, m (|p_sr| <= 0.295)")
     an.add_argument("--policy", help="paper, least-tilt (default), plumb")
     an.add_argument("--controller", help=f"one of {', '.join(CONTROLLERS)}")

@@ -7,12 +7,18 @@ from pathlib import Path
 from umm_engine.sim.run import Run
 
 _PANELS = (
-    ("p_mz", "p_mz [mm]", 1e3, None), ("alpha_m", "alpha_m [deg]", 57.29577951308232, None),
+    ("p_mz", "p_mz [mm]", 1e3, None),
+    ("alpha_m", "alpha_m [deg]", 57.29577951308232, None),
     ("beta_m", "beta_m [deg]", 57.29577951308232, None),
-    ("p_s", "p_s [m]", 1.0, "p_s_ref"), ("theta_p1", "theta_p1 [deg]", 57.29577951308232, "theta_p1_ref"),
+    ("p_s", "p_s [m]", 1.0, "p_s_ref"),
+    ("theta_p1", "theta_p1 [deg]", 57.29577951308232, "theta_p1_ref"),
     ("theta_p2", "theta_p2 [deg]", 57.29577951308232, "theta_p2_ref"),
-    ("tau_p1", "tau_p1 [N m]", 1.0, None), ("tau_p2", "tau_p2 [N m]", 1.0, None), ("f_s", "f_s [N]", 1.0, None),
-    ("x_e", "x_e [mm]", 1e3, None), ("y_e", "y_e [mm]", 1e3, None), ("z_e", "z_e [mm]", 1e3, None),
+    ("tau_p1", "tau_p1 [N m]", 1.0, None),
+    ("tau_p2", "tau_p2 [N m]", 1.0, None),
+    ("f_s", "f_s [N]", 1.0, None),
+    ("x_e", "x_e [mm]", 1e3, None),
+    ("y_e", "y_e [mm]", 1e3, None),
+    ("z_e", "z_e [mm]", 1e3, None),
 )
 
 

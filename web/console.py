@@ -62,8 +62,15 @@ class Console:
     """The console of one service: start() it before the service's loop starts (building it holds the GIL for
     a while), stop() it before the service closes."""
 
-    def __init__(self, service: Service, security: Security, lab: LabService, host: str = "127.0.0.1",
-                 port: int = 8080, pose_hz: float = POSE_HZ) -> None:
+    def __init__(
+        self,
+        service: Service,
+        security: Security,
+        lab: LabService,
+        host: str = "127.0.0.1",
+        port: int = 8080,
+        pose_hz: float = POSE_HZ,
+    ) -> None:
         self.svc, self.sec, self.lab_service = service, security, lab
         self.host, self.requested_port = host, port
         self.period = 1.0 / pose_hz
@@ -86,8 +93,9 @@ class Console:
     def start(self) -> None:
         """Start the viser server, build the scene and the shared GUI, start the console thread."""
         with contextlib.redirect_stdout(io.StringIO()):  # viser prints a banner; `umm serve` prints the URL
-            self.server = viser.ViserServer(host=self.host, port=self.requested_port, label="UMM Operator",
-                                            verbose=False)
+            self.server = viser.ViserServer(
+                host=self.host, port=self.requested_port, label="UMM Operator", verbose=False
+            )
         self._build()
         # viser's thread serialises every frame: real-time too
         self.server.get_event_loop().call_soon_threadsafe(service_priority)
@@ -128,9 +136,15 @@ class Console:
         s.gui.main_panel.dock_right()
         self.status = s.gui.add_markdown("*starting...*", order=1)
         self.exaggeration = s.gui.add_slider(
-            "exaggeration", 1.0, 100.0, 1.0, EXAGGERATION, order=2,
+            "exaggeration",
+            1.0,
+            100.0,
+            1.0,
+            EXAGGERATION,
+            order=2,
             hint="display exaggeration of the out-of-plane motion p_mz, alpha_m, beta_m (1 = true scale); "
-                 "a view setting shared by every viewer, it does not touch the rig")
+            "a view setting shared by every viewer, it does not touch the rig",
+        )
         tabs = s.gui.add_tab_group(order=3)
         self.operate_tab = tabs.add_tab("Operate", icon=viser.Icon.CUBE)
         self.lab_tab_handle = tabs.add_tab("Lab", icon=viser.Icon.FLASK)
@@ -216,8 +230,9 @@ class Console:
         for b in browsers:
             b.operate.sync_tuning(tuning)
         stats = self._status()
-        self.plots.update_health(self.svc.loop.t, float(stats["deadline_misses"]),
-                                 float(stats["wake_late_us"]["p99"] or 0.0))
+        self.plots.update_health(
+            self.svc.loop.t, float(stats["deadline_misses"]), float(stats["wake_late_us"]["p99"] or 0.0)
+        )
 
     def _status(self) -> dict:
         """Refresh the status markdown (everyone sees it); returns the loop's statistics. Short lines whose
@@ -226,17 +241,22 @@ class Console:
         loop = st["loop"]
         c = st["controller"]
         lease = self.sec.current()
-        holder = (f"held by **{lease.holder}** until {time.strftime('%H:%M:%S', time.localtime(lease.expires_at))}"
-                  if lease is not None else "free (take it below)")
+        holder = (
+            f"held by **{lease.holder}** until {time.strftime('%H:%M:%S', time.localtime(lease.expires_at))}"
+            if lease is not None
+            else "free (take it below)"
+        )
         job = st["job"]
-        job_text = (f"{job['id']}, move {job['move_index'] + 1}/{job['moves']} ({job['phase']})" if job else "idle")
+        job_text = f"{job['id']}, move {job['move_index'] + 1}/{job['moves']} ({job['phase']})" if job else "idle"
         rho = c.get("max_spectral_radius")
         rho_text = f", max rho {rho:.4f}" if isinstance(rho, float) and math.isfinite(rho) else ""
-        lines = [f"**Control lease:** {holder}", *_backend_lines(st),
-                 f"**Controller:** {c.get('name')} / {c.get('preset')}{rho_text}",
-                 f"**Job:** {job_text}" + (f" · {len(st['queued_jobs'])} queued" if st["queued_jobs"] else ""),
-                 f"**Loop:** {loop['deadline_misses']} misses in {loop['ticks']} ticks "
-                 f"({100 * loop['miss_ratio']:.3f} %)"]
+        lines = [
+            f"**Control lease:** {holder}",
+            *_backend_lines(st),
+            f"**Controller:** {c.get('name')} / {c.get('preset')}{rho_text}",
+            f"**Job:** {job_text}" + (f" · {len(st['queued_jobs'])} queued" if st["queued_jobs"] else ""),
+            f"**Loop:** {loop['deadline_misses']} misses in {loop['ticks']} ticks ({100 * loop['miss_ratio']:.3f} %)",
+        ]
         if st["alarm"]:
             lines.append(f"**Alarm:** {st['alarm']}")
         text = "  \n".join(lines)
@@ -255,9 +275,16 @@ def _backend_lines(st: dict) -> list[str]:
     refused = frames.get("refused") or {}
     refused_n = sum(refused.values()) if isinstance(refused, dict) else int(refused)
     age = br.get("last_frame_age_ms")
-    age_text = ("no sensor frame yet" if age is None else
-                f"last frame {age:.0f} ms ago" if age < 1e3 else f"last frame {age / 1e3:.0f} s ago")
+    age_text = (
+        "no sensor frame yet"
+        if age is None
+        else f"last frame {age:.0f} ms ago"
+        if age < 1e3
+        else f"last frame {age / 1e3:.0f} s ago"
+    )
     state = "connected" if br.get("connected") else "**not connected**"
     mode = ", read-only" if br.get("read_only") else ""
-    return [f"**Backend:** {st.get('backend')}, bridge **{br.get('robot')}** {state}{mode}",
-            f"**Bridge:** {age_text} · {frames.get('lost', 0)} lost · {refused_n} refused"]
+    return [
+        f"**Backend:** {st.get('backend')}, bridge **{br.get('robot')}** {state}{mode}",
+        f"**Bridge:** {age_text} · {frames.get('lost', 0)} lost · {refused_n} refused",
+    ]

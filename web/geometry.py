@@ -57,13 +57,24 @@ class RigGeometry:
             for z in spread:
                 anchors.append((sx * p.l_fl / 2, sy * p.l_fh / 2, z))
                 attachments.append((sx * p.l_bl / 2, sy * p.l_bh / 2, z))
-        arrays = [np.array(a, dtype=float) for a in (anchors, attachments, (p.r_p01, p.r_p02), p.r_pc0, p.r_s0,
-                                                      (p.p_mx, p.p_my, 0.0))]
+        arrays = [
+            np.array(a, dtype=float)
+            for a in (anchors, attachments, (p.r_p01, p.r_p02), p.r_pc0, p.r_s0, (p.p_mx, p.p_my, 0.0))
+        ]
         for a in arrays:
             a.setflags(write=False)
         anc, att, piv, bob, s0, centre = arrays
-        return cls(frame=(p.l_fl, p.l_fh), platform=(p.l_bl, p.l_bh, p.l_bw), centre=centre, anchors=anc,
-                   attachments=att, pivots=piv, bob=bob, slider_origin=s0, travel=p.travel)
+        return cls(
+            frame=(p.l_fl, p.l_fh),
+            platform=(p.l_bl, p.l_bh, p.l_bw),
+            centre=centre,
+            anchors=anc,
+            attachments=att,
+            pivots=piv,
+            bob=bob,
+            slider_origin=s0,
+            travel=p.travel,
+        )
 
     @property
     def rod_length(self) -> float:
@@ -117,9 +128,15 @@ def pose(g: RigGeometry, q: np.ndarray, exaggeration: float = 1.0) -> RigPose:
     cables = np.empty((len(g.anchors), 2, 3))
     cables[:, 0] = g.attachments @ R.T + p_m
     cables[:, 1] = g.anchors
-    return RigPose(platform_position=p_m, platform_wxyz=quat_xy(qd[1], qd[2]), rotation=R,
-                   pendulum_wxyz=np.stack([quat_x(qd[3]), quat_x(qd[4])]), slider_position=slider,
-                   cables=cables, tip=p_m + R @ slider)
+    return RigPose(
+        platform_position=p_m,
+        platform_wxyz=quat_xy(qd[1], qd[2]),
+        rotation=R,
+        pendulum_wxyz=np.stack([quat_x(qd[3]), quat_x(qd[4])]),
+        slider_position=slider,
+        cables=cables,
+        tip=p_m + R @ slider,
+    )
 
 
 def tips(g: RigGeometry, Q: np.ndarray, exaggeration: float = 1.0) -> np.ndarray:

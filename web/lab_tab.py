@@ -26,15 +26,28 @@ from web.lease import Locked, OperatorSession
 
 #: Every channel a compare can return (p_s only for force-driven records).
 CHANNELS = (*OUTPUT_CHANNELS, "p_s")
-_UNIT = {"p_mz": ("mm", 1e3), "alpha_m": ("deg", 180 / math.pi), "beta_m": ("deg", 180 / math.pi),
-         "theta_p1": ("deg", 180 / math.pi), "theta_p2": ("deg", 180 / math.pi), "p_s": ("m", 1.0)}
+_UNIT = {
+    "p_mz": ("mm", 1e3),
+    "alpha_m": ("deg", 180 / math.pi),
+    "beta_m": ("deg", 180 / math.pi),
+    "theta_p1": ("deg", 180 / math.pi),
+    "theta_p2": ("deg", 180 / math.pi),
+    "p_s": ("m", 1.0),
+}
 PLOT_POINTS = 1000  #: points per lab series sent to the browsers
 TASK_TIMEOUT_S = 600.0
 FINAL = ("done", "failed", "cancelled", "interrupted")
 
 
-def _chart(gui: viser.GuiApi, title: str, labels: tuple[str, ...], colors: tuple[str, ...], height: int,
-           log_y: bool = False, points: bool = False) -> viser.GuiUplotHandle:
+def _chart(
+    gui: viser.GuiApi,
+    title: str,
+    labels: tuple[str, ...],
+    colors: tuple[str, ...],
+    height: int,
+    log_y: bool = False,
+    points: bool = False,
+) -> viser.GuiUplotHandle:
     series: list = [{"label": "x"}]
     for label, color in zip(labels, colors, strict=True):
         s = {"label": label, "stroke": color, "width": 1.5}
@@ -42,9 +55,15 @@ def _chart(gui: viser.GuiApi, title: str, labels: tuple[str, ...], colors: tuple
             s["points"] = {"show": True, "size": 8, "fill": color}
         series.append(s)
     z = np.zeros(2)
-    return gui.add_uplot(data=(np.array([0.0, 1.0]), *[z] * len(labels)), series=tuple(series), title=title,
-                         height=height, aspect=2.0, visible=False,
-                         scales={"x": {"time": False}, "y": {"distr": 3} if log_y else {"auto": True}})
+    return gui.add_uplot(
+        data=(np.array([0.0, 1.0]), *[z] * len(labels)),
+        series=tuple(series),
+        title=title,
+        height=height,
+        aspect=2.0,
+        visible=False,
+        scales={"x": {"time": False}, "y": {"distr": 3} if log_y else {"auto": True}},
+    )
 
 
 class LabTab:
@@ -60,8 +79,11 @@ class LabTab:
         self._ops: queue.SimpleQueue = queue.SimpleQueue()
         self._busy_lock = threading.Lock()
         self._stop = threading.Event()
-        self.status = gui.add_markdown("*No dataset yet: upload a measurement CSV (columns t, tau_p1, tau_p2, p_s, "
-                                       "p_mz, alpha_m, beta_m, theta_p1, theta_p2; SI units, 100 Hz).*", order=20)
+        self.status = gui.add_markdown(
+            "*No dataset yet: upload a measurement CSV (columns t, tau_p1, tau_p2, p_s, "
+            "p_mz, alpha_m, beta_m, theta_p1, theta_p2; SI units, 100 Hz).*",
+            order=20,
+        )
         self.progress = gui.add_progress_bar(0.0, visible=False, order=21)
         self.diagnosis = gui.add_markdown("", order=30)
         with gui.add_folder("Measured vs model", order=31):
@@ -70,10 +92,12 @@ class LabTab:
                 unit = _UNIT[c][0]
                 self.charts[c] = (
                     _chart(gui, f"{c} ({unit})", ("measured", "model"), ("#1f77b4", "#d62728"), 150),
-                    _chart(gui, f"{c} residual ({unit})", ("measured - model",), ("#7f7f7f",), 100))
+                    _chart(gui, f"{c} residual ({unit})", ("measured - model",), ("#7f7f7f",), 100),
+                )
         with gui.add_folder("Ledger: the error of each model version", order=32):
-            self.ledger_chart = _chart(gui, "mean NRMSE on this dataset (log)", ("NRMSE",), ("#2ca02c",), 160,
-                                       log_y=True, points=True)
+            self.ledger_chart = _chart(
+                gui, "mean NRMSE on this dataset (log)", ("NRMSE",), ("#2ca02c",), 160, log_y=True, points=True
+            )
             self.ledger_note = gui.add_markdown("")
         self._thread = threading.Thread(target=self._worker, name="umm-console-lab", daemon=True)
         self._thread.start()
@@ -135,8 +159,10 @@ class LabTab:
         record = self.lab.add_dataset(body, name, meta)
         self.dataset, self.model, self.candidates = record, "base", []
         self.diagnosis.content = ""
-        self.status.content = (f"Dataset **{record['id']}** ({record['name']}): {record['n_samples']} samples, "
-                               f"{record['duration_s']:.1f} s, slider {record['slider_mode']}.")
+        self.status.content = (
+            f"Dataset **{record['id']}** ({record['name']}): {record['n_samples']} samples, "
+            f"{record['duration_s']:.1f} s, slider {record['slider_mode']}."
+        )
         self._compare_and_diagnose()
 
     def _do_add(self, effect: str) -> None:
@@ -144,8 +170,10 @@ class LabTab:
         fit = self._wait(self.lab.fit(self.dataset["id"], [effect], self.model), f"fitting {effect}")
         self.model = fit["version"]
         values = ", ".join(f"{k} = {v:.6g}" for k, v in fit["params"].get(effect, {}).items())
-        self.status.content = (f"Added **{effect}** ({values}): model **{self.model}**, mean NRMSE "
-                               f"{fit['nrmse_before']:.4f} -> {fit['nrmse_after']:.4f}.")
+        self.status.content = (
+            f"Added **{effect}** ({values}): model **{self.model}**, mean NRMSE "
+            f"{fit['nrmse_before']:.4f} -> {fit['nrmse_after']:.4f}."
+        )
         self._compare_and_diagnose()
 
     def _compare_and_diagnose(self) -> None:
@@ -192,8 +220,10 @@ class LabTab:
             main.data = (t[::k], np.nan_to_num(y), np.nan_to_num(m))
             resid.data = (t[::k], np.nan_to_num(r))
             main.visible = resid.visible = True
-        self.status.content = (f"Model **{self.model}** on dataset {comp['dataset']}: mean NRMSE "
-                               f"**{comp['mean_nrmse']:.4f}** (fit {comp['mean_fit_percent']:.1f} %).")
+        self.status.content = (
+            f"Model **{self.model}** on dataset {comp['dataset']}: mean NRMSE "
+            f"**{comp['mean_nrmse']:.4f}** (fit {comp['mean_fit_percent']:.1f} %)."
+        )
 
     def _show_diagnosis(self, diag: dict) -> None:
         verdict = diag["verdict"]
@@ -202,14 +232,25 @@ class LabTab:
         rows = ["| # | effect (fitted value) | gain | sig. |", "|---|---|---|---|"]
         for i, c in enumerate(cands, start=1):
             params = ", ".join(f"{k} = {v:.4g}" for k, v in c["params"].items())
-            rows.append(f"| {i} | {c['effect']} ({params}) | {c['improvement_percent']:+.1f}% | "
-                        f"{'yes' if c['significant'] else 'no'} |")
+            rows.append(
+                f"| {i} | {c['effect']} ({params}) | {c['improvement_percent']:+.1f}% | "
+                f"{'yes' if c['significant'] else 'no'} |"
+            )
         why = [f"{i}. {c['explanation']}" for i, c in enumerate(cands[:3], start=1)]
         self.diagnosis.content = "\n".join(
-            [f"#### Diagnosis (model {self.model})", f"**{verdict['message']}**", "",
-             f"Mean NRMSE {diag['baseline']['nrmse']:.4f}. Candidates, ranked by their held-out gain:", "", *rows,
-             "",
-             "What the best ones explain:", "", *why])
+            [
+                f"#### Diagnosis (model {self.model})",
+                f"**{verdict['message']}**",
+                "",
+                f"Mean NRMSE {diag['baseline']['nrmse']:.4f}. Candidates, ranked by their held-out gain:",
+                "",
+                *rows,
+                "",
+                "What the best ones explain:",
+                "",
+                *why,
+            ]
+        )
         self._notify()
 
     def _show_ledger(self, comp: dict) -> None:
@@ -222,7 +263,8 @@ class LabTab:
         self.ledger_chart.visible = True
         self.ledger_note.content = " -> ".join(
             f"**{h['version']}** {h['nrmse']:.4f}" + (f" (+{', '.join(h['effects'])})" if h["effects"] else "")
-            for h in history)
+            for h in history
+        )
 
 
 class LabControls:
@@ -232,12 +274,17 @@ class LabControls:
         self.client, self.shared, self.session = client, shared, session
         gui = client.gui
         with tab, gui.add_folder("Dataset and model", order=25):
-            self.mode = gui.add_dropdown("slider mode", ("kinematic", "force"), initial_value="kinematic",
-                                         hint="kinematic: the stepper, p_s imposed (the rig); force: f_s drives it",
-                                         disabled=True)
+            self.mode = gui.add_dropdown(
+                "slider mode",
+                ("kinematic", "force"),
+                initial_value="kinematic",
+                hint="kinematic: the stepper, p_s imposed (the rig); force: f_s drives it",
+                disabled=True,
+            )
             self.load = gui.add_number("load mass (kg)", 1.343, min=0.0, max=1000.0, step=0.001, disabled=True)
-            self.upload = gui.add_upload_button("Upload measurement CSV", icon=viser.Icon.UPLOAD, mime_type=".csv",
-                                                disabled=True)
+            self.upload = gui.add_upload_button(
+                "Upload measurement CSV", icon=viser.Icon.UPLOAD, mime_type=".csv", disabled=True
+            )
             self.effect = gui.add_dropdown("effect", ("(diagnose first)",), disabled=True)
             self.add = gui.add_button("Add effect and refit", icon=viser.Icon.PLUS, disabled=True)
             self.note = gui.add_markdown("")

@@ -48,13 +48,19 @@ class OperatorSession:
         with self._lock:
             token = token.strip()
             if not self._sec.token_matches(token):
-                raise HTTPException(401, detail={"field": "token", "message": "wrong token: enter the service "
-                                                 "token (UMM_TOKEN, or the file DATA_DIR/token)"})
+                raise HTTPException(
+                    401,
+                    detail={
+                        "field": "token",
+                        "message": "wrong token: enter the service token (UMM_TOKEN, or the file DATA_DIR/token)",
+                    },
+                )
             try:
                 body = LeaseIn(holder=holder.strip() or "console", ttl_s=self._ttl)  # REST's bounds on the name
             except ValidationError as exc:
-                raise HTTPException(422, detail={"field": "holder", "message": f"your name: "
-                                                 f"{exc.errors()[0]['msg']}"}) from None
+                raise HTTPException(
+                    422, detail={"field": "holder", "message": f"your name: {exc.errors()[0]['msg']}"}
+                ) from None
             self._lease = self._sec.acquire(body.holder, body.ttl_s)
             self._token = token
             return self._lease

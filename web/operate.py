@@ -73,8 +73,10 @@ def describe_unstable(exc: ServiceError) -> str:
     bad = exc.extra.get("unstable") or []
     worst = sorted(bad, key=lambda b: -(b.get("spectral_radius") or 0.0))[:3]
     for b in worst:
-        modes = ", ".join(f"|z| {m['abs']:.4f}" + (f" at {m['frequency_hz']:.2f} Hz" if m.get("frequency_hz") else "")
-                          for m in (b.get("modes") or [])[:3])
+        modes = ", ".join(
+            f"|z| {m['abs']:.4f}" + (f" at {m['frequency_hz']:.2f} Hz" if m.get("frequency_hz") else "")
+            for m in (b.get("modes") or [])[:3]
+        )
         lines.append(f"- p_s = {b['p_sr']:+.3f} m: rho = {b['spectral_radius']:.5f}; unstable modes {modes}")
     return "\n".join(lines)
 
@@ -82,8 +84,15 @@ def describe_unstable(exc: ServiceError) -> str:
 class OperatePanel:
     """The Operate controls of one browser client, under the shared tab `tab` (a server container)."""
 
-    def __init__(self, client: viser.ClientHandle, tab, service: Service, security: Security,
-                 session: OperatorSession, on_lock_change: Callable[[], None]) -> None:
+    def __init__(
+        self,
+        client: viser.ClientHandle,
+        tab,
+        service: Service,
+        security: Security,
+        session: OperatorSession,
+        on_lock_change: Callable[[], None],
+    ) -> None:
         self.client, self.svc, self.session = client, service, session
         self._sec = security
         self._on_lock_change = on_lock_change
@@ -101,17 +110,27 @@ class OperatePanel:
                 self.watch_only = bool(getattr(service.config, "read_only", False))
                 if self.watch_only:  # umm serve --read-only: another engine drives the robot
                     self.take.disabled = True
-                    self.lock_note.content = (f"**Watching only:** this engine follows robot "
-                                              f"*{service.config.robot}*, driven by another engine; no control here.")
+                    self.lock_note.content = (
+                        f"**Watching only:** this engine follows robot "
+                        f"*{service.config.robot}*, driven by another engine; no control here."
+                    )
             with gui.add_folder("Pick and place", order=11):
-                self.targets = gui.add_text("targets p_s (m)", "0.2, -0.15", disabled=True,
-                                            hint="one or more slider targets, comma-separated, within +-0.295 m")
+                self.targets = gui.add_text(
+                    "targets p_s (m)",
+                    "0.2, -0.15",
+                    disabled=True,
+                    hint="one or more slider targets, comma-separated, within +-0.295 m",
+                )
                 self.dwell = gui.add_number("dwell (s)", 0.5, min=0.0, max=3600.0, step=0.1, disabled=True)
                 self.speed = gui.add_number("max speed (m/s)", 0.3, min=0.01, max=0.3, step=0.01, disabled=True)
                 self.go = gui.add_button("Go", icon=viser.Icon.PLAYER_PLAY, color="green", disabled=True)
                 self.stop = gui.add_button("Stop", icon=viser.Icon.PLAYER_STOP, color="red", disabled=True)
-                self.ack = gui.add_button("Acknowledge alarm", icon=viser.Icon.ALERT_TRIANGLE, disabled=True,
-                                          hint="once the alarm's cause is gone: jobs are accepted again")
+                self.ack = gui.add_button(
+                    "Acknowledge alarm",
+                    icon=viser.Icon.ALERT_TRIANGLE,
+                    disabled=True,
+                    hint="once the alarm's cause is gone: jobs are accepted again",
+                )
             with gui.add_folder("Disturbance", order=12):
                 self.pendulum = gui.add_dropdown("pendulum", ("1", "2"), initial_value="1", disabled=True)
                 self.torque = gui.add_number("torque (N m)", 0.5, min=-3.0, max=3.0, step=0.05, disabled=True)
@@ -119,10 +138,15 @@ class OperatePanel:
                 self.pulse = gui.add_button("Pulse", icon=viser.Icon.BOLT, disabled=True)
             with gui.add_folder("Controller", order=13):
                 info = service.controller()
-                self.ctrl = gui.add_dropdown("controller", CONTROLLER_NAMES, initial_value=str(info["name"]),
-                                             disabled=True)
-                self.preset = gui.add_dropdown("preset", _presets(str(info["name"]), str(info["preset"])),
-                                               initial_value=str(info["preset"]), disabled=True)
+                self.ctrl = gui.add_dropdown(
+                    "controller", CONTROLLER_NAMES, initial_value=str(info["name"]), disabled=True
+                )
+                self.preset = gui.add_dropdown(
+                    "preset",
+                    _presets(str(info["name"]), str(info["preset"])),
+                    initial_value=str(info["preset"]),
+                    disabled=True,
+                )
                 self.switch = gui.add_button("Switch controller", icon=viser.Icon.SWITCH_HORIZONTAL, disabled=True)
             with gui.add_folder("Tuning", order=14):
                 self.tuning_note = gui.add_markdown("")
@@ -131,9 +155,23 @@ class OperatePanel:
                 self.apply = gui.add_button("Apply", icon=viser.Icon.CHECK, disabled=True)
                 self.check_note = gui.add_markdown("")
             self.result = gui.add_markdown("", order=15)
-        self.controls = [self.targets, self.dwell, self.speed, self.go, self.stop, self.ack, self.pendulum, self.torque,
-                         self.duration, self.pulse, self.ctrl, self.preset, self.switch, self.check,
-                         *self.fields.values()]
+        self.controls = [
+            self.targets,
+            self.dwell,
+            self.speed,
+            self.go,
+            self.stop,
+            self.ack,
+            self.pendulum,
+            self.torque,
+            self.duration,
+            self.pulse,
+            self.ctrl,
+            self.preset,
+            self.switch,
+            self.check,
+            *self.fields.values(),
+        ]
         self._wire()
         self.sync_tuning(service.tuning())
         self.refresh_lock()
@@ -208,8 +246,11 @@ class OperatePanel:
         except ValueError as exc:
             self._say(f"**{what} refused (422):** {exc}")
         except ServiceError as exc:
-            self._say(describe_unstable(exc) if exc.extra.get("unstable") else
-                      f"**{what} refused ({exc.status}, {exc.field}):** {exc.message}")
+            self._say(
+                describe_unstable(exc)
+                if exc.extra.get("unstable")
+                else f"**{what} refused ({exc.status}, {exc.field}):** {exc.message}"
+            )
         finally:
             self._busy.release()
 
@@ -226,9 +267,13 @@ class OperatePanel:
             values = [float(t) for t in targets]
         except ValueError:
             raise ValueError(f"targets = {self.targets.value!r}: must be numbers in m, comma-separated") from None
-        body = JobIn(name=f"console ({self.session.lease.holder if self.session.lease else 'console'})",
-                     moves=[{"target_ps": v, "dwell_s": float(self.dwell.value), "max_speed": float(self.speed.value)}
-                            for v in values])
+        body = JobIn(
+            name=f"console ({self.session.lease.holder if self.session.lease else 'console'})",
+            moves=[
+                {"target_ps": v, "dwell_s": float(self.dwell.value), "max_speed": float(self.speed.value)}
+                for v in values
+            ],
+        )
         job = self.svc.submit_job([m.model_dump() for m in body.moves], body.name, self._lease_id())
         return f"Job **{job['id']}** queued: {len(values)} move(s) to " + ", ".join(f"{v:+.3f} m" for v in values)
 
@@ -241,8 +286,9 @@ class OperatePanel:
         return f"**Alarm acknowledged:** {out['acknowledged']}; jobs are accepted again"
 
     def _pulse(self) -> str:
-        body = DisturbanceIn(pendulum=int(self.pendulum.value), torque=float(self.torque.value),
-                             duration_s=float(self.duration.value))
+        body = DisturbanceIn(
+            pendulum=int(self.pendulum.value), torque=float(self.torque.value), duration_s=float(self.duration.value)
+        )
         out = self.svc.disturb(body.pendulum, body.torque, body.duration_s, self._lease_id())
         return f"Pulse of {out['torque']:+.3g} N m for {out['duration_s']:.3g} s on pendulum {out['pendulum']}"
 
@@ -251,9 +297,11 @@ class OperatePanel:
         t0 = time.perf_counter()
         info = self.svc.set_controller(body.name, body.preset, body.policy, self._lease_id())
         self.sync_tuning(self.svc.tuning())
-        return (f"Running **{info['name']} / {info['preset']}**: max spectral radius "
-                f"{info['max_spectral_radius']:.6f} over {info['grid_points']} slider positions "
-                f"(designed and checked in {time.perf_counter() - t0:.2f} s)")
+        return (
+            f"Running **{info['name']} / {info['preset']}**: max spectral radius "
+            f"{info['max_spectral_radius']:.6f} over {info['grid_points']} slider positions "
+            f"(designed and checked in {time.perf_counter() - t0:.2f} s)"
+        )
 
     # ------------------------------------------------------------------------------------------ tuning
     def _changes(self) -> dict[str, object]:
@@ -280,9 +328,11 @@ class OperatePanel:
             raise
         rho = report["check"]["max_spectral_radius"]
         self._checked = changes
-        self.check_note.content = (f"**Stable** with {', '.join(changes)} changed: max closed-loop spectral radius "
-                                   f"**{rho:.6f}** < 1 at all {len(report['check']['p_sr'])} slider positions. "
-                                   "Apply to switch it in (bumplessly).")
+        self.check_note.content = (
+            f"**Stable** with {', '.join(changes)} changed: max closed-loop spectral radius "
+            f"**{rho:.6f}** < 1 at all {len(report['check']['p_sr'])} slider positions. "
+            "Apply to switch it in (bumplessly)."
+        )
         self.refresh_lock()
         return f"Checked: max spectral radius {rho:.6f} (not applied yet)"
 
@@ -319,9 +369,11 @@ class OperatePanel:
                 handle.visible = f in tuning["fields"]
                 handle.value = fmt_value(tuning["values"].get(f))
             rho = tuning["max_spectral_radius"]
-            self.tuning_note.content = (f"Running **{tuning['controller']} / {tuning['preset']}**, max spectral "
-                                        f"radius {rho:.6f}" if rho is not None and math.isfinite(rho) else
-                                        f"Running **{tuning['controller']} / {tuning['preset']}**")
+            self.tuning_note.content = (
+                f"Running **{tuning['controller']} / {tuning['preset']}**, max spectral radius {rho:.6f}"
+                if rho is not None and math.isfinite(rho)
+                else f"Running **{tuning['controller']} / {tuning['preset']}**"
+            )
             self.ctrl.value = tuning["controller"]
             self._presets_for(tuning["controller"], tuning["preset"])
             self.preset.value = tuning["preset"]

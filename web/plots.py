@@ -42,20 +42,39 @@ class Chart:
 
 
 CHARTS = (
-    Chart("platform, out of plane", (Trace("p_mz", "p_mz mm", 1e3, _C[0], "mm"),
-                                     Trace("alpha_m", "alpha_m deg", DEG, _C[1], "deg"),
-                                     Trace("beta_m", "beta_m deg", DEG, _C[2], "deg")),
-          (("mm", "mm"), ("deg", "deg"))),
-    Chart("pendulums", (Trace("theta_p1", "theta_p1", DEG, _C[0], "deg"),
-                        Trace("theta_p1_ref", "ref 1", DEG, _C[0], "deg", dashed=True),
-                        Trace("theta_p2", "theta_p2", DEG, _C[1], "deg"),
-                        Trace("theta_p2_ref", "ref 2", DEG, _C[1], "deg", dashed=True)),
-          (("deg", "deg"),)),
-    Chart("slider", (Trace("p_s", "p_s", 1.0, _C[3], "m"), Trace("p_s_ref", "p_s ref", 1.0, _C[3], "m", dashed=True)),
-          (("m", "m"),)),
-    Chart("inputs", (Trace("tau_p1", "tau_p1", 1.0, _C[0], "Nm"), Trace("tau_p2", "tau_p2", 1.0, _C[1], "Nm"),
-                     Trace("f_s", "f_s", 1.0, _C[4], "N")),
-          (("Nm", "N m"), ("N", "N"))),
+    Chart(
+        "platform, out of plane",
+        (
+            Trace("p_mz", "p_mz mm", 1e3, _C[0], "mm"),
+            Trace("alpha_m", "alpha_m deg", DEG, _C[1], "deg"),
+            Trace("beta_m", "beta_m deg", DEG, _C[2], "deg"),
+        ),
+        (("mm", "mm"), ("deg", "deg")),
+    ),
+    Chart(
+        "pendulums",
+        (
+            Trace("theta_p1", "theta_p1", DEG, _C[0], "deg"),
+            Trace("theta_p1_ref", "ref 1", DEG, _C[0], "deg", dashed=True),
+            Trace("theta_p2", "theta_p2", DEG, _C[1], "deg"),
+            Trace("theta_p2_ref", "ref 2", DEG, _C[1], "deg", dashed=True),
+        ),
+        (("deg", "deg"),),
+    ),
+    Chart(
+        "slider",
+        (Trace("p_s", "p_s", 1.0, _C[3], "m"), Trace("p_s_ref", "p_s ref", 1.0, _C[3], "m", dashed=True)),
+        (("m", "m"),),
+    ),
+    Chart(
+        "inputs",
+        (
+            Trace("tau_p1", "tau_p1", 1.0, _C[0], "Nm"),
+            Trace("tau_p2", "tau_p2", 1.0, _C[1], "Nm"),
+            Trace("f_s", "f_s", 1.0, _C[4], "N"),
+        ),
+        (("Nm", "N m"), ("N", "N")),
+    ),
 )
 
 
@@ -93,22 +112,43 @@ class LivePlots:
         blank = np.linspace(-WINDOW_S, 0.0, n)
         self._cols = [np.array([_COL[t.signal] for t in c.traces]) for c in CHARTS]
         self._gain = [np.array([t.factor for t in c.traces]) for c in CHARTS]
-        self.charts = [gui.add_uplot(data=(blank, *[np.zeros(n)] * len(c.traces)), series=_series(c),
-                                     title=c.title, scales=_scales(c), axes=_axes(c), height=170, aspect=2.0,
-                                     legend={"show": True, "live": False})
-                       for c in CHARTS]
+        self.charts = [
+            gui.add_uplot(
+                data=(blank, *[np.zeros(n)] * len(c.traces)),
+                series=_series(c),
+                title=c.title,
+                scales=_scales(c),
+                axes=_axes(c),
+                height=170,
+                aspect=2.0,
+                legend={"show": True, "live": False},
+            )
+            for c in CHARTS
+        ]
         self._health: deque[tuple[float, float, float]] = deque(maxlen=int(WINDOW_S * health_hz) + 1)
         z = np.zeros(2)
         self.health = gui.add_uplot(
-            data=(np.array([-WINDOW_S, 0.0]), z, z), title="loop health", height=150, aspect=2.0,
+            data=(np.array([-WINDOW_S, 0.0]), z, z),
+            title="loop health",
+            height=150,
+            aspect=2.0,
             legend={"show": True, "live": False},
-            series=({"label": "t"}, {"label": "deadline misses (total)", "stroke": _C[1], "width": 1.5,
-                                     "scale": "n"},
-                    {"label": "wake-up late p99 (us)", "stroke": _C[0], "width": 1.0, "scale": "us"}),
-            scales={"x": {"time": False, "auto": False, "range": (-WINDOW_S, 0.0)}, "n": {"auto": True},
-                    "us": {"auto": True}},
-            axes=({"label": "t - now (s)"}, {"scale": "n", "label": "misses", "side": 3},
-                  {"scale": "us", "label": "us", "side": 1, "grid": {"show": False}}))
+            series=(
+                {"label": "t"},
+                {"label": "deadline misses (total)", "stroke": _C[1], "width": 1.5, "scale": "n"},
+                {"label": "wake-up late p99 (us)", "stroke": _C[0], "width": 1.0, "scale": "us"},
+            ),
+            scales={
+                "x": {"time": False, "auto": False, "range": (-WINDOW_S, 0.0)},
+                "n": {"auto": True},
+                "us": {"auto": True},
+            },
+            axes=(
+                {"label": "t - now (s)"},
+                {"scale": "n", "label": "misses", "side": 3},
+                {"scale": "us", "label": "us", "side": 1, "grid": {"show": False}},
+            ),
+        )
 
     def first_seq(self, latest: int) -> int:
         """Start of the window ending at sample `latest`, aligned to DECIMATE."""

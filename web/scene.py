@@ -52,17 +52,30 @@ class RigScene:
         self.platform = scene.add_frame("/platform", show_axes=False, position=start.platform_position)
         scene.add_box("/platform/body", color=_STEEL, dimensions=(l_bl, l_bh, l_bw))
         rail_y = g.slider_origin[1] - LOAD_SIZE[1] / 2 - 0.006
-        scene.add_box("/platform/rail", color=(60, 60, 60), dimensions=(0.02, 0.01, 2 * g.travel + LOAD_SIZE[2]),
-                      position=(g.slider_origin[0], rail_y, g.slider_origin[2]))
-        scene.add_box("/platform/post", color=(60, 60, 60), dimensions=(0.02, rail_y - l_bh / 2, 0.02),
-                      position=(g.slider_origin[0], (rail_y + l_bh / 2) / 2, 0.0))
+        scene.add_box(
+            "/platform/rail",
+            color=(60, 60, 60),
+            dimensions=(0.02, 0.01, 2 * g.travel + LOAD_SIZE[2]),
+            position=(g.slider_origin[0], rail_y, g.slider_origin[2]),
+        )
+        scene.add_box(
+            "/platform/post",
+            color=(60, 60, 60),
+            dimensions=(0.02, rail_y - l_bh / 2, 0.02),
+            position=(g.slider_origin[0], (rail_y + l_bh / 2) / 2, 0.0),
+        )
         self.pendulums = []
         for k, pivot in enumerate(g.pivots, start=1):
             self.pendulums.append(scene.add_frame(f"/platform/pend{k}", show_axes=False, position=pivot))
-            scene.add_cylinder(f"/platform/pend{k}/axle", radius=0.008, height=0.03, color=(60, 60, 60),
-                               wxyz=_ry90())
-            scene.add_cylinder(f"/platform/pend{k}/rod", radius=ROD_RADIUS, height=g.rod_length, color=_PEND,
-                               wxyz=_rx90(), position=g.bob / 2)
+            scene.add_cylinder(f"/platform/pend{k}/axle", radius=0.008, height=0.03, color=(60, 60, 60), wxyz=_ry90())
+            scene.add_cylinder(
+                f"/platform/pend{k}/rod",
+                radius=ROD_RADIUS,
+                height=g.rod_length,
+                color=_PEND,
+                wxyz=_rx90(),
+                position=g.bob / 2,
+            )
             scene.add_icosphere(f"/platform/pend{k}/bob", radius=BOB_RADIUS, color=_PEND, position=g.bob)
         self.slider = scene.add_frame("/platform/slider", show_axes=False, position=start.slider_position)
         scene.add_box("/platform/slider/load", color=_LOAD, dimensions=LOAD_SIZE)
@@ -71,13 +84,22 @@ class RigScene:
     def _build_static(self, scene: viser.SceneApi) -> None:
         l_fl, l_fh = self.g.frame
         depth = self.g.platform[2] + 2 * BEAM
-        for name, dims, pos in (("top", (l_fl + 2 * BEAM, BEAM, depth), (0.0, l_fh / 2 + BEAM / 2, 0.0)),
-                                ("bottom", (l_fl + 2 * BEAM, BEAM, depth), (0.0, -l_fh / 2 - BEAM / 2, 0.0)),
-                                ("left", (BEAM, l_fh, depth), (-l_fl / 2 - BEAM / 2, 0.0, 0.0)),
-                                ("right", (BEAM, l_fh, depth), (l_fl / 2 + BEAM / 2, 0.0, 0.0))):
+        for name, dims, pos in (
+            ("top", (l_fl + 2 * BEAM, BEAM, depth), (0.0, l_fh / 2 + BEAM / 2, 0.0)),
+            ("bottom", (l_fl + 2 * BEAM, BEAM, depth), (0.0, -l_fh / 2 - BEAM / 2, 0.0)),
+            ("left", (BEAM, l_fh, depth), (-l_fl / 2 - BEAM / 2, 0.0, 0.0)),
+            ("right", (BEAM, l_fh, depth), (l_fl / 2 + BEAM / 2, 0.0, 0.0)),
+        ):
             scene.add_box(f"/frame/{name}", color=_FRAME, dimensions=dims, position=pos)
-        scene.add_grid("/frame/floor", width=l_fl + 1.0, height=2.0, plane="xz", cell_size=0.1, section_size=0.5,
-                       position=(0.0, -l_fh / 2 - BEAM, 0.0))
+        scene.add_grid(
+            "/frame/floor",
+            width=l_fl + 1.0,
+            height=2.0,
+            plane="xz",
+            cell_size=0.1,
+            section_size=0.5,
+            position=(0.0, -l_fh / 2 - BEAM, 0.0),
+        )
 
     def update(self, q: np.ndarray, exaggeration: float) -> RigPose:
         """Move the nodes to q (6,) (call inside server.atomic())."""
@@ -94,6 +116,6 @@ class RigScene:
         """The trail through the last rows: Q (n, 6) coordinates and p_e (n, 3) sampled end effector."""
         if len(Q) < 2:
             return
-        pts = trail(self.g, Q[-self.trail_points:], p_e[-self.trail_points:], exaggeration).astype(np.float32)
+        pts = trail(self.g, Q[-self.trail_points :], p_e[-self.trail_points :], exaggeration).astype(np.float32)
         segs = np.stack([pts[:-1], pts[1:]], axis=1)
         self.trail.points = segs

@@ -30,14 +30,33 @@ def test_scenarios_lists_all_paper_scenarios() -> None:
     res = _umm("scenarios", "--json")
     assert res.returncode == 0, res.stderr
     names = [s["name"] for s in json.loads(res.stdout)]
-    assert names == ["paper-4.1", "paper-4.3-load2", "paper-4.3-pos1", "paper-4.3-pos2",
-                     "paper-4.3-load2-pos1", "paper-4.3-load2-pos2", "pick-place"]
+    assert names == [
+        "paper-4.1",
+        "paper-4.3-load2",
+        "paper-4.3-pos1",
+        "paper-4.3-pos2",
+        "paper-4.3-load2-pos1",
+        "paper-4.3-load2-pos2",
+        "pick-place",
+    ]
 
 
 def test_simulate_writes_csv_plot_and_json_metrics(tmp_path: Path) -> None:
     out, png = tmp_path / "run.csv", tmp_path / "run.png"
-    res = _umm("simulate", "--scenario", "paper-4.1", "--controller", "mpc-i", "--duration", "2",
-               "--out", str(out), "--plot", str(png), "--json")
+    res = _umm(
+        "simulate",
+        "--scenario",
+        "paper-4.1",
+        "--controller",
+        "mpc-i",
+        "--duration",
+        "2",
+        "--out",
+        str(out),
+        "--plot",
+        str(png),
+        "--json",
+    )
     assert res.returncode == 0, res.stderr
     doc = json.loads(res.stdout)
     assert doc["scenario"] == "paper-4.1" and "iae" in doc and "moves" in doc
@@ -47,8 +66,20 @@ def test_simulate_writes_csv_plot_and_json_metrics(tmp_path: Path) -> None:
 
 
 def test_compare_runs_each_controller_into_one_figure(tmp_path: Path) -> None:
-    res = _umm("simulate", "--scenario", "paper-4.1", "--compare", "open-loop,mpc-i,mpc-pi", "--duration", "1",
-               "--out", str(tmp_path / "cmp.csv"), "--plot", str(tmp_path / "cmp.png"), "--json")
+    res = _umm(
+        "simulate",
+        "--scenario",
+        "paper-4.1",
+        "--compare",
+        "open-loop,mpc-i,mpc-pi",
+        "--duration",
+        "1",
+        "--out",
+        str(tmp_path / "cmp.csv"),
+        "--plot",
+        str(tmp_path / "cmp.png"),
+        "--json",
+    )
     assert res.returncode == 0, res.stderr
     doc = json.loads(res.stdout)
     assert set(doc["runs"]) == {"open-loop", "mpc-i", "mpc-pi"}
@@ -58,8 +89,9 @@ def test_compare_runs_each_controller_into_one_figure(tmp_path: Path) -> None:
 
 
 def test_analyze_prints_equilibrium_matrices_modes_and_stability() -> None:
-    res = _umm("analyze", "--ps-ref", "-0.15", "--policy", "paper", "--controller", "mpc-i", "--preset", "ours",
-               "--json")
+    res = _umm(
+        "analyze", "--ps-ref", "-0.15", "--policy", "paper", "--controller", "mpc-i", "--preset", "ours", "--json"
+    )
     assert res.returncode == 0, res.stderr
     doc = json.loads(res.stdout)
     for key in ("x_r", "u_r", "alpha_r", "theta_r", "A", "B", "modes", "spectral_radius", "stable"):
@@ -69,14 +101,17 @@ def test_analyze_prints_equilibrium_matrices_modes_and_stability() -> None:
     assert doc["stable"] is True and doc["spectral_radius"] < 1
 
 
-@pytest.mark.parametrize("args, needle", [
-    (["analyze", "--ps-ref", "0.4"], "p_sr"),
-    (["analyze", "--ps-ref", "0.1", "--policy", "tallest"], "policy"),
-    (["simulate", "--scenario", "paper-4.1", "--controller", "pid", "--out", "x.csv"], "controller"),
-    (["simulate", "--scenario", "nope", "--out", "x.csv"], "scenario"),
-    (["simulate", "--scenario", "paper-4.1", "--duration", "-3", "--out", "x.csv"], "duration"),
-    (["simulate", "--scenario", "paper-4.1", "--preset", "fastest", "--out", "x.csv"], "preset"),
-])
+@pytest.mark.parametrize(
+    "args, needle",
+    [
+        (["analyze", "--ps-ref", "0.4"], "p_sr"),
+        (["analyze", "--ps-ref", "0.1", "--policy", "tallest"], "policy"),
+        (["simulate", "--scenario", "paper-4.1", "--controller", "pid", "--out", "x.csv"], "controller"),
+        (["simulate", "--scenario", "nope", "--out", "x.csv"], "scenario"),
+        (["simulate", "--scenario", "paper-4.1", "--duration", "-3", "--out", "x.csv"], "duration"),
+        (["simulate", "--scenario", "paper-4.1", "--preset", "fastest", "--out", "x.csv"], "preset"),
+    ],
+)
 def test_bad_input_is_a_clear_error(args: list[str], needle: str, tmp_path: Path) -> None:
     res = _umm(*args, cwd=tmp_path)
     assert res.returncode == 2

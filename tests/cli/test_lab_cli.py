@@ -26,8 +26,17 @@ def test_lab_commands_have_help(command: str) -> None:
 
 def test_walkthrough_finds_the_hidden_effect_and_the_error_falls(tmp_path: Path) -> None:
     data = tmp_path / "rig.csv"
-    res = _umm("synth", "--effect", "pendulum_coulomb_friction:torque=0.015", "--seed", "4", "--duration", "20",
-               "--out", str(data))
+    res = _umm(
+        "synth",
+        "--effect",
+        "pendulum_coulomb_friction:torque=0.015",
+        "--seed",
+        "4",
+        "--duration",
+        "20",
+        "--out",
+        str(data),
+    )
     assert res.returncode == 0, res.stderr
     text = data.read_text() + data.with_suffix(".meta.json").read_text()
     assert "coulomb" not in text and "friction" not in text  # nothing names the effect
@@ -66,12 +75,15 @@ def test_walkthrough_finds_the_hidden_effect_and_the_error_falls(tmp_path: Path)
     assert hashlib.sha256(data.read_bytes()).hexdigest() == digest  # the user's file is never modified
 
 
-@pytest.mark.parametrize("args, needle", [
-    (["compare", "missing.csv"], "missing.csv"),
-    (["synth", "--effect", "warp_drive:power=1", "--out", "x.csv"], "warp_drive"),
-    (["synth", "--effect", "pendulum_coulomb_friction:torque=-1", "--out", "x.csv"], "torque"),
-    (["fit", "x.csv", "--effect", "pendulum_coulomb_friction"], "x.csv"),
-])
+@pytest.mark.parametrize(
+    "args, needle",
+    [
+        (["compare", "missing.csv"], "missing.csv"),
+        (["synth", "--effect", "warp_drive:power=1", "--out", "x.csv"], "warp_drive"),
+        (["synth", "--effect", "pendulum_coulomb_friction:torque=-1", "--out", "x.csv"], "torque"),
+        (["fit", "x.csv", "--effect", "pendulum_coulomb_friction"], "x.csv"),
+    ],
+)
 def test_lab_bad_input_is_a_clear_error(args: list[str], needle: str, tmp_path: Path) -> None:
     res = _umm(*args, cwd=tmp_path)
     assert res.returncode == 2, (res.returncode, res.stderr)
@@ -85,7 +97,7 @@ def test_bad_model_version_names_the_existing_ones(tmp_path: Path) -> None:
     assert res.returncode == 2 and "v9" in res.stderr and "base" in res.stderr, res.stderr
 
 
-USER_EFFECTS = '''
+USER_EFFECTS = """
 import numpy as np
 from umm_engine.lab.catalog import ParamSpec, custom_effect
 
@@ -96,7 +108,7 @@ def pendulum_cubic_damping(t, x, u, p):
     f[3] = p["k"] * x[7] ** 3
     f[4] = p["k"] * x[9] ** 3
     return f
-'''
+"""
 
 
 def test_effects_module_user_effect_end_to_end(tmp_path: Path) -> None:
@@ -104,8 +116,19 @@ def test_effects_module_user_effect_end_to_end(tmp_path: Path) -> None:
     effects = tmp_path / "my_effects.py"
     effects.write_text(USER_EFFECTS)
     data = tmp_path / "rig.csv"
-    res = _umm("synth", "--effect", "pendulum_cubic_damping:k=0.5", "--duration", "5", "--seed", "3",
-               "--out", str(data), "--effects-module", str(effects))
+    res = _umm(
+        "synth",
+        "--effect",
+        "pendulum_cubic_damping:k=0.5",
+        "--duration",
+        "5",
+        "--seed",
+        "3",
+        "--out",
+        str(data),
+        "--effects-module",
+        str(effects),
+    )
     assert res.returncode == 0, res.stderr
 
     res = _umm("fit", str(data), "--effect", "pendulum_cubic_damping", "--json")  # not loaded: a clear error

@@ -23,8 +23,10 @@ def _is_png(path: Path, min_bytes: int = 10_000) -> bool:
 def _signals() -> tuple[dict, dict, dict]:
     rng = np.random.default_rng(0)
     measured = {"p_mz": 2e-3 * np.sin(2 * np.pi * 1.3 * T), "theta_p1": 0.05 * np.sin(2 * np.pi * 0.9 * T)}
-    predicted = {"p_mz": measured["p_mz"] * 0.95 + rng.normal(0, 2e-5, T.size),
-                 "theta_p1": measured["theta_p1"] + 1e-3 * np.sin(2 * np.pi * 2.1 * T)}
+    predicted = {
+        "p_mz": measured["p_mz"] * 0.95 + rng.normal(0, 2e-5, T.size),
+        "theta_p1": measured["theta_p1"] + 1e-3 * np.sin(2 * np.pi * 2.1 * T),
+    }
     tau = np.where((T > 3) & (T < 3.05), 0.05, 0.0)
     inputs = {"tau_p1": tau, "tau_p2": np.zeros(T.size), "p_s": 0.1 * np.clip(T - 10, 0, 1)}
     return measured, predicted, inputs
@@ -49,8 +51,12 @@ def test_plot_ledger_writes_a_png_from_history_entries_and_dicts(tmp_path: Path)
         return {"channels": {"theta_p1": {"nrmse": a}, "p_mz": {"nrmse": b}}}
 
     led.evaluate("base", data, m(0.6, 0.2))
-    v1 = led.add_version("base", ["pendulum_coulomb_friction"], params={"pendulum_coulomb_friction": {"torque": 0.01}},
-                         evaluations={data: m(0.05, 0.15)})
+    v1 = led.add_version(
+        "base",
+        ["pendulum_coulomb_friction"],
+        params={"pendulum_coulomb_friction": {"torque": 0.01}},
+        evaluations={data: m(0.05, 0.15)},
+    )
     led.add_version(v1.id, ["pendulum_coulomb_friction", "cubic_stiffness_z"], evaluations={data: m(0.02, 0.02)})
     hist = led.history(data)
     assert _is_png(plot_ledger(hist, tmp_path / "ledger.png", noise_floor=0.015))
@@ -59,8 +65,10 @@ def test_plot_ledger_writes_a_png_from_history_entries_and_dicts(tmp_path: Path)
 
 
 def test_plot_diagnosis_writes_a_png(tmp_path: Path) -> None:
-    cands = [{"effect": "cubic_stiffness_z", "nrmse": 0.2, "improvement_percent": 5.0, "significant": False},
-             {"effect": "pendulum_coulomb_friction", "nrmse": 0.02, "improvement_percent": 93.1, "significant": True},
-             {"effect": "input_delay", "nrmse": 0.3, "improvement_percent": -2.0, "significant": False}]
+    cands = [
+        {"effect": "cubic_stiffness_z", "nrmse": 0.2, "improvement_percent": 5.0, "significant": False},
+        {"effect": "pendulum_coulomb_friction", "nrmse": 0.02, "improvement_percent": 93.1, "significant": True},
+        {"effect": "input_delay", "nrmse": 0.3, "improvement_percent": -2.0, "significant": False},
+    ]
     assert _is_png(plot_diagnosis(cands, tmp_path / "diag.png", baseline_nrmse=0.29))
     assert _is_png(plot_diagnosis([], tmp_path / "none.png"), 3_000)

@@ -64,8 +64,19 @@ def zenoh_pair_of(tmp_path_factory: pytest.TempPathFactory, *bridge_args: str, r
     zenoh` connected to it."""
     root = tmp_path_factory.mktemp("zenoh")
     bridge = BridgeProc(robot, free_port(), root / "bridge.log", *bridge_args).start()
-    srv = LiveServer(root / "data", "--backend", "zenoh", "--robot", robot, "--connect", bridge.endpoint,
-                     "--console-port", "0", "--noise", "0")
+    srv = LiveServer(
+        root / "data",
+        "--backend",
+        "zenoh",
+        "--robot",
+        robot,
+        "--connect",
+        bridge.endpoint,
+        "--console-port",
+        "0",
+        "--noise",
+        "0",
+    )
     try:
         srv.start()
         yield bridge, srv

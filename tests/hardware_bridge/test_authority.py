@@ -118,8 +118,9 @@ def test_a_rogue_answering_every_frame_moves_the_rig_by_nothing_and_is_named(pai
         assert st["authority"]["bound"] == engine and not st["safe_state"]
         assert st["safe_entries"] == before["safe_entries"]  # the enable-off frames forced nothing
         # the engine: an alarm naming the rogue, and the frames it did not send counted by epoch
-        status = srv.wait_status(lambda s: s["alarm"] and f"second commander engine {ROGUE:08x}" in s["alarm"], 5,
-                                 "alarm naming the rogue")
+        status = srv.wait_status(
+            lambda s: s["alarm"] and f"second commander engine {ROGUE:08x}" in s["alarm"], 5, "alarm naming the rogue"
+        )
         foreign = status["bridge"]["authority"]["foreign_commands"]
         assert foreign[f"{ROGUE:08x}"]["frames"] > 150 and engine not in foreign, foreign
         assert status["bridge"]["connected"]
@@ -143,11 +144,13 @@ def test_forged_sensor_frames_are_refused_by_the_engine_and_alarmed(pair):
         for k in range(30):  # plausible values (at rest, gravity on the accelerometer), another epoch
             pub.put(P.SensorFrame(k, 0.01 * k, 0.0, 0.0, 0.2, (0.0, 0.0, 9.81), (0.0, 0.0, 0.0), 0, ROGUE).encode())
             time.sleep(0.01)
-        st = srv.wait_status(lambda s: s["bridge"]["sensor_frames"]["refused"].get("epoch", 0) >= 30, 5,
-                             "forged frames refused")
+        st = srv.wait_status(
+            lambda s: s["bridge"]["sensor_frames"]["refused"].get("epoch", 0) >= 30, 5, "forged frames refused"
+        )
         assert st["bridge"]["connections"] == before["connections"], (before, st["bridge"])  # no restart
-        assert st["bridge"]["connected"] and st["bridge"]["sensor_frames"]["epochs"] == before["sensor_frames"][
-            "epochs"]
+        assert (
+            st["bridge"]["connected"] and st["bridge"]["sensor_frames"]["epochs"] == before["sensor_frames"]["epochs"]
+        )
         assert st["alarm"] and "forged sensor frames" in st["alarm"] and f"{ROGUE:08x}" in st["alarm"], st["alarm"]
     finally:
         pub.undeclare()
@@ -161,10 +164,17 @@ def test_a_second_commander_cancels_the_running_job_and_jobs_wait_for_the_acknow
     h = srv.headers
     srv.wait_status(lambda s: s["bridge"]["connected"], 30, "engine connected")
     if srv.status()["alarm_unacknowledged"]:  # an earlier test's alarm, its cause gone by now
-        srv.wait_status(lambda s: httpx.post(f"{srv.api}/alarm/ack", headers=h, timeout=5).status_code == 200
-                        or s["alarm_unacknowledged"] is None, 10, "earlier alarm acknowledged")
-    job = httpx.post(f"{srv.api}/jobs", json={"moves": [{"target_ps": 0.05, "dwell_s": 30.0}]}, headers=h,
-                     timeout=5).json()
+        srv.wait_status(
+            lambda s: (
+                httpx.post(f"{srv.api}/alarm/ack", headers=h, timeout=5).status_code == 200
+                or s["alarm_unacknowledged"] is None
+            ),
+            10,
+            "earlier alarm acknowledged",
+        )
+    job = httpx.post(
+        f"{srv.api}/jobs", json={"moves": [{"target_ps": 0.05, "dwell_s": 30.0}]}, headers=h, timeout=5
+    ).json()
     srv.wait_status(lambda s: s["job"] is not None and s["job"]["id"] == job["id"], 10, "job running")
     rogue = Rogue(bridge.endpoint)
     try:
@@ -180,8 +190,11 @@ def test_a_second_commander_cancels_the_running_job_and_jobs_wait_for_the_acknow
     finally:
         rogue.close()
     # the rival gone (its token withdrawn; the alarm holds 3 s after its last sign): acknowledged, jobs again
-    srv.wait_status(lambda s: httpx.post(f"{srv.api}/alarm/ack", headers=h, timeout=5).status_code == 200, 15,
-                    "acknowledged once the rival is gone")
+    srv.wait_status(
+        lambda s: httpx.post(f"{srv.api}/alarm/ack", headers=h, timeout=5).status_code == 200,
+        15,
+        "acknowledged once the rival is gone",
+    )
     r = httpx.post(f"{srv.api}/jobs", json={"moves": [{"target_ps": 0.0}]}, headers=h, timeout=5)
     assert r.status_code == 201, r.text
 

@@ -78,8 +78,7 @@ class RecordingBackend:
         self.applied: list[tuple[float, float, float, float | None]] = []
 
     def sample(self, seq: int, epoch: int) -> P.SensorFrame:
-        return P.SensorFrame(seq, seq * 0.01, self.theta_p1, 0.0, self.p_s, (0.0, 9.81, 0.0), (0.0, 0.0, 0.0),
-                             0, epoch)
+        return P.SensorFrame(seq, seq * 0.01, self.theta_p1, 0.0, self.p_s, (0.0, 9.81, 0.0), (0.0, 0.0, 0.0), 0, epoch)
 
     def apply(self, tau_p1: float, tau_p2: float, v_s: float, safe_after_s: float | None) -> None:
         self.applied.append((tau_p1, tau_p2, v_s, safe_after_s))

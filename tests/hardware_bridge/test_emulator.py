@@ -44,8 +44,10 @@ def test_the_safe_state_starts_inside_the_period_and_stops_the_stepper():
 
 def test_a_hidden_catalog_effect_changes_the_rig():
     plain = RigEmulator(np.zeros(12), lab=None)
-    lab = LabModel(table1(), (ActiveEffect("pendulum_coulomb_friction", {"torque": 0.02}),
-                              ActiveEffect("torque_gain_error", {"gain": 0.8})))
+    lab = LabModel(
+        table1(),
+        (ActiveEffect("pendulum_coulomb_friction", {"torque": 0.02}), ActiveEffect("torque_gain_error", {"gain": 0.8})),
+    )
     hidden = RigEmulator(np.zeros(12), lab=lab)
     for rig in (plain, hidden):
         for k in range(100):

@@ -1,4 +1,4 @@
-"""The engine side of the bridge (hardware_bridge/engine_link.py) against a bridge played by the test: real Zenoh sessions
+"""The engine side of the bridge (engine_link.py) against a bridge played by the test: real Zenoh sessions
 on loopback, frames made here. Refused frames are alarmed with the check that refused them, and when valid
 frames return the rig recovers by itself: no bridge restart (issue 11, part 5).
 """

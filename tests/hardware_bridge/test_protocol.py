@@ -11,8 +11,17 @@ from hardware_bridge import protocol as P
 
 
 def _sensors(**kw) -> P.SensorFrame:
-    base = {"seq": 7, "t_rig": 1.25, "theta_p1": -1.0, "theta_p2": 0.5, "p_s": 0.2, "acc": (0.1, 9.8, -0.2),
-            "gyro": (0.01, -0.02, 0.003), "status": P.ST_EMULATED, "epoch": 99}
+    base = {
+        "seq": 7,
+        "t_rig": 1.25,
+        "theta_p1": -1.0,
+        "theta_p2": 0.5,
+        "p_s": 0.2,
+        "acc": (0.1, 9.8, -0.2),
+        "gyro": (0.01, -0.02, 0.003),
+        "status": P.ST_EMULATED,
+        "epoch": 99,
+    }
     base.update(kw)
     return P.SensorFrame(**base)
 
@@ -47,18 +56,27 @@ def test_a_frame_of_another_version_is_refused_and_counted(version):
         P.decode_command(bytes(cmd))
 
 
-@pytest.mark.parametrize("buf", [b"", b"\x01", b"\x01\x01garbage", bytes(91), b"\x01\x02" + bytes(90),
-                                 P.CommandFrame(1, 1, 0, 0, 0).encode()])
+@pytest.mark.parametrize(
+    "buf",
+    [b"", b"\x01", b"\x01\x01garbage", bytes(91), b"\x01\x02" + bytes(90), P.CommandFrame(1, 1, 0, 0, 0).encode()],
+)
 def test_truncated_garbage_or_wrong_kind_frames_are_refused(buf):
     with pytest.raises(P.FrameError) as e:
         P.decode_sensors(buf)
     assert e.value.reason in ("malformed", "version")
 
 
-@pytest.mark.parametrize("field,value,reason", [
-    ("p_s", math.nan, "invalid"), ("theta_p1", math.inf, "invalid"), ("p_s", 0.5, "range"),
-    ("acc", (0.0, 50.0, 0.0), "range"), ("gyro", (0.0, 0.0, math.nan), "invalid"), ("gyro", (6.0, 0, 0), "range"),
-])
+@pytest.mark.parametrize(
+    "field,value,reason",
+    [
+        ("p_s", math.nan, "invalid"),
+        ("theta_p1", math.inf, "invalid"),
+        ("p_s", 0.5, "range"),
+        ("acc", (0.0, 50.0, 0.0), "range"),
+        ("gyro", (0.0, 0.0, math.nan), "invalid"),
+        ("gyro", (6.0, 0, 0), "range"),
+    ],
+)
 def test_nan_or_out_of_range_sensor_values_are_refused(field, value, reason):
     buf = _sensors(**{field: value}).encode()
     with pytest.raises(P.FrameError) as e:
@@ -67,8 +85,7 @@ def test_nan_or_out_of_range_sensor_values_are_refused(field, value, reason):
 
 
 def test_nan_or_out_of_range_commands_are_refused():
-    for bad in (P.CommandFrame(1, 1, math.nan, 0, 0), P.CommandFrame(1, 1, 0, 0, 5.0),
-                P.CommandFrame(1, 1, 0, 1e3, 0)):
+    for bad in (P.CommandFrame(1, 1, math.nan, 0, 0), P.CommandFrame(1, 1, 0, 0, 5.0), P.CommandFrame(1, 1, 0, 1e3, 0)):
         with pytest.raises(P.FrameError):
             P.decode_command(bad.encode())
 
@@ -82,8 +99,15 @@ def test_the_layout_is_little_endian_version_first():
 def test_sequence_tracker_counts_lost_duplicated_reordered_and_restarts():
     c = P.Counters()
     t = P.SequenceTracker(c)
-    assert [t.check(1, s) for s in (0, 1, 2, 2, 5, 4, 6)] == ["new", "new", "new", "duplicate", "new", "reordered",
-                                                               "new"]
+    assert [t.check(1, s) for s in (0, 1, 2, 2, 5, 4, 6)] == [
+        "new",
+        "new",
+        "new",
+        "duplicate",
+        "new",
+        "reordered",
+        "new",
+    ]
     assert (c.lost, c.duplicated, c.reordered) == (2, 1, 1)
     assert t.check(2, 0) == "restart" and c.epochs == 1  # the bridge restarted: numbering starts again
 

@@ -41,8 +41,11 @@ class SecureBridge(BridgeProc):
 
     def start(self, *extra: str) -> SecureBridge:
         with self.log.open("ab") as log:
-            self.proc = subprocess.Popen([*umm_cmd(), "bridge", "--robot", ROBOT, "--zenoh-config", str(self.config),
-                                          "--no-noise", *extra], stdout=log, stderr=subprocess.STDOUT)
+            self.proc = subprocess.Popen(
+                [*umm_cmd(), "bridge", "--robot", ROBOT, "--zenoh-config", str(self.config), "--no-noise", *extra],
+                stdout=log,
+                stderr=subprocess.STDOUT,
+            )
         return self
 
 
@@ -57,9 +60,11 @@ class Session:
         self.status: dict | None = None
         self.lock = threading.Lock()
         self.on_frame = None
-        self.ents = [self.session.declare_subscriber(P.key_sensors(ROBOT), self._on_sensors),
-                     self.session.declare_subscriber(P.key_commands(ROBOT), self._on_command),
-                     self.session.declare_subscriber(P.key_status(ROBOT), self._on_status)]
+        self.ents = [
+            self.session.declare_subscriber(P.key_sensors(ROBOT), self._on_sensors),
+            self.session.declare_subscriber(P.key_commands(ROBOT), self._on_command),
+            self.session.declare_subscriber(P.key_status(ROBOT), self._on_status),
+        ]
 
     def _on_sensors(self, sample) -> None:
         try:
@@ -94,8 +99,10 @@ class Session:
                 if pred(self):
                     return
             time.sleep(0.02)
-        raise AssertionError(f"{what}: not within {timeout} s (frames {len(self.frames)}, commands "
-                             f"{self.commands}, links {self.links()})")
+        raise AssertionError(
+            f"{what}: not within {timeout} s (frames {len(self.frames)}, commands "
+            f"{self.commands}, links {self.links()})"
+        )
 
     def next_status(self, timeout: float = 3.0) -> dict:
         """A bridge status published after this call (it comes twice a second)."""
@@ -126,8 +133,9 @@ def secure(tmp_path_factory):
     engine_cfg = root / "engine-no-listen.json5"
     engine_cfg.write_text(json.dumps(doc))
     bridge = SecureBridge(certs / "bridge.json5", port, root / "bridge.log").start()
-    srv = LiveServer(root / "data", "--backend", "zenoh", "--robot", ROBOT, "--zenoh-config", str(engine_cfg),
-                     "--noise", "0")
+    srv = LiveServer(
+        root / "data", "--backend", "zenoh", "--robot", ROBOT, "--zenoh-config", str(engine_cfg), "--noise", "0"
+    )
     try:
         srv.start()
         yield SimpleNamespace(bridge=bridge, srv=srv, certs=certs, port=port, engine_cfg=engine_cfg, root=root)
@@ -151,8 +159,9 @@ def test_over_mutual_tls_a_job_runs_to_done_and_nothing_listens_unasked(secure):
     assert z["listening"] == [] and z["listen"] == [] and "listen/endpoints" in z["defaults_applied"], z
     (link,) = z["links"]
     assert link["dst"] == f"tls/127.0.0.1:{secure.port}" and link["auth"] == "umm-r1-bridge", z
-    job = httpx.post(f"{srv.api}/jobs", json={"moves": [{"target_ps": 0.05, "dwell_s": 0.2}]}, headers=srv.headers,
-                     timeout=5).json()
+    job = httpx.post(
+        f"{srv.api}/jobs", json={"moves": [{"target_ps": 0.05, "dwell_s": 0.2}]}, headers=srv.headers, timeout=5
+    ).json()
     deadline = time.monotonic() + 30
     while (j := httpx.get(f"{srv.api}/jobs/{job['id']}", timeout=5).json())["status"] in ("queued", "running"):
         assert time.monotonic() < deadline, j
@@ -169,10 +178,15 @@ def test_over_mutual_tls_a_job_runs_to_done_and_nothing_listens_unasked(secure):
 def test_a_session_without_a_client_certificate_gets_no_link_and_no_frame(secure, tmp_path):
     secure.srv.wait_status(lambda s: s["bridge"]["connected"], 30, "connected")
     no_cert = tmp_path / "no-cert.json5"  # trusts the CA, but has no certificate of its own
-    no_cert.write_text(json.dumps({"transport": {"link": {"tls": {
-        "root_ca_certificate": str(secure.certs / "ca.crt"), "enable_mtls": True}}}}))
-    strangers = [Session(no_cert, mode="peer", connect=(f"tls/127.0.0.1:{secure.port}",)),
-                 Session(mode="peer", connect=(f"tcp/127.0.0.1:{secure.port}",))]  # plain TCP to the TLS port
+    no_cert.write_text(
+        json.dumps(
+            {"transport": {"link": {"tls": {"root_ca_certificate": str(secure.certs / "ca.crt"), "enable_mtls": True}}}}
+        )
+    )
+    strangers = [
+        Session(no_cert, mode="peer", connect=(f"tls/127.0.0.1:{secure.port}",)),
+        Session(mode="peer", connect=(f"tcp/127.0.0.1:{secure.port}",)),
+    ]  # plain TCP to the TLS port
     try:
         time.sleep(1.5)  # the bridge publishes 150 frames meanwhile
         for s in strangers:
@@ -188,8 +202,11 @@ def test_a_watcher_certificate_reads_but_its_commands_never_reach_the_bridge(sec
     w = Session(secure.certs / "watcher.json5")
     try:
         assert w.merged.mode == "client" and w.bound == ()
-        w.wait(lambda s: len(s.frames) >= 20 and s.commands >= 20 and s.status is not None, 10,
-               "sensor frames, the engine's commands and the status read with the watcher's certificate")
+        w.wait(
+            lambda s: len(s.frames) >= 20 and s.commands >= 20 and s.status is not None,
+            10,
+            "sensor frames, the engine's commands and the status read with the watcher's certificate",
+        )
         assert w.links()[0].auth_identifier == "umm-r1-bridge"
         token = w.session.liveliness().declare_token(P.key_alive(ROBOT, "engine", f"{WATCHER_EPOCH:08x}"))
         before = w.next_status()
@@ -197,8 +214,10 @@ def test_a_watcher_certificate_reads_but_its_commands_never_reach_the_bridge(sec
 
         def answer(f: P.SensorFrame) -> None:  # well-formed commands answering each frame: +3/-3 N m, 0.3 m/s
             sent[0] += 1
-            w.session.put(P.key_commands(ROBOT), P.CommandFrame(sent[0], f.seq, 3.0, -3.0, 0.3, P.CMD_ENABLE,
-                                                                WATCHER_EPOCH, f.epoch).encode())
+            w.session.put(
+                P.key_commands(ROBOT),
+                P.CommandFrame(sent[0], f.seq, 3.0, -3.0, 0.3, P.CMD_ENABLE, WATCHER_EPOCH, f.epoch).encode(),
+            )
 
         w.on_frame = answer
         time.sleep(1.5)
@@ -257,8 +276,9 @@ def test_umm_bridge_with_only_connect_listens_on_nothing(tmp_path):
     ep = f"tcp/127.0.0.1:{free_port()}"
     hub = Session(listen=(ep,))  # what it connects to (a router's place): a bridge that only connects is a client
     with log.open("ab") as f:
-        proc = subprocess.Popen([*umm_cmd(), "bridge", "--robot", ROBOT, "--connect", ep], stdout=f,
-                                stderr=subprocess.STDOUT)
+        proc = subprocess.Popen(
+            [*umm_cmd(), "bridge", "--robot", ROBOT, "--connect", ep], stdout=f, stderr=subprocess.STDOUT
+        )
     try:
         deadline = time.monotonic() + 30
         while "listening on" not in log.read_text():

@@ -34,11 +34,26 @@ from hardware_bridge.twincat import (  # noqa: E402
 )
 
 NET_ID = "127.0.0.1.1.1"
-TYPES = {"LREAL": C.ADST_REAL64, "REAL": C.ADST_REAL32, "DINT": C.ADST_INT32, "BOOL": C.ADST_BIT,
-         "UDINT": C.ADST_UINT32, "USINT": C.ADST_UINT8}
+TYPES = {
+    "LREAL": C.ADST_REAL64,
+    "REAL": C.ADST_REAL32,
+    "DINT": C.ADST_INT32,
+    "BOOL": C.ADST_BIT,
+    "UDINT": C.ADST_UINT32,
+    "USINT": C.ADST_UINT8,
+}
 #: the PLC's values of the default map (SI units: scale 1)
-PLC_SI = {"theta_p1": 0.12, "theta_p2": -0.34, "p_s": 0.05, "acc_x": 0.1, "acc_y": -0.2, "acc_z": 9.81,
-          "gyro_x": 0.01, "gyro_y": -0.02, "gyro_z": 0.03}
+PLC_SI = {
+    "theta_p1": 0.12,
+    "theta_p2": -0.34,
+    "p_s": 0.05,
+    "acc_x": 0.1,
+    "acc_y": -0.2,
+    "acc_z": 9.81,
+    "gyro_x": 0.01,
+    "gyro_y": -0.02,
+    "gyro_z": 0.03,
+}
 
 
 class PlcHandler(AdvancedHandler):
@@ -52,8 +67,7 @@ class PlcHandler(AdvancedHandler):
         command = struct.unpack("<H", request.ams_header.command_id)[0]
         if command == C.ADSCOMMAND_READSTATE and self.ads_state != C.ADSSTATE_RUN:
             state = struct.pack("<H", struct.unpack("<H", request.ams_header.state_flags)[0] | 1)
-            return AmsResponseData(state, request.ams_header.error_code,
-                                   struct.pack("<IHH", 0, self.ads_state, 0))
+            return AmsResponseData(state, request.ams_header.error_code, struct.pack("<IHH", 0, self.ads_state, 0))
         try:
             return super().handle_request(request)
         except KeyError:
@@ -128,17 +142,26 @@ def test_start_writes_the_safe_state_and_the_default_map_reads_si_values(plc, ba
 
 @pytest.mark.parametrize("mode, calls", [("sum", 1), ("per_symbol", 10)])
 def test_scale_and_offset_convert_counts_and_degrees_in_one_ads_call_per_cycle(tmp_path: Path, mode, calls):
-    doc = (f'[sensors]\ntheta_p1 = {{ symbol = "MAIN.nEnc1", scale = {2 * math.pi / 2**17!r} }}\n'
-           'theta_p2 = { symbol = "MAIN.fDeg2", scale = 0.017453292519943295, offset = -0.1 }\n'
-           + "".join(f'{n} = "MAIN.{n}"\n' for n in SENSORS[2:]) + 't_rig = { symbol = "MAIN.nMs", scale = 0.001 }\n'
-           '[commands]\ntau_p1 = { symbol = "MAIN.fTau1mNm", scale = 0.001 }\ntau_p2 = "MAIN.fTau2"\n'
-           'v_s = { symbol = "MAIN.fVmm", scale = 0.001, offset = 0.0 }\n')
+    doc = (
+        f'[sensors]\ntheta_p1 = {{ symbol = "MAIN.nEnc1", scale = {2 * math.pi / 2**17!r} }}\n'
+        'theta_p2 = { symbol = "MAIN.fDeg2", scale = 0.017453292519943295, offset = -0.1 }\n'
+        + "".join(f'{n} = "MAIN.{n}"\n' for n in SENSORS[2:])
+        + 't_rig = { symbol = "MAIN.nMs", scale = 0.001 }\n'
+        '[commands]\ntau_p1 = { symbol = "MAIN.fTau1mNm", scale = 0.001 }\ntau_p2 = "MAIN.fTau2"\n'
+        'v_s = { symbol = "MAIN.fVmm", scale = 0.001, offset = 0.0 }\n'
+    )
     (tmp_path / "m.toml").write_text(doc)
     smap = SymbolMap.load(tmp_path / "m.toml")
     assert smap.enable is None and smap.heartbeat is None
-    plc = Plc({"MAIN.nEnc1": (2**15, "DINT"), "MAIN.fDeg2": (90.0, "REAL"), "MAIN.nMs": (12_345, "UDINT"),
-               **{f"MAIN.{n}": (PLC_SI[n], "LREAL") for n in SENSORS[2:]},
-               **{s.symbol: (0.0, "REAL") for s in smap.commands}})
+    plc = Plc(
+        {
+            "MAIN.nEnc1": (2**15, "DINT"),
+            "MAIN.fDeg2": (90.0, "REAL"),
+            "MAIN.nMs": (12_345, "UDINT"),
+            **{f"MAIN.{n}": (PLC_SI[n], "LREAL") for n in SENSORS[2:]},
+            **{s.symbol: (0.0, "REAL") for s in smap.commands},
+        }
+    )
     b = TwinCATBackend(settings(plc, read_mode=mode), smap)
     try:
         n0 = plc.requests()
@@ -229,8 +252,11 @@ def test_a_command_symbol_of_an_integer_type_is_refused_at_start():
     smap = SymbolMap.load()
     plc = Plc({**default_variables(smap), "GVL_UMM.fTauP2": (0, "DINT")})
     try:
-        with pytest.raises(SymbolMapError, match=r"\[commands\] tau_p2 = 'GVL_UMM.fTauP2': PLC type DINT, "
-                                                 r"allowed LREAL, REAL"):
+        with pytest.raises(
+            SymbolMapError,
+            match=r"\[commands\] tau_p2 = 'GVL_UMM.fTauP2': PLC type DINT, "
+            r"allowed LREAL, REAL",
+        ):
             TwinCATBackend(settings(plc), smap)
     finally:
         plc.close()
@@ -282,8 +308,11 @@ def test_no_plc_at_the_address_is_an_ads_link_error_at_start():
 
 # ------------------------------------------------------------------------------------------ the symbol map
 def _doc(**changes) -> dict:
-    doc = {"sensors": {n: f"S.{n}" for n in SENSORS}, "commands": {n: f"C.{n}" for n in COMMANDS},
-           "control": {"enable": "C.bEnable", "heartbeat": "C.nBeat"}}
+    doc = {
+        "sensors": {n: f"S.{n}" for n in SENSORS},
+        "commands": {n: f"C.{n}" for n in COMMANDS},
+        "control": {"enable": "C.bEnable", "heartbeat": "C.nBeat"},
+    }
     for path, v in changes.items():
         table, _, key = path.partition("__")
         if v is None:
@@ -299,24 +328,33 @@ def test_the_default_map_loads_with_every_signal():
     assert m.enable and m.heartbeat and all(s.scale == 1.0 and s.offset == 0.0 for s in m.sensors)
 
 
-@pytest.mark.parametrize("changes, message", [
-    ({"sensors__p_s": None}, r"\[sensors\] missing p_s \(required: theta_p1, "),
-    ({"commands__v_s": None}, r"\[commands\] missing v_s"),
-    ({"sensors__theta_p3": "X.y"}, r"\[sensors\]: unknown key 'theta_p3' \(= 'X.y'\); allowed: acc_x"),
-    ({"sensors__p_s": {"symbol": "S.p", "gain": 2}}, r"\[sensors\] p_s: unknown key 'gain' \(= 2\); allowed: "
-                                                     r"offset, scale, symbol"),
-    ({"sensors__p_s": {"symbol": "S.p", "scale": "1e-3"}}, r"\[sensors\] p_s.scale = '1e-3': must be a finite"),
-    ({"sensors__p_s": {"symbol": "S.p", "scale": 0}}, r"p_s.scale = 0: must be a finite non-zero number"),
-    ({"sensors__p_s": {"symbol": "S.p", "offset": True}}, r"p_s.offset = True: must be a finite number"),
-    ({"sensors__p_s": {"symbol": "S.p", "scale": math.inf}}, r"p_s.scale = inf"),
-    ({"sensors__p_s": 7}, r"\[sensors\] p_s = 7: must be a table"),
-    ({"sensors__p_s": {"scale": 2.0}}, r"\[sensors\] p_s.symbol = None: must be a PLC symbol name"),
-    ({"sensors__p_s": "has space"}, r"p_s.symbol = 'has space'"),
-    ({"control__enable": 1}, r"\[control\] enable = 1: must be a PLC symbol name"),
-    ({"control__safe": "C.b"}, r"\[control\]: unknown key 'safe'"),
-    ({"commands__tau_p2": "C.tau_p1"}, r"\[commands\] tau_p2 = 'C.tau_p1': the same PLC symbol as \[commands\] "
-                                       r"tau_p1"),
-])
+@pytest.mark.parametrize(
+    "changes, message",
+    [
+        ({"sensors__p_s": None}, r"\[sensors\] missing p_s \(required: theta_p1, "),
+        ({"commands__v_s": None}, r"\[commands\] missing v_s"),
+        ({"sensors__theta_p3": "X.y"}, r"\[sensors\]: unknown key 'theta_p3' \(= 'X.y'\); allowed: acc_x"),
+        (
+            {"sensors__p_s": {"symbol": "S.p", "gain": 2}},
+            r"\[sensors\] p_s: unknown key 'gain' \(= 2\); allowed: "
+            r"offset, scale, symbol",
+        ),
+        ({"sensors__p_s": {"symbol": "S.p", "scale": "1e-3"}}, r"\[sensors\] p_s.scale = '1e-3': must be a finite"),
+        ({"sensors__p_s": {"symbol": "S.p", "scale": 0}}, r"p_s.scale = 0: must be a finite non-zero number"),
+        ({"sensors__p_s": {"symbol": "S.p", "offset": True}}, r"p_s.offset = True: must be a finite number"),
+        ({"sensors__p_s": {"symbol": "S.p", "scale": math.inf}}, r"p_s.scale = inf"),
+        ({"sensors__p_s": 7}, r"\[sensors\] p_s = 7: must be a table"),
+        ({"sensors__p_s": {"scale": 2.0}}, r"\[sensors\] p_s.symbol = None: must be a PLC symbol name"),
+        ({"sensors__p_s": "has space"}, r"p_s.symbol = 'has space'"),
+        ({"control__enable": 1}, r"\[control\] enable = 1: must be a PLC symbol name"),
+        ({"control__safe": "C.b"}, r"\[control\]: unknown key 'safe'"),
+        (
+            {"commands__tau_p2": "C.tau_p1"},
+            r"\[commands\] tau_p2 = 'C.tau_p1': the same PLC symbol as \[commands\] "
+            r"tau_p1",
+        ),
+    ],
+)
 def test_symbol_map_errors_name_the_key_the_value_and_what_is_allowed(changes, message):
     with pytest.raises(SymbolMapError, match=message):
         SymbolMap.from_dict(_doc(**changes), "m.toml")
@@ -334,11 +372,17 @@ def test_unknown_top_level_tables_and_bad_toml_are_refused(tmp_path: Path):
         SymbolMap.load(tmp_path / "none.toml")
 
 
-@pytest.mark.parametrize("kw, message", [
-    ({"ams_net_id": "5.12.34.56.1"}, "ams_net_id = '5.12.34.56.1'"), ({"ams_net_id": None}, "ams_net_id = None"),
-    ({"ams_net_id": "5.12.34.256.1.1"}, "0-255"), ({"ams_port": 0}, "ams_port = 0"),
-    ({"read_mode": "struct"}, "read_mode = 'struct': allowed sum, per_symbol"), ({"timeout_ms": 0}, "timeout_ms"),
-])
+@pytest.mark.parametrize(
+    "kw, message",
+    [
+        ({"ams_net_id": "5.12.34.56.1"}, "ams_net_id = '5.12.34.56.1'"),
+        ({"ams_net_id": None}, "ams_net_id = None"),
+        ({"ams_net_id": "5.12.34.256.1.1"}, "0-255"),
+        ({"ams_port": 0}, "ams_port = 0"),
+        ({"read_mode": "struct"}, "read_mode = 'struct': allowed sum, per_symbol"),
+        ({"timeout_ms": 0}, "timeout_ms"),
+    ],
+)
 def test_settings_are_checked(kw, message):
     with pytest.raises(ValueError, match=message):
         TwinCATSettings(**{"ams_net_id": "5.12.34.56.1.1", **kw})
@@ -352,8 +396,12 @@ def test_the_bridge_loop_publishes_plc_frames_applies_commands_and_goes_safe_wit
 
     plc = Plc(default_variables())
     ep = f"tcp/127.0.0.1:{free_port()}"
-    cfg = BridgeConfig(robot="tc1", backend="twincat", listen=(ep,),
-                       extra={"ams_net_id": NET_ID, "ams_port": 851, "ip": f"127.0.0.1:{plc.port}", "symbols": None})
+    cfg = BridgeConfig(
+        robot="tc1",
+        backend="twincat",
+        listen=(ep,),
+        extra={"ams_net_id": NET_ID, "ams_port": 851, "ip": f"127.0.0.1:{plc.port}", "symbols": None},
+    )
     backend = make_backend(cfg)
     m = backend.map
     assert backend.name == "twincat" and plc[m.commands[0].symbol] == 0.0  # the stale 1.0 overwritten at start
@@ -405,8 +453,7 @@ def test_the_bridge_loop_publishes_plc_frames_applies_commands_and_goes_safe_wit
     assert not loop.is_alive()
     assert len(frames) >= 15
     f = frames[-1]
-    assert (f.theta_p1, f.theta_p2, f.p_s, f.acc, f.gyro) == (0.12, -0.34, 0.05, (0.1, -0.2, 9.81),
-                                                               (0.01, -0.02, 0.03))
+    assert (f.theta_p1, f.theta_p2, f.p_s, f.acc, f.gyro) == (0.12, -0.34, 0.05, (0.1, -0.2, 9.81), (0.01, -0.02, 0.03))
     assert f.status == P.ST_SAFE and f.epoch == bridge.epoch
     assert any(fr.status == 0 for fr in frames)  # commanded, not safe, not emulated
     assert bridge.safe_entries >= 1 and bridge.status()["backend"] == "twincat"
@@ -420,8 +467,9 @@ def test_a_lost_plc_ends_the_bridge_loop_with_ads_link_error_and_publishes_no_ga
 
     plc = Plc(default_variables())
     ep = f"tcp/127.0.0.1:{free_port()}"
-    bridge = Bridge(BridgeConfig(robot="tc2", backend="twincat", listen=(ep,)),
-                    TwinCATBackend(settings(plc, timeout_ms=100)))
+    bridge = Bridge(
+        BridgeConfig(robot="tc2", backend="twincat", listen=(ep,)), TwinCATBackend(settings(plc, timeout_ms=100))
+    )
     engine = zenoh.open(zenoh_config(connect=(ep,)))
     frames: list[bytes] = []
     sub = engine.declare_subscriber(P.key_sensors("tc2"), lambda s: frames.append(s.payload.to_bytes()))

@@ -92,8 +92,18 @@ def test_pick_and_place_through_the_bridge_matches_the_simulator(zenoh_pair):
 
 def test_a_read_only_engine_watches_the_robot_another_engine_drives(zenoh_pair, tmp_path):
     bridge, srv = zenoh_pair
-    watcher = LiveServer(tmp_path / "watch", "--backend", "zenoh", "--robot", "r1", "--connect", bridge.endpoint,
-                         "--read-only", "--console-port", "0")
+    watcher = LiveServer(
+        tmp_path / "watch",
+        "--backend",
+        "zenoh",
+        "--robot",
+        "r1",
+        "--connect",
+        bridge.endpoint,
+        "--read-only",
+        "--console-port",
+        "0",
+    )
     watcher.start()
     try:
         st = watcher.wait_status(lambda s: s["bridge"]["connected"], 20, "watcher connected")
@@ -101,8 +111,9 @@ def test_a_read_only_engine_watches_the_robot_another_engine_drives(zenoh_pair, 
         refused = httpx.post(f"{watcher.api}/jobs", json={"moves": MOVES}, headers=watcher.headers, timeout=5)
         assert refused.status_code == 409 and "only watches robot 'r1'" in refused.json()["detail"]["message"]
         assert httpx.post(f"{watcher.api}/stop", headers=watcher.headers, timeout=5).status_code == 409
-        job = httpx.post(f"{srv.api}/jobs", json={"moves": [{"target_ps": 0.12, "dwell_s": 0.5}]},
-                         headers=srv.headers, timeout=5).json()
+        job = httpx.post(
+            f"{srv.api}/jobs", json={"moves": [{"target_ps": 0.12, "dwell_s": 0.5}]}, headers=srv.headers, timeout=5
+        ).json()
         seen, deadline = [], time.monotonic() + 30
         while time.monotonic() < deadline:
             seen.append(httpx.get(f"{watcher.api}/state", timeout=5).json())
@@ -139,9 +150,15 @@ def test_wrong_version_garbage_and_nan_frames_are_refused_and_counted(zenoh_pair
             w.pub.put(bad_version)
             w.pub.put(b"\x01\x01garbage")
             w.pub.put(bytes(nan))
-        refused = srv.wait_status(lambda s: s["bridge"]["sensor_frames"]["refused"]["version"] >= 5
-                        and s["bridge"]["sensor_frames"]["refused"]["malformed"] >= 5
-                        and s["bridge"]["sensor_frames"]["refused"]["invalid"] >= 5, 5, "refusals counted")
+        refused = srv.wait_status(
+            lambda s: (
+                s["bridge"]["sensor_frames"]["refused"]["version"] >= 5
+                and s["bridge"]["sensor_frames"]["refused"]["malformed"] >= 5
+                and s["bridge"]["sensor_frames"]["refused"]["invalid"] >= 5
+            ),
+            5,
+            "refusals counted",
+        )
         assert refused["bridge"]["sensor_frames"]["accepted"] > 0
         # the refused frames never reached the controller: the loop keeps running on the bridge's frames
         srv.wait_status(lambda s: s["bridge"]["connected"] and s["alarm"] is None, 5, "still connected")
@@ -152,8 +169,9 @@ def test_wrong_version_garbage_and_nan_frames_are_refused_and_counted(zenoh_pair
 def test_kill9_of_the_bridge_alarms_and_stops_jobs_then_resumes(zenoh_pair):
     bridge, srv = zenoh_pair
     srv.wait_status(lambda s: s["bridge"]["connected"], 20, "connected")
-    job = httpx.post(f"{srv.api}/jobs", json={"moves": [{"target_ps": 0.2, "dwell_s": 2.0}]}, headers=srv.headers,
-                     timeout=5).json()
+    job = httpx.post(
+        f"{srv.api}/jobs", json={"moves": [{"target_ps": 0.2, "dwell_s": 2.0}]}, headers=srv.headers, timeout=5
+    ).json()
     srv.wait_status(lambda s: s["job"] is not None, 5, "job running")
     t_kill = bridge.kill9()
     st = srv.wait_status(lambda s: s["alarm"] is not None and not s["bridge"]["connected"], 2, "alarm")
@@ -215,8 +233,9 @@ def test_five_percent_frame_loss_keeps_the_loop_stable(zenoh_pair):
 
 def test_a_frozen_bridge_is_noticed_by_its_missing_frames_within_100_ms_and_resumes(zenoh_pair):
     bridge, srv = zenoh_pair
-    before = srv.wait_status(lambda s: s["bridge"]["connected"] and s["alarm"] is None, 20,
-                             "connected")["bridge"]["connections"]
+    before = srv.wait_status(lambda s: s["bridge"]["connected"] and s["alarm"] is None, 20, "connected")["bridge"][
+        "connections"
+    ]
     t_stop = bridge.freeze()  # liveliness would tell only after the 1 s link lease: the frames must
     try:
         st = srv.wait_status(lambda s: s["alarm"] is not None, 2, "alarm")

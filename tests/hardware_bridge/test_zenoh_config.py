@@ -57,8 +57,9 @@ def test_what_the_file_sets_wins_and_what_it_leaves_out_gets_our_default(tmp_pat
         transport: { link: { tx: { lease: 3000 } } },
         connect: { endpoints: ["tcp/192.0.2.1:7447"] },
     }""")
-    mc = merged_config(connect=("tcp/127.0.0.1:9",), listen=(), config_file=f, mode="peer",
-                       default_endpoint="tcp/127.0.0.1:7447")
+    mc = merged_config(
+        connect=("tcp/127.0.0.1:9",), listen=(), config_file=f, mode="peer", default_endpoint="tcp/127.0.0.1:7447"
+    )
     assert _get(mc, "scouting/multicast/enabled") is True
     assert _get(mc, "transport/link/tx/lease") == 3000
     assert _get(mc, "connect/endpoints") == ["tcp/192.0.2.1:7447"]  # the flag lost, and says so
@@ -82,7 +83,7 @@ def test_zenoh_config_is_honoured_and_the_flag_beats_it(tmp_path):
     assert resolve_config_file(None, {ENV_VAR: ""}) == (None, None)  # empty: unset
     assert resolve_config_file(None, {ENV_VAR: str(env_file)}) == (env_file, ENV_VAR)
     assert resolve_config_file(str(flag_file), {ENV_VAR: str(env_file)}) == (flag_file, "--zenoh-config")
-    env_file.write_text('{transport: {link: {tx: {lease: 2500}}}}')
+    env_file.write_text("{transport: {link: {tx: {lease: 2500}}}}")
     path, source = resolve_config_file(None, {ENV_VAR: str(env_file)})
     mc = merged_config(config_file=path, source=source)
     assert _get(mc, "transport/link/tx/lease") == 2500 and mc.describe()["config_source"] == ENV_VAR
@@ -96,10 +97,10 @@ def test_bad_files_are_refused_naming_the_file(tmp_path):
     bad.write_text("{mode: ")
     with pytest.raises(ZenohConfigError, match=r"bad\.json5: not valid JSON5"):
         merged_config(config_file=bad)
-    bad.write_text('{no_such_key: 1}')
+    bad.write_text("{no_such_key: 1}")
     with pytest.raises(ZenohConfigError, match=r"bad\.json5: refused by Zenoh"):
         merged_config(config_file=bad)
-    bad.write_text('[1, 2]')
+    bad.write_text("[1, 2]")
     with pytest.raises(ZenohConfigError, match="top level must be an object"):
         merged_config(config_file=bad)
 
@@ -143,8 +144,9 @@ def test_certs_init_writes_a_ca_certificates_and_configs(tmp_path):
     assert main(["certs", "init", str(d), "--robot", "r1", "--watchers", "2", "--days", "10"]) == 0
     names = sorted(p.name for p in d.iterdir())
     stems = ["bridge", "ca", "engine", "watcher-1", "watcher-2"]
-    assert names == sorted([f"{s}.{e}" for s in stems for e in ("key", "crt")]
-                           + [f"{s}.json5" for s in stems if s != "ca"])
+    assert names == sorted(
+        [f"{s}.{e}" for s in stems for e in ("key", "crt")] + [f"{s}.json5" for s in stems if s != "ca"]
+    )
     assert stat.S_IMODE(d.stat().st_mode) == 0o700
     for p in d.glob("*.key"):
         assert stat.S_IMODE(p.stat().st_mode) == 0o600, p
@@ -155,8 +157,12 @@ def test_certs_init_writes_a_ca_certificates_and_configs(tmp_path):
         ca.public_key().verify(cert.signature, cert.tbs_certificate_bytes, ec.ECDSA(cert.signature_hash_algorithm))
         cns[s] = cert.subject.get_attributes_for_oid(NameOID.COMMON_NAME)[0].value
         assert 9 <= (cert.not_valid_after_utc - cert.not_valid_before_utc).days <= 10
-    assert cns == {"bridge": "umm-r1-bridge", "engine": "umm-r1-engine", "watcher-1": "umm-r1-watcher-1",
-                   "watcher-2": "umm-r1-watcher-2"}
+    assert cns == {
+        "bridge": "umm-r1-bridge",
+        "engine": "umm-r1-engine",
+        "watcher-1": "umm-r1-watcher-1",
+        "watcher-2": "umm-r1-watcher-2",
+    }
     # the configs are valid Zenoh configs, mutual TLS, access control by those names
     for s in ("bridge", "engine", "watcher-1"):
         mc = merged_config(config_file=d / f"{s}.json5")

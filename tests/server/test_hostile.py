@@ -17,8 +17,13 @@ pytestmark = pytest.mark.xdist_group("hostile")  # one worker: the module shares
 
 def _post_raw(srv, path: str, raw: str, method: str = "POST", headers: dict | None = None) -> httpx.Response:
     """A request whose JSON body is sent byte for byte (lone surrogates stay JSON escapes)."""
-    return httpx.request(method, f"{srv.api}{path}", content=raw.encode(), timeout=10,
-                         headers={**srv.headers, "Content-Type": "application/json", **(headers or {})})
+    return httpx.request(
+        method,
+        f"{srv.api}{path}",
+        content=raw.encode(),
+        timeout=10,
+        headers={**srv.headers, "Content-Type": "application/json", **(headers or {})},
+    )
 
 
 def _unchanged(srv, before: dict) -> None:
@@ -32,8 +37,11 @@ def _unchanged(srv, before: dict) -> None:
 
 
 def _snapshot(srv) -> dict:
-    return {"status": srv.status(), "tuning": httpx.get(f"{srv.api}/tuning").json(),
-            "controller": httpx.get(f"{srv.api}/controller").json()}
+    return {
+        "status": srv.status(),
+        "tuning": httpx.get(f"{srv.api}/tuning").json(),
+        "controller": httpx.get(f"{srv.api}/controller").json(),
+    }
 
 
 def _job_ends(srv, job_id: str, timeout: float = 60.0) -> dict:
@@ -46,16 +54,19 @@ def _job_ends(srv, job_id: str, timeout: float = 60.0) -> dict:
     raise AssertionError(f"job {job_id} did not end within {timeout} s: {job}")
 
 
-@pytest.mark.parametrize("move, field, allowed", [
-    ({"target_ps": 0.1, "max_speed": 1e-100}, "moves[0].max_speed", "0.001"),  # overflowed the planner: loop died
-    ({"target_ps": 0.1, "max_speed": 0.31}, "moves[0].max_speed", "0.3"),
-    ({"target_ps": 0.1, "dwell_s": -1}, "moves[0].dwell_s", "0"),
-    ({"target_ps": 0.1, "dwell_s": 1e9}, "moves[0].dwell_s", "3600"),
-    ({"target_ps": 0.4}, "moves[0].target_ps", "0.295"),
-    ({"target_ps": "0.1"}, "moves[0].target_ps", "number"),  # strict: no coercion from a string
-    ({"target_ps": True}, "moves[0].target_ps", "number"),
-    ({"target_ps": None}, "moves[0].target_ps", "number"),
-])
+@pytest.mark.parametrize(
+    "move, field, allowed",
+    [
+        ({"target_ps": 0.1, "max_speed": 1e-100}, "moves[0].max_speed", "0.001"),  # overflowed the planner: loop died
+        ({"target_ps": 0.1, "max_speed": 0.31}, "moves[0].max_speed", "0.3"),
+        ({"target_ps": 0.1, "dwell_s": -1}, "moves[0].dwell_s", "0"),
+        ({"target_ps": 0.1, "dwell_s": 1e9}, "moves[0].dwell_s", "3600"),
+        ({"target_ps": 0.4}, "moves[0].target_ps", "0.295"),
+        ({"target_ps": "0.1"}, "moves[0].target_ps", "number"),  # strict: no coercion from a string
+        ({"target_ps": True}, "moves[0].target_ps", "number"),
+        ({"target_ps": None}, "moves[0].target_ps", "number"),
+    ],
+)
 def test_a_bad_move_gets_422_naming_field_value_and_bound(shared_server, move, field, allowed) -> None:
     srv = shared_server
     before = _snapshot(srv)
@@ -67,16 +78,19 @@ def test_a_bad_move_gets_422_naming_field_value_and_bound(shared_server, move, f
     _unchanged(srv, before)
 
 
-@pytest.mark.parametrize("path, method, raw, field", [
-    ("/jobs", "POST", '{"moves":[{"target_ps":0}],"name":"\\ud800"}', "name"),
-    ("/jobs", "POST", '{"moves":[{"target_ps":0}],"name":"ok \\udfff end"}', "name"),
-    ("/controller", "PUT", '{"name":"\\ud800"}', "name"),
-    ("/lease", "POST", '{"holder":"\\ud800"}', "holder"),
-    ("/disturbance", "POST", '{"pendulum":true,"torque":0.1}', "pendulum"),
-    ("/tuning", "PATCH", '{"Np":3.0}', "Np"),
-    ("/tuning", "PATCH", '{"R":["1","1","1"]}', "R[0]"),
-    ("/datasets/nope/fit", "POST", '{"effects":["pendulum_coulomb_friction"],"model":"\\ud800"}', "model"),
-])
+@pytest.mark.parametrize(
+    "path, method, raw, field",
+    [
+        ("/jobs", "POST", '{"moves":[{"target_ps":0}],"name":"\\ud800"}', "name"),
+        ("/jobs", "POST", '{"moves":[{"target_ps":0}],"name":"ok \\udfff end"}', "name"),
+        ("/controller", "PUT", '{"name":"\\ud800"}', "name"),
+        ("/lease", "POST", '{"holder":"\\ud800"}', "holder"),
+        ("/disturbance", "POST", '{"pendulum":true,"torque":0.1}', "pendulum"),
+        ("/tuning", "PATCH", '{"Np":3.0}', "Np"),
+        ("/tuning", "PATCH", '{"R":["1","1","1"]}', "R[0]"),
+        ("/datasets/nope/fit", "POST", '{"effects":["pendulum_coulomb_friction"],"model":"\\ud800"}', "model"),
+    ],
+)
 def test_lone_surrogates_and_lax_types_get_a_4xx_never_a_500(shared_server, path, method, raw, field) -> None:
     srv = shared_server
     before = _snapshot(srv)
@@ -100,15 +114,15 @@ def test_input_bounds_that_cannot_hold_the_rig_are_refused_like_unstable_gains(s
     srv = shared_server
     before = _snapshot(srv)
     for dry in ("true", "false"):
-        r = httpx.patch(f"{srv.api}/tuning?dry_run={dry}", json={"u_max": [1e-9, 1e-9, 1e-9]}, headers=srv.headers,
-                        timeout=60)
+        r = httpx.patch(
+            f"{srv.api}/tuning?dry_run={dry}", json={"u_max": [1e-9, 1e-9, 1e-9]}, headers=srv.headers, timeout=60
+        )
         assert r.status_code == 409, r.text
         d = r.json()["detail"]
         assert d["field"] == "u_max" and "cannot hold" in d["message"], d
         assert {x["input"] for x in d["saturation"]} == {"tau_p1", "tau_p2", "f_s"}, d
     # just enough torque to hold the pendulums, but no headroom for the slider's fastest move
-    r = httpx.patch(f"{srv.api}/tuning?dry_run=true", json={"u_max": [3.0, 3.0, 2.0]}, headers=srv.headers,
-                    timeout=60)
+    r = httpx.patch(f"{srv.api}/tuning?dry_run=true", json={"u_max": [3.0, 3.0, 2.0]}, headers=srv.headers, timeout=60)
     assert r.status_code == 409 and [x["input"] for x in r.json()["detail"]["saturation"]] == ["f_s"], r.text
     _unchanged(srv, before)
 
@@ -145,8 +159,9 @@ def test_stop_never_waits_behind_design_work_and_design_requests_are_bounded(sha
     lock = threading.Lock()
 
     def dry_run(k: int) -> None:
-        r = httpx.patch(f"{srv.api}/tuning?dry_run=true", json={"R": [1.0 + k / 100] * 2}, headers=srv.headers,
-                        timeout=120)
+        r = httpx.patch(
+            f"{srv.api}/tuning?dry_run=true", json={"R": [1.0 + k / 100] * 2}, headers=srv.headers, timeout=120
+        )
         with lock:
             codes.append(r.status_code)
 
@@ -171,10 +186,12 @@ def test_the_openapi_document_describes_the_error_answers(shared_server) -> None
     doc = httpx.get(f"{shared_server.url}/openapi.json").json()
     detail = doc["components"]["schemas"]["ErrorOut"]
     assert detail["properties"]["detail"]["$ref"].endswith("/ErrorDetail")
-    for path, method, codes in (("/api/v1/jobs", "post", {"401", "409", "422", "429"}),
-                                ("/api/v1/tuning", "patch", {"401", "409", "422", "429"}),
-                                ("/api/v1/stop", "post", {"401", "409", "503"}),
-                                ("/api/v1/jobs/{job_id}", "get", {"404"})):
+    for path, method, codes in (
+        ("/api/v1/jobs", "post", {"401", "409", "422", "429"}),
+        ("/api/v1/tuning", "patch", {"401", "409", "422", "429"}),
+        ("/api/v1/stop", "post", {"401", "409", "503"}),
+        ("/api/v1/jobs/{job_id}", "get", {"404"}),
+    ):
         responses = doc["paths"][path][method]["responses"]
         assert codes <= set(responses), (path, method, sorted(responses))
         for c in codes:

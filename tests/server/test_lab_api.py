@@ -80,8 +80,9 @@ def hidden_friction() -> tuple[str, dict]:
     from umm_engine.lab.excitation import Excitation
     from umm_engine.lab.synth import sidecar, synthesize, to_csv
 
-    meas, _ = synthesize([ActiveEffect("pendulum_coulomb_friction", {"torque": 0.01})], Excitation(duration=10.0),
-                         seed=11)
+    meas, _ = synthesize(
+        [ActiveEffect("pendulum_coulomb_friction", {"torque": 0.01})], Excitation(duration=10.0), seed=11
+    )
     return to_csv(meas), {k: v for k, v in sidecar(meas).items() if v is not None}
 
 
@@ -105,8 +106,10 @@ def test_upload_list_refusals_and_bad_input(live_server) -> None:
         stored = sorted(p.name for p in (Path(live_server.data_dir) / "datasets").iterdir())
         refusals = {
             "missing column": (text.replace("p_mz", "z_platform", 1), "'p_mz'"),
-            "non-numeric cell": (_edit(text, "beta_m", lambda v, i: "0.1x" if i == 7 else v),
-                                 "sample 7 (file line 9), column 'beta_m': '0.1x' is not a number"),
+            "non-numeric cell": (
+                _edit(text, "beta_m", lambda v, i: "0.1x" if i == 7 else v),
+                "sample 7 (file line 9), column 'beta_m': '0.1x' is not a number",
+            ),
             "degrees": (_edit(text, "alpha_m", lambda v, i: repr(math.degrees(float(v)))), "column 'alpha_m'"),
         }
         for what, (body, named) in refusals.items():
@@ -127,9 +130,14 @@ def test_upload_list_refusals_and_bad_input(live_server) -> None:
         assert sorted(p.name for p in (Path(live_server.data_dir) / "datasets").iterdir()) == stored
 
         # Unknown ids: 404 naming the id; bad bodies: 422 naming the field (nothing queued).
-        for method, url in (("GET", "/datasets/nope"), ("GET", "/datasets/nope/data.csv"), ("GET", "/tasks/nope"),
-                            ("DELETE", "/tasks/nope"), ("POST", "/datasets/nope/compare"),
-                            ("GET", "/ledger?dataset=nope")):
+        for method, url in (
+            ("GET", "/datasets/nope"),
+            ("GET", "/datasets/nope/data.csv"),
+            ("GET", "/tasks/nope"),
+            ("DELETE", "/tasks/nope"),
+            ("POST", "/datasets/nope/compare"),
+            ("GET", "/ledger?dataset=nope"),
+        ):
             r = c.request(method, url)
             assert r.status_code == 404 and "nope" in r.json()["detail"]["message"], (url, r.text)
         one = f"/datasets/{ds['id']}"
@@ -142,9 +150,12 @@ def test_upload_list_refusals_and_bad_input(live_server) -> None:
         assert r.status_code == 422 and r.json()["detail"]["field"] == "model" and "base" in r.text
         r = c.post(f"{one}/compare", json={"horizon": 2000})  # the record has 2000 samples
         assert r.status_code == 422 and r.json()["detail"]["field"] == "horizon"
-        for url, body, field in ((f"{one}/fit", {}, "effects"), (f"{one}/compare", {"horizon": "soon"}, "horizon"),
-                                 (f"{one}/diagnose", {"candidates": []}, "candidates"),
-                                 (f"{one}/compare", {"modle": "base"}, "modle")):
+        for url, body, field in (
+            (f"{one}/fit", {}, "effects"),
+            (f"{one}/compare", {"horizon": "soon"}, "horizon"),
+            (f"{one}/diagnose", {"candidates": []}, "candidates"),
+            (f"{one}/compare", {"modle": "base"}, "modle"),
+        ):
             r = c.post(url, json=body)
             assert r.status_code == 422 and field in r.text, (url, body, r.text)
         assert c.get("/tasks").json() == []

@@ -56,8 +56,11 @@ def test_an_exception_in_a_tick_fails_the_job_holds_the_rig_and_alarms_until_ack
     st = svc.status()
     assert "loop failure" in st["alarm"] and "OverflowError" in st["alarm"], st["alarm"]
     assert st["alarm_unacknowledged"] == st["alarm"] and st["loop"]["failures"] == 1
-    ended = _until(lambda: svc.store.job(job["id"])["status"] in ("failed", "cancelled") and svc.store.job(job["id"]),
-                   5, "the job ended")
+    ended = _until(
+        lambda: svc.store.job(job["id"])["status"] in ("failed", "cancelled") and svc.store.job(job["id"]),
+        5,
+        "the job ended",
+    )
     assert "loop failure" in (ended.get("error") or ""), ended
     # the rig holds: the slider comes to rest (it stood between 0 and the target), pendulums calm
     time.sleep(2.0)
@@ -76,8 +79,11 @@ def test_an_exception_in_a_tick_fails_the_job_holds_the_rig_and_alarms_until_ack
     with pytest.raises(ServiceError, match="no alarm"):
         svc.ack_alarm()
     again = svc.submit_job([{"target_ps": 0.0, "dwell_s": 0.0, "max_speed": 0.3}], "after the ack")
-    done = _until(lambda: svc.store.job(again["id"])["status"] in ("done", "failed") and svc.store.job(again["id"]),
-                  30, "the next job ran")
+    done = _until(
+        lambda: svc.store.job(again["id"])["status"] in ("done", "failed") and svc.store.job(again["id"]),
+        30,
+        "the next job ran",
+    )
     assert done["status"] == "done", done
     assert svc.health()["ok"]
 

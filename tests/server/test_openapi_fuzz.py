@@ -85,17 +85,19 @@ def real_ids(shared_server) -> dict[str, list[str]]:
 @pytest.fixture(scope="module")
 def api_schema(shared_server, real_ids: dict[str, list[str]]) -> schemathesis.BaseSchema:
     """The live server's OpenAPI: the token on every call, path ids drawn from `real_ids` half the time."""
-    config = SchemathesisConfig.from_dict({
-        "seed": SEED,
-        "headers": shared_server.headers,
-        "request-timeout": REQUEST_TIMEOUT_S,
-        "generation": {"max-examples": MAX_EXAMPLES, "deterministic": True, "database": "none"},
-        "dictionaries": {name: {"values": ids} for name, ids in real_ids.items()},
-        "parameters": {f"path.{name}": {"dictionary": name, "probability": REAL_ID_PROBABILITY}
-                       for name in real_ids},
-    })
-    return schemathesis.openapi.from_url(f"{shared_server.url}/openapi.json", config=config,
-                                         timeout=REQUEST_TIMEOUT_S)
+    config = SchemathesisConfig.from_dict(
+        {
+            "seed": SEED,
+            "headers": shared_server.headers,
+            "request-timeout": REQUEST_TIMEOUT_S,
+            "generation": {"max-examples": MAX_EXAMPLES, "deterministic": True, "database": "none"},
+            "dictionaries": {name: {"values": ids} for name, ids in real_ids.items()},
+            "parameters": {
+                f"path.{name}": {"dictionary": name, "probability": REAL_ID_PROBABILITY} for name in real_ids
+            },
+        }
+    )
+    return schemathesis.openapi.from_url(f"{shared_server.url}/openapi.json", config=config, timeout=REQUEST_TIMEOUT_S)
 
 
 schema = schemathesis.pytest.from_fixture("api_schema")
@@ -119,10 +121,12 @@ def _release(srv, lease_id: str) -> None:
 
 
 @schema.parametrize()
-@settings(max_examples=MAX_EXAMPLES, deadline=None, derandomize=True, database=None,
-          suppress_health_check=list(HealthCheck))
-def test_every_answer_is_documented_and_never_a_5xx(case: schemathesis.Case, shared_server,
-                                                    real_ids: dict[str, list[str]]) -> None:
+@settings(
+    max_examples=MAX_EXAMPLES, deadline=None, derandomize=True, database=None, suppress_health_check=list(HealthCheck)
+)
+def test_every_answer_is_documented_and_never_a_5xx(
+    case: schemathesis.Case, shared_server, real_ids: dict[str, list[str]]
+) -> None:
     """Whatever the input, the answer is documented and never a 5xx (and no lease outlives the case)."""
     op = case.operation
     method = op.method.upper()
@@ -131,8 +135,11 @@ def test_every_answer_is_documented_and_never_a_5xx(case: schemathesis.Case, sha
         held = _take_lease(shared_server)
         if next(_lease_turn) % 2:
             case.path_parameters = {**(case.path_parameters or {}), "lease_id": held}
-    if method == "DELETE" and op.path.endswith("/datasets/{dataset_id}") \
-            and (case.path_parameters or {}).get("dataset_id") == real_ids["dataset_id"][0]:
+    if (
+        method == "DELETE"
+        and op.path.endswith("/datasets/{dataset_id}")
+        and (case.path_parameters or {}).get("dataset_id") == real_ids["dataset_id"][0]
+    ):
         case.path_parameters = {**case.path_parameters, "dataset_id": real_ids["dataset_id"][1]}  # keep the first
     try:
         response = case.call(headers=shared_server.headers, timeout=REQUEST_TIMEOUT_S)

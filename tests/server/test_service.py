@@ -47,8 +47,10 @@ def test_pick_and_place_job_reaches_each_target_and_is_recorded(shared_server) -
         assert rep["status"] == "done" and rep["target_ps"] == p
         assert rep["final_error_mm"] < 1.0, rep
         assert 0 < rep["settle_time_s"] < 15.0
-    run = _wait(lambda: (lambda x: x if x["status"] == "done" else None)(
-        httpx.get(f"{srv.api}/runs/{job['run_id']}").json()), 10.0)
+    run = _wait(
+        lambda: (lambda x: x if x["status"] == "done" else None)(httpx.get(f"{srv.api}/runs/{job['run_id']}").json()),
+        10.0,
+    )
     assert run["job_id"] == jid and run["metrics"]["run"]["samples"] == run["samples"] > 100
     csv = httpx.get(f"{srv.api}/runs/{job['run_id']}/data.csv")
     assert csv.status_code == 200 and csv.headers["content-type"].startswith("text/csv")
@@ -80,8 +82,11 @@ def test_bad_jobs_are_refused_with_the_field_named_and_nothing_queued(shared_ser
         assert r.json()["detail"]["field"] == field, r.text
         assert field.split(".")[-1].split("[")[0] in r.json()["detail"]["message"]
     # NaN is not JSON, but Python clients send it: refused, not parsed into the queue.
-    r = httpx.post(f"{srv.api}/jobs", content='{"moves": [{"target_ps": NaN}]}', headers={
-        **srv.headers, "content-type": "application/json"})
+    r = httpx.post(
+        f"{srv.api}/jobs",
+        content='{"moves": [{"target_ps": NaN}]}',
+        headers={**srv.headers, "content-type": "application/json"},
+    )
     assert r.status_code == 422, r.text
     r = httpx.post(f"{srv.api}/jobs", content="not json", headers={**srv.headers, "content-type": "application/json"})
     assert r.status_code == 422
@@ -99,8 +104,14 @@ def test_state_changes_need_the_token_reads_do_not(shared_server) -> None:
     r = httpx.post(f"{srv.api}/jobs", json=job, headers={"Authorization": "Bearer wrong"})
     assert r.status_code == 401 and r.headers["www-authenticate"] == "Bearer"
     assert "Authorization" in r.json()["detail"]["message"]
-    for method, path in [("patch", "/tuning"), ("put", "/controller"), ("post", "/stop"), ("post", "/disturbance"),
-                         ("delete", "/jobs/job-00001"), ("post", "/lease")]:
+    for method, path in [
+        ("patch", "/tuning"),
+        ("put", "/controller"),
+        ("post", "/stop"),
+        ("post", "/disturbance"),
+        ("delete", "/jobs/job-00001"),
+        ("post", "/lease"),
+    ]:
         assert httpx.request(method.upper(), f"{srv.api}{path}", json={}).status_code == 401, path
     for path in ("/status", "/state", "/jobs", "/runs", "/controller", "/tuning", "/lease"):
         assert httpx.get(f"{srv.api}{path}").status_code == 200, path
@@ -121,11 +132,13 @@ def test_control_lease_one_holder_at_a_time(shared_server) -> None:
         assert "alice" in r.json()["detail"]["message"]
         r = httpx.post(f"{srv.api}/lease", json={"holder": "bob"}, headers=h)
         assert r.status_code == 409 and r.json()["detail"]["holder"] == "alice"
-        r = httpx.post(f"{srv.api}/disturbance", json={"pendulum": 1, "torque": 0.1},
-                       headers={**h, "X-UMM-Lease": "forged"})
+        r = httpx.post(
+            f"{srv.api}/disturbance", json={"pendulum": 1, "torque": 0.1}, headers={**h, "X-UMM-Lease": "forged"}
+        )
         assert r.status_code == 409
-        r = httpx.post(f"{srv.api}/disturbance", json={"pendulum": 1, "torque": 0.1},
-                       headers={**h, "X-UMM-Lease": lease})
+        r = httpx.post(
+            f"{srv.api}/disturbance", json={"pendulum": 1, "torque": 0.1}, headers={**h, "X-UMM-Lease": lease}
+        )
         assert r.status_code == 200, r.text
         assert httpx.post(f"{srv.api}/lease/{lease}/renew", json={"ttl_s": 1}, headers=h).status_code == 200
         time.sleep(1.3)  # expired: the token alone suffices again
@@ -134,8 +147,7 @@ def test_control_lease_one_holder_at_a_time(shared_server) -> None:
         lease = httpx.post(f"{srv.api}/lease", json={"holder": "bob", "ttl_s": 30}, headers=h).json()["lease_id"]
         assert httpx.delete(f"{srv.api}/lease/{lease}", headers=h).status_code == 200
         lease = None
-        assert httpx.post(f"{srv.api}/disturbance", json={"pendulum": 2, "torque": 0.1},
-                          headers=h).status_code == 200
+        assert httpx.post(f"{srv.api}/disturbance", json={"pendulum": 2, "torque": 0.1}, headers=h).status_code == 200
     finally:
         if lease:
             httpx.delete(f"{srv.api}/lease/{lease}", headers=h)
@@ -144,8 +156,7 @@ def test_control_lease_one_holder_at_a_time(shared_server) -> None:
 def test_unstable_tuning_is_refused_and_the_loop_keeps_running(shared_server) -> None:
     srv = shared_server
     h = srv.headers
-    assert httpx.put(f"{srv.api}/controller", json={"name": "mpc-pi", "preset": "ours"},
-                     headers=h).status_code == 200
+    assert httpx.put(f"{srv.api}/controller", json={"name": "mpc-pi", "preset": "ours"}, headers=h).status_code == 200
     before = httpx.get(f"{srv.api}/tuning").json()
     ticks0 = httpx.get(f"{srv.api}/status").json()["loop"]["ticks"]
     # A slider PI far too stiff for Ts = 0.01 s: the closed loop is unstable everywhere.
@@ -160,8 +171,13 @@ def test_unstable_tuning_is_refused_and_the_loop_keeps_running(shared_server) ->
     st = httpx.get(f"{srv.api}/status").json()
     assert st["loop"]["running"] and st["loop"]["ticks"] > ticks0 + 10
     # Ill-formed values: 422 naming the field.
-    for body, field in [({"R": [1.0]}, "R"), ({"Q": [1.0] * 9 + [-1.0]}, "Q"), ({"Np": 3, "Nc": 4}, "Nc"),
-                        ({"Qz": [1, 1, 1]}, "Qz"), ({}, "body")]:
+    for body, field in [
+        ({"R": [1.0]}, "R"),
+        ({"Q": [1.0] * 9 + [-1.0]}, "Q"),
+        ({"Np": 3, "Nc": 4}, "Nc"),
+        ({"Qz": [1, 1, 1]}, "Qz"),
+        ({}, "body"),
+    ]:
         r = httpx.patch(f"{srv.api}/tuning", json=body, headers=h)
         assert r.status_code == 422, (body, r.text)
         assert r.json()["detail"]["field"] == field, r.text
@@ -186,8 +202,10 @@ def test_retuning_mid_job_is_bumpless(shared_server) -> None:
     assert httpx.put(f"{srv.api}/controller", json={"name": "lqr-i", "preset": "ours"}, headers=h).status_code == 200
     job = _wait(lambda: _job_ended(srv, jid), 40.0, 0.25)
     assert job["status"] == "done", job
-    run = _wait(lambda: (lambda x: x if x["status"] == "done" else None)(
-        httpx.get(f"{srv.api}/runs/{job['run_id']}").json()), 10.0)
+    run = _wait(
+        lambda: (lambda x: x if x["status"] == "done" else None)(httpx.get(f"{srv.api}/runs/{job['run_id']}").json()),
+        10.0,
+    )
     cols = read_csv_columns(httpx.get(f"{srv.api}/runs/{run['id']}/data.csv").text)
     du = np.abs(np.diff(cols["f_s"]))
     # The largest sample-to-sample change of the slider force near the switch is no bigger than elsewhere.
@@ -232,9 +250,11 @@ def test_telemetry_decimates_per_client_and_a_stalled_client_slows_nobody(shared
     async def scenario() -> tuple[list[dict], list[dict]]:
         # close_timeout: a client that stops reading sees the server's close frame only behind its unread
         # frames, so its close waited the default 10 s each (30 s of this test); the server closes at once.
-        async with websockets.connect(f"{ws_url}?rate=100", max_size=None, close_timeout=1) as fast, \
-                websockets.connect(f"{ws_url}?rate=10", close_timeout=1) as slow, \
-                websockets.connect(f"{ws_url}?rate=100", max_size=2 ** 20, close_timeout=1) as stalled:
+        async with (
+            websockets.connect(f"{ws_url}?rate=100", max_size=None, close_timeout=1) as fast,
+            websockets.connect(f"{ws_url}?rate=10", close_timeout=1) as slow,
+            websockets.connect(f"{ws_url}?rate=100", max_size=2**20, close_timeout=1) as stalled,
+        ):
             head = json.loads(await fast.recv())
             assert head["signals"][: len(CSV_COLUMNS)] == list(CSV_COLUMNS)
             await slow.recv()
@@ -268,8 +288,9 @@ def test_telemetry_decimates_per_client_and_a_stalled_client_slows_nobody(shared
     # 2.5x slower with the rest of the suite running, 1.26 % was seen where a quiet machine gives 0. The bound,
     # three times the reference plus 2 %, holds that day with margin and still fails a loop stalled ~0.1 s.
     assert ratio <= 3 * ref_ratio + 0.02, (ratio, ref_ratio, ticks1)
-    with pytest.raises(websockets.exceptions.InvalidStatus if hasattr(websockets.exceptions, "InvalidStatus")
-                       else Exception):
+    with pytest.raises(
+        websockets.exceptions.InvalidStatus if hasattr(websockets.exceptions, "InvalidStatus") else Exception
+    ):
         asyncio.run(_connect_once(f"{ws_url}?rate=1000"))
 
 
@@ -292,8 +313,9 @@ def test_kill9_keeps_runs_and_restarts_safe(live_server) -> None:
     done = _wait(lambda: _job_ended(srv, first["id"]), 30.0)
     assert done["status"] == "done"
     _wait(lambda: httpx.get(f"{srv.api}/runs/{done['run_id']}").json()["status"] == "done", 5.0)
-    second = httpx.post(f"{srv.api}/jobs", json={"moves": [{"target_ps": -0.25, "max_speed": 0.05, "dwell_s": 5}]},
-                        headers=h).json()
+    second = httpx.post(
+        f"{srv.api}/jobs", json={"moves": [{"target_ps": -0.25, "max_speed": 0.05, "dwell_s": 5}]}, headers=h
+    ).json()
     _wait(lambda: httpx.get(f"{srv.api}/jobs/{second['id']}").json()["status"] == "running", 10.0)
     time.sleep(3.0)
     t_kill = httpx.get(f"{srv.api}/state").json()["t"]

@@ -48,10 +48,10 @@ def page(browser, console, request, artifacts):
         no_lease(console)
         after = httpx.get(f"{console.api}/status").json()["loop"]  # loop health beside a software-GL browser
         with (artifacts / "loop-misses.txt").open("a") as f:
-            f.write(f"{request.node.name}: {after['deadline_misses'] - before['deadline_misses']} deadline misses "
-                    f"in {after['ticks'] - before['ticks']} ticks\n")
+            f.write(
+                f"{request.node.name}: {after['deadline_misses'] - before['deadline_misses']} deadline misses "
+                f"in {after['ticks'] - before['ticks']} ticks\n"
+            )
         if os.environ.get("UMM_ARTIFACTS"):
             (REPO / "test-artifacts").mkdir(exist_ok=True)
             shutil.copy(artifacts / "loop-misses.txt", REPO / "test-artifacts" / "loop-misses.txt")
-
-

@@ -23,8 +23,14 @@ import pytest
 from procs import LiveServer, free_port
 
 CHROMIUM = "/usr/bin/chromium"
-FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
-         "--disable-component-update", "--no-first-run"]
+FLAGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--no-first-run",
+]
 REPO = Path(__file__).resolve().parents[2]
 #: Playwright's wait for anything in the page (screenshots included). A bound on waiting, not on speed: it costs
 #: nothing when the page is quick, and on a slow day a screenshot with software GL exceeded 30 s (issue 17).
@@ -32,8 +38,9 @@ WAIT_MS = 60_000
 #: With UMM_CONSOLE_SHOT (making the README's screenshot) a larger window.
 VIEWPORT = {"width": 1600, "height": 1000} if os.environ.get("UMM_CONSOLE_SHOT") else {"width": 1280, "height": 800}
 #: For the browser test modules: `pytestmark = NEEDS_CHROMIUM`.
-NEEDS_CHROMIUM = pytest.mark.skipif(not Path(CHROMIUM).exists(), reason=f"{CHROMIUM} not installed (Debian "
-                                    "package chromium; .ci/run installs it)")
+NEEDS_CHROMIUM = pytest.mark.skipif(
+    not Path(CHROMIUM).exists(), reason=f"{CHROMIUM} not installed (Debian package chromium; .ci/run installs it)"
+)
 
 
 def sync_api():
@@ -174,8 +181,12 @@ def canvas_centre(page) -> dict:
         return best && {x: best.x, y: best.y, width: best.width, height: best.height};
     }""")
     assert box and box["width"] > 300 and box["height"] > 300, f"no 3D canvas: {box}"
-    return {"x": box["x"] + box["width"] / 4, "y": box["y"] + box["height"] / 4, "width": box["width"] / 2,
-            "height": box["height"] / 2}
+    return {
+        "x": box["x"] + box["width"] / 4,
+        "y": box["y"] + box["height"] / 4,
+        "width": box["width"] / 2,
+        "height": box["height"] / 2,
+    }
 
 
 def rest_state(console: LiveServer) -> dict:

@@ -58,8 +58,9 @@ def hidden_friction_csv(tmp_path_factory: pytest.TempPathFactory) -> Path:
     from umm_engine.lab.excitation import Excitation
     from umm_engine.lab.synth import synthesize, to_csv
 
-    meas, _ = synthesize([ActiveEffect("pendulum_coulomb_friction", {"torque": 0.01})], Excitation(duration=10.0),
-                         seed=11)
+    meas, _ = synthesize(
+        [ActiveEffect("pendulum_coulomb_friction", {"torque": 0.01})], Excitation(duration=10.0), seed=11
+    )
     path = tmp_path_factory.mktemp("lab") / "rig.csv"
     path.write_text(to_csv(meas))
     return path
@@ -83,8 +84,9 @@ def test_console_renders_the_rig_and_the_plots(page, console: LiveServer, artifa
     assert console.console_url in front
 
 
-def test_without_the_token_every_control_is_disabled(page, console: LiveServer, artifacts: Path,
-                                                     hidden_friction_csv: Path) -> None:
+def test_without_the_token_every_control_is_disabled(
+    page, console: LiveServer, artifacts: Path, hidden_friction_csv: Path
+) -> None:
     for name in ("Go", "Stop", "Pulse", "Switch controller", "Check stability", "Apply"):
         sync_api.expect(button(page, name)).to_be_disabled()
     for label in ("targets p_s (m)", "dwell (s)", "K_pi"):
@@ -109,8 +111,9 @@ def _viser_frames(raw: bytes) -> list[dict]:
     import zstandard
 
     size, comp = int.from_bytes(raw[:8], "little"), int.from_bytes(raw[8:16], "little")
-    return msgspec.msgpack.decode(zstandard.ZstdDecompressor().decompress(raw[16:16 + comp],
-                                                                           max_output_size=size))["messages"]
+    return msgspec.msgpack.decode(zstandard.ZstdDecompressor().decompress(raw[16 : 16 + comp], max_output_size=size))[
+        "messages"
+    ]
 
 
 def test_a_scripted_viewer_cannot_press_disabled_buttons(console: LiveServer) -> None:
@@ -124,14 +127,26 @@ def test_a_scripted_viewer_cannot_press_disabled_buttons(console: LiveServer) ->
 
     no_lease(console)
     jobs_before = len(httpx.get(f"{console.api}/jobs").json())
-    camera = msgspec.msgpack.encode({"type": "ViewerCameraMessage", "wxyz": [1.0, 0, 0, 0], "position": [1.0, 0.5, 1.5],
-                                     "fov": 0.9, "near": 0.01, "far": 100.0, "image_height": 800, "image_width": 1280,
-                                     "look_at": [0.0, 0, 0], "up_direction": [0.0, 1, 0]})
+    camera = msgspec.msgpack.encode(
+        {
+            "type": "ViewerCameraMessage",
+            "wxyz": [1.0, 0, 0, 0],
+            "position": [1.0, 0.5, 1.5],
+            "fov": 0.9,
+            "near": 0.01,
+            "far": 100.0,
+            "image_height": 800,
+            "image_width": 1280,
+            "look_at": [0.0, 0, 0],
+            "up_direction": [0.0, 1, 0],
+        }
+    )
 
     async def scenario() -> list[str]:
         url = console.console_url.replace("http://", "ws://")
-        async with websockets.connect(url, subprotocols=[f"viser-v{viser.__version__}"], max_size=None,
-                                      proxy=None) as ws:
+        async with websockets.connect(
+            url, subprotocols=[f"viser-v{viser.__version__}"], max_size=None, proxy=None
+        ) as ws:
             await ws.send(camera)
             buttons: dict[str, str] = {}
             deadline = time.monotonic() + 20.0
@@ -144,28 +159,37 @@ def test_a_scripted_viewer_cannot_press_disabled_buttons(console: LiveServer) ->
             said: list[str] = []
             for label, what in (("Go", "pick-and-place"), ("Pulse", "disturbance"), ("Stop", "stop")):
                 # one at a time: viser sends only the latest content of a markdown
-                await ws.send(msgspec.msgpack.encode({"type": "GuiUpdateMessage", "uuid": buttons[label],
-                                                      "updates": {"value": True}}))
+                await ws.send(
+                    msgspec.msgpack.encode(
+                        {"type": "GuiUpdateMessage", "uuid": buttons[label], "updates": {"value": True}}
+                    )
+                )
                 end = time.monotonic() + 5.0
                 while time.monotonic() < end and not any(t.startswith(f"**{what} refused") for t in said):
                     try:
                         msgs = _viser_frames(await asyncio.wait_for(ws.recv(), 1.0))
                     except TimeoutError:
                         continue
-                    said += [str(m["updates"]["_markdown"]) for m in msgs if m.get("type") == "GuiUpdateMessage"
-                             and "refused" in str(m.get("updates", {}).get("_markdown", ""))]
+                    said += [
+                        str(m["updates"]["_markdown"])
+                        for m in msgs
+                        if m.get("type") == "GuiUpdateMessage"
+                        and "refused" in str(m.get("updates", {}).get("_markdown", ""))
+                    ]
             return said
 
     with ThreadPoolExecutor(1) as pool:  # Playwright's sync API runs its own event loop in this thread
         said = pool.submit(lambda: asyncio.run(scenario())).result(timeout=60)
-    assert [t.split(" refused")[0] for t in said if "refused:** locked" in t] == ["**pick-and-place", "**disturbance",
-                                                                                   "**stop"], said
+    assert [t.split(" refused")[0] for t in said if "refused:** locked" in t] == [
+        "**pick-and-place",
+        "**disturbance",
+        "**stop",
+    ], said
     assert len(httpx.get(f"{console.api}/jobs").json()) == jobs_before
     assert httpx.get(f"{console.api}/state").json()["tau_d1"] == 0.0  # no disturbance pulse either
 
 
-def test_pick_and_place_from_the_console_moves_the_slider(page, browser, console: LiveServer,
-                                                          artifacts: Path) -> None:
+def test_pick_and_place_from_the_console_moves_the_slider(page, browser, console: LiveServer, artifacts: Path) -> None:
     httpx.post(f"{console.api}/stop", headers=console.headers)  # no lease held yet: the token suffices
     take_control(page, console, "alice")
     viewer_ctx, viewer = open_page(browser, console.console_url, render=False)  # a second browser: a viewer
@@ -220,7 +244,8 @@ def test_tuning_shows_the_spectral_radius_before_apply(page, console: LiveServer
     field(page, "K_pi").fill("30, 50")
     button(page, "Check stability").click()
     sync_api.expect(page.get_by_text(re.compile(r"max closed-loop spectral radius 0\.9\d+"))).to_be_visible(
-        timeout=WAIT_MS)
+        timeout=WAIT_MS
+    )
     sync_api.expect(button(page, "Apply")).to_be_enabled()
     shoot(page, "console-tuning-checked.png", artifacts)
     button(page, "Apply").click()
@@ -234,13 +259,15 @@ def test_tuning_shows_the_spectral_radius_before_apply(page, console: LiveServer
 LAB_WAIT_MS = 600_000
 
 
-def test_uploading_a_dataset_shows_a_diagnosis_and_add_effect_refits(page, console: LiveServer, artifacts: Path,
-                                                                     hidden_friction_csv: Path) -> None:
+def test_uploading_a_dataset_shows_a_diagnosis_and_add_effect_refits(
+    page, console: LiveServer, artifacts: Path, hidden_friction_csv: Path
+) -> None:
     take_control(page, console, "modeller")
     page.get_by_role("tab", name="Lab").click()
     page.locator("input[type=file]").set_input_files(str(hidden_friction_csv))
     sync_api.expect(page.get_by_text(re.compile("missing effect: pendulum_coulomb_friction")).first).to_be_visible(
-        timeout=LAB_WAIT_MS)
+        timeout=LAB_WAIT_MS
+    )
     sync_api.expect(page.get_by_text(re.compile(r"theta_p1 \(deg\): fit"))).to_be_visible()  # measured vs model
     shoot(page, "console-lab-diagnosis.png", artifacts)
     button(page, "Add effect and refit").click()

@@ -87,8 +87,9 @@ def test_cables_run_from_the_platform_corners_to_the_frame_corners() -> None:
     np.testing.assert_allclose(in_plane, np.repeat(lengths, 3), atol=1e-12)
     q = np.array([0.004, 0.02, -0.01, 0.0, 0.0, 0.0])
     moved = pose(G, q).cables[:, 0]
-    np.testing.assert_allclose(moved, [_world(pose(G, q).platform_position, pose(G, q).platform_wxyz, a)
-                                       for a in G.attachments], atol=1e-12)
+    np.testing.assert_allclose(
+        moved, [_world(pose(G, q).platform_position, pose(G, q).platform_wxyz, a) for a in G.attachments], atol=1e-12
+    )
     np.testing.assert_array_equal(pose(G, q).cables[:, 1], G.anchors)
 
 

@@ -91,9 +91,15 @@ def vibration(run: dict[str, np.ndarray], target: float = TARGETS[0]) -> dict[st
     out = np.flatnonzero(dev > BAND * peak)
     settle = float(th[out[-1]] - th[0]) if len(out) else 0.0
     w = (t >= start + RMS_WINDOW[0]) & (t <= start + RMS_WINDOW[1])
-    return {"move_start_s": float(start), "ref_end_s": float(th[0]), "hold_s": float(th[-1] - th[0]),
-            "peak_mm": 1e3 * peak, "settle_s": settle, "rms_mm": 1e3 * float(np.sqrt(np.mean((z[w] - final) ** 2))),
-            "final_mm": 1e3 * final}
+    return {
+        "move_start_s": float(start),
+        "ref_end_s": float(th[0]),
+        "hold_s": float(th[-1] - th[0]),
+        "peak_mm": 1e3 * peak,
+        "settle_s": settle,
+        "rms_mm": 1e3 * float(np.sqrt(np.mean((z[w] - final) ** 2))),
+        "final_mm": 1e3 * final,
+    }
 
 
 def _run_job_from_console(page, srv, artifacts: Path, tag: str) -> tuple[dict, dict[str, np.ndarray]]:
@@ -119,8 +125,7 @@ def _run_job_from_console(page, srv, artifacts: Path, tag: str) -> tuple[dict, d
             time.sleep(max(0.0, t_ref + at - time.monotonic()))
             png = page.screenshot()
             save_png(png, f"walkthrough-{tag}-settling-{k + 1}.png", artifacts)
-        assert_not_blank(page.screenshot(clip=canvas_centre(page)), f"the 3D view ({tag})", min_colours=64,
-                         min_std=8.0)
+        assert_not_blank(page.screenshot(clip=canvas_centre(page)), f"the 3D view ({tag})", min_colours=64, min_std=8.0)
     finally:
         page.evaluate(HIDE_3D, True)
     while time.monotonic() < deadline:
@@ -143,8 +148,14 @@ def _switch(page, srv, name: str, preset: str = "ours") -> None:
     if field(page, "preset").input_value() != preset:
         choose(page, "preset", preset)
     button(page, "Switch controller").click()
-    sync_api.expect(page.get_by_text(re.compile(rf"Running {re.escape(name)} / {re.escape(preset)}: max spectral "
-                                                r"radius"))).to_be_visible(timeout=90_000)
+    sync_api.expect(
+        page.get_by_text(
+            re.compile(
+                rf"Running {re.escape(name)} / {re.escape(preset)}: max spectral "
+                r"radius"
+            )
+        )
+    ).to_be_visible(timeout=90_000)
     got = httpx.get(f"{srv.api}/controller", timeout=5).json()
     assert (got["name"], got["preset"]) == (name, preset), got
 
@@ -164,12 +175,14 @@ def test_walkthrough_mpc_settles_faster_than_the_open_loop(page, console, artifa
     release(page)
 
     mpc, ol = vibration(mpc_run), vibration(ol_run)
-    figures = (f"p_mz after the move 0 -> {TARGETS[0]} m (reference ends at {mpc['ref_end_s']:.2f} s): "
-               f"{BAND:.0%} settling mpc-pi {mpc['settle_s']:.2f} s vs open-loop {ol['settle_s']:.2f} s "
-               f"(x{ol['settle_s'] / max(mpc['settle_s'], 1e-9):.2f}); RMS over {RMS_WINDOW[0]}-{RMS_WINDOW[1]} s "
-               f"after the move's start {mpc['rms_mm']:.3f} mm vs {ol['rms_mm']:.3f} mm "
-               f"(x{ol['rms_mm'] / max(mpc['rms_mm'], 1e-12):.2f}); peak {mpc['peak_mm']:.2f} mm vs "
-               f"{ol['peak_mm']:.2f} mm")
+    figures = (
+        f"p_mz after the move 0 -> {TARGETS[0]} m (reference ends at {mpc['ref_end_s']:.2f} s): "
+        f"{BAND:.0%} settling mpc-pi {mpc['settle_s']:.2f} s vs open-loop {ol['settle_s']:.2f} s "
+        f"(x{ol['settle_s'] / max(mpc['settle_s'], 1e-9):.2f}); RMS over {RMS_WINDOW[0]}-{RMS_WINDOW[1]} s "
+        f"after the move's start {mpc['rms_mm']:.3f} mm vs {ol['rms_mm']:.3f} mm "
+        f"(x{ol['rms_mm'] / max(mpc['rms_mm'], 1e-12):.2f}); peak {mpc['peak_mm']:.2f} mm vs "
+        f"{ol['peak_mm']:.2f} mm"
+    )
     print(figures)
     (artifacts / "walkthrough-figures.txt").write_text(f"{figures}\nmpc-pi: {mpc}\nopen-loop: {ol}\n")
     for name, v in (("mpc-pi", mpc), ("open-loop", ol)):
@@ -186,16 +199,19 @@ def test_the_bridge_alarm_is_visible_in_the_console(browser, tmp_path: Path, art
     srv = ctx = None
     try:
         bridge.start()
-        srv = start_console(tmp_path / "data", "--backend", "zenoh", "--robot", "rc", "--connect", bridge.endpoint,
-                            "--noise", "0")
-        srv.wait_status(lambda s: (s["bridge"] or {}).get("connected") and s["alarm"] is None, 30,
-                     "the bridge connected")
+        srv = start_console(
+            tmp_path / "data", "--backend", "zenoh", "--robot", "rc", "--connect", bridge.endpoint, "--noise", "0"
+        )
+        srv.wait_status(
+            lambda s: (s["bridge"] or {}).get("connected") and s["alarm"] is None, 30, "the bridge connected"
+        )
         ctx, page = open_page(browser, srv.console_url, render=False)
         connected = page.get_by_text(re.compile(r"Backend: zenoh, bridge rc connected"))
         alarm = page.get_by_text(re.compile(r"Alarm: "))
         sync_api.expect(connected).to_be_visible()
-        sync_api.expect(page.get_by_text(re.compile(r"Bridge: last frame \d+ ms ago · \d+ lost · 0 refused"))
-                        ).to_be_visible()
+        sync_api.expect(
+            page.get_by_text(re.compile(r"Bridge: last frame \d+ ms ago · \d+ lost · 0 refused"))
+        ).to_be_visible()
         sync_api.expect(alarm).to_have_count(0)
         shoot(page, "bridge-connected.png", artifacts)
 
@@ -226,8 +242,9 @@ def test_the_bridge_alarm_is_visible_in_the_console(browser, tmp_path: Path, art
         ctx = None
 
         # a read-only watcher of the same robot: its console shows the robot and offers no control
-        watcher = start_console(tmp_path / "watch", "--backend", "zenoh", "--robot", "rc", "--connect",
-                                bridge.endpoint, "--read-only")
+        watcher = start_console(
+            tmp_path / "watch", "--backend", "zenoh", "--robot", "rc", "--connect", bridge.endpoint, "--read-only"
+        )
         try:
             watcher.wait_status(lambda s: (s["bridge"] or {}).get("connected"), 30, "the watcher connected")
             ctx, page = open_page(browser, watcher.console_url, render=False)

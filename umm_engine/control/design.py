@@ -61,8 +61,10 @@ def resolve_preset(name: str, preset: str | Preset) -> Preset:
         return get_preset(name, preset)
     kinds = {"open-loop": OpenLoopPreset, "mpc-i": MPCIPreset, "mpc-pi": MPCPIPreset, "lqr-i": LQRIPreset}
     if not isinstance(preset, kinds[name]):
-        raise ValueError(f"preset = {preset!r}: controller {name!r} needs a {kinds[name].__name__} "
-                         f"or one of the names {list(PRESET_NAMES)}")
+        raise ValueError(
+            f"preset = {preset!r}: controller {name!r} needs a {kinds[name].__name__} "
+            f"or one of the names {list(PRESET_NAMES)}"
+        )
     return preset
 
 
@@ -74,8 +76,10 @@ def resolve_policy(name: str, preset: Preset, policy: str | Policy | None) -> Po
     except ValueError:
         raise ValueError(f"policy = {chosen!r}: allowed {[p.value for p in Policy]}") from None
     if name == "open-loop" and chosen is not Policy.PLUMB:
-        raise ValueError(f"policy = {chosen.value!r}: the open loop applies no pendulum torque, so its only "
-                         f"equilibrium is policy 'plumb'")
+        raise ValueError(
+            f"policy = {chosen.value!r}: the open loop applies no pendulum torque, so its only "
+            f"equilibrium is policy 'plumb'"
+        )
     return chosen
 
 
@@ -84,33 +88,61 @@ def _terminal(preset: MPCIPreset | MPCPIPreset, reading: Reading) -> str | np.nd
     return reading.terminal if preset.P is None else np.diag(np.asarray(preset.P, dtype=float))
 
 
-def _law(name: str, preset: Preset, lin: LinearModel, eq: Equilibrium,
-         reading: Reading | None) -> tuple[AffineLaw, MPCDesign | None]:
+def _law(
+    name: str, preset: Preset, lin: LinearModel, eq: Equilibrium, reading: Reading | None
+) -> tuple[AffineLaw, MPCDesign | None]:
     """The AffineLaw of a preset at one operating point (lin: continuous linearisation at eq)."""
     if isinstance(preset, MPCIPreset):
         rd = reading or preset.reading
-        return mpc_i_law(lin, eq, np.diag(preset.Q), np.diag(preset.R), np.array(preset.K_fbi),
-                         np.array(preset.u_max), terminal=_terminal(preset, rd), fbi_on=rd.fbi_on,
-                         integrator=rd.integrator, Np=preset.Np, Nc=preset.Nc, dT=preset.dT, Ts=preset.Ts)
+        return mpc_i_law(
+            lin,
+            eq,
+            np.diag(preset.Q),
+            np.diag(preset.R),
+            np.array(preset.K_fbi),
+            np.array(preset.u_max),
+            terminal=_terminal(preset, rd),
+            fbi_on=rd.fbi_on,
+            integrator=rd.integrator,
+            Np=preset.Np,
+            Nc=preset.Nc,
+            dT=preset.dT,
+            Ts=preset.Ts,
+        )
     if isinstance(preset, MPCPIPreset):
         rd = reading or preset.reading
-        return mpc_pi_law(lin, eq, np.diag(preset.Q), np.diag(preset.R), np.array(preset.K_fbi), preset.K_pi,
-                          np.array(preset.u_max), terminal=_terminal(preset, rd), fbi_on=rd.fbi_on,
-                          integrator=rd.integrator, pi_integral=rd.pi_integral, Np=preset.Np, Nc=preset.Nc,
-                          dT=preset.dT, Ts=preset.Ts)
+        return mpc_pi_law(
+            lin,
+            eq,
+            np.diag(preset.Q),
+            np.diag(preset.R),
+            np.array(preset.K_fbi),
+            preset.K_pi,
+            np.array(preset.u_max),
+            terminal=_terminal(preset, rd),
+            fbi_on=rd.fbi_on,
+            integrator=rd.integrator,
+            pi_integral=rd.pi_integral,
+            Np=preset.Np,
+            Nc=preset.Nc,
+            dT=preset.dT,
+            Ts=preset.Ts,
+        )
     if isinstance(preset, OpenLoopPreset):
         rd = reading or preset.reading
         return open_loop_law(eq, preset.K_pi, preset.f_max, pi_integral=rd.pi_integral, Ts=preset.Ts), None
-    return lqr_i_law(lin, eq, np.diag(preset.Q), np.diag(preset.Qz), np.diag(preset.R),
-                     np.array(preset.u_max), Ts=preset.Ts), None
+    return lqr_i_law(
+        lin, eq, np.diag(preset.Q), np.diag(preset.Qz), np.diag(preset.R), np.array(preset.u_max), Ts=preset.Ts
+    ), None
 
 
 def design_from(name: str, pre: Preset, eq: Equilibrium, lin: LinearModel, reading: Reading | None = None) -> Design:
     """Design `name` with preset `pre` at a solved operating point (eq, its continuous linearisation lin)."""
     law, mpc = _law(name, pre, lin, eq, reading)
     lin_Ts = lin.discretize(law.Ts)
-    return Design(p_sr=eq.p_sr, equilibrium=eq, law=law, spectral_radius=law.spectral_radius(lin_Ts.A, lin_Ts.B),
-                  mpc=mpc)
+    return Design(
+        p_sr=eq.p_sr, equilibrium=eq, law=law, spectral_radius=law.spectral_radius(lin_Ts.A, lin_Ts.B), mpc=mpc
+    )
 
 
 def operating_point(model: Model, p_sr: float, policy: Policy) -> tuple[Equilibrium, LinearModel]:
@@ -119,8 +151,15 @@ def operating_point(model: Model, p_sr: float, policy: Policy) -> tuple[Equilibr
     return eq, linearize(model, eq.x_r, eq.u_r)
 
 
-def design(name: str, model: Model, p_sr: float, *, preset: str | Preset = "ours",
-           policy: str | Policy | None = None, reading: Reading | None = None) -> Design:
+def design(
+    name: str,
+    model: Model,
+    p_sr: float,
+    *,
+    preset: str | Preset = "ours",
+    policy: str | Policy | None = None,
+    reading: Reading | None = None,
+) -> Design:
     """Design controller `name` at slider reference p_sr (m) and judge it (no refusal here)."""
     pre = resolve_preset(name, preset)
     eq, lin = operating_point(model, p_sr, resolve_policy(name, pre, policy))
@@ -134,9 +173,18 @@ class ScheduledController:
     carry over what they have learnt (e.g. an unmodelled load) to the new operating point.
     """
 
-    def __init__(self, name: str, model: Model, p_sr: float, *, preset: str | Preset = "ours",
-                 policy: str | Policy | None = None, reading: Reading | None = None, force: bool = False,
-                 anti_windup: bool = True) -> None:
+    def __init__(
+        self,
+        name: str,
+        model: Model,
+        p_sr: float,
+        *,
+        preset: str | Preset = "ours",
+        policy: str | Policy | None = None,
+        reading: Reading | None = None,
+        force: bool = False,
+        anti_windup: bool = True,
+    ) -> None:
         self.name = name
         self.model = model
         self.preset = resolve_preset(name, preset)
@@ -159,7 +207,8 @@ class ScheduledController:
             raise UnstableGainError(
                 f"controller {self.name!r} preset {self.preset.name!r} at p_sr = {key} m (policy "
                 f"{self.policy.value!r}): augmented closed-loop spectral radius {d.spectral_radius:.6f} >= 1 "
-                f"(eqs 28-30, Ts = {d.law.Ts} s); refused, pass force=True to use it anyway")
+                f"(eqs 28-30, Ts = {d.law.Ts} s); refused, pass force=True to use it anyway"
+            )
         return d
 
     @property
@@ -212,9 +261,16 @@ class ScheduledController:
         self._runner.law = d.law
 
 
-def make_controller(name: str, model: Model, p_sr: float, *, preset: str | Preset = "ours",
-                    policy: str | Policy | None = None, force: bool = False,
-                    reading: Reading | None = None) -> ScheduledController:
+def make_controller(
+    name: str,
+    model: Model,
+    p_sr: float,
+    *,
+    preset: str | Preset = "ours",
+    policy: str | Policy | None = None,
+    force: bool = False,
+    reading: Reading | None = None,
+) -> ScheduledController:
     """The named controller ('open-loop', 'mpc-i', 'mpc-pi', 'lqr-i') designed at p_sr (m).
 
     preset: 'paper-sim' (Table 2), 'paper-exp' (Table 3) or 'ours' (or a preset object); policy: equilibrium
@@ -239,16 +295,30 @@ def slowest_modes(law: AffineLaw, lin_Ts: LinearModel, top: int) -> list[dict[st
             continue
         mag = abs(v)
         tau = -law.Ts / math.log(mag) if 0.0 < mag < 1.0 else math.inf
-        out.append({"re": float(v.real), "im": float(v.imag), "abs": float(mag),
-                    "time_constant_s": tau, "frequency_hz": float(abs(np.angle(v)) / (2 * math.pi * law.Ts))})
+        out.append(
+            {
+                "re": float(v.real),
+                "im": float(v.imag),
+                "abs": float(mag),
+                "time_constant_s": tau,
+                "frequency_hz": float(abs(np.angle(v)) / (2 * math.pi * law.Ts)),
+            }
+        )
         if len(out) == top:
             break
     return out
 
 
-def analyze_controller(name: str, model: Model, p_sr: float, *, preset: str | Preset = "ours",
-                       policy: str | Policy | None = None, reading: Reading | None = None,
-                       travel_points: int = 0) -> dict[str, object]:
+def analyze_controller(
+    name: str,
+    model: Model,
+    p_sr: float,
+    *,
+    preset: str | Preset = "ours",
+    policy: str | Policy | None = None,
+    reading: Reading | None = None,
+    travel_points: int = 0,
+) -> dict[str, object]:
     """Design report for `umm analyze` (JSON-ready): spectral radius, stability, gains, slowest modes.
 
     With travel_points > 0 also the spectral radius of a design at each of that many slider references.
@@ -260,17 +330,27 @@ def analyze_controller(name: str, model: Model, p_sr: float, *, preset: str | Pr
     lin_Ts = linearize(model, d.equilibrium.x_r, d.equilibrium.u_r).discretize(law.Ts)
     rd = getattr(pre, "reading", None) if reading is None else reading
     out: dict[str, object] = {
-        "controller": name, "preset": pre.name, "source": pre.source, "policy": d.equilibrium.policy.value,
-        "reading": None if rd is None or name == "lqr-i" else rd.label(), "p_sr": d.p_sr,
-        "spectral_radius": d.spectral_radius, "stable": d.stable,
+        "controller": name,
+        "preset": pre.name,
+        "source": pre.source,
+        "policy": d.equilibrium.policy.value,
+        "reading": None if rd is None or name == "lqr-i" else rd.label(),
+        "p_sr": d.p_sr,
+        "spectral_radius": d.spectral_radius,
+        "stable": d.stable,
         "slowest_modes": slowest_modes(law, lin_Ts, 6),
         "equilibrium": d.equilibrium.as_dict(),
         "gains": {"Kx": law.Kx.tolist(), "Kz": law.Kz.tolist(), "Ke": law.Ke.tolist(), "Ts": law.Ts},
-        "u_min": law.u_min.tolist(), "u_max": law.u_max.tolist(),
+        "u_min": law.u_min.tolist(),
+        "u_max": law.u_max.tolist(),
     }
     if d.mpc is not None:
-        out["mpc"] = {"terminal": d.mpc.terminal, "terminal_psd": d.mpc.terminal_psd,
-                      "P_min_eig": d.mpc.P_min_eig, "H_min_eig": d.mpc.H_min_eig}
+        out["mpc"] = {
+            "terminal": d.mpc.terminal,
+            "terminal_psd": d.mpc.terminal_psd,
+            "P_min_eig": d.mpc.P_min_eig,
+            "H_min_eig": d.mpc.H_min_eig,
+        }
     if travel_points:
         rows = []
         for p in travel_grid(model, travel_points):
@@ -322,15 +402,23 @@ def readings_table(model: Model | None = None, p_sr: float = PAPER_P_SR, points:
             for rd in readings:
                 here = design_from(name, pre, *op(p_sr, pol), rd)
                 across = [design_from(name, pre, *op(float(p), pol), rd).spectral_radius for p in grid]
-                rows.append({
-                    "controller": name, "preset": pname, "policy": pol.value,
-                    "reading": rd, "chosen": rd is None or rd == getattr(pre, "reading", None),
-                    "rho": here.spectral_radius, "rho_travel_max": max(across),
-                    "stable_here": here.stable, "stable_travel": max(across) < 1.0,
-                    "n_stable": sum(r < 1.0 for r in across), "n_points": len(across),
-                    "terminal_psd": None if here.mpc is None else here.mpc.terminal_psd,
-                    "qp_convex": None if here.mpc is None else here.mpc.H_min_eig > 0.0,
-                })
+                rows.append(
+                    {
+                        "controller": name,
+                        "preset": pname,
+                        "policy": pol.value,
+                        "reading": rd,
+                        "chosen": rd is None or rd == getattr(pre, "reading", None),
+                        "rho": here.spectral_radius,
+                        "rho_travel_max": max(across),
+                        "stable_here": here.stable,
+                        "stable_travel": max(across) < 1.0,
+                        "n_stable": sum(r < 1.0 for r in across),
+                        "n_points": len(across),
+                        "terminal_psd": None if here.mpc is None else here.mpc.terminal_psd,
+                        "qp_convex": None if here.mpc is None else here.mpc.H_min_eig > 0.0,
+                    }
+                )
     return rows
 
 
@@ -348,27 +436,42 @@ def policy_table(model: Model | None = None, p_sr: float = PAPER_P_SR, points: i
                 pre = get_preset(name, pname)
             except ValueError:
                 continue
-            for pol in ([Policy.PLUMB] if name == "open-loop" else list(Policy)):
+            for pol in [Policy.PLUMB] if name == "open-loop" else list(Policy):
                 here = design(name, model, p_sr, preset=pre, policy=pol)
                 lin_Ts = linearize(model, here.equilibrium.x_r, here.equilibrium.u_r).discretize(here.law.Ts)
                 tau = slowest_modes(here.law, lin_Ts, 1)[0]["time_constant_s"]
-                across = [design(name, model, float(p), preset=pre, policy=pol).spectral_radius
-                          for p in travel_grid(model, points)]
-                rows.append({"controller": name, "preset": pname, "policy": pol.value, "rho": here.spectral_radius,
-                             "tau_s": tau, "rho_travel_max": max(across),
-                             "n_stable": sum(r < 1.0 for r in across), "n_points": len(across),
-                             "default": pol is resolve_policy(name, pre, None)})
+                across = [
+                    design(name, model, float(p), preset=pre, policy=pol).spectral_radius
+                    for p in travel_grid(model, points)
+                ]
+                rows.append(
+                    {
+                        "controller": name,
+                        "preset": pname,
+                        "policy": pol.value,
+                        "rho": here.spectral_radius,
+                        "tau_s": tau,
+                        "rho_travel_max": max(across),
+                        "n_stable": sum(r < 1.0 for r in across),
+                        "n_points": len(across),
+                        "default": pol is resolve_policy(name, pre, None),
+                    }
+                )
     return rows
 
 
 def format_policy_table(rows: list[dict[str, object]]) -> str:
     """Markdown table of `policy_table` rows."""
-    lines = ["| controller | preset | policy | rho(-0.15 m) | slowest tau, s | max rho (travel) | stable points | "
-             "default |", "|" + "---|" * 8]
+    lines = [
+        "| controller | preset | policy | rho(-0.15 m) | slowest tau, s | max rho (travel) | stable points | default |",
+        "|" + "---|" * 8,
+    ]
     for r in rows:
-        lines.append(f"| {r['controller']} | {r['preset']} | {r['policy']} | {r['rho']:.5f} | {r['tau_s']:.2f} | "
-                     f"{r['rho_travel_max']:.5f} | {r['n_stable']}/{r['n_points']} | "
-                     f"{'**yes**' if r['default'] else ''} |")
+        lines.append(
+            f"| {r['controller']} | {r['preset']} | {r['policy']} | {r['rho']:.5f} | {r['tau_s']:.2f} | "
+            f"{r['rho_travel_max']:.5f} | {r['n_stable']}/{r['n_points']} | "
+            f"{'**yes**' if r['default'] else ''} |"
+        )
     return "\n".join(lines)
 
 
@@ -382,8 +485,12 @@ def slider_mode_facts(model: Model | None = None, p_sr: float = PAPER_P_SR) -> d
     lam = np.linalg.eigvals(lin.A)
     unstable = lam[np.argmax(lam.real)]
     pre = get_preset("mpc-i", "paper-sim")
-    out: dict[str, float] = {"p_sr": p_sr, "eig_re": float(unstable.real), "eig_im": float(unstable.imag),
-                             "eig_hz": float(abs(unstable) / (2 * math.pi))}
+    out: dict[str, float] = {
+        "p_sr": p_sr,
+        "eig_re": float(unstable.real),
+        "eig_im": float(unstable.imag),
+        "eig_hz": float(abs(unstable) / (2 * math.pi)),
+    }
     for dt_name, dt in (("dT", pre.dT), ("Ts", pre.Ts)):
         out[f"max_abs_eig_{dt_name}"] = float(np.max(np.abs(np.linalg.eigvals(lin.discretize(dt).A))))
     for terminal in ("Q", "lyapunov", "lyapunov-T"):
@@ -397,8 +504,10 @@ def slider_mode_facts(model: Model | None = None, p_sr: float = PAPER_P_SR) -> d
 
 def format_readings_table(rows: list[dict[str, object]]) -> str:
     """Markdown table of `readings_table` rows."""
-    head = ("| controller | preset | policy | K_fbi on | integrator | PI sum | P | P >= 0 | QP convex | rho(-0.15 m) | "
-            "max rho (travel) | stable points | used |")
+    head = (
+        "| controller | preset | policy | K_fbi on | integrator | PI sum | P | P >= 0 | QP convex | rho(-0.15 m) | "
+        "max rho (travel) | stable points | used |"
+    )
     lines = [head, "|" + "---|" * 13]
     for r in rows:
         rd = r["reading"]
@@ -413,22 +522,28 @@ def format_readings_table(rows: list[dict[str, object]]) -> str:
             term = rd.terminal if mpc else "-"
         psd = "-" if r["terminal_psd"] is None else ("yes" if r["terminal_psd"] else "no")
         cvx = "-" if r["qp_convex"] is None else ("yes" if r["qp_convex"] else "no")
-        lines.append(f"| {name} | {r['preset']} | {r['policy']} | {fbi} | {integ} | {pi} | {term} | {psd} | {cvx} | "
-                     f"{r['rho']:.5f} | {r['rho_travel_max']:.5f} | {r['n_stable']}/{r['n_points']} | "
-                     f"{'**yes**' if r['chosen'] else ''} |")
+        lines.append(
+            f"| {name} | {r['preset']} | {r['policy']} | {fbi} | {integ} | {pi} | {term} | {psd} | {cvx} | "
+            f"{r['rho']:.5f} | {r['rho_travel_max']:.5f} | {r['n_stable']}/{r['n_points']} | "
+            f"{'**yes**' if r['chosen'] else ''} |"
+        )
     return "\n".join(lines)
 
 
 def main() -> None:
     """Print the readings study (`python -m umm_engine.control.design`)."""
     facts = slider_mode_facts()
-    print(f"Free slider mode at p_sr = {facts['p_sr']} m (policy paper): continuous eigenvalue "
-          f"{facts['eig_re']:+.5f}{facts['eig_im']:+.5f}j rad/s ({facts['eig_hz']:.4f} Hz); max |eig| of A at "
-          f"Delta_T {facts['max_abs_eig_dT']:.6f}, at Ts {facts['max_abs_eig_Ts']:.6f}; 10-state MPC+PI model at "
-          f"Delta_T {facts['max_abs_eig_reduced_dT']:.6f}")
+    print(
+        f"Free slider mode at p_sr = {facts['p_sr']} m (policy paper): continuous eigenvalue "
+        f"{facts['eig_re']:+.5f}{facts['eig_im']:+.5f}j rad/s ({facts['eig_hz']:.4f} Hz); max |eig| of A at "
+        f"Delta_T {facts['max_abs_eig_dT']:.6f}, at Ts {facts['max_abs_eig_Ts']:.6f}; 10-state MPC+PI model at "
+        f"Delta_T {facts['max_abs_eig_reduced_dT']:.6f}"
+    )
     for terminal in ("Q", "lyapunov", "lyapunov-T"):
-        print(f"  MPC-I (Table 2 weights) P = {terminal}: min eig P = {facts[f'P_min_eig_{terminal}']:.6g}, "
-              f"min eig QP Hessian = {facts[f'H_min_eig_{terminal}']:.6g}")
+        print(
+            f"  MPC-I (Table 2 weights) P = {terminal}: min eig P = {facts[f'P_min_eig_{terminal}']:.6g}, "
+            f"min eig QP Hessian = {facts[f'H_min_eig_{terminal}']:.6g}"
+        )
     print()
 
     print("Readings study: augmented closed-loop spectral radius (eqs 28-30, Ts = 0.01 s)\n")

@@ -31,8 +31,16 @@ def augmented(lin_Ts: LinearModel) -> tuple[np.ndarray, np.ndarray]:
     return A, B
 
 
-def lqr_i_law(lin: LinearModel, eq: Equilibrium, Q: np.ndarray, Qz: np.ndarray, R: np.ndarray,
-              u_max: np.ndarray, *, Ts: float = 0.01) -> AffineLaw:
+def lqr_i_law(
+    lin: LinearModel,
+    eq: Equilibrium,
+    Q: np.ndarray,
+    Qz: np.ndarray,
+    R: np.ndarray,
+    u_max: np.ndarray,
+    *,
+    Ts: float = 0.01,
+) -> AffineLaw:
     """LQR-I at the operating point `eq`; `lin` is the continuous linearisation there.
 
     Q (12x12) weights the state deviation, Qz (3x3) the integrators, R (3x3) the input deviation.
@@ -44,5 +52,14 @@ def lqr_i_law(lin: LinearModel, eq: Equilibrium, Q: np.ndarray, Qz: np.ndarray, 
     K, _, _ = control.dlqr(A, B, Qa, np.asarray(R, dtype=float))
     K = np.asarray(K, dtype=float)
     u_max = np.asarray(u_max, dtype=float)
-    return AffineLaw(x_r=eq.x_r.copy(), u_r=eq.u_r.copy(), r=eq.r, Kx=-K[:, :12], Kz=-K[:, 12:],
-                     Ke=np.zeros((3, 3)), u_min=-u_max, u_max=u_max.copy(), Ts=Ts)
+    return AffineLaw(
+        x_r=eq.x_r.copy(),
+        u_r=eq.u_r.copy(),
+        r=eq.r,
+        Kx=-K[:, :12],
+        Kz=-K[:, 12:],
+        Ke=np.zeros((3, 3)),
+        u_min=-u_max,
+        u_max=u_max.copy(),
+        Ts=Ts,
+    )

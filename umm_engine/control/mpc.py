@@ -53,12 +53,13 @@ def prediction_matrices(A: np.ndarray, B: np.ndarray, Np: int, Nc: int | None = 
     Phi = np.zeros((Np * n, Nc * m))
     for i in range(Np):
         for j in range(min(i + 1, Nc)):
-            Phi[i * n:(i + 1) * n, j * m:(j + 1) * m] = powers[i - j] @ B
+            Phi[i * n : (i + 1) * n, j * m : (j + 1) * m] = powers[i - j] @ B
     return F, Phi
 
 
-def terminal_weight(kind: str | np.ndarray, A: np.ndarray, Q: np.ndarray, B: np.ndarray | None = None,
-                    R: np.ndarray | None = None) -> np.ndarray:
+def terminal_weight(
+    kind: str | np.ndarray, A: np.ndarray, Q: np.ndarray, B: np.ndarray | None = None, R: np.ndarray | None = None
+) -> np.ndarray:
     """Terminal weight P of eq 21a on the Delta_T prediction model.
 
     - an array: that P (n x n, symmetric PSD as eq 21b asks; e.g. a tuned diagonal).
@@ -116,8 +117,9 @@ class MPCDesign:
         return self.P_min_eig >= -1e-9 * max(1.0, float(np.max(np.abs(np.diag(self.P)))))
 
 
-def mpc_gain(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, P: np.ndarray,
-             Np: int = 5, Nc: int | None = None) -> tuple[np.ndarray, float]:
+def mpc_gain(
+    A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, P: np.ndarray, Np: int = 5, Nc: int | None = None
+) -> tuple[np.ndarray, float]:
     """K_mpc = -[I, 0] (Phi' Qbar Phi + Rbar)^-1 Phi' Qbar F (eq 23) and the Hessian's smallest eigenvalue."""
     Nc = Np if Nc is None else Nc
     m = B.shape[1]
@@ -134,8 +136,9 @@ def mpc_gain(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, P: np.n
     return gain[:m], h_min
 
 
-def design_mpc(lin_dT: LinearModel, Q: np.ndarray, R: np.ndarray, terminal: str | np.ndarray, Np: int = 5,
-               Nc: int | None = None) -> MPCDesign:
+def design_mpc(
+    lin_dT: LinearModel, Q: np.ndarray, R: np.ndarray, terminal: str | np.ndarray, Np: int = 5, Nc: int | None = None
+) -> MPCDesign:
     """MPC gain on the Delta_T-discrete prediction model `lin_dT` (eq 21b or 25b)."""
     if not lin_dT.dt:
         raise MPCDesignError("design_mpc: pass the Delta_T-discrete prediction model")
@@ -173,9 +176,22 @@ def fbi_gains(K_fbi: np.ndarray, fbi_on: str, integrator: str, Ts: float) -> tup
     raise ValueError(f"fbi_on = {fbi_on!r}: allowed ['z', 'e']")
 
 
-def mpc_i_law(lin: LinearModel, eq: Equilibrium, Q: np.ndarray, R: np.ndarray, K_fbi: np.ndarray,
-              u_max: np.ndarray, *, terminal: str | np.ndarray, fbi_on: str, integrator: str, Np: int = 5,
-              Nc: int | None = None, dT: float = 0.02, Ts: float = 0.01) -> tuple[AffineLaw, MPCDesign]:
+def mpc_i_law(
+    lin: LinearModel,
+    eq: Equilibrium,
+    Q: np.ndarray,
+    R: np.ndarray,
+    K_fbi: np.ndarray,
+    u_max: np.ndarray,
+    *,
+    terminal: str | np.ndarray,
+    fbi_on: str,
+    integrator: str,
+    Np: int = 5,
+    Nc: int | None = None,
+    dT: float = 0.02,
+    Ts: float = 0.01,
+) -> tuple[AffineLaw, MPCDesign]:
     """MPC with integral action (eq 24): all three inputs from the MPC on the 12 states, plus K_fbi.
 
     `lin` is the continuous-time linearisation at `eq`. Returns the law and the MPC design it used.
@@ -183,16 +199,30 @@ def mpc_i_law(lin: LinearModel, eq: Equilibrium, Q: np.ndarray, R: np.ndarray, K
     design = design_mpc(lin.discretize(dT), np.asarray(Q, float), np.asarray(R, float), terminal, Np, Nc)
     Kz, Ke = fbi_gains(K_fbi, fbi_on, integrator, Ts)
     lo, hi = _bounds(u_max)
-    law = AffineLaw(x_r=eq.x_r.copy(), u_r=eq.u_r.copy(), r=eq.r, Kx=design.K.copy(), Kz=Kz, Ke=Ke,
-                    u_min=lo, u_max=hi, Ts=Ts)
+    law = AffineLaw(
+        x_r=eq.x_r.copy(), u_r=eq.u_r.copy(), r=eq.r, Kx=design.K.copy(), Kz=Kz, Ke=Ke, u_min=lo, u_max=hi, Ts=Ts
+    )
     return law, design
 
 
-def mpc_pi_law(lin: LinearModel, eq: Equilibrium, Q: np.ndarray, R: np.ndarray, K_fbi: np.ndarray,
-               K_pi: tuple[float, float], u_max: np.ndarray, *, terminal: str | np.ndarray, fbi_on: str,
-               integrator: str,
-               pi_integral: str, Np: int = 5, Nc: int | None = None, dT: float = 0.02,
-               Ts: float = 0.01) -> tuple[AffineLaw, MPCDesign]:
+def mpc_pi_law(
+    lin: LinearModel,
+    eq: Equilibrium,
+    Q: np.ndarray,
+    R: np.ndarray,
+    K_fbi: np.ndarray,
+    K_pi: tuple[float, float],
+    u_max: np.ndarray,
+    *,
+    terminal: str | np.ndarray,
+    fbi_on: str,
+    integrator: str,
+    pi_integral: str,
+    Np: int = 5,
+    Nc: int | None = None,
+    dT: float = 0.02,
+    Ts: float = 0.01,
+) -> tuple[AffineLaw, MPCDesign]:
     """MPC+PI with integral action (eqs 25-27).
 
     The MPC (eq 26) sees the 10 platform/pendulum states and the two pendulum torques: the continuous

@@ -32,8 +32,12 @@ class Reading:
     terminal: str = "Q"
 
     def __post_init__(self) -> None:
-        allowed = {"fbi_on": ("z", "e"), "integrator": ("sum", "time"), "pi_integral": ("sum", "time"),
-                   "terminal": ("Q", "lyapunov", "lyapunov-T", "riccati")}
+        allowed = {
+            "fbi_on": ("z", "e"),
+            "integrator": ("sum", "time"),
+            "pi_integral": ("sum", "time"),
+            "terminal": ("Q", "lyapunov", "lyapunov-T", "riccati"),
+        }
         for name, values in allowed.items():
             if getattr(self, name) not in values:
                 raise ValueError(f"reading {name} = {getattr(self, name)!r}: allowed {list(values)}")
@@ -126,48 +130,94 @@ def _presets() -> dict[tuple[str, str], Preset]:
     mpc_bounds = (3.0, 3.0, 10.0)
     return {
         ("mpc-i", "paper-sim"): MPCIPreset(
-            name="paper-sim", source="Table 2, MPC with integral action",
-            Q=_TABLE2_MPCI_Q, R=(0.014, 0.014, 0.0015), K_fbi=(1.0, 1.0, 22.75), u_max=mpc_bounds,
-            reading=PAPER_READING, policy="paper",
+            name="paper-sim",
+            source="Table 2, MPC with integral action",
+            Q=_TABLE2_MPCI_Q,
+            R=(0.014, 0.014, 0.0015),
+            K_fbi=(1.0, 1.0, 22.75),
+            u_max=mpc_bounds,
+            reading=PAPER_READING,
+            policy="paper",
             notes="Table 2 prints both P = Lyapunov solution and P = Q; neither is stable on the exact model. "
-                  "The stable reading (lyapunov-T) has an indefinite P and QP Hessian: a reconstruction"),
+            "The stable reading (lyapunov-T) has an indefinite P and QP Hessian: a reconstruction",
+        ),
         ("mpc-i", "paper-exp"): MPCIPreset(
-            name="paper-exp", source="Table 3, MPC with integral action",
-            Q=(0.01, 1.0, 0.5, 1.0, 0.5, 1.0, 1.0, 1.0, 1.0, 1.0, 150.0, 0.0), R=(0.014, 0.014, 0.0015),
-            K_fbi=(1.0, 1.0, 22.75), u_max=mpc_bounds, reading=PAPER_READING, policy="paper",
+            name="paper-exp",
+            source="Table 3, MPC with integral action",
+            Q=(0.01, 1.0, 0.5, 1.0, 0.5, 1.0, 1.0, 1.0, 1.0, 1.0, 150.0, 0.0),
+            R=(0.014, 0.014, 0.0015),
+            K_fbi=(1.0, 1.0, 22.75),
+            u_max=mpc_bounds,
+            reading=PAPER_READING,
+            policy="paper",
             notes="Table 3 prints P = Q, unstable on the exact model. The stable reading (lyapunov-T) has an "
-                  "indefinite P and QP Hessian: a reconstruction"),
+            "indefinite P and QP Hessian: a reconstruction",
+        ),
         ("mpc-pi", "paper-sim"): MPCPIPreset(
-            name="paper-sim", source="Table 2, MPC+PI with integral action (Q printed as a second 'R_p')",
-            Q=(1.5e4, 1.5e4, 1e2, 1e2, 2e2, 2e2, 1.0, 1.0, 1.0, 1.0), R=(0.3, 0.3), K_fbi=(1.0, 1.0, 1.0),
-            K_pi=(30.0, 50.0), u_max=(3.0, 3.0, SLIDER_FORCE_BOUND), reading=PAPER_READING, policy="paper",
-            notes="Table 2 prints P = Lyapunov solution; slider bound 10 N is ours"),
+            name="paper-sim",
+            source="Table 2, MPC+PI with integral action (Q printed as a second 'R_p')",
+            Q=(1.5e4, 1.5e4, 1e2, 1e2, 2e2, 2e2, 1.0, 1.0, 1.0, 1.0),
+            R=(0.3, 0.3),
+            K_fbi=(1.0, 1.0, 1.0),
+            K_pi=(30.0, 50.0),
+            u_max=(3.0, 3.0, SLIDER_FORCE_BOUND),
+            reading=PAPER_READING,
+            policy="paper",
+            notes="Table 2 prints P = Lyapunov solution; slider bound 10 N is ours",
+        ),
         ("mpc-pi", "paper-exp"): MPCPIPreset(
-            name="paper-exp", source="Table 3, MPC+PI with integral action",
-            Q=_TABLE3_Q10, R=(0.014, 0.014), K_fbi=(1.0, 1.0, 35.0), K_pi=(0.0, 30.0),
-            u_max=(3.0, 3.0, SLIDER_FORCE_BOUND), reading=PAPER_READING, policy="paper",
-            notes="Table 3 prints P = Q; slider bound 10 N is ours"),
+            name="paper-exp",
+            source="Table 3, MPC+PI with integral action",
+            Q=_TABLE3_Q10,
+            R=(0.014, 0.014),
+            K_fbi=(1.0, 1.0, 35.0),
+            K_pi=(0.0, 30.0),
+            u_max=(3.0, 3.0, SLIDER_FORCE_BOUND),
+            reading=PAPER_READING,
+            policy="paper",
+            notes="Table 3 prints P = Q; slider bound 10 N is ours",
+        ),
         ("open-loop", "paper-sim"): OpenLoopPreset(
-            name="paper-sim", source="Table 2 MPC+PI's K_pi (Sec. 4.1: the same PI drives the slider)",
-            K_pi=(30.0, 50.0), f_max=SLIDER_FORCE_BOUND, reading=PAPER_READING),
+            name="paper-sim",
+            source="Table 2 MPC+PI's K_pi (Sec. 4.1: the same PI drives the slider)",
+            K_pi=(30.0, 50.0),
+            f_max=SLIDER_FORCE_BOUND,
+            reading=PAPER_READING,
+        ),
         ("open-loop", "paper-exp"): OpenLoopPreset(
-            name="paper-exp", source="Table 3 MPC+PI's K_pi", K_pi=(0.0, 30.0), f_max=SLIDER_FORCE_BOUND,
-            reading=PAPER_READING),
+            name="paper-exp",
+            source="Table 3 MPC+PI's K_pi",
+            K_pi=(0.0, 30.0),
+            f_max=SLIDER_FORCE_BOUND,
+            reading=PAPER_READING,
+        ),
         **_ours(),
     }
 
 
 def _bryson(*limits: float) -> tuple[float, ...]:
     """Diagonal weights 1 / limit^2 (Bryson's rule): each term costs 1 at its acceptable excursion."""
-    return tuple(1.0 / v ** 2 for v in limits)
+    return tuple(1.0 / v**2 for v in limits)
 
 
 #: Acceptable excursions behind our state weights (SI units, state order of eq 12): p_mz 1 mm, dp_mz 9 mm/s
 #: (1 mm at the 1.4 Hz p_mz mode), alpha and beta 0.05 deg, dalpha 0.026 rad/s and dbeta 0.05 rad/s (0.05 deg at
 #: the 4.9 and 8.7 Hz tilt modes), theta 5 deg, dtheta 5 rad/s (the pendulums are the dampers: let them swing
 #: fast), p_s 5 mm, dp_s 0.3 m/s (the rig's top slider speed).
-_OURS_STATE_LIMITS = (1e-3, 9e-3, math.radians(0.05), 0.026, math.radians(0.05), 0.05,
-                      math.radians(5.0), 5.0, math.radians(5.0), 5.0, 5e-3, 0.3)
+_OURS_STATE_LIMITS = (
+    1e-3,
+    9e-3,
+    math.radians(0.05),
+    0.026,
+    math.radians(0.05),
+    0.05,
+    math.radians(5.0),
+    5.0,
+    math.radians(5.0),
+    5.0,
+    5e-3,
+    0.3,
+)
 #: Acceptable inputs: 1 N m per pendulum (a third of the servo bound), 10 N on the slider (its bound).
 _OURS_INPUT_LIMITS = (1.0, 1.0, 10.0)
 #: Our slider PI [K_i, K_p]: K_p = 60 N/m gives the force-driven slider (m_s 2.121 kg, drag 13.3 N s/m)
@@ -185,19 +235,44 @@ def _ours() -> dict[tuple[str, str], Preset]:
     bounds = (3.0, 3.0, SLIDER_FORCE_BOUND)
     return {
         ("open-loop", "ours"): OpenLoopPreset(
-            name="ours", source="ours: the MPC+PI's slider PI alone", K_pi=_OURS_K_PI, f_max=SLIDER_FORCE_BOUND,
-            reading=OURS_READING),
+            name="ours",
+            source="ours: the MPC+PI's slider PI alone",
+            K_pi=_OURS_K_PI,
+            f_max=SLIDER_FORCE_BOUND,
+            reading=OURS_READING,
+        ),
         ("mpc-i", "ours"): MPCIPreset(
-            name="ours", source="ours: Bryson weights, DARE terminal weight",
-            Q=Q, R=R, K_fbi=(1.0, 1.0, 200.0), u_max=bounds, reading=OURS_READING, policy="least-tilt",
-            notes="K_fbi in N m/(rad s), N m/(rad s), N/(m s)"),
+            name="ours",
+            source="ours: Bryson weights, DARE terminal weight",
+            Q=Q,
+            R=R,
+            K_fbi=(1.0, 1.0, 200.0),
+            u_max=bounds,
+            reading=OURS_READING,
+            policy="least-tilt",
+            notes="K_fbi in N m/(rad s), N m/(rad s), N/(m s)",
+        ),
         ("mpc-pi", "ours"): MPCPIPreset(
-            name="ours", source="ours: Bryson weights on the 10 states, DARE terminal weight",
-            Q=Q[:10], R=R[:2], K_fbi=(1.0, 1.0, 0.0), K_pi=_OURS_K_PI, u_max=bounds, reading=OURS_READING,
-            policy="least-tilt", notes="the slider's integral action is the PI's K_i alone"),
+            name="ours",
+            source="ours: Bryson weights on the 10 states, DARE terminal weight",
+            Q=Q[:10],
+            R=R[:2],
+            K_fbi=(1.0, 1.0, 0.0),
+            K_pi=_OURS_K_PI,
+            u_max=bounds,
+            reading=OURS_READING,
+            policy="least-tilt",
+            notes="the slider's integral action is the PI's K_i alone",
+        ),
         ("lqr-i", "ours"): LQRIPreset(
-            name="ours", source="ours: Bryson weights, integrators 10 rad sample and 1 m sample",
-            Q=Q, Qz=_bryson(10.0, 10.0, 1.0), R=R, u_max=bounds, policy="least-tilt"),
+            name="ours",
+            source="ours: Bryson weights, integrators 10 rad sample and 1 m sample",
+            Q=Q,
+            Qz=_bryson(10.0, 10.0, 1.0),
+            R=R,
+            u_max=bounds,
+            policy="least-tilt",
+        ),
     }
 
 

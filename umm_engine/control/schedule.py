@@ -98,8 +98,10 @@ class GainSchedule:
     def law_at(self, p_s: float) -> dict[str, np.ndarray]:
         """The interpolated law at slider reference p_s (m), as named arrays (clamped to the grid ends)."""
         i, w = locate(self.p, p_s)
-        return {f: (1 - w) * getattr(self, f)[i] + w * getattr(self, f)[i + 1]
-                for f in ("x_r", "u_r", "r", "Kx", "Kz", "Ke", "u_min", "u_max")}
+        return {
+            f: (1 - w) * getattr(self, f)[i] + w * getattr(self, f)[i + 1]
+            for f in ("x_r", "u_r", "r", "Kx", "Kz", "Ke", "u_min", "u_max")
+        }
 
 
 def locate(grid: np.ndarray, p: float) -> tuple[int, float]:
@@ -114,8 +116,14 @@ def locate(grid: np.ndarray, p: float) -> tuple[int, float]:
     return i, float((p - grid[i]) / (grid[i + 1] - grid[i]))
 
 
-def build_schedule(name: str, model: Model, preset: str | Preset = "ours", policy: str | Policy | None = None,
-                   ops: OperatingPoints | None = None, points: int = DEFAULT_POINTS) -> GainSchedule:
+def build_schedule(
+    name: str,
+    model: Model,
+    preset: str | Preset = "ours",
+    policy: str | Policy | None = None,
+    ops: OperatingPoints | None = None,
+    points: int = DEFAULT_POINTS,
+) -> GainSchedule:
     """Design `name` at every point of the travel grid (reusing `ops` when its policy matches)."""
     pre = resolve_preset(name, preset)
     pol = resolve_policy(name, pre, policy)
@@ -127,10 +135,24 @@ def build_schedule(name: str, model: Model, preset: str | Preset = "ours", polic
     def stack(f: str) -> np.ndarray:
         return np.ascontiguousarray(np.stack([getattr(w, f) for w in laws]), dtype=float)
 
-    return GainSchedule(name=name, preset=pre, policy=pol, p=ops.p.copy(), designs=designs, linear=ops.linear,
-                        x_r=stack("x_r"), u_r=stack("u_r"), r=stack("r"), Kx=stack("Kx"), Kz=stack("Kz"),
-                        Ke=stack("Ke"), u_min=stack("u_min"), u_max=stack("u_max"),
-                        rho=np.array([d.spectral_radius for d in designs]), Ts=float(laws[0].Ts))
+    return GainSchedule(
+        name=name,
+        preset=pre,
+        policy=pol,
+        p=ops.p.copy(),
+        designs=designs,
+        linear=ops.linear,
+        x_r=stack("x_r"),
+        u_r=stack("u_r"),
+        r=stack("r"),
+        Kx=stack("Kx"),
+        Kz=stack("Kz"),
+        Ke=stack("Ke"),
+        u_min=stack("u_min"),
+        u_max=stack("u_max"),
+        rho=np.array([d.spectral_radius for d in designs]),
+        Ts=float(laws[0].Ts),
+    )
 
 
 #: Share of each input bound a schedule must leave free beyond holding the equilibrium (and, on the slider,
@@ -140,8 +162,9 @@ INPUTS = ("tau_p1", "tau_p2", "f_s")
 _INPUT_UNITS = ("N m", "N m", "N")
 
 
-def headroom_shortfalls(s: GainSchedule, m_s: float, slider_drag: float, max_speed: float, max_accel: float,
-                        margin: float = HEADROOM) -> list[dict[str, object]]:
+def headroom_shortfalls(
+    s: GainSchedule, m_s: float, slider_drag: float, max_speed: float, max_accel: float, margin: float = HEADROOM
+) -> list[dict[str, object]]:
     """Where the input bounds cannot hold the loop the rig will run: per input, the worst grid point whose need
     exceeds (1 - margin) of its bound on either side.
 
@@ -159,12 +182,19 @@ def headroom_shortfalls(s: GainSchedule, m_s: float, slider_drag: float, max_spe
         short = need[:, j] - room[:, j]
         i = int(np.argmax(short))
         if short[i] > 0.0:
-            out.append({"input": name, "p_sr": float(s.p[i]), "need": float(need[i, j]),
-                        "bounds": [float(s.u_min[i, j]), float(s.u_max[i, j])], "units": _INPUT_UNITS[j],
-                        "message": f"u_max[{j}] ({name}) = {float(s.u_max[i, j]):.4g} {_INPUT_UNITS[j]}: holding "
-                                   f"p_s = {float(s.p[i]):+.3f} m needs {float(need[i, j]):.4g} {_INPUT_UNITS[j]}"
-                                   f"{' with the fastest move' if j == 2 else ''}, and {margin:.0%} of the bound "
-                                   f"must stay free: at least {float(need[i, j]) / (1 - margin):.4g}"})
+            out.append(
+                {
+                    "input": name,
+                    "p_sr": float(s.p[i]),
+                    "need": float(need[i, j]),
+                    "bounds": [float(s.u_min[i, j]), float(s.u_max[i, j])],
+                    "units": _INPUT_UNITS[j],
+                    "message": f"u_max[{j}] ({name}) = {float(s.u_max[i, j]):.4g} {_INPUT_UNITS[j]}: holding "
+                    f"p_s = {float(s.p[i]):+.3f} m needs {float(need[i, j]):.4g} {_INPUT_UNITS[j]}"
+                    f"{' with the fastest move' if j == 2 else ''}, and {margin:.0%} of the bound "
+                    f"must stay free: at least {float(need[i, j]) / (1 - margin):.4g}",
+                }
+            )
     return out
 
 

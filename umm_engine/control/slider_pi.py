@@ -39,15 +39,18 @@ def pi_gains(K_pi: tuple[float, float], pi_integral: str, Ts: float) -> tuple[fl
     return K_i * integral_scale(pi_integral, Ts), K_p
 
 
-def open_loop_law(eq: Equilibrium, K_pi: tuple[float, float], f_max: float, *, pi_integral: str,
-                  Ts: float = 0.01) -> AffineLaw:
+def open_loop_law(
+    eq: Equilibrium, K_pi: tuple[float, float], f_max: float, *, pi_integral: str, Ts: float = 0.01
+) -> AffineLaw:
     """The open-loop baseline: slider PI only, pendulum torques fixed at zero (bounds [0, 0]).
 
     `eq` must be the plumb equilibrium (zero holding torque), else the pendulums could not stay at x_r.
     """
     if eq.policy is not Policy.PLUMB:
-        raise ValueError(f"policy = {eq.policy.value!r}: the open loop leaves the pendulums passive, "
-                         f"so its operating point must use policy 'plumb'")
+        raise ValueError(
+            f"policy = {eq.policy.value!r}: the open loop leaves the pendulums passive, "
+            f"so its operating point must use policy 'plumb'"
+        )
     kz, ke = pi_gains(K_pi, pi_integral, Ts)
     Kz = np.zeros((3, 3))
     Ke = np.zeros((3, 3))
@@ -56,5 +59,14 @@ def open_loop_law(eq: Equilibrium, K_pi: tuple[float, float], f_max: float, *, p
     u_r = eq.u_r.copy()
     u_r[:2] = 0.0
     f_max = float(f_max)
-    return AffineLaw(x_r=eq.x_r.copy(), u_r=u_r, r=eq.r, Kx=np.zeros((3, 12)), Kz=Kz, Ke=Ke,
-                     u_min=np.array([0.0, 0.0, -f_max]), u_max=np.array([0.0, 0.0, f_max]), Ts=Ts)
+    return AffineLaw(
+        x_r=eq.x_r.copy(),
+        u_r=u_r,
+        r=eq.r,
+        Kx=np.zeros((3, 12)),
+        Kz=Kz,
+        Ke=Ke,
+        u_min=np.array([0.0, 0.0, -f_max]),
+        u_max=np.array([0.0, 0.0, f_max]),
+        Ts=Ts,
+    )

@@ -55,9 +55,9 @@ def quintic(t0: float, T: float, p0: float, p1: float, v0: float = 0.0, a0: floa
         if not math.isfinite(v):
             raise ValueError(f"{name} = {v!r}: must be a finite number")
     d = p1 - p0
-    c3 = (20 * d - (12 * v0) * T - 3 * a0 * T * T) / (2 * T ** 3)
-    c4 = (-30 * d + (16 * v0) * T + 3 * a0 * T * T) / (2 * T ** 4)
-    c5 = (12 * d - (6 * v0) * T - a0 * T * T) / (2 * T ** 5)
+    c3 = (20 * d - (12 * v0) * T - 3 * a0 * T * T) / (2 * T**3)
+    c4 = (-30 * d + (16 * v0) * T + 3 * a0 * T * T) / (2 * T**4)
+    c5 = (12 * d - (6 * v0) * T - a0 * T * T) / (2 * T**5)
     return Quintic(t0=t0, T=T, p0=p0, p1=p1, c=(p0, v0, a0 / 2, c3, c4, c5))
 
 
@@ -71,8 +71,9 @@ def move_duration(distance: float, max_speed: float, max_accel: float) -> float:
     return max(MIN_DURATION, _PEAK_V * d / max_speed, math.sqrt(_PEAK_A * d / max_accel))
 
 
-def plan_move(t0: float, p0: float, p1: float, max_speed: float, max_accel: float,
-              v0: float = 0.0, a0: float = 0.0) -> Quintic:
+def plan_move(
+    t0: float, p0: float, p1: float, max_speed: float, max_accel: float, v0: float = 0.0, a0: float = 0.0
+) -> Quintic:
     """A move from the current reference (p0, v0, a0) to p1 at rest within the limits (rest-to-rest sizing)."""
     return quintic(t0, move_duration(p1 - p0, max_speed, max_accel), p0, p1, v0, a0)
 

@@ -106,8 +106,10 @@ def apply_tuning(preset: Preset, changes: Mapping[str, object]) -> Preset:
                     raise ValueError(f"u_max[{i}] = {a!r}: at most {lim} (the rig's limit)")
             if isinstance(preset, OpenLoopPreset):
                 if um[0] or um[1]:
-                    raise ValueError(f"u_max = {list(um)!r}: the open loop applies no pendulum torque, so "
-                                     "u_max[0] and u_max[1] must be 0")
+                    raise ValueError(
+                        f"u_max = {list(um)!r}: the open loop applies no pendulum torque, so "
+                        "u_max[0] and u_max[1] must be 0"
+                    )
                 if um[2] <= 0:
                     raise ValueError(f"u_max[2] = {um[2]!r}: must be > 0 (the slider force bound, N)")
                 new["f_max"] = um[2]

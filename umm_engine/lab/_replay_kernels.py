@@ -83,8 +83,19 @@ def advance(x, s, u, mode, spl, fp, p, k, K_ext, h, n_sub, wm, wv, ddq, feff, qe
 @numba.njit(cache=True, nogil=True)
 def _scratch():
     """Work arrays of `advance`: M (6x6), kernel scratch (5x6), ddq, F_eff, q_ext, four RK4 stages, stage state."""
-    return (np.empty((6, 6)), np.empty((5, 6)), np.empty(6), np.empty(6), np.empty(6),
-            np.empty(12), np.empty(12), np.empty(12), np.empty(12), np.empty(12))
+    return (
+        np.empty((6, 6)),
+        np.empty((5, 6)),
+        np.empty(6),
+        np.empty(6),
+        np.empty(6),
+        np.empty(12),
+        np.empty(12),
+        np.empty(12),
+        np.empty(12),
+        np.empty(12),
+    )
+
 
 @numba.njit(cache=True, nogil=True)
 def run_free(x0, u, mode, spl, fp, p, k, K_ext, h, n_sub, out_x, out_f):
@@ -97,8 +108,9 @@ def run_free(x0, u, mode, spl, fp, p, k, K_ext, h, n_sub, out_x, out_f):
             out_x[s, j] = x[j]
         if s == n - 1:
             break
-        out_f[s] = advance(x, s, u[s], mode, spl, fp, p, k, K_ext, h, n_sub, wm, wv, ddq, feff, qext,
-                            k1, k2, k3, k4, xs)
+        out_f[s] = advance(
+            x, s, u[s], mode, spl, fp, p, k, K_ext, h, n_sub, wm, wv, ddq, feff, qext, k1, k2, k3, k4, xs
+        )
         for j in range(12):
             if not np.isfinite(x[j]):
                 return s + 1
@@ -154,9 +166,21 @@ def run_observer(x0, u, Y, out_idx, L, mode, spl, fp, p, k, K_ext, h, n_sub, out
     return n
 
 
-
-def advance_python(model: LabModel, t_s: float, x: np.ndarray, s: int, u: np.ndarray, mode: int, spl: np.ndarray,
-                   fp: np.ndarray, p: np.ndarray, k: np.ndarray, K_ext: np.ndarray, h: float, n_sub: int) -> float:
+def advance_python(
+    model: LabModel,
+    t_s: float,
+    x: np.ndarray,
+    s: int,
+    u: np.ndarray,
+    mode: int,
+    spl: np.ndarray,
+    fp: np.ndarray,
+    p: np.ndarray,
+    k: np.ndarray,
+    K_ext: np.ndarray,
+    h: float,
+    n_sub: int,
+) -> float:
     """`advance` with the model's user effects added at every stage (t_s: the time of sample s)."""
     customs = model.custom_effects
     u_custom = u.copy()

@@ -78,8 +78,18 @@ import numpy as np
 from scipy import signal, stats
 
 #: SI unit of each known channel, for texts and plots.
-CHANNEL_UNITS = {"p_mz": "m", "alpha_m": "rad", "beta_m": "rad", "theta_p1": "rad", "theta_p2": "rad",
-                 "p_s": "m", "dp_s": "m/s", "tau_p1": "N m", "tau_p2": "N m", "f_s": "N"}
+CHANNEL_UNITS = {
+    "p_mz": "m",
+    "alpha_m": "rad",
+    "beta_m": "rad",
+    "theta_p1": "rad",
+    "theta_p2": "rad",
+    "p_s": "m",
+    "dp_s": "m/s",
+    "tau_p1": "N m",
+    "tau_p2": "N m",
+    "f_s": "N",
+}
 _TORQUES = ("tau_p1", "tau_p2")
 _Z99 = 2.58  # two-sided 99 % normal quantile, as `resid` uses
 
@@ -130,9 +140,14 @@ class Spectrum:
 
     def as_dict(self, arrays: bool = False) -> dict[str, object]:
         out: dict[str, object] = {
-            "peak_hz": self.peak_hz, "peak_share": self.peak_share, "resolution_hz": self.resolution_hz,
-            "nearest_mode_hz": self.nearest_mode_hz, "mode_distance_hz": self.mode_distance_hz,
-            "mode_distance_percent": self.mode_distance_percent, "matches_mode": self.matches_mode}
+            "peak_hz": self.peak_hz,
+            "peak_share": self.peak_share,
+            "resolution_hz": self.resolution_hz,
+            "nearest_mode_hz": self.nearest_mode_hz,
+            "mode_distance_hz": self.mode_distance_hz,
+            "mode_distance_percent": self.mode_distance_percent,
+            "matches_mode": self.matches_mode,
+        }
         if arrays:
             out["freqs"] = self.freqs.tolist()
             out["psd"] = self.psd.tolist()
@@ -156,9 +171,15 @@ class CrossCorrelation:
 
     def as_dict(self, arrays: bool = False) -> dict[str, object]:
         out: dict[str, object] = {
-            "input": self.input, "bound": self.bound, "corrected_sd": self.corrected_sd,
-            "threshold": self.threshold, "peak_lag": self.peak_lag, "peak_value": self.peak_value,
-            "fraction_outside": self.fraction_outside, "significant": self.significant}
+            "input": self.input,
+            "bound": self.bound,
+            "corrected_sd": self.corrected_sd,
+            "threshold": self.threshold,
+            "peak_lag": self.peak_lag,
+            "peak_value": self.peak_value,
+            "fraction_outside": self.fraction_outside,
+            "significant": self.significant,
+        }
         if arrays:
             out["lags"] = self.lags.tolist()
             out["values"] = self.values.tolist()
@@ -179,8 +200,12 @@ class Whiteness:
 
     def as_dict(self, arrays: bool = False) -> dict[str, object]:
         out: dict[str, object] = {
-            "bound": self.bound, "fraction_outside": self.fraction_outside, "white": self.white,
-            "verdict": self.verdict, "cross": {k: c.as_dict(arrays) for k, c in self.cross.items()}}
+            "bound": self.bound,
+            "fraction_outside": self.fraction_outside,
+            "white": self.white,
+            "verdict": self.verdict,
+            "cross": {k: c.as_dict(arrays) for k, c in self.cross.items()},
+        }
         if arrays:
             out["lags"] = self.lags.tolist()
             out["autocorr"] = self.autocorr.tolist()
@@ -234,10 +259,18 @@ class ChannelReport:
         return CHANNEL_UNITS.get(self.name, "")
 
     def as_dict(self, arrays: bool = False) -> dict[str, object]:
-        return {"fit_percent": self.fit_percent, "nrmse": self.nrmse, "rms": self.rms, "peak": self.peak,
-                "mean": self.mean, "unit": self.unit, "spectrum": self.spectrum.as_dict(arrays),
-                "whiteness": self.whiteness.as_dict(arrays), "velocity_sign": asdict(self.velocity_sign),
-                "amplitude": asdict(self.amplitude)}
+        return {
+            "fit_percent": self.fit_percent,
+            "nrmse": self.nrmse,
+            "rms": self.rms,
+            "peak": self.peak,
+            "mean": self.mean,
+            "unit": self.unit,
+            "spectrum": self.spectrum.as_dict(arrays),
+            "whiteness": self.whiteness.as_dict(arrays),
+            "velocity_sign": asdict(self.velocity_sign),
+            "amplitude": asdict(self.amplitude),
+        }
 
 
 @dataclass(frozen=True)
@@ -284,28 +317,46 @@ class CompareReport:
 
     def metrics(self) -> dict[str, object]:
         """The error figures a ledger records: {"nrmse": mean, "channels": {ch: {fit_percent, nrmse, rms, peak}}}."""
-        return _clean({"nrmse": self.mean_nrmse, "channels": {
-            k: {"fit_percent": c.fit_percent, "nrmse": c.nrmse, "rms": c.rms, "peak": c.peak}
-            for k, c in self.channels.items()}})
+        return _clean(
+            {
+                "nrmse": self.mean_nrmse,
+                "channels": {
+                    k: {"fit_percent": c.fit_percent, "nrmse": c.nrmse, "rms": c.rms, "peak": c.peak}
+                    for k, c in self.channels.items()
+                },
+            }
+        )
 
     def as_dict(self, arrays: bool = False) -> dict[str, object]:
         """JSON-serialisable (plain floats, lists; None for undefined). `arrays`: include spectra, correlations."""
-        return _clean({
-            "mean_nrmse": self.mean_nrmse, "mean_fit_percent": self.mean_fit_percent,
-            "fit_percent": self.fit_percent, "nrmse": self.nrmse,
-            "channels": {k: c.as_dict(arrays) for k, c in self.channels.items()},
-            "windows": [asdict(w) for w in self.windows], "modes_hz": list(self.modes_hz),
-            "sample_rate_hz": self.sample_rate_hz, "n_samples": self.n_samples, "duration_s": self.duration_s,
-            "settings": asdict(self.settings), "torque_thresholds": self.torque_thresholds})
+        return _clean(
+            {
+                "mean_nrmse": self.mean_nrmse,
+                "mean_fit_percent": self.mean_fit_percent,
+                "fit_percent": self.fit_percent,
+                "nrmse": self.nrmse,
+                "channels": {k: c.as_dict(arrays) for k, c in self.channels.items()},
+                "windows": [asdict(w) for w in self.windows],
+                "modes_hz": list(self.modes_hz),
+                "sample_rate_hz": self.sample_rate_hz,
+                "n_samples": self.n_samples,
+                "duration_s": self.duration_s,
+                "settings": asdict(self.settings),
+                "torque_thresholds": self.torque_thresholds,
+            }
+        )
 
     def summary(self) -> str:
         """A short text: fit table, worst windows, spectral peaks and fingerprints."""
-        lines = [f"Model vs measurement: {self.duration_s:.1f} s at {self.sample_rate_hz:.0f} Hz, "
-                 f"mean NRMSE {self.mean_nrmse:.4f} (fit {self.mean_fit_percent:.1f} %)",
-                 f"  {'channel':<10} {'fit %':>7} {'NRMSE':>8} {'RMS':>10} {'peak':>10}  residual"]
+        lines = [
+            f"Model vs measurement: {self.duration_s:.1f} s at {self.sample_rate_hz:.0f} Hz, "
+            f"mean NRMSE {self.mean_nrmse:.4f} (fit {self.mean_fit_percent:.1f} %)",
+            f"  {'channel':<10} {'fit %':>7} {'NRMSE':>8} {'RMS':>10} {'peak':>10}  residual",
+        ]
         for name, c in self.channels.items():
-            lines.append(f"  {name:<10} {c.fit_percent:7.2f} {c.nrmse:8.4f} {c.rms:10.3g} {c.peak:10.3g}  "
-                         f"{c.whiteness.verdict}")
+            lines.append(
+                f"  {name:<10} {c.fit_percent:7.2f} {c.nrmse:8.4f} {c.rms:10.3g} {c.peak:10.3g}  {c.whiteness.verdict}"
+            )
         if self.windows:
             lines.append(f"Worst {self.settings.window_s:g} s windows (share of the normalised residual energy):")
             for w in self.windows:
@@ -326,18 +377,27 @@ class CompareReport:
         prints = []
         for name, c in self.channels.items():
             if c.velocity_sign.significant:
-                prints.append(f"{name} follows sgn({c.velocity_sign.velocity}) by {c.velocity_sign.coefficient:.3g} "
-                              f"{c.unit} (Coulomb friction?)")
+                prints.append(
+                    f"{name} follows sgn({c.velocity_sign.velocity}) by {c.velocity_sign.coefficient:.3g} "
+                    f"{c.unit} (Coulomb friction?)"
+                )
             if c.amplitude.significant:
                 prints.append(f"{name} has a cubic term {c.amplitude.cubic:.3g} y^3 (nonlinear stiffness?)")
         lines.append("Fingerprints: " + ("; ".join(prints) if prints else "none"))
         return "\n".join(lines)
 
 
-def compare_signals(t: np.ndarray, measured: Mapping[str, np.ndarray], predicted: Mapping[str, np.ndarray],
-                    inputs: Mapping[str, np.ndarray], velocities: Mapping[str, np.ndarray] | None = None,
-                    modes_hz: Sequence[float] = (), window_s: float = 1.0, n_windows: int = 3,
-                    settings: CompareSettings | None = None) -> CompareReport:
+def compare_signals(
+    t: np.ndarray,
+    measured: Mapping[str, np.ndarray],
+    predicted: Mapping[str, np.ndarray],
+    inputs: Mapping[str, np.ndarray],
+    velocities: Mapping[str, np.ndarray] | None = None,
+    modes_hz: Sequence[float] = (),
+    window_s: float = 1.0,
+    n_windows: int = 3,
+    settings: CompareSettings | None = None,
+) -> CompareReport:
     """Compare measured with predicted outputs on the channels both have (in `measured`'s order).
 
     t: (N,) s, uniform. measured/predicted: channel -> (N,) in m or rad. inputs: the (commanded)
@@ -370,10 +430,17 @@ def compare_signals(t: np.ndarray, measured: Mapping[str, np.ndarray], predicted
         nrmse = num / den if den > 0 else math.nan
         v, v_name = _velocity(k, y[k], vel, dt, cfg)
         channels[k] = ChannelReport(
-            name=k, fit_percent=100.0 * (1.0 - nrmse), nrmse=nrmse, rms=float(np.sqrt(np.mean(e[k] ** 2))),
-            peak=float(np.max(np.abs(e[k]))), mean=float(np.mean(e[k])),
-            spectrum=_spectrum(e[k], fs, modes, cfg), whiteness=_whiteness(e[k], corr_inputs, dt, cfg),
-            velocity_sign=_velocity_sign(e[k], v, v_name, fs, cfg), amplitude=_amplitude(e[k], y[k], fs, cfg))
+            name=k,
+            fit_percent=100.0 * (1.0 - nrmse),
+            nrmse=nrmse,
+            rms=float(np.sqrt(np.mean(e[k] ** 2))),
+            peak=float(np.max(np.abs(e[k]))),
+            mean=float(np.mean(e[k])),
+            spectrum=_spectrum(e[k], fs, modes, cfg),
+            whiteness=_whiteness(e[k], corr_inputs, dt, cfg),
+            velocity_sign=_velocity_sign(e[k], v, v_name, fs, cfg),
+            amplitude=_amplitude(e[k], y[k], fs, cfg),
+        )
     finite = [c.nrmse for c in channels.values() if math.isfinite(c.nrmse)]
     mean_nrmse = float(np.mean(finite)) if finite else math.nan
     thresholds = {k: _torque_threshold(u[k], cfg) for k in _TORQUES if k in u}
@@ -420,16 +487,22 @@ def _derivative(x: np.ndarray, dt: float, cfg: CompareSettings) -> np.ndarray:
     return signal.savgol_filter(x, w, polyorder=min(2, w - 1), deriv=1, delta=dt, mode="interp")
 
 
-def _velocity(name: str, y: np.ndarray, vel: Mapping[str, np.ndarray], dt: float,
-              cfg: CompareSettings) -> tuple[np.ndarray, str]:
+def _velocity(
+    name: str, y: np.ndarray, vel: Mapping[str, np.ndarray], dt: float, cfg: CompareSettings
+) -> tuple[np.ndarray, str]:
     for key in (name, "d" + name):
         if key in vel:
             return vel[key], key
     return _derivative(y, dt, cfg), f"d/dt {name}"
 
 
-def _correlation_inputs(u: Mapping[str, np.ndarray], vel: Mapping[str, np.ndarray],
-                        measured: Mapping[str, np.ndarray], dt: float, cfg: CompareSettings) -> dict[str, np.ndarray]:
+def _correlation_inputs(
+    u: Mapping[str, np.ndarray],
+    vel: Mapping[str, np.ndarray],
+    measured: Mapping[str, np.ndarray],
+    dt: float,
+    cfg: CompareSettings,
+) -> dict[str, np.ndarray]:
     """The inputs to correlate residuals with: p_s replaced by dp_s; constant inputs dropped."""
     out: dict[str, np.ndarray] = {}
     for k, v in u.items():
@@ -495,12 +568,23 @@ def _whiteness(e: np.ndarray, inputs: Mapping[str, np.ndarray], dt: float, cfg: 
         sd = math.sqrt(_bartlett(e, u, k_bart) / n)
         i = int(np.argmax(np.abs(r)))
         cross[name] = CrossCorrelation(
-            input=name, lags=lags, values=r, bound=bound, corrected_sd=sd, threshold=z_fw * sd,
-            peak_lag=int(lags[i]), peak_value=float(r[i]), fraction_outside=float(np.mean(np.abs(r) > bound)),
-            significant=bool(not flat and abs(r[i]) > z_fw * sd))
+            input=name,
+            lags=lags,
+            values=r,
+            bound=bound,
+            corrected_sd=sd,
+            threshold=z_fw * sd,
+            peak_lag=int(lags[i]),
+            peak_value=float(r[i]),
+            fraction_outside=float(np.mean(np.abs(r) > bound)),
+            significant=bool(not flat and abs(r[i]) > z_fw * sd),
+        )
     parts = ["white" if white else "not white"]
-    parts += [f"correlated with input {c.input} at lag {c.peak_lag} ({c.peak_lag * dt:.3f} s)"
-              for c in sorted(cross.values(), key=lambda c: -abs(c.peak_value) / c.threshold) if c.significant]
+    parts += [
+        f"correlated with input {c.input} at lag {c.peak_lag} ({c.peak_lag * dt:.3f} s)"
+        for c in sorted(cross.values(), key=lambda c: -abs(c.peak_value) / c.threshold)
+        if c.significant
+    ]
     return Whiteness(np.arange(rho.size), rho, bound, outside / big_l, white, cross, "; ".join(parts))
 
 
@@ -510,13 +594,13 @@ def _spectrum(e: np.ndarray, fs: float, modes: Sequence[float], cfg: CompareSett
     df = float(f[1] - f[0])
     i = 1 + int(np.argmax(p[1:])) if p.size > 1 else 0
     peak = float(f[i])
-    if 1 <= i - 1 and i + 1 < p.size and np.all(p[i - 1:i + 2] > 0):
-        a, b, c = np.log(p[i - 1:i + 2])
+    if 1 <= i - 1 and i + 1 < p.size and np.all(p[i - 1 : i + 2] > 0):
+        a, b, c = np.log(p[i - 1 : i + 2])
         den = a - 2 * b + c
         if den < 0:
             peak += float(np.clip(0.5 * (a - c) / den, -0.5, 0.5)) * df
     total = float(np.sum(p[1:]))
-    share = float(np.sum(p[max(1, i - 2):i + 3]) / total) if total > 0 else 0.0
+    share = float(np.sum(p[max(1, i - 2) : i + 3]) / total) if total > 0 else 0.0
     if total <= 0:  # a residual without power (a perfect model) has no peak
         return Spectrum(f, p, math.nan, 0.0, df, None, None, None, False)
     if modes:
@@ -542,7 +626,7 @@ def _partial(e: np.ndarray, base: np.ndarray, extra: np.ndarray, k_bart: int) ->
 
 
 def _velocity_sign(e: np.ndarray, v: np.ndarray, v_name: str, fs: float, cfg: CompareSettings) -> VelocitySign:
-    dead = cfg.sign_deadband * float(np.sqrt(np.mean(v ** 2)))
+    dead = cfg.sign_deadband * float(np.sqrt(np.mean(v**2)))
     pos, neg = v > dead, v < -dead
     mp = float(np.mean(e[pos])) if pos.any() else math.nan
     mn = float(np.mean(e[neg])) if neg.any() else math.nan
@@ -553,11 +637,11 @@ def _velocity_sign(e: np.ndarray, v: np.ndarray, v_name: str, fs: float, cfg: Co
 
 
 def _amplitude(e: np.ndarray, y: np.ndarray, fs: float, cfg: CompareSettings) -> Amplitude:
-    scale = float(np.sqrt(np.mean(y ** 2))) or 1.0
+    scale = float(np.sqrt(np.mean(y**2))) or 1.0
     z_ = y / scale
     k_bart = min(e.size // 4, round(2.0 * fs))
-    c3, z = _partial(e, np.column_stack([np.ones_like(y), z_]), z_ ** 3, k_bart)
-    X = np.column_stack([np.ones_like(y), z_, z_ ** 3])
+    c3, z = _partial(e, np.column_stack([np.ones_like(y), z_]), z_**3, k_bart)
+    X = np.column_stack([np.ones_like(y), z_, z_**3])
     coef, *_ = np.linalg.lstsq(X, e, rcond=None)
     a = np.abs(y)
     edges = np.quantile(a, np.linspace(0, 1, cfg.amplitude_bins + 1))
@@ -565,7 +649,7 @@ def _amplitude(e: np.ndarray, y: np.ndarray, fs: float, cfg: CompareSettings) ->
     es = e * np.sign(y)
     bin_a = tuple(float(a[idx == b].mean()) if np.any(idx == b) else math.nan for b in range(cfg.amplitude_bins))
     bin_e = tuple(float(es[idx == b].mean()) if np.any(idx == b) else math.nan for b in range(cfg.amplitude_bins))
-    return Amplitude(float(coef[1] / scale), c3 / scale ** 3, z, bool(abs(z) > _Z99), bin_a, bin_e)
+    return Amplitude(float(coef[1] / scale), c3 / scale**3, z, bool(abs(z) > _Z99), bin_a, bin_e)
 
 
 def _torque_threshold(tau: np.ndarray, cfg: CompareSettings) -> float:
@@ -575,8 +659,15 @@ def _torque_threshold(tau: np.ndarray, cfg: CompareSettings) -> float:
     return max(0.01, 3.5 * sigma)
 
 
-def _windows(t: np.ndarray, y: Mapping[str, np.ndarray], e: Mapping[str, np.ndarray], u: Mapping[str, np.ndarray],
-             dp_s: np.ndarray | None, thresholds: Mapping[str, float], cfg: CompareSettings) -> list[Window]:
+def _windows(
+    t: np.ndarray,
+    y: Mapping[str, np.ndarray],
+    e: Mapping[str, np.ndarray],
+    u: Mapping[str, np.ndarray],
+    dp_s: np.ndarray | None,
+    thresholds: Mapping[str, float],
+    cfg: CompareSettings,
+) -> list[Window]:
     n = t.size
     dt = float(t[1] - t[0])
     w = max(1, min(n, round(cfg.window_s / dt)))
@@ -601,7 +692,7 @@ def _windows(t: np.ndarray, y: Mapping[str, np.ndarray], e: Mapping[str, np.ndar
         if not free.any():
             break
         i = int(np.argmax(np.where(free, win, -np.inf)))
-        free[max(0, i - w + 1):i + w] = False
+        free[max(0, i - w + 1) : i + w] = False
         sl = slice(i, i + w)
         per = {k: float(v[sl].sum()) for k, v in energy.items()}
         tot = sum(per.values())
@@ -613,7 +704,7 @@ def _windows(t: np.ndarray, y: Mapping[str, np.ndarray], e: Mapping[str, np.ndar
         imp, imp_t, best = None, None, 0.0
         lo = max(0, i - lookback)
         for k, thr in thresholds.items():
-            seg = np.abs(u[k][lo:i + w])
+            seg = np.abs(u[k][lo : i + w])
             j = int(np.argmax(seg))
             if seg[j] > thr and seg[j] / thr > best:
                 while j > 0 and seg[j - 1] > thr:  # the impulse's onset
@@ -621,9 +712,20 @@ def _windows(t: np.ndarray, y: Mapping[str, np.ndarray], e: Mapping[str, np.ndar
                 imp, imp_t, best = k, float(t[lo + j]), float(np.max(seg) / thr)
         if imp is not None:
             activities.append("after a pendulum impulse")
-        out.append(Window(float(t[i]), float(t[i] + w * dt), tot / total, (tot / w) / (total / n),
-                          max(shares, key=shares.__getitem__), shares, ", ".join(activities) or "at rest",
-                          speed, imp, imp_t))
+        out.append(
+            Window(
+                float(t[i]),
+                float(t[i] + w * dt),
+                tot / total,
+                (tot / w) / (total / n),
+                max(shares, key=shares.__getitem__),
+                shares,
+                ", ".join(activities) or "at rest",
+                speed,
+                imp,
+                imp_t,
+            )
+        )
     return out
 
 

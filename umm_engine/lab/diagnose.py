@@ -59,10 +59,18 @@ class Candidate:
     fit_percent: dict[str, float]
 
     def as_dict(self) -> dict[str, object]:
-        return {"effect": self.effect, "params": self.params, "uncertainty": self.uncertainty,
-                "nrmse": self.nrmse, "holdout_nrmse": self.holdout_nrmse,
-                "improvement_percent": self.improvement_percent, "bic_gain": self.bic_gain,
-                "significant": self.significant, "explanation": self.explanation, "fit_percent": self.fit_percent}
+        return {
+            "effect": self.effect,
+            "params": self.params,
+            "uncertainty": self.uncertainty,
+            "nrmse": self.nrmse,
+            "holdout_nrmse": self.holdout_nrmse,
+            "improvement_percent": self.improvement_percent,
+            "bic_gain": self.bic_gain,
+            "significant": self.significant,
+            "explanation": self.explanation,
+            "fit_percent": self.fit_percent,
+        }
 
 
 @dataclass(frozen=True)
@@ -76,11 +84,19 @@ class Diagnosis:
     message: str
 
     def as_dict(self) -> dict[str, object]:
-        return {"baseline": {"nrmse": self.baseline_nrmse, "fit_percent": self.baseline_fit_percent,
-                             "whiteness": {c: r.whiteness.verdict for c, r in self.baseline_report.channels.items()}},
-                "candidates": [c.as_dict() for c in self.candidates],
-                "verdict": {"missing_effect": self.missing_effect, "unexplained": self.unexplained,
-                            "message": self.message}}
+        return {
+            "baseline": {
+                "nrmse": self.baseline_nrmse,
+                "fit_percent": self.baseline_fit_percent,
+                "whiteness": {c: r.whiteness.verdict for c, r in self.baseline_report.channels.items()},
+            },
+            "candidates": [c.as_dict() for c in self.candidates],
+            "verdict": {
+                "missing_effect": self.missing_effect,
+                "unexplained": self.unexplained,
+                "message": self.message,
+            },
+        }
 
 
 def _split(meas: Measurement, fraction: float) -> tuple[Measurement, slice]:
@@ -112,8 +128,10 @@ def _explain(effect: str, fit: FitResult, improvement: float, significant: bool,
     best = max(gains, key=gains.get)
     values = ", ".join(f"{p} = {v:.4g} {spec.param(p).unit}" for p, v in fit.params.get(effect, {}).items())
     verdict = "explains a significant part of the error" if significant else "does not explain the error beyond noise"
-    return (f"{effect} ({values}) {verdict}: held-out error {improvement:+.1f} %, largest gain on {best} "
-            f"({base_fit[best]:.2f} % -> {fit.fit_percent[best]:.2f} % fit). Signature: {spec.signature}.")
+    return (
+        f"{effect} ({values}) {verdict}: held-out error {improvement:+.1f} %, largest gain on {best} "
+        f"({base_fit[best]:.2f} % -> {fit.fit_percent[best]:.2f} % fit). Signature: {spec.signature}."
+    )
 
 
 def measurement_report(meas: Measurement, outputs: dict[str, np.ndarray]) -> CompareReport:
@@ -128,8 +146,7 @@ def measurement_report(meas: Measurement, outputs: dict[str, np.ndarray]) -> Com
         hz = [m.frequency_hz for m in modes(linearize(model, x_r, np.zeros(3)), model) if m.frequency_hz > 0.2]
     except ValueError:
         hz = []
-    return compare_signals(meas.t, {c: meas.columns[c] for c in meas.output_channels}, outputs, inputs,
-                           modes_hz=hz)
+    return compare_signals(meas.t, {c: meas.columns[c] for c in meas.output_channels}, outputs, inputs, modes_hz=hz)
 
 
 def _noise_ratio(residual: np.ndarray, Ts: float) -> float:
@@ -181,9 +198,14 @@ def _resonance(meas: Measurement, residual: np.ndarray, psd_peak_hz: float) -> t
     return float(psd_peak_hz), "peak of the residual spectrum"
 
 
-def diagnose(meas: Measurement, base: LabModel | None = None, candidates: Sequence[str] | None = None,
-             settings: DiagnoseSettings | None = None, progress: Callable[[str], None] | None = None,
-             map_fn: Callable[[Callable, Iterable], Iterable] = map) -> Diagnosis:
+def diagnose(
+    meas: Measurement,
+    base: LabModel | None = None,
+    candidates: Sequence[str] | None = None,
+    settings: DiagnoseSettings | None = None,
+    progress: Callable[[str], None] | None = None,
+    map_fn: Callable[[Callable, Iterable], Iterable] = map,
+) -> Diagnosis:
     """Fit each candidate effect on top of `base` and say which one (if any) is missing.
 
     candidates: catalog effect names (default: the whole catalog). User effects are not candidates (fit
@@ -194,8 +216,10 @@ def diagnose(meas: Measurement, base: LabModel | None = None, candidates: Sequen
     base = base or LabModel.for_measurement(meas)
     unknown = [n for n in (candidates or ()) if n not in CATALOG]
     if unknown:
-        raise EffectError(f"diagnose: candidate(s) {unknown} are not catalog effects; allowed {list(CATALOG)} "
-                          "(user effects are fitted with fit_effects, not diagnosed)")
+        raise EffectError(
+            f"diagnose: candidate(s) {unknown} are not catalog effects; allowed {list(CATALOG)} "
+            "(user effects are fitted with fit_effects, not diagnosed)"
+        )
     present = {e.name for e in base.effects}
     names = [n for n in (candidates or list(CATALOG)) if n not in present and CATALOG[n].visible(meas.slider_mode)]
     full = Replayer(meas)
@@ -212,8 +236,9 @@ def diagnose(meas: Measurement, base: LabModel | None = None, candidates: Sequen
         i, name = item
         if progress:
             progress(f"[{i + 1}/{len(names)}] fitting {name}")
-        fit = fit_effects(fit_meas, base, [name], replayer=fit_rep, max_nfev=settings.max_nfev,
-                          refit_existing=False, x0=rep0.x0)
+        fit = fit_effects(
+            fit_meas, base, [name], replayer=fit_rep, max_nfev=settings.max_nfev, refit_existing=False, x0=rep0.x0
+        )
         rep = full.run(fit.model, x0=rep0.x0)
         hold_nrmse = _segment_nrmse(meas, rep.outputs, hold)
         improvement = 100.0 * (1.0 - hold_nrmse / base_hold) if base_hold > 0 else 0.0
@@ -221,11 +246,24 @@ def diagnose(meas: Measurement, base: LabModel | None = None, candidates: Sequen
         gain = _bic_gain(r0, r1, len(CATALOG[name].params), n_ch)
         significant = improvement >= settings.min_improvement_percent and gain > settings.min_bic_gain
         whole = rep.fit_percent(meas)
-        return Candidate(name, fit.params.get(name, {}), fit.uncertainty.get(name, {}), rep.nrmse(meas),
-                         hold_nrmse, improvement, gain, significant,
-                         _explain(name, FitResult(fit.model, fit.params, fit.uncertainty, fit.nrmse_before,
-                                                  fit.nrmse_after, whole, fit.n_eval),
-                                  improvement, significant, base_fit), whole)
+        return Candidate(
+            name,
+            fit.params.get(name, {}),
+            fit.uncertainty.get(name, {}),
+            rep.nrmse(meas),
+            hold_nrmse,
+            improvement,
+            gain,
+            significant,
+            _explain(
+                name,
+                FitResult(fit.model, fit.params, fit.uncertainty, fit.nrmse_before, fit.nrmse_after, whole, fit.n_eval),
+                improvement,
+                significant,
+                base_fit,
+            ),
+            whole,
+        )
 
     found = sorted(map_fn(one, list(enumerate(names))), key=lambda c: (not c.significant, -c.improvement_percent))
     report = measurement_report(meas, rep0.outputs)
@@ -233,15 +271,26 @@ def diagnose(meas: Measurement, base: LabModel | None = None, candidates: Sequen
     unexplained = None
     if best is not None:
         message = f"missing effect: {best.effect} (held-out error down {best.improvement_percent:.1f} %)"
-    elif not (bad := [ch for ch in report.channels.values() if not ch.whiteness.white and
-                      _noise_ratio(meas.columns[ch.name] - rep0.outputs[ch.name], meas.Ts) > settings.noise_ratio]):
-        message = ("the model explains the data to within the noise: on every channel the residual is white or "
-                   f"within {settings.noise_ratio:g}x of the sensor-noise level")
+    elif not (
+        bad := [
+            ch
+            for ch in report.channels.values()
+            if not ch.whiteness.white
+            and _noise_ratio(meas.columns[ch.name] - rep0.outputs[ch.name], meas.Ts) > settings.noise_ratio
+        ]
+    ):
+        message = (
+            "the model explains the data to within the noise: on every channel the residual is white or "
+            f"within {settings.noise_ratio:g}x of the sensor-noise level"
+        )
     else:
         worst = max(bad, key=lambda ch: ch.nrmse)
         hz, source = _resonance(meas, meas.columns[worst.name] - rep0.outputs[worst.name], worst.spectrum.peak_hz)
         unexplained = {"channel": worst.name, "frequency_hz": hz, "nrmse": float(worst.nrmse), "source": source}
-        message = (f"unexplained error: no catalog effect explains it; it sits on {worst.name} at "
-                   f"{hz:.2f} Hz ({source}; fit {worst.fit_percent:.2f} %)")
-    return Diagnosis(rep0.nrmse(meas), base_fit, report, tuple(found),
-                     best.effect if best else None, unexplained, message)
+        message = (
+            f"unexplained error: no catalog effect explains it; it sits on {worst.name} at "
+            f"{hz:.2f} Hz ({source}; fit {worst.fit_percent:.2f} %)"
+        )
+    return Diagnosis(
+        rep0.nrmse(meas), base_fit, report, tuple(found), best.effect if best else None, unexplained, message
+    )

@@ -22,8 +22,11 @@ from umm_engine.lab.replay import Replayer
 #: Mode-frequency scales: their cost is not convex from a wrong start (over a long record the model drifts
 #: out of phase with the data, a beat, and local search stops in a side minimum). They are seeded from
 #: the spectra instead: the channel's resonance in the data vs in the model gives scale = (f_data/f_model)^2.
-SPECTRAL = {("stiffness_scale", "scale_z"): "p_mz", ("stiffness_scale", "scale_alpha"): "alpha_m",
-            ("stiffness_scale", "scale_beta"): "beta_m"}
+SPECTRAL = {
+    ("stiffness_scale", "scale_z"): "p_mz",
+    ("stiffness_scale", "scale_alpha"): "alpha_m",
+    ("stiffness_scale", "scale_beta"): "beta_m",
+}
 
 
 @dataclass(frozen=True)
@@ -39,9 +42,15 @@ class FitResult:
     n_eval: int  #: model replays used
 
     def as_dict(self) -> dict[str, object]:
-        return {"effects": list(self.params), "params": self.params, "uncertainty": self.uncertainty,
-                "nrmse_before": self.nrmse_before, "nrmse_after": self.nrmse_after,
-                "fit_percent": self.fit_percent, "n_eval": self.n_eval}
+        return {
+            "effects": list(self.params),
+            "params": self.params,
+            "uncertainty": self.uncertainty,
+            "nrmse_before": self.nrmse_before,
+            "nrmse_after": self.nrmse_after,
+            "fit_percent": self.fit_percent,
+            "n_eval": self.n_eval,
+        }
 
 
 def channel_scales(meas: Measurement) -> dict[str, float]:
@@ -53,8 +62,9 @@ def channel_scales(meas: Measurement) -> dict[str, float]:
     return out
 
 
-def residual_vector(meas: Measurement, replayer: Replayer, model: LabModel, scales: dict[str, float],
-                    x0: np.ndarray | str = "fit") -> np.ndarray:
+def residual_vector(
+    meas: Measurement, replayer: Replayer, model: LabModel, scales: dict[str, float], x0: np.ndarray | str = "fit"
+) -> np.ndarray:
     """Scaled output error of `model` on `meas`, all channels stacked (x0 as `Replayer.run` takes it)."""
     rep = replayer.run(model, x0=x0)
     return np.concatenate([(meas.columns[c] - rep.outputs[c]) / scales[c] for c in meas.output_channels])
@@ -106,13 +116,17 @@ def _modal_frequency(model: LabModel, channel: str) -> float:
     from umm_engine.model.linearize import linearize, modes
 
     m = Model(model.params())
-    found = [md for md in modes(linearize(m, np.zeros(12), np.zeros(3)), m)
-             if md.states and md.states[0] == channel and md.damping_ratio < 0.5]
+    found = [
+        md
+        for md in modes(linearize(m, np.zeros(12), np.zeros(3)), m)
+        if md.states and md.states[0] == channel and md.damping_ratio < 0.5
+    ]
     return max(found, key=lambda md: md.frequency_hz).frequency_hz if found else float("nan")
 
 
-def _spectral_seed(meas: Measurement, replayer: Replayer, model: LabModel, start: np.ndarray,
-                   params: list) -> np.ndarray:
+def _spectral_seed(
+    meas: Measurement, replayer: Replayer, model: LabModel, start: np.ndarray, params: list
+) -> np.ndarray:
     """Seed the SPECTRAL scales from the data's and the model's resonance frequencies."""
     seed = start.copy()
     todo = [j for j, (name, spec) in enumerate(params) if (name, spec.name) in SPECTRAL]
@@ -134,8 +148,9 @@ def _spectral_seed(meas: Measurement, replayer: Replayer, model: LabModel, start
     return seed
 
 
-def _scan(start: np.ndarray, params: list, residual: Callable[[np.ndarray], np.ndarray],
-          span: float = 0.25, points: int = 21) -> np.ndarray:
+def _scan(
+    start: np.ndarray, params: list, residual: Callable[[np.ndarray], np.ndarray], span: float = 0.25, points: int = 21
+) -> np.ndarray:
     """Coordinate scan of the SPECTRAL scales over start x (1 +- span): the spectral seed can be fooled
     (mode frequencies move with the slider), the scan finds the basin the least-squares search needs."""
     best = start.copy()
@@ -153,10 +168,17 @@ def _scan(start: np.ndarray, params: list, residual: Callable[[np.ndarray], np.n
     return best
 
 
-def fit_effects(meas: Measurement, base: LabModel, effects: Sequence[str | ActiveEffect | CustomEffect],
-                replayer: Replayer | None = None, max_nfev: int = 40,
-                progress: Callable[[str], None] | None = None, refit_existing: bool = True,
-                x0: np.ndarray | str = "fit", customs: Iterable[CustomEffect] = ()) -> FitResult:
+def fit_effects(
+    meas: Measurement,
+    base: LabModel,
+    effects: Sequence[str | ActiveEffect | CustomEffect],
+    replayer: Replayer | None = None,
+    max_nfev: int = 40,
+    progress: Callable[[str], None] | None = None,
+    refit_existing: bool = True,
+    x0: np.ndarray | str = "fit",
+    customs: Iterable[CustomEffect] = (),
+) -> FitResult:
     """Fit the parameters of `effects` (added to `base`, starting from their typical values) to `meas`.
 
     effects: catalog or user effect names (a user effect's name must be among `customs`, or already active
@@ -213,24 +235,36 @@ def fit_effects(meas: Measurement, base: LabModel, effects: Sequence[str | Activ
             start[j] = float(np.clip(part.mean(), spec.lower, spec.upper))
         elif name == "sensor_bias" and spec.name not in meas.output_channels:
             start[j] = float(np.clip(spec.off, spec.lower, spec.upper))
-    closed = [j for j, i in enumerate(index) if not isinstance(x0, str) and free[i][0] == "sensor_bias"
-              and free[i][1].name in meas.output_channels]
+    closed = [
+        j
+        for j, i in enumerate(index)
+        if not isinstance(x0, str) and free[i][0] == "sensor_bias" and free[i][1].name in meas.output_channels
+    ]
     j_index = list(index)
     if closed:
         # With x0 held the offsets are exactly linear: keep their closed-form values, fit the rest.
         theta0 = theta0.copy()
         theta0[[index[j] for j in closed]] = start[closed]
         keep = [j for j in range(len(index)) if j not in closed]
-        index, lower, upper, typical, start = ([index[j] for j in keep], lower[keep], upper[keep], typical[keep],
-                                               start[keep])
+        index, lower, upper, typical, start = (
+            [index[j] for j in keep],
+            lower[keep],
+            upper[keep],
+            typical[keep],
+            start[keep],
+        )
     if any((free[i][0], free[i][1].name) in SPECTRAL for i in index):
-        at_off = model_at(np.array([free[i][1].off if (free[i][0], free[i][1].name) in SPECTRAL else start[j]
-                                    for j, i in enumerate(index)]))
+        at_off = model_at(
+            np.array(
+                [free[i][1].off if (free[i][0], free[i][1].name) in SPECTRAL else start[j] for j, i in enumerate(index)]
+            )
+        )
         start = _spectral_seed(meas, replayer, at_off, at_off.vector()[index], [free[i] for i in index])
         start = _scan(start, [free[i] for i in index], residual)
     if index:
-        sol = least_squares(residual, start, bounds=(lower, upper), x_scale=typical, method="trf",
-                            max_nfev=max_nfev, diff_step=1e-3)
+        sol = least_squares(
+            residual, start, bounds=(lower, upper), x_scale=typical, method="trf", max_nfev=max_nfev, diff_step=1e-3
+        )
         x_fit, r, jac = sol.x, sol.fun, sol.jac
     else:
         x_fit, r, jac = start, residual(start), np.zeros((len(r_base), 0))
@@ -255,5 +289,6 @@ def fit_effects(meas: Measurement, base: LabModel, effects: Sequence[str | Activ
     if progress:
         progress(f"fitted {sorted(fitted_names)} in {count['n']} replays")
     rep = replayer.run(fitted, x0=x0)
-    return FitResult(fitted, params, unc, nrmse_of(r_base, n_ch), nrmse_of(r, n_ch),
-                     rep.fit_percent(meas), count["n"] + 2)
+    return FitResult(
+        fitted, params, unc, nrmse_of(r_base, n_ch), nrmse_of(r, n_ch), rep.fit_percent(meas), count["n"] + 2
+    )

@@ -68,8 +68,9 @@ def _poly_weights(w: int, degree: int, at: int) -> np.ndarray:
     return np.linalg.pinv(V)[:2]
 
 
-def estimate_states(t: np.ndarray, q: np.ndarray, window: int = WINDOW, degree: int = DEGREE,
-                    causal: bool = True) -> np.ndarray:
+def estimate_states(
+    t: np.ndarray, q: np.ndarray, window: int = WINDOW, degree: int = DEGREE, causal: bool = True
+) -> np.ndarray:
     """State estimates (N, 12) from measured coordinates q (N, 6) by local polynomial fits.
 
     causal=True: at sample j the fit uses samples j - window + 1 .. j (the first `window` samples for
@@ -87,8 +88,8 @@ def estimate_states(t: np.ndarray, q: np.ndarray, window: int = WINDOW, degree: 
     windows = sliding_window_view(q, w, axis=0)  # (n - w + 1, 6, w)
     if causal:
         W = _poly_weights(w, degree, w - 1)
-        X[w - 1:, 0::2] = windows @ W[0]
-        X[w - 1:, 1::2] = windows @ W[1] / Ts
+        X[w - 1 :, 0::2] = windows @ W[0]
+        X[w - 1 :, 1::2] = windows @ W[1] / Ts
         for j in range(w - 1):
             Wj = _poly_weights(w, degree, j)
             X[j, 0::2] = q[:w].T @ Wj[0]
@@ -96,13 +97,13 @@ def estimate_states(t: np.ndarray, q: np.ndarray, window: int = WINDOW, degree: 
     else:
         c = w // 2
         W = _poly_weights(w, degree, c)
-        X[c:n - (w - 1 - c), 0::2] = windows @ W[0]
-        X[c:n - (w - 1 - c), 1::2] = windows @ W[1] / Ts
+        X[c : n - (w - 1 - c), 0::2] = windows @ W[0]
+        X[c : n - (w - 1 - c), 1::2] = windows @ W[1] / Ts
         for j in list(range(c)) + list(range(n - (w - 1 - c), n)):
             a = 0 if j < c else n - w
             Wj = _poly_weights(w, degree, j - a)
-            X[j, 0::2] = q[a:a + w].T @ Wj[0]
-            X[j, 1::2] = q[a:a + w].T @ Wj[1] / Ts
+            X[j, 0::2] = q[a : a + w].T @ Wj[0]
+            X[j, 1::2] = q[a : a + w].T @ Wj[1] / Ts
     return X
 
 
@@ -113,7 +114,7 @@ def noise_levels(q_meas: np.ndarray) -> np.ndarray:
     output, would otherwise make the observer and the x0 weights ill-conditioned).
     """
     d2 = np.diff(q_meas, 2, axis=0)
-    sig = np.sqrt(np.mean(d2 ** 2, axis=0) / 6.0)
+    sig = np.sqrt(np.mean(d2**2, axis=0) / 6.0)
     floor = np.maximum(1e-4 * np.std(q_meas, axis=0), NOISE_FLOOR)
     return np.maximum(sig, floor)
 
@@ -129,7 +130,7 @@ def x0_prior_width(q: np.ndarray, noise: np.ndarray, degree: int, Ts: float) -> 
     # the estimate's error: sensor noise, or the local fit's misfit where the motion is not polynomial
     V = np.vander(np.arange(w, dtype=float), degree + 1, increasing=True)
     misfit = q - V @ np.linalg.lstsq(V, q, rcond=None)[0]
-    spread = np.maximum(noise, np.sqrt(np.sum(misfit ** 2, axis=0) / max(w - degree - 1, 1)))
+    spread = np.maximum(noise, np.sqrt(np.sum(misfit**2, axis=0) / max(w - degree - 1, 1)))
     # truncation: how much a fit one degree higher disagrees (large when the record starts mid-motion)
     W3 = _poly_weights(w, degree + 1, 0) if w > degree + 2 else W
     trunc_q = np.abs((W3[0] - W[0]) @ q)
@@ -140,8 +141,9 @@ def x0_prior_width(q: np.ndarray, noise: np.ndarray, degree: int, Ts: float) -> 
     return width
 
 
-def refine_initial_state(x0: np.ndarray, free: np.ndarray, width: np.ndarray,
-                         residual: Callable[[np.ndarray], np.ndarray | None]) -> np.ndarray:
+def refine_initial_state(
+    x0: np.ndarray, free: np.ndarray, width: np.ndarray, residual: Callable[[np.ndarray], np.ndarray | None]
+) -> np.ndarray:
     """x0 refined by boxed Gauss-Newton on `residual(x)` (weighted output error, None if the replay diverged).
 
     Only the coordinates `free` move, each at most `width[free]` from x0 (a box, `scipy.optimize.lsq_linear`),
@@ -187,9 +189,16 @@ def refine_initial_state(x0: np.ndarray, free: np.ndarray, width: np.ndarray,
     return x
 
 
-def observer_gain(f: Callable[[np.ndarray], np.ndarray], x_lin: np.ndarray, free: Sequence[int],
-                  out_idx: Sequence[int], noise: np.ndarray, sig_y: np.ndarray, Ts: float,
-                  kappa: float = OBSERVER_KAPPA) -> np.ndarray:
+def observer_gain(
+    f: Callable[[np.ndarray], np.ndarray],
+    x_lin: np.ndarray,
+    free: Sequence[int],
+    out_idx: Sequence[int],
+    noise: np.ndarray,
+    sig_y: np.ndarray,
+    Ts: float,
+    kappa: float = OBSERVER_KAPPA,
+) -> np.ndarray:
     """Steady-state Kalman gain L (12, n_outputs) of dx/dt = f(x) linearised at x_lin (module docstring).
 
     Only the states `free` are estimated (the others get zero gain); the outputs are the states `out_idx`
@@ -215,7 +224,7 @@ def observer_gain(f: Callable[[np.ndarray], np.ndarray], x_lin: np.ndarray, free
     S = np.repeat(noise, 2)[free] / np.where(np.array(free) % 2 == 0, 1.0, Ts)
     Az = Ad * (1.0 / S)[:, None] * S[None, :]
     Cz = C * (1.0 / sig_y)[:, None] * S[None, :]
-    Q = kappa ** 2 * np.eye(len(free))
+    Q = kappa**2 * np.eye(len(free))
     R = np.eye(len(outs))
     try:
         P = solve_discrete_are(Az.T, Cz.T, Q, R)

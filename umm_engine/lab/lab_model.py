@@ -133,8 +133,9 @@ class LabModel:
         out, i = [], 0
         for e in self.effects:
             n = len(e.spec.params)
-            out.append(ActiveEffect(e.name, dict(zip(e.spec.param_names, theta[i:i + n], strict=True)),
-                                    custom=e.custom))
+            out.append(
+                ActiveEffect(e.name, dict(zip(e.spec.param_names, theta[i : i + n], strict=True)), custom=e.custom)
+            )
             i += n
         return LabModel(self.base, tuple(out), self.coupling)
 
@@ -151,7 +152,8 @@ class LabModel:
             if load < 0:
                 raise EffectError(
                     f"effect 'payload_mass_error': parameter 'delta_mass' = {e.values['delta_mass']!r} kg would make "
-                    f"the load {load:.4g} kg; allowed [{-p.load_mass:g}, 3] kg for a load of {p.load_mass:g} kg")
+                    f"the load {load:.4g} kg; allowed [{-p.load_mass:g}, 3] kg for a load of {p.load_mass:g} kg"
+                )
             p = p.with_load(load)
         e = self.effect("stiffness_scale")
         if e is not None:

@@ -81,8 +81,11 @@ def default_base_model() -> dict[str, object]:
     """Description of version "base": the exact nonlinear model of eq 10 with the Table 1 values."""
     from umm_engine.model.params import table1
 
-    return {"model": "exact nonlinear UMM, Qi, Khajepour & Melek 2019, eq 10", "parameters": "Table 1",
-            "values": table1().flat()}
+    return {
+        "model": "exact nonlinear UMM, Qi, Khajepour & Melek 2019, eq 10",
+        "parameters": "Table 1",
+        "values": table1().flat(),
+    }
 
 
 @dataclass(frozen=True)
@@ -94,7 +97,7 @@ class DatasetKey:
 
     @property
     def key(self) -> str:
-        """"ABS_PATH@SHA256[:12]"."""
+        """ "ABS_PATH@SHA256[:12]"."""
         return f"{self.path}@{self.sha256[:12]}"
 
     def __str__(self) -> str:
@@ -146,9 +149,16 @@ class Evaluation:
     metrics: dict[str, object] = field(default_factory=dict)  #: everything recorded
 
     def as_dict(self) -> dict[str, object]:
-        return {"dataset": self.dataset.key, "path": self.dataset.path, "sha256": self.dataset.sha256,
-                "nrmse": self.nrmse, "fit_percent": dict(self.fit_percent),
-                "channel_nrmse": dict(self.channel_nrmse), "created": self.created, "metrics": self.metrics}
+        return {
+            "dataset": self.dataset.key,
+            "path": self.dataset.path,
+            "sha256": self.dataset.sha256,
+            "nrmse": self.nrmse,
+            "fit_percent": dict(self.fit_percent),
+            "channel_nrmse": dict(self.channel_nrmse),
+            "created": self.created,
+            "metrics": self.metrics,
+        }
 
 
 @dataclass(frozen=True)
@@ -183,9 +193,15 @@ class Version:
         return next((ev for ev in self.evaluations if _same(ev.dataset, key)), None)
 
     def as_dict(self) -> dict[str, object]:
-        return {"id": self.id, "parent": self.parent, "created": self.created, "base_model": self.base_model,
-                "effects": [e.as_dict() for e in self.effects], "notes": self.notes,
-                "evaluations": [ev.as_dict() for ev in self.evaluations]}
+        return {
+            "id": self.id,
+            "parent": self.parent,
+            "created": self.created,
+            "base_model": self.base_model,
+            "effects": [e.as_dict() for e in self.effects],
+            "notes": self.notes,
+            "evaluations": [ev.as_dict() for ev in self.evaluations],
+        }
 
 
 @dataclass(frozen=True)
@@ -201,9 +217,15 @@ class HistoryEntry:
     channel_nrmse: dict[str, float]  #: channel -> nrmse
 
     def as_dict(self) -> dict[str, object]:
-        return {"version": self.version, "parent": self.parent, "created": self.created,
-                "effects": list(self.effects), "nrmse": self.nrmse, "fit_percent": dict(self.fit_percent),
-                "channel_nrmse": dict(self.channel_nrmse)}
+        return {
+            "version": self.version,
+            "parent": self.parent,
+            "created": self.created,
+            "effects": list(self.effects),
+            "nrmse": self.nrmse,
+            "fit_percent": dict(self.fit_percent),
+            "channel_nrmse": dict(self.channel_nrmse),
+        }
 
 
 DatasetLike = DatasetKey | str | Path
@@ -270,17 +292,31 @@ class Ledger:
         for v in versions:
             ev = v.evaluation(key)
             if ev is not None:
-                out.append(HistoryEntry(v.id, v.parent, v.created, tuple(v.effect_names), ev.nrmse,
-                                        dict(ev.fit_percent), dict(ev.channel_nrmse)))
+                out.append(
+                    HistoryEntry(
+                        v.id,
+                        v.parent,
+                        v.created,
+                        tuple(v.effect_names),
+                        ev.nrmse,
+                        dict(ev.fit_percent),
+                        dict(ev.channel_nrmse),
+                    )
+                )
         return out
 
     # ----------------------------------------------------------------------------------------- writes
 
-    def add_version(self, parent: str | None, effects: Sequence[str | Mapping[str, object]],
-                    params: Mapping[str, Mapping[str, float]] | None = None,
-                    uncertainties: Mapping[str, Mapping[str, float | None]] | None = None,
-                    evaluations: Mapping[DatasetLike, Metrics] | None = None, notes: str = "",
-                    base_model: Mapping[str, object] | None = None) -> Version:
+    def add_version(
+        self,
+        parent: str | None,
+        effects: Sequence[str | Mapping[str, object]],
+        params: Mapping[str, Mapping[str, float]] | None = None,
+        uncertainties: Mapping[str, Mapping[str, float | None]] | None = None,
+        evaluations: Mapping[DatasetLike, Metrics] | None = None,
+        notes: str = "",
+        base_model: Mapping[str, object] | None = None,
+    ) -> Version:
         """Record a new version built on `parent` (None: "base") and return it.
 
         effects: the complete effect list of the new version, each a name (its values then come from
@@ -375,15 +411,19 @@ class Ledger:
             try:
                 tables = {r[0] for r in con.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
                 if tables and "meta" not in tables:
-                    raise LedgerError(f"ledger {str(self.path)!r}: an SQLite database but not a UMM model ledger "
-                                      f"(tables {sorted(tables)})")
+                    raise LedgerError(
+                        f"ledger {str(self.path)!r}: an SQLite database but not a UMM model ledger "
+                        f"(tables {sorted(tables)})"
+                    )
                 if "meta" in tables:
                     meta = dict(con.execute("SELECT key, value FROM meta").fetchall())
                     if meta.get("format") != _FORMAT:
                         raise LedgerError(f"ledger {str(self.path)!r}: not a UMM model ledger")
                     if int(meta.get("schema_version", "0")) > _SCHEMA_VERSION:
-                        raise LedgerError(f"ledger {str(self.path)!r}: written by a newer umm (schema "
-                                          f"{meta['schema_version']}, this one reads {_SCHEMA_VERSION})")
+                        raise LedgerError(
+                            f"ledger {str(self.path)!r}: written by a newer umm (schema "
+                            f"{meta['schema_version']}, this one reads {_SCHEMA_VERSION})"
+                        )
                 for statement in _SCHEMA.split(";"):
                     if statement.strip():
                         con.execute(statement)
@@ -407,47 +447,67 @@ class Ledger:
         vid = BASE_ID if version_id in ("v0", "0") else str(version_id)
         if con.execute("SELECT 1 FROM versions WHERE id = ?", (vid,)).fetchone() is None:
             ids = [r[0] for r in con.execute("SELECT id FROM versions ORDER BY seq")]
-            raise LedgerError(f"no model version {version_id!r} in ledger {str(self.path)!r}; "
-                              f"existing versions: {', '.join(ids)}")
+            raise LedgerError(
+                f"no model version {version_id!r} in ledger {str(self.path)!r}; existing versions: {', '.join(ids)}"
+            )
         return vid
 
     def _version(self, con: sqlite3.Connection, vid: str) -> Version:
-        row = con.execute("SELECT id, parent, created, base_model, effects, notes FROM versions WHERE id = ?",
-                          (vid,)).fetchone()
+        row = con.execute(
+            "SELECT id, parent, created, base_model, effects, notes FROM versions WHERE id = ?", (vid,)
+        ).fetchone()
         evs = []
         for sha, path, created, metrics in con.execute(
-                "SELECT sha256, path, created, metrics FROM evaluations WHERE version = ? ORDER BY created, path",
-                (vid,)):
+            "SELECT sha256, path, created, metrics FROM evaluations WHERE version = ? ORDER BY created, path", (vid,)
+        ):
             m = json.loads(metrics)
             chans = m.get("channels", {})
-            evs.append(Evaluation(DatasetKey(path, sha), _num(m.get("nrmse")),
-                                  {k: _num(c.get("fit_percent")) for k, c in chans.items()},
-                                  {k: _num(c.get("nrmse")) for k, c in chans.items()}, created, m))
-        effects = tuple(EffectRecord(e["name"], dict(e["params"]), dict(e["uncertainty"]))
-                        for e in json.loads(row[4]))
+            evs.append(
+                Evaluation(
+                    DatasetKey(path, sha),
+                    _num(m.get("nrmse")),
+                    {k: _num(c.get("fit_percent")) for k, c in chans.items()},
+                    {k: _num(c.get("nrmse")) for k, c in chans.items()},
+                    created,
+                    m,
+                )
+            )
+        effects = tuple(EffectRecord(e["name"], dict(e["params"]), dict(e["uncertainty"])) for e in json.loads(row[4]))
         return Version(row[0], row[1], row[2], json.loads(row[3]), effects, row[5], tuple(evs))
 
 
 # ------------------------------------------------------------------------------------------- helpers
 
 
-def _insert_version(con: sqlite3.Connection, seq: int, vid: str, parent: str | None, created: str,
-                    base_model: object, effects: list[dict[str, object]], notes: str) -> None:
-    con.execute("INSERT INTO versions (seq, id, parent, created, base_model, effects, notes) "
-                "VALUES (?, ?, ?, ?, ?, ?, ?)",
-                (seq, vid, parent, created, _json(base_model), _json(effects), str(notes)))
+def _insert_version(
+    con: sqlite3.Connection,
+    seq: int,
+    vid: str,
+    parent: str | None,
+    created: str,
+    base_model: object,
+    effects: list[dict[str, object]],
+    notes: str,
+) -> None:
+    con.execute(
+        "INSERT INTO versions (seq, id, parent, created, base_model, effects, notes) VALUES (?, ?, ?, ?, ?, ?, ?)",
+        (seq, vid, parent, created, _json(base_model), _json(effects), str(notes)),
+    )
 
 
 def _insert_evaluation(con: sqlite3.Connection, vid: str, key: DatasetKey, metrics: dict[str, object]) -> None:
     if len(key.sha256) != 64:  # a shortened key: find the full hash of an earlier evaluation
-        row = con.execute("SELECT sha256 FROM evaluations WHERE sha256 LIKE ? LIMIT 1",
-                          (key.sha256 + "%",)).fetchone()
+        row = con.execute("SELECT sha256 FROM evaluations WHERE sha256 LIKE ? LIMIT 1", (key.sha256 + "%",)).fetchone()
         if row is None:
-            raise LedgerError(f"dataset {key.key!r}: give the file itself for a first evaluation "
-                              "(a shortened hash matches no dataset in the ledger)")
+            raise LedgerError(
+                f"dataset {key.key!r}: give the file itself for a first evaluation "
+                "(a shortened hash matches no dataset in the ledger)"
+            )
         key = DatasetKey(key.path, row[0])
-    con.execute("INSERT OR REPLACE INTO evaluations (version, sha256, path, created, metrics) VALUES (?, ?, ?, ?, ?)",
-                (vid, key.sha256, key.path, _now(), _json(metrics)))
+    con.execute(
+        "INSERT OR REPLACE INTO evaluations (version, sha256, path, created, metrics) VALUES (?, ?, ?, ?, ?)",
+        (vid, key.sha256, key.path, _now(), _json(metrics)),
+    )
 
 
 def _now() -> str:
@@ -503,8 +563,11 @@ def _finite(x: object, label: str) -> float:
     return v
 
 
-def _effect_records(effects: Sequence[str | Mapping[str, object]], params: Mapping[str, Mapping[str, float]],
-                    uncertainties: Mapping[str, Mapping[str, float | None]]) -> list[EffectRecord]:
+def _effect_records(
+    effects: Sequence[str | Mapping[str, object]],
+    params: Mapping[str, Mapping[str, float]],
+    uncertainties: Mapping[str, Mapping[str, float | None]],
+) -> list[EffectRecord]:
     if isinstance(effects, str):
         effects = [effects]
     out: list[EffectRecord] = []

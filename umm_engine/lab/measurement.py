@@ -51,8 +51,18 @@ REQUIRED = ("t", "tau_p1", "tau_p2", "p_s", "p_mz", "alpha_m", "beta_m", "theta_
 #: Measured outputs in kinematic mode (p_s is imposed, so it is an input there).
 OUTPUT_CHANNELS = ("p_mz", "alpha_m", "beta_m", "theta_p1", "theta_p2")
 #: Unit of every channel the lab uses (SI).
-UNITS = {"t": "s", "tau_p1": "N m", "tau_p2": "N m", "f_s": "N", "p_s": "m", "p_mz": "m", "alpha_m": "rad",
-         "beta_m": "rad", "theta_p1": "rad", "theta_p2": "rad"}
+UNITS = {
+    "t": "s",
+    "tau_p1": "N m",
+    "tau_p2": "N m",
+    "f_s": "N",
+    "p_s": "m",
+    "p_mz": "m",
+    "alpha_m": "rad",
+    "beta_m": "rad",
+    "theta_p1": "rad",
+    "theta_p2": "rad",
+}
 SLIDER_MODES = ("kinematic", "force")
 META_KEYS = ("slider_mode", "load_mass_kg", "p_mx", "p_my", "notes")
 #: Longest run of missing samples that is bridged by interpolation.
@@ -136,13 +146,24 @@ class Measurement:
         """Samples [start, stop) as a new Measurement (checked again; gaps inside the slice kept)."""
         idx = range(self.n)[start:stop]
         if len(idx) < MIN_SAMPLES:
-            raise MeasurementError(f"{self.name}: slice [{start}, {stop}) has {len(idx)} samples, "
-                                   f"at least {MIN_SAMPLES} needed")
+            raise MeasurementError(
+                f"{self.name}: slice [{start}, {stop}) has {len(idx)} samples, at least {MIN_SAMPLES} needed"
+            )
         a, b = idx.start, idx.stop
         gaps = tuple((g0 - a, min(g0 + n, b) - max(g0, a), c) for g0, n, c in self.gaps if g0 < b and g0 + n > a)
         cols = {k: v[a:b].copy() for k, v in self.columns.items()}
-        return _finish(self.t[a:b].copy(), cols, self.slider_mode, self.load_mass_kg, self.p_mx, self.p_my,
-                       self.notes, self.path, gaps, dict(self.meta))
+        return _finish(
+            self.t[a:b].copy(),
+            cols,
+            self.slider_mode,
+            self.load_mass_kg,
+            self.p_mx,
+            self.p_my,
+            self.notes,
+            self.path,
+            gaps,
+            dict(self.meta),
+        )
 
     def to_csv(self) -> str:
         """CSV text of every column (numbers with 10 significant digits)."""
@@ -200,10 +221,17 @@ def load_measurement(path: str | Path, slider_mode: str | None = None) -> Measur
     return _build(name, header, cells, lines, mode, load, p_mx, p_my, notes, meta, str(path))
 
 
-def measurement_from_arrays(t: np.ndarray, columns: Mapping[str, np.ndarray], slider_mode: str = "kinematic",
-                            load_mass_kg: float | None = None, p_mx: float | None = None,
-                            p_my: float | None = None, notes: str = "", meta: Mapping[str, object] | None = None,
-                            name: str = "<arrays>") -> Measurement:
+def measurement_from_arrays(
+    t: np.ndarray,
+    columns: Mapping[str, np.ndarray],
+    slider_mode: str = "kinematic",
+    load_mass_kg: float | None = None,
+    p_mx: float | None = None,
+    p_my: float | None = None,
+    notes: str = "",
+    meta: Mapping[str, object] | None = None,
+    name: str = "<arrays>",
+) -> Measurement:
     """A checked Measurement from arrays (copied; NaN = missing). `columns` may include `t` (must match)."""
     t = np.array(t, dtype=float).ravel()
     cols: dict[str, np.ndarray] = {}
@@ -217,8 +245,9 @@ def measurement_from_arrays(t: np.ndarray, columns: Mapping[str, np.ndarray], sl
             raise MeasurementError(f"{name}: column 't' differs from the time vector given")
         del cols["t"]
     mode = _check_mode(slider_mode, "slider_mode")
-    load, px, py, nt = _meta_fields({"load_mass_kg": load_mass_kg, "p_mx": p_mx, "p_my": p_my,
-                                     "notes": notes}, "arguments")[1:]
+    load, px, py, nt = _meta_fields(
+        {"load_mass_kg": load_mass_kg, "p_mx": p_mx, "p_my": p_my, "notes": notes}, "arguments"
+    )[1:]
     header = ["t", *cols]
     data = {"t": t, **cols}
     return _build(name, header, data, None, mode, load, px, py, nt, dict(meta or {}), None)
@@ -258,8 +287,7 @@ def _read_sidecar(path: Path) -> dict[str, object]:
     return meta
 
 
-def _meta_fields(meta: Mapping[str, object], where: str) -> tuple[str, float | None, float | None,
-                                                                   float | None, str]:
+def _meta_fields(meta: Mapping[str, object], where: str) -> tuple[str, float | None, float | None, float | None, str]:
     mode = _check_mode(meta.get("slider_mode", "kinematic"), where)
     values: list[float | None] = []
     for key in ("load_mass_kg", "p_mx", "p_my"):
@@ -307,8 +335,9 @@ def _parse_csv(text: str, name: str) -> tuple[list[str], list[list[str]], list[i
         seen.add(c)
     for i, row in enumerate(rows):
         if len(row) != len(header):
-            raise MeasurementError(f"{name}: sample {i} (file line {lines[i]}): {len(row)} cells, "
-                                   f"the header has {len(header)} columns")
+            raise MeasurementError(
+                f"{name}: sample {i} (file line {lines[i]}): {len(row)} cells, the header has {len(header)} columns"
+            )
     return header, rows, lines
 
 
@@ -320,15 +349,25 @@ def _used_columns(mode: str) -> tuple[str, ...]:
     return REQUIRED + (("f_s",) if mode == "force" else ())
 
 
-def _build(name: str, header: list[str], cells, lines: list[int] | None, mode: str, load, p_mx, p_my,
-           notes: str, meta: dict[str, object], path: str | None) -> Measurement:
+def _build(
+    name: str,
+    header: list[str],
+    cells,
+    lines: list[int] | None,
+    mode: str,
+    load,
+    p_mx,
+    p_my,
+    notes: str,
+    meta: dict[str, object],
+    path: str | None,
+) -> Measurement:
     """Check and assemble. `cells` is a list of rows of strings (file) or a dict of arrays (in memory)."""
     used = _used_columns(mode)
     missing = [c for c in used if c not in header]
     if missing:
         extra = " (force mode needs the slider force f_s)" if missing == ["f_s"] else ""
-        raise MeasurementError(f"{name}: missing column(s) {missing}{extra}; required {list(used)}, "
-                               f"found {header}")
+        raise MeasurementError(f"{name}: missing column(s) {missing}{extra}; required {list(used)}, found {header}")
     n = len(cells) if lines is not None else len(cells["t"])
     if n < MIN_SAMPLES:
         raise MeasurementError(f"{name}: {n} data rows; at least {MIN_SAMPLES} samples needed")
@@ -354,8 +393,18 @@ def _finish(t, cols, mode, load, p_mx, p_my, notes, path, gaps, meta) -> Measure
         arr.setflags(write=False)
     t = cols["t"] if "t" in cols else t
     t.setflags(write=False)
-    return Measurement(t=t, columns=cols, slider_mode=mode, load_mass_kg=load, p_mx=p_mx, p_my=p_my,
-                       notes=notes, path=path, gaps=gaps, meta=meta)
+    return Measurement(
+        t=t,
+        columns=cols,
+        slider_mode=mode,
+        load_mass_kg=load,
+        p_mx=p_mx,
+        p_my=p_my,
+        notes=notes,
+        path=path,
+        gaps=gaps,
+        meta=meta,
+    )
 
 
 def _column_from_cells(name: str, col: str, values: list[str], lines: list[int], used: bool) -> np.ndarray:
@@ -405,8 +454,10 @@ def _check_time(name: str, t: np.ndarray, lines: list[int] | None) -> None:
     bad = np.flatnonzero(dt <= 0)
     if bad.size:
         i = int(bad[0]) + 1
-        raise MeasurementError(f"{name}: {_where(i, lines)}, column 't': time {t[i]!r} s does not increase "
-                               f"(previous sample {t[i - 1]!r} s); time must be strictly increasing")
+        raise MeasurementError(
+            f"{name}: {_where(i, lines)}, column 't': time {t[i]!r} s does not increase "
+            f"(previous sample {t[i - 1]!r} s); time must be strictly increasing"
+        )
     Ts = float(np.median(dt))
     off = np.abs(dt - Ts) > SAMPLING_TOLERANCE * Ts
     bad = np.flatnonzero(off)
@@ -415,7 +466,8 @@ def _check_time(name: str, t: np.ndarray, lines: list[int] | None) -> None:
         raise MeasurementError(
             f"{name}: {_where(i, lines)}, column 't': step {dt[i - 1]:.6g} s from the previous sample differs from "
             f"the sampling period {Ts:.6g} s by {abs(dt[i - 1] - Ts) / Ts:.1%}; uniform sampling is required "
-            f"(tolerance {SAMPLING_TOLERANCE:.0%})")
+            f"(tolerance {SAMPLING_TOLERANCE:.0%})"
+        )
 
 
 def _bridge(name: str, col: str, y: np.ndarray, lines: list[int] | None) -> tuple[np.ndarray, list]:
@@ -434,7 +486,8 @@ def _bridge(name: str, col: str, y: np.ndarray, lines: list[int] | None) -> tupl
         if length > MAX_GAP:
             raise MeasurementError(
                 f"{name}: {_where(int(a), lines)}, column {col!r}: {length} missing values in a row "
-                f"(samples {a}..{b - 1}); at most {MAX_GAP} are bridged by interpolation")
+                f"(samples {a}..{b - 1}); at most {MAX_GAP} are bridged by interpolation"
+            )
         gaps.append((int(a), length, col))
     good = np.flatnonzero(~bad)
     out = y.copy()
@@ -448,14 +501,19 @@ def _check_units(name: str, cols: dict[str, np.ndarray], lines: list[int] | None
         y = cols[col]
         i = int(np.argmax(np.abs(y)))
         if abs(y[i]) > limit:
-            what = ("more than a full turn of the pendulum" if col.startswith("theta")
-                    else "far beyond any tilt the cables allow")
+            what = (
+                "more than a full turn of the pendulum"
+                if col.startswith("theta")
+                else "far beyond any tilt the cables allow"
+            )
             raise MeasurementError(
                 f"{name}: {_where(i, lines)}, column {col!r}: {y[i]!r} looks like degrees ({what}: "
-                f"|{col}| > {limit:.4g} rad); angles must be in radians (SI)")
+                f"|{col}| > {limit:.4g} rad); angles must be in radians (SI)"
+            )
     y = cols["p_s"]
     i = int(np.argmax(np.abs(y)))
     if abs(y[i]) > P_S_LIMIT:
         raise MeasurementError(
             f"{name}: {_where(i, lines)}, column 'p_s': {y[i]!r} looks like millimetres (|p_s| > {P_S_LIMIT} m, "
-            f"the rail is +-0.295 m); positions must be in metres (SI)")
+            f"the rail is +-0.295 m); positions must be in metres (SI)"
+        )

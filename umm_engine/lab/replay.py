@@ -135,8 +135,9 @@ class Replayer:
         self.h = self.Ts / self.n_sub
         c = meas.columns
         n = meas.n
-        self.u_meas = np.column_stack([c["tau_p1"], c["tau_p2"],
-                                       c["f_s"] if self.mode == 0 else np.zeros(n)]).astype(float)
+        self.u_meas = np.column_stack([c["tau_p1"], c["tau_p2"], c["f_s"] if self.mode == 0 else np.zeros(n)]).astype(
+            float
+        )
         self.q_meas = np.column_stack([c[name] for name in Q_CHANNELS]).astype(float)
         if self.mode == 1:
             cs = CubicSpline(meas.t, c["p_s"])
@@ -152,8 +153,9 @@ class Replayer:
             self._est[causal] = estimate_states(self.meas.t, self.q_meas, self.window, self.degree, causal)
         return self._est[causal]
 
-    def _estimated(self, model: LabModel, spl: np.ndarray, rows: slice | None = None,
-                   smoothing: bool = False) -> np.ndarray:
+    def _estimated(
+        self, model: LabModel, spl: np.ndarray, rows: slice | None = None, smoothing: bool = False
+    ) -> np.ndarray:
         """Polynomial state estimates with the model's sensor biases removed and the slider from the spline.
 
         smoothing=False: causal degree-`degree` fits over `window` samples (x0); True: centred
@@ -188,16 +190,16 @@ class Replayer:
     def _prepare(self, model: LabModel) -> tuple:
         p_obj = model.params()
         u = np.ascontiguousarray(model.transform_inputs(self.meas.t, self.u_meas))
-        return (u, self._spline(model), model.force_vector(), p_obj.vector(), linear_coefficients(p_obj),
-                model.K_ext())
+        return (u, self._spline(model), model.force_vector(), p_obj.vector(), linear_coefficients(p_obj), model.K_ext())
 
-    def _simulate(self, model: LabModel, compiled: bool, x0: np.ndarray, prep: tuple, n: int | None = None
-                  ) -> tuple[np.ndarray, np.ndarray, int]:
+    def _simulate(
+        self, model: LabModel, compiled: bool, x0: np.ndarray, prep: tuple, n: int | None = None
+    ) -> tuple[np.ndarray, np.ndarray, int]:
         """Free run of the first n samples (all by default): (x (n, 12), f_s (n,), samples done)."""
         u, spl, fp, p, k, K_ext = prep
         n = u.shape[0] if n is None else int(n)
         u = u[:n]
-        spl_n = spl[:max(n - 1, 1)] if self.mode == 1 else spl
+        spl_n = spl[: max(n - 1, 1)] if self.mode == 1 else spl
         out_x = np.zeros((n, 12))
         out_f = np.full(n, np.nan)
         if compiled:
@@ -237,7 +239,7 @@ class Replayer:
         Y = np.column_stack([meas.columns[c][:L] - bias.get(c, 0.0) for c in chans])
         sig = np.array([noise[Q_CHANNELS.index(c)] for c in chans])
         free = np.array([i for i in range(12) if not (self.mode == 1 and i >= 10)])
-        width = x0_prior_width(self.q_meas[:min(self.window, meas.n)], noise, self.degree, self.Ts)
+        width = x0_prior_width(self.q_meas[: min(self.window, meas.n)], noise, self.degree, self.Ts)
 
         def residual(x: np.ndarray) -> np.ndarray | None:
             out_x, _, done = self._simulate(model, compiled, x, prep, L)
@@ -247,8 +249,7 @@ class Replayer:
 
         return refine_initial_state(x0, free, width, residual)
 
-    def observer_gain(self, model: LabModel, prep: tuple, x_lin: np.ndarray,
-                      kappa: float | None = None) -> np.ndarray:
+    def observer_gain(self, model: LabModel, prep: tuple, x_lin: np.ndarray, kappa: float | None = None) -> np.ndarray:
         """Steady-state Kalman gain L (12, n_outputs) of the model linearised at x_lin (`state_estimation`)."""
         kappa = OBSERVER_KAPPA if kappa is None else float(kappa)
         _, _, fp, p, k, K_ext = prep
@@ -269,8 +270,9 @@ class Replayer:
         sig_y = np.array([noise[Q_CHANNELS.index(c)] for c in chans])
         return observer_gain(f, x_lin, free, out_idx, noise, sig_y, self.Ts, kappa)
 
-    def observed_states(self, model: LabModel, x0: np.ndarray | str = "fit", compiled: bool | None = None,
-                        prep: tuple | None = None) -> np.ndarray:
+    def observed_states(
+        self, model: LabModel, x0: np.ndarray | str = "fit", compiled: bool | None = None, prep: tuple | None = None
+    ) -> np.ndarray:
         """Causal state estimates (N, 12): the fixed-gain observer's posterior at every sample."""
         use_compiled = model.compiled if compiled is None else bool(compiled)
         prep = prep or self._prepare(model)
@@ -305,8 +307,14 @@ class Replayer:
             raise ValueError(f"x0: shape {x_init.shape}, must be 12 finite numbers")
         return x_init
 
-    def run(self, model: LabModel, horizon: int | None = None, x0: np.ndarray | str = "fit",
-            compiled: bool | None = None, estimator: str = "observer") -> Replay:
+    def run(
+        self,
+        model: LabModel,
+        horizon: int | None = None,
+        x0: np.ndarray | str = "fit",
+        compiled: bool | None = None,
+        estimator: str = "observer",
+    ) -> Replay:
         """Replay the measured inputs through `model` (see `replay`)."""
         meas = self.meas
         n = meas.n
@@ -350,8 +358,18 @@ class Replayer:
         outputs = model.transform_outputs(outputs)
         for arr in (out_x, out_f, u_acting, x_init, *outputs.values()):
             arr.setflags(write=False)
-        return Replay(t=meas.t, x=out_x, outputs=outputs, f_s=out_f, u=u_acting, x0=x_init, horizon=horizon,
-                      slider_mode=meas.slider_mode, compiled=use_compiled, model=model)
+        return Replay(
+            t=meas.t,
+            x=out_x,
+            outputs=outputs,
+            f_s=out_f,
+            u=u_acting,
+            x0=x_init,
+            horizon=horizon,
+            slider_mode=meas.slider_mode,
+            compiled=use_compiled,
+            model=model,
+        )
 
     def _free_python(self, model, x0, u, spl, fp, p, k, K_ext, out_x, out_f) -> int:
         n = u.shape[0]
@@ -395,8 +413,14 @@ class Replayer:
             out_x[j] = x
 
 
-def replay(meas: Measurement, model: LabModel | None = None, horizon: int | None = None,
-           x0: np.ndarray | str = "fit", compiled: bool | None = None, n_sub: int = N_SUB) -> Replay:
+def replay(
+    meas: Measurement,
+    model: LabModel | None = None,
+    horizon: int | None = None,
+    x0: np.ndarray | str = "fit",
+    compiled: bool | None = None,
+    n_sub: int = N_SUB,
+) -> Replay:
     """Replay `meas`'s inputs through `model` (default: `LabModel.for_measurement(meas)`, Table 1).
 
     horizon=None: free run from x0. horizon=K: K-step-ahead prediction from causally estimated states.

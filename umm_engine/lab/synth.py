@@ -75,10 +75,15 @@ def parse_effect(text: str, customs: Iterable[CustomEffect] = ()) -> ActiveEffec
     return users.activate(spec.name, values)
 
 
-def synthesize(effects: Sequence[ActiveEffect] = (), excitation: Excitation | None = None, seed: int = 0,
-               noise: Noise | None = None, base: Params | None = None,
-               extra_modes: Sequence[ExtraMode] = (), slider_mode: str = "kinematic",
-               ) -> tuple[Measurement, dict[str, float]]:
+def synthesize(
+    effects: Sequence[ActiveEffect] = (),
+    excitation: Excitation | None = None,
+    seed: int = 0,
+    noise: Noise | None = None,
+    base: Params | None = None,
+    extra_modes: Sequence[ExtraMode] = (),
+    slider_mode: str = "kinematic",
+) -> tuple[Measurement, dict[str, float]]:
     """A measurement of the model with `effects` (and `extra_modes`); also the per-channel noise std used.
 
     slider_mode "kinematic": the rig's stepper, p_s imposed. "force": the slider is driven by the force
@@ -94,8 +99,9 @@ def synthesize(effects: Sequence[ActiveEffect] = (), excitation: Excitation | No
     t = inputs["t"]
     cols = {k: v for k, v in inputs.items() if k != "t"}
     cols.update({c: np.zeros_like(t) for c in OUTPUTS})
-    blank = measurement_from_arrays(t, cols, slider_mode="kinematic", load_mass_kg=base.load_mass,
-                                    p_mx=base.p_mx, p_my=base.p_my)
+    blank = measurement_from_arrays(
+        t, cols, slider_mode="kinematic", load_mass_kg=base.load_mass, p_mx=base.p_mx, p_my=base.p_my
+    )
     truth = LabModel.for_measurement(blank, base, tuple(effects))
     x0 = np.zeros(12)
     x0[10] = inputs["p_s"][0]
@@ -103,8 +109,9 @@ def synthesize(effects: Sequence[ActiveEffect] = (), excitation: Excitation | No
     if slider_mode == "force":
         drive = replay(blank, LabModel.for_measurement(blank, base), x0=x0).f_s
         cols["f_s"] = np.nan_to_num(drive)
-        blank = measurement_from_arrays(t, cols, slider_mode="force", load_mass_kg=base.load_mass,
-                                        p_mx=base.p_mx, p_my=base.p_my)
+        blank = measurement_from_arrays(
+            t, cols, slider_mode="force", load_mass_kg=base.load_mass, p_mx=base.p_mx, p_my=base.p_my
+        )
         outputs = (*OUTPUTS, "p_s")
     rep = replay(blank, truth, x0=x0)
     out = {c: np.array(rep.outputs[c], dtype=float) for c in outputs}
@@ -123,8 +130,9 @@ def synthesize(effects: Sequence[ActiveEffect] = (), excitation: Excitation | No
     data = {"tau_p1": inputs["tau_p1"], "tau_p2": inputs["tau_p2"], "p_s": p_s, **out}
     if slider_mode == "force":
         data["f_s"] = cols["f_s"]
-    meas = measurement_from_arrays(t, data, slider_mode=slider_mode, load_mass_kg=base.load_mass,
-                                   p_mx=base.p_mx, p_my=base.p_my)
+    meas = measurement_from_arrays(
+        t, data, slider_mode=slider_mode, load_mass_kg=base.load_mass, p_mx=base.p_mx, p_my=base.p_my
+    )
     return meas, stds
 
 
@@ -139,5 +147,9 @@ def to_csv(meas: Measurement) -> str:
 
 def sidecar(meas: Measurement) -> dict[str, object]:
     """The .meta.json sidecar: slider mode, load, position; nothing about the hidden effects."""
-    return {"slider_mode": meas.slider_mode, "load_mass_kg": meas.load_mass_kg, "p_mx": meas.p_mx or 0.0,
-            "p_my": meas.p_my or 0.0}
+    return {
+        "slider_mode": meas.slider_mode,
+        "load_mass_kg": meas.load_mass_kg,
+        "p_mx": meas.p_mx or 0.0,
+        "p_my": meas.p_my or 0.0,
+    }

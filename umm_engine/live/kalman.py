@@ -70,8 +70,9 @@ class EstimatorSettings:
     policy: str = "least-tilt"  #: the equilibria the gains are designed at (the controller's policy)
 
 
-def kinematic_slider_model(model: Model, x_r: np.ndarray, u_r: np.ndarray, slider: SliderDrive
-                           ) -> tuple[np.ndarray, np.ndarray]:
+def kinematic_slider_model(
+    model: Model, x_r: np.ndarray, u_r: np.ndarray, slider: SliderDrive
+) -> tuple[np.ndarray, np.ndarray]:
     """Continuous (A, B) of eq 13 with the slider as a velocity-mode stepper: inputs [tau_p1, tau_p2, v_cmd].
 
     From the force-driven linearisation: the slider row fixes df_s = (a_s - A_11 dx - B_11,tau dtau) / B_11,f
@@ -202,6 +203,18 @@ class KalmanEstimator:
         self._u[1] = min(max(tau_p2, -lim), lim)
         self._v = min(max(v_cmd, -self.s.slider.v_max), self.s.slider.v_max)
         d = self.s.slider
-        _k.rk4(self.x, self._u, self._q_ext, self.model.K_ext, _k.SLIDER_KINEMATIC, self._v, d.tau_v, d.a_max,
-               self.model.p, self.model.k, self.s.dt, self._n_sub)
+        _k.rk4(
+            self.x,
+            self._u,
+            self._q_ext,
+            self.model.K_ext,
+            _k.SLIDER_KINEMATIC,
+            self._v,
+            d.tau_v,
+            d.a_max,
+            self.model.p,
+            self.model.k,
+            self.s.dt,
+            self._n_sub,
+        )
         return self.x

@@ -113,8 +113,9 @@ class _Job:
 
 
 @numba.njit(cache=True, nogil=True)
-def _law(meas, p_ref, v_ref, ff, b, z, grid, X_r, U_r, R, KX, KZ, KE, UMIN, UMAX, out_raw, out_u, out_xr, out_r,
-         out_kz):
+def _law(
+    meas, p_ref, v_ref, ff, b, z, grid, X_r, U_r, R, KX, KZ, KE, UMIN, UMAX, out_raw, out_u, out_xr, out_r, out_kz
+):
     """u = sat(u_r + Kx (x - x_r) + Kz z + Ke (r - C x) + b), the schedule interpolated at p_ref.
 
     x_r and r follow the reference (x_r[10] = p_ref, x_r[11] = v_ref, r[2] = p_ref); u_r[2] gets ff.
@@ -177,8 +178,14 @@ def _integrate(z, meas, r, raw, u, kz, anti_windup):
 class Supervisor:
     """Runs jobs of moves through a gain-scheduled controller; `step(t, x) -> u` once per Ts."""
 
-    def __init__(self, schedule: GainSchedule, model: Model, p0: float, settings: SupervisorSettings | None = None,
-                 anti_windup: bool = True) -> None:
+    def __init__(
+        self,
+        schedule: GainSchedule,
+        model: Model,
+        p0: float,
+        settings: SupervisorSettings | None = None,
+        anti_windup: bool = True,
+    ) -> None:
         self.model = model
         self.settings = settings or SupervisorSettings()
         self.anti_windup = anti_windup
@@ -230,12 +237,13 @@ class Supervisor:
         if job is not None:
             rep = job.reports[job.index]
             rep.status, rep.reason = "cancelled", reason
-            for r in job.reports[job.index + 1:]:
+            for r in job.reports[job.index + 1 :]:
                 r.status, r.reason = "cancelled", reason
             self.events.append(Event("job_cancelled", job.job_id, t, job.index, reason))
             self.job, self.last_job = None, job
-        self._traj = plan_stop(t, self.p_ref, self.v_ref, self.a_ref, self.settings.max_accel, -self.travel,
-                               self.travel)
+        self._traj = plan_stop(
+            t, self.p_ref, self.v_ref, self.a_ref, self.settings.max_accel, -self.travel, self.travel
+        )
 
     def hold(self, t: float) -> None:
         """Safe stop: cancel the job, bring the reference to rest within the acceleration limit and hold it
@@ -290,8 +298,28 @@ class Supervisor:
         if self._pending is not None:
             self._switch(meas, ff)
         s = self.schedule
-        _law(meas, self.p_ref, self.v_ref, ff, self.b, self.z, s.p, s.x_r, s.u_r, s.r, s.Kx, s.Kz, s.Ke, s.u_min,
-             s.u_max, self.raw, self.u, self.x_r, self.r, self._kz)
+        _law(
+            meas,
+            self.p_ref,
+            self.v_ref,
+            ff,
+            self.b,
+            self.z,
+            s.p,
+            s.x_r,
+            s.u_r,
+            s.r,
+            s.Kx,
+            s.Kz,
+            s.Ke,
+            s.u_min,
+            s.u_max,
+            self.raw,
+            self.u,
+            self.x_r,
+            self.r,
+            self._kz,
+        )
         _integrate(self.z, meas, self.r, self.raw, self.u, self._kz, self.anti_windup)
         self.b *= self._fade
         if self.job is not None and self.job.traj is not None:
@@ -303,16 +331,76 @@ class Supervisor:
         old, new = self.schedule, self._pending
         self._pending = None
         u_old, raw, xr, r, kz_old = np.zeros(3), np.zeros(3), np.zeros(12), np.zeros(3), np.zeros((3, 3))
-        _law(meas, self.p_ref, self.v_ref, ff, self.b, self.z, old.p, old.x_r, old.u_r, old.r, old.Kx, old.Kz,
-             old.Ke, old.u_min, old.u_max, raw, u_old, xr, r, kz_old)
+        _law(
+            meas,
+            self.p_ref,
+            self.v_ref,
+            ff,
+            self.b,
+            self.z,
+            old.p,
+            old.x_r,
+            old.u_r,
+            old.r,
+            old.Kx,
+            old.Kz,
+            old.Ke,
+            old.u_min,
+            old.u_max,
+            raw,
+            u_old,
+            xr,
+            r,
+            kz_old,
+        )
         integral = kz_old @ self.z
         u_new, kz_new = np.zeros(3), np.zeros((3, 3))
         zero = np.zeros(3)
-        _law(meas, self.p_ref, self.v_ref, ff, zero, zero, new.p, new.x_r, new.u_r, new.r, new.Kx, new.Kz,
-             new.Ke, new.u_min, new.u_max, raw, u_new, xr, r, kz_new)
+        _law(
+            meas,
+            self.p_ref,
+            self.v_ref,
+            ff,
+            zero,
+            zero,
+            new.p,
+            new.x_r,
+            new.u_r,
+            new.r,
+            new.Kx,
+            new.Kz,
+            new.Ke,
+            new.u_min,
+            new.u_max,
+            raw,
+            u_new,
+            xr,
+            r,
+            kz_new,
+        )
         z_new = np.linalg.lstsq(kz_new, integral, rcond=1e-9)[0] if np.any(kz_new) else np.zeros(3)
-        _law(meas, self.p_ref, self.v_ref, ff, zero, z_new, new.p, new.x_r, new.u_r, new.r, new.Kx, new.Kz,
-             new.Ke, new.u_min, new.u_max, raw, u_new, xr, r, kz_new)
+        _law(
+            meas,
+            self.p_ref,
+            self.v_ref,
+            ff,
+            zero,
+            z_new,
+            new.p,
+            new.x_r,
+            new.u_r,
+            new.r,
+            new.Kx,
+            new.Kz,
+            new.Ke,
+            new.u_min,
+            new.u_max,
+            raw,
+            u_new,
+            xr,
+            r,
+            kz_new,
+        )
         self.z[:] = z_new
         self.b[:] = u_old - raw
         self.schedule = new
@@ -321,8 +409,7 @@ class Supervisor:
     def _begin_move(self, t: float) -> None:
         job = self.job
         m = job.moves[job.index]
-        self._traj = plan_move(t, self.p_ref, m.target_ps, m.max_speed, self.settings.max_accel, self.v_ref,
-                               self.a_ref)
+        self._traj = plan_move(t, self.p_ref, m.target_ps, m.max_speed, self.settings.max_accel, self.v_ref, self.a_ref)
         job.traj = self._traj
         job.settle_count = 0
         job.sign = 1.0 if m.target_ps >= self.p_ref else -1.0
@@ -359,10 +446,12 @@ class Supervisor:
                 self.events.append(Event("move_arrived", job.job_id, t, job.index))
             elif t > traj_end + cfg.settle_timeout_s:
                 rep.status = "failed"
-                rep.reason = (f"not settled within {cfg.settle_tol * 1e3:.1f} mm of {m.target_ps} m "
-                              f"{cfg.settle_timeout_s:.0f} s after the reference arrived (p_s = {x[10]:.4f} m)")
+                rep.reason = (
+                    f"not settled within {cfg.settle_tol * 1e3:.1f} mm of {m.target_ps} m "
+                    f"{cfg.settle_timeout_s:.0f} s after the reference arrived (p_s = {x[10]:.4f} m)"
+                )
                 rep.final_error_mm = abs(err) * 1e3
-                for r in job.reports[job.index + 1:]:
+                for r in job.reports[job.index + 1 :]:
                     r.status, r.reason = "cancelled", "an earlier move failed"
                 self.events.append(Event("job_failed", job.job_id, t, job.index, rep.reason))
                 self.job, self.last_job = None, job
@@ -383,4 +472,3 @@ class Supervisor:
 def reports_of(sup: Supervisor) -> list[dict[str, object]] | None:
     """The running job's per-move reports (copies), or None when idle."""
     return None if sup.job is None else [r.as_dict() for r in sup.job.reports]
-

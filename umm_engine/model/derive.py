@@ -21,12 +21,33 @@ from sympy.printing.pycode import PythonCodePrinter
 
 Q_NAMES = ("p_mz", "alpha_m", "beta_m", "theta_p1", "theta_p2", "p_s")
 PARAM_NAMES = (
-    "m_m", "I_m_x", "I_m_y", "I_m_z",
-    "m_p_1", "m_p_2", "I_p_1", "I_p_2",
-    "r_p01_x", "r_p01_y", "r_p01_z", "r_p02_x", "r_p02_y", "r_p02_z",
-    "r_pc0_x", "r_pc0_y", "r_pc0_z",
-    "m_s", "I_s_x", "I_s_y", "I_s_z", "r_s0_x", "r_s0_y", "r_s0_z",
-    "g", "p_mx", "p_my",
+    "m_m",
+    "I_m_x",
+    "I_m_y",
+    "I_m_z",
+    "m_p_1",
+    "m_p_2",
+    "I_p_1",
+    "I_p_2",
+    "r_p01_x",
+    "r_p01_y",
+    "r_p01_z",
+    "r_p02_x",
+    "r_p02_y",
+    "r_p02_z",
+    "r_pc0_x",
+    "r_pc0_y",
+    "r_pc0_z",
+    "m_s",
+    "I_s_x",
+    "I_s_y",
+    "I_s_z",
+    "r_s0_x",
+    "r_s0_y",
+    "r_s0_z",
+    "g",
+    "p_mx",
+    "p_my",
 )
 
 
@@ -87,10 +108,20 @@ def derive() -> dict[str, object]:
     C = Mdq.jacobian(q) * dq - half * (dq.T * M * dq).jacobian(q).T
     G = sp.Matrix([pe]).jacobian(q).T
     return {
-        "q": q, "dq": dq, "a": a, "P": P,
-        "kinetic": ke, "potential": pe, "M": M, "C": C, "G": G, "p_e": p_e,
+        "q": q,
+        "dq": dq,
+        "a": a,
+        "P": P,
+        "kinetic": ke,
+        "potential": pe,
+        "M": M,
+        "C": C,
+        "G": G,
+        "p_e": p_e,
         "dMa_dq": (M * a).jacobian(q),
-        "dC_dq": C.jacobian(q), "dC_ddq": C.jacobian(dq), "dG_dq": G.jacobian(q),
+        "dC_dq": C.jacobian(q),
+        "dC_ddq": C.jacobian(dq),
+        "dG_dq": G.jacobian(q),
     }
 
 
@@ -220,22 +251,27 @@ def _emit_dynamics() -> str:
     pairs = [(i, j) for i in range(6) for j in range(i, 6)]
     out = []
     for state in (False, True):
+
         def show(expr: sp.Expr, state: bool = state) -> str:
             return printer.doprint(expr.xreplace(to_state) if state else expr)
 
         if state:
-            lines = ["def dynamics_state(x, p, M):",
-                     '    """`dynamics` at the state x (eq 12 order): writes M(q), returns h = C + G as a 6-tuple."""']
+            lines = [
+                "def dynamics_state(x, p, M):",
+                '    """`dynamics` at the state x (eq 12 order): writes M(q), returns h = C + G as a 6-tuple."""',
+            ]
         else:
-            lines = ["def dynamics(q, dq, p, M, h):",
-                     '    """M(q) and h = C(q, dq) + G(q) of eq 10 together (projected Newton-Euler form, shared',
-                     '    subexpressions); equal to mass_matrix, coriolis + gravity up to rounding."""']
+            lines = [
+                "def dynamics(q, dq, p, M, h):",
+                '    """M(q) and h = C(q, dq) + G(q) of eq 10 together (projected Newton-Euler form, shared',
+                '    subexpressions); equal to mass_matrix, coriolis + gravity up to rounding."""',
+            ]
         lines += [f"    {sym} = {show(expr)}" for sym, expr in replacements]
         for (i, j), expr in zip(pairs, reduced[: len(pairs)], strict=True):
             lines.append(f"    M[{i}, {j}] = {show(expr)}")
             if i != j:
                 lines.append(f"    M[{j}, {i}] = M[{i}, {j}]")
-        for i, expr in enumerate(reduced[len(pairs):]):
+        for i, expr in enumerate(reduced[len(pairs) :]):
             lines.append(f"    h{i} = {show(expr)}" if state else f"    h[{i}] = {show(expr)}")
         if state:
             lines.append("    return h0, h1, h2, h3, h4, h5")
@@ -243,8 +279,14 @@ def _emit_dynamics() -> str:
     return "\n\n".join(out)
 
 
-def _emit(name: str, args: tuple[str, ...], exprs: list[sp.Expr], out_shape: tuple[int, ...] | None,
-          doc: str, d: dict[str, object]) -> str:
+def _emit(
+    name: str,
+    args: tuple[str, ...],
+    exprs: list[sp.Expr],
+    out_shape: tuple[int, ...] | None,
+    doc: str,
+    d: dict[str, object],
+) -> str:
     subs = _substitutions(d, args)
     exprs = [sp.sympify(e).xreplace(subs) for e in exprs]
     replacements, reduced = sp.cse(exprs, symbols=sp.numbered_symbols("t"), optimizations="basic")

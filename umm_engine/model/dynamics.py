@@ -10,8 +10,20 @@ from umm_engine.model import kernels as _k
 from umm_engine.model.effects.base import Effect
 from umm_engine.model.params import Params
 
-STATE_NAMES = ("p_mz", "dp_mz", "alpha_m", "dalpha_m", "beta_m", "dbeta_m",
-               "theta_p1", "dtheta_p1", "theta_p2", "dtheta_p2", "p_s", "dp_s")
+STATE_NAMES = (
+    "p_mz",
+    "dp_mz",
+    "alpha_m",
+    "dalpha_m",
+    "beta_m",
+    "dbeta_m",
+    "theta_p1",
+    "dtheta_p1",
+    "theta_p2",
+    "dtheta_p2",
+    "p_s",
+    "dp_s",
+)
 INPUT_NAMES = ("tau_p1", "tau_p2", "f_s")
 OUTPUT_NAMES = ("theta_p1", "theta_p2", "p_s")
 Q_NAMES = STATE_NAMES[0::2]
@@ -23,8 +35,19 @@ C_OUT.setflags(write=False)
 
 def linear_coefficients(params: Params) -> np.ndarray:
     """[K_z, K_a, K_b, K_za, B_z, B_a, B_b, B_p, B_s + mu_fs m_s g] for the kernels."""
-    return np.array([params.K_z, params.K_a, params.K_b, params.K_za, params.B_z, params.B_a,
-                     params.B_b, params.B_p, params.slider_drag])
+    return np.array(
+        [
+            params.K_z,
+            params.K_a,
+            params.K_b,
+            params.K_za,
+            params.B_z,
+            params.B_a,
+            params.B_b,
+            params.B_p,
+            params.slider_drag,
+        ]
+    )
 
 
 def split(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -111,12 +134,25 @@ class Model:
         if q_ext is not None:
             ext = ext + q_ext
         dx = np.empty(12)
-        _k.derivative(x, u, ext, self._K_ext, _k.SLIDER_FORCE, 0.0, self._p, self._k,
-                      np.empty((6, 6)), np.empty((5, 6)), np.empty(6), dx)
+        _k.derivative(
+            x,
+            u,
+            ext,
+            self._K_ext,
+            _k.SLIDER_FORCE,
+            0.0,
+            self._p,
+            self._k,
+            np.empty((6, 6)),
+            np.empty((5, 6)),
+            np.empty(6),
+            dx,
+        )
         return dx
 
-    def rhs_kinematic(self, t: float, x: np.ndarray, u: np.ndarray, slider_acc: float,
-                      q_ext: np.ndarray | None = None) -> tuple[np.ndarray, float]:
+    def rhs_kinematic(
+        self, t: float, x: np.ndarray, u: np.ndarray, slider_acc: float, q_ext: np.ndarray | None = None
+    ) -> tuple[np.ndarray, float]:
         """dx/dt with the slider's acceleration imposed (stepper, measured position); also the slider force."""
         x = np.ascontiguousarray(x, dtype=float)
         u = self.acting_input(t, u)
@@ -124,8 +160,20 @@ class Model:
         if q_ext is not None:
             ext = ext + q_ext
         dx = np.empty(12)
-        f = _k.derivative(x, u, ext, self._K_ext, _k.SLIDER_KINEMATIC, float(slider_acc), self._p, self._k,
-                          np.empty((6, 6)), np.empty((5, 6)), np.empty(6), dx)
+        f = _k.derivative(
+            x,
+            u,
+            ext,
+            self._K_ext,
+            _k.SLIDER_KINEMATIC,
+            float(slider_acc),
+            self._p,
+            self._k,
+            np.empty((6, 6)),
+            np.empty((5, 6)),
+            np.empty(6),
+            dx,
+        )
         return dx, f
 
     def mass_matrix(self, q: np.ndarray) -> np.ndarray:
@@ -168,6 +216,14 @@ class Model:
         """
         A = np.empty((12, 12))
         B = np.empty((12, 3))
-        _k.jacobians(np.ascontiguousarray(x, dtype=float), np.asarray(u, dtype=float), np.zeros(6),
-                     self._K_ext, self._p, self._k, A, B)
+        _k.jacobians(
+            np.ascontiguousarray(x, dtype=float),
+            np.asarray(u, dtype=float),
+            np.zeros(6),
+            self._K_ext,
+            self._p,
+            self._k,
+            A,
+            B,
+        )
         return A, B

@@ -71,12 +71,19 @@ class Equilibrium:
 
     def as_dict(self) -> dict[str, object]:
         return {
-            "p_sr": self.p_sr, "policy": self.policy.value, "policy_note": POLICY_DOC[self.policy],
+            "p_sr": self.p_sr,
+            "policy": self.policy.value,
+            "policy_note": POLICY_DOC[self.policy],
             "dimensionally_consistent": self.dimensionally_consistent,
-            "x_r": self.x_r.tolist(), "u_r": self.u_r.tolist(),
-            "alpha_r": self.alpha_r, "alpha_r_deg": math.degrees(self.alpha_r),
-            "theta_r": self.theta_r, "theta_r_deg": math.degrees(self.theta_r),
-            "beta_r": float(self.x_r[4]), "p_mz_r": float(self.x_r[0]), "residual": self.residual,
+            "x_r": self.x_r.tolist(),
+            "u_r": self.u_r.tolist(),
+            "alpha_r": self.alpha_r,
+            "alpha_r_deg": math.degrees(self.alpha_r),
+            "theta_r": self.theta_r,
+            "theta_r_deg": math.degrees(self.theta_r),
+            "beta_r": float(self.x_r[4]),
+            "p_mz_r": float(self.x_r[0]),
+            "residual": self.residual,
         }
 
 
@@ -99,8 +106,13 @@ def _static_rows(model: Model, q: np.ndarray) -> np.ndarray:
     return model.static_force(q)
 
 
-def solve(model: Model, p_sr: float, policy: Policy | str = Policy.LEAST_TILT,
-          theta_max: float = math.radians(60.0), tol: float = 1e-12) -> Equilibrium:
+def solve(
+    model: Model,
+    p_sr: float,
+    policy: Policy | str = Policy.LEAST_TILT,
+    theta_max: float = math.radians(60.0),
+    tol: float = 1e-12,
+) -> Equilibrium:
     """Exact equilibrium for slider reference p_sr (m) under a pendulum-angle policy."""
     try:
         policy = Policy(policy)

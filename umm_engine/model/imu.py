@@ -71,11 +71,11 @@ class SensorModel:
 
 
 #: ADXL335 (+-3 g, 300 ug/sqrt(Hz) on x/y, 350 on z), 50 Hz bandwidth, through a 12-bit ADC: 1.7 mg steps.
-ADXL335 = SensorModel(noise_std=(0.02, 0.02, 0.024), bias=(0.03, -0.05, 0.04), resolution=0.0167,
-                      full_scale=3.6 * G)
+ADXL335 = SensorModel(noise_std=(0.02, 0.02, 0.024), bias=(0.03, -0.05, 0.04), resolution=0.0167, full_scale=3.6 * G)
 #: ENC-03R (+-300 deg/s, 0.67 mV/(deg/s)) through the same ADC: ~0.03 deg/s steps, 0.05 deg/s rms noise.
-ENC03R = SensorModel(noise_std=(8.7e-4, 8.7e-4, 8.7e-4), bias=(2e-3, -1.5e-3, 1e-3), resolution=5e-4,
-                     full_scale=math.radians(300.0))
+ENC03R = SensorModel(
+    noise_std=(8.7e-4, 8.7e-4, 8.7e-4), bias=(2e-3, -1.5e-3, 1e-3), resolution=5e-4, full_scale=math.radians(300.0)
+)
 
 
 @dataclass(frozen=True)
@@ -91,8 +91,7 @@ class ImuModel:
         """Ideal (specific force m/s^2, body rates rad/s)."""
         return specific_force(x, ddq, np.asarray(self.r), self.g), body_rates(x)
 
-    def measure(self, x: np.ndarray, ddq: np.ndarray, rng: np.random.Generator | None) -> tuple[np.ndarray,
-                                                                                                 np.ndarray]:
+    def measure(self, x: np.ndarray, ddq: np.ndarray, rng: np.random.Generator | None) -> tuple[np.ndarray, np.ndarray]:
         """(accelerometer, gyro) as read: bias, noise, quantisation, full scale."""
         f, w = self.true(x, ddq)
         return self.accel.corrupt(f, rng), self.gyro.corrupt(w, rng)
@@ -100,8 +99,9 @@ class ImuModel:
     def ideal(self) -> ImuModel:
         """The same mounting without bias, noise or quantisation (for tests and design)."""
         z = (0.0, 0.0, 0.0)
-        return ImuModel(self.r, SensorModel(z, z, 0.0, self.accel.full_scale),
-                        SensorModel(z, z, 0.0, self.gyro.full_scale), self.g)
+        return ImuModel(
+            self.r, SensorModel(z, z, 0.0, self.accel.full_scale), SensorModel(z, z, 0.0, self.gyro.full_scale), self.g
+        )
 
 
 @dataclass(frozen=True)
@@ -114,5 +114,8 @@ class EncoderModel:
     def measure(self, theta_p1: float, theta_p2: float, p_s: float) -> tuple[float, float, float]:
         q = self.pendulum_step
         s = self.slider_step
-        return (round(theta_p1 / q) * q if q else theta_p1, round(theta_p2 / q) * q if q else theta_p2,
-                round(p_s / s) * s if s else p_s)
+        return (
+            round(theta_p1 / q) * q if q else theta_p1,
+            round(theta_p2 / q) * q if q else theta_p2,
+            round(p_s / s) * s if s else p_s,
+        )

@@ -58,12 +58,14 @@ SLIDER_KINEMATIC = 1  # slider acceleration imposed (stepper / measured position
 @_jit_inline
 def _linear_force_terms(q0, q1, q2, dq0, dq1, dq2, dq3, dq4, dq5, k):
     """F_K + F_B + F_fri of eq 10 as a 6-tuple, from the entries of q and dq (see `linear_forces`)."""
-    return (k[0] * q0 + k[4] * dq0,
-            k[1] * q1 + k[3] * q0 + k[5] * dq1 + k[7] * (dq3 + dq4),
-            k[2] * q2 + k[6] * dq2,
-            k[7] * dq3,
-            k[7] * dq4,
-            k[8] * dq5)
+    return (
+        k[0] * q0 + k[4] * dq0,
+        k[1] * q1 + k[3] * q0 + k[5] * dq1 + k[7] * (dq3 + dq4),
+        k[2] * q2 + k[6] * dq2,
+        k[7] * dq3,
+        k[7] * dq4,
+        k[8] * dq5,
+    )
 
 
 @_jit

@@ -34,8 +34,7 @@ class LinearModel:
         if not dt > 0:
             raise ValueError(f"dt = {dt!r}: must be > 0")
         d = control.sample_system(self.ss(), dt, method="zoh")
-        return LinearModel(np.asarray(d.A), np.asarray(d.B), np.asarray(d.C), self.x_r, self.u_r, dt,
-                           self.state_names)
+        return LinearModel(np.asarray(d.A), np.asarray(d.B), np.asarray(d.C), self.x_r, self.u_r, dt, self.state_names)
 
     def reduced(self, states: slice | list[int], inputs: slice | list[int]) -> LinearModel:
         """The sub-model on some states and inputs (e.g. the 10 platform/pendulum states of eq 25b)."""
@@ -66,8 +65,12 @@ class Mode:
     states: tuple[str, ...]  #: the coordinates that move most, largest first
 
     def as_dict(self) -> dict[str, object]:
-        return {"eigenvalue": [self.eigenvalue.real, self.eigenvalue.imag], "frequency_hz": self.frequency_hz,
-                "damping_ratio": self.damping_ratio, "states": list(self.states)}
+        return {
+            "eigenvalue": [self.eigenvalue.real, self.eigenvalue.imag],
+            "frequency_hz": self.frequency_hz,
+            "damping_ratio": self.damping_ratio,
+            "states": list(self.states),
+        }
 
 
 def modes(lin: LinearModel, model: Model | None = None, top: int = 2) -> list[Mode]:

@@ -62,8 +62,21 @@ class Params:
             for v in value if isinstance(value, tuple) else (value,):
                 if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
                     raise ParameterError(f"parameter {f.name!r} = {value!r}: must be a finite number")
-        positive = ("l_fl", "l_fh", "l_bl", "l_bw", "l_bh", "m_m", "m_p", "I_m", "I_p", "I_s",
-                    "slider_mass", "travel", "g")
+        positive = (
+            "l_fl",
+            "l_fh",
+            "l_bl",
+            "l_bw",
+            "l_bh",
+            "m_m",
+            "m_p",
+            "I_m",
+            "I_p",
+            "I_s",
+            "slider_mass",
+            "travel",
+            "g",
+        )
         for name in positive:
             value = getattr(self, name)
             if any(v <= 0 for v in (value if isinstance(value, tuple) else (value,))):

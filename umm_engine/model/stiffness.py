@@ -94,8 +94,14 @@ class CableStiffness:
     def as_dict(self) -> dict[str, object]:
         """JSON-serialisable view (plain floats and lists)."""
         return {
-            "p_mx": self.p_mx, "p_my": self.p_my, "K_z": self.K_z, "K_a": self.K_a, "K_b": self.K_b,
-            "K_za": self.K_za, "matrix": self.matrix.tolist(), "coupling": self.coupling.tolist(),
+            "p_mx": self.p_mx,
+            "p_my": self.p_my,
+            "K_z": self.K_z,
+            "K_a": self.K_a,
+            "K_b": self.K_b,
+            "K_za": self.K_za,
+            "matrix": self.matrix.tolist(),
+            "coupling": self.coupling.tolist(),
             "lengths": dict(zip(CABLE_SETS, self.lengths, strict=True)),
             "cables_per_set": CABLES_PER_SET,
         }
@@ -149,7 +155,8 @@ def _check_position(params: Params, p_mx: float, p_my: float) -> None:
         if not abs(value) < limit:
             raise ParameterError(
                 f"{name} = {value!r} m: the platform ({bname} = {body} m) would leave the frame "
-                f"({fname} = {frame} m); allowed |{name}| < {limit:.4f} m")
+                f"({fname} = {frame} m); allowed |{name}| < {limit:.4f} m"
+            )
 
 
 def _geometry(params: Params, p_mx: float, p_my: float) -> tuple[np.ndarray, tuple[float, ...]]:
@@ -183,9 +190,18 @@ def stiffness_at(params: Params, p_mx: float, p_my: float) -> CableStiffness:
     K[np.diag_indices(3)] = np.array(table) * np.diag(geo) / np.diag(geo0)  # exact ratio form
     K.setflags(write=False)
     geo.setflags(write=False)
-    return CableStiffness(p_mx=float(p_mx), p_my=float(p_my), K_z=float(K[0, 0]), K_a=float(K[1, 1]),
-                          K_b=float(K[2, 2]), K_za=float(params.K_za), matrix=K, lengths=lengths,
-                          geometric=geo, table=tuple(float(v) for v in table))
+    return CableStiffness(
+        p_mx=float(p_mx),
+        p_my=float(p_my),
+        K_z=float(K[0, 0]),
+        K_a=float(K[1, 1]),
+        K_b=float(K[2, 2]),
+        K_za=float(params.K_za),
+        matrix=K,
+        lengths=lengths,
+        geometric=geo,
+        table=tuple(float(v) for v in table),
+    )
 
 
 def params_at(params: Params, p_mx: float, p_my: float) -> Params:
@@ -224,21 +240,31 @@ def performance_indices(K: np.ndarray) -> tuple[float, float]:
 def stiffness_table(params: Params, positions: tuple[tuple[float, float], ...] = PAPER_POSITIONS) -> str:
     """Markdown tables of the stiffness, couplings and indices at `positions` (docs/STIFFNESS.md)."""
     rows = [stiffness_at(params, px, py) for px, py in positions]
-    out = ["| (p_mx, p_my) m | K_z N/m | K_a N m/rad | K_b N m/rad | K_za N | K_z-alpha N/rad "
-           "| K_z-beta N/rad | K_alpha-beta N m/rad |",
-           "|---|---|---|---|---|---|---|---|"]
+    out = [
+        "| (p_mx, p_my) m | K_z N/m | K_a N m/rad | K_b N m/rad | K_za N | K_z-alpha N/rad "
+        "| K_z-beta N/rad | K_alpha-beta N m/rad |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
     for s in rows:
         m = s.matrix
-        out.append(f"| ({s.p_mx:+.2f}, {s.p_my:+.2f}) | {s.K_z:.3f} | {s.K_a:.4f} | {s.K_b:.3f} | {s.K_za:.1f} "
-                   f"| {m[0, 1]:+.3f} | {m[0, 2]:+.3f} | {m[1, 2]:+.4f} |")
-    out += ["", "| (p_mx, p_my) m | cable lengths m (" + ", ".join(CABLE_SETS) + ") | K_jj/K_jj,table (j = z, a, b) "
-            "| J(K_mest) | kappa(K_mest) | J(K_md) | kappa(K_md) |", "|---|---|---|---|---|---|---|"]
+        out.append(
+            f"| ({s.p_mx:+.2f}, {s.p_my:+.2f}) | {s.K_z:.3f} | {s.K_a:.4f} | {s.K_b:.3f} | {s.K_za:.1f} "
+            f"| {m[0, 1]:+.3f} | {m[0, 2]:+.3f} | {m[1, 2]:+.4f} |"
+        )
+    out += [
+        "",
+        "| (p_mx, p_my) m | cable lengths m (" + ", ".join(CABLE_SETS) + ") | K_jj/K_jj,table (j = z, a, b) "
+        "| J(K_mest) | kappa(K_mest) | J(K_md) | kappa(K_md) |",
+        "|---|---|---|---|---|---|---|",
+    ]
     for s in rows:
         J, kap = performance_indices(s.K_mest)
         Jd, kapd = performance_indices(s.K_md)
         lengths = ", ".join(f"{v:.4f}" for v in s.lengths)
-        out.append(f"| ({s.p_mx:+.2f}, {s.p_my:+.2f}) | {lengths} | {_ratio(s)} "
-                   f"| {J:.6g} | {kap:.6g} | {Jd:.4g} | {kapd:.4g} |")
+        out.append(
+            f"| ({s.p_mx:+.2f}, {s.p_my:+.2f}) | {lengths} | {_ratio(s)} "
+            f"| {J:.6g} | {kap:.6g} | {Jd:.4g} | {kapd:.4g} |"
+        )
     return "\n".join(out)
 
 

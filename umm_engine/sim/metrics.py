@@ -162,8 +162,9 @@ def _ee_offset(run: Run, params: Params | None) -> tuple[np.ndarray, str]:
     return o, "initial-sample"
 
 
-def _vibration(t: np.ndarray, s: np.ndarray, t0: float, band: float, hold: float,
-               atol: float) -> dict[str, float | None]:
+def _vibration(
+    t: np.ndarray, s: np.ndarray, t0: float, band: float, hold: float, atol: float
+) -> dict[str, float | None]:
     final = float(s[-1])
     d = s - final
     peak = float(np.max(np.abs(d)))
@@ -173,8 +174,9 @@ def _vibration(t: np.ndarray, s: np.ndarray, t0: float, band: float, hold: float
     return {"settling_time": _f(ts), "peak": peak, "rms": rms, "final": final}
 
 
-def _move_metrics(run: Run, seg: Segment, band: float, hold: float, atol: float,
-                  offset: np.ndarray) -> dict[str, object]:
+def _move_metrics(
+    run: Run, seg: Segment, band: float, hold: float, atol: float, offset: np.ndarray
+) -> dict[str, object]:
     sl = slice(seg.start, seg.stop)
     t = np.asarray(run.t[sl], dtype=float)
     x = np.asarray(run.x[sl], dtype=float)
@@ -201,13 +203,19 @@ def _move_metrics(run: Run, seg: Segment, band: float, hold: float, atol: float,
         after = t >= seg.t0 + ts_slider - _EPS_T
         max_error = float(np.max(e_target[after])) if np.any(after) else None
     return {
-        "index": seg.index, "t_start": seg.t0, "t_end": float(t[-1]), "target": seg.target, "size": size,
+        "index": seg.index,
+        "t_start": seg.t0,
+        "t_end": float(t[-1]),
+        "target": seg.target,
+        "size": size,
         "slider": {"settling_time": _f(ts_slider), "overshoot": _f(overshoot), "final_error": float(err[-1])},
         "vibration": vib,
         "settling_time": {"p_s": _f(ts_slider), **{n: v["settling_time"] for n, v in vib.items()}},
         "end_effector": {
-            "final_error": float(e_target[-1]), "final_error_xyz": (p_e[-1] - target[-1]).tolist(),
-            "max_error": _f(max_error), "max_platform_error": float(np.max(e_platform)),
+            "final_error": float(e_target[-1]),
+            "final_error_xyz": (p_e[-1] - target[-1]).tolist(),
+            "max_error": _f(max_error),
+            "max_platform_error": float(np.max(e_platform)),
         },
     }
 
@@ -215,13 +223,30 @@ def _move_metrics(run: Run, seg: Segment, band: float, hold: float, atol: float,
 def _truncate(run: Run, until: float) -> Run:
     """The run's samples with t <= until and the moves that start by then."""
     n = int(np.count_nonzero(np.asarray(run.t) <= until + _EPS_T))
-    return Run(t=run.t[:n], x=run.x[:n], u=run.u[:n], ref=run.ref[:n], p_e=run.p_e[:n], u_cmd=run.u_cmd[:n],
-               tau_d=run.tau_d[:n], v_cmd=run.v_cmd[:n], u_min=run.u_min, u_max=run.u_max,
-               moves=[m for m in run.moves if m[0] <= until + _EPS_T], meta=run.meta)
+    return Run(
+        t=run.t[:n],
+        x=run.x[:n],
+        u=run.u[:n],
+        ref=run.ref[:n],
+        p_e=run.p_e[:n],
+        u_cmd=run.u_cmd[:n],
+        tau_d=run.tau_d[:n],
+        v_cmd=run.v_cmd[:n],
+        u_min=run.u_min,
+        u_max=run.u_max,
+        moves=[m for m in run.moves if m[0] <= until + _EPS_T],
+        meta=run.meta,
+    )
 
 
-def compute_metrics(run: Run, band: float = 0.02, params: Params | None = None,
-                    hold: float = 0.1, until: float | None = None, atol: float = 1e-9) -> dict[str, object]:
+def compute_metrics(
+    run: Run,
+    band: float = 0.02,
+    params: Params | None = None,
+    hold: float = 0.1,
+    until: float | None = None,
+    atol: float = 1e-9,
+) -> dict[str, object]:
     """Metrics of `run` (definitions and units in the module docstring).
 
     band: settling band as a fraction (0.02 = 2 %) of the move size (slider) or of the segment's peak
@@ -268,14 +293,19 @@ def compute_metrics(run: Run, band: float = 0.02, params: Params | None = None,
     rigid = offset[None, :] + np.column_stack([np.zeros_like(t), np.zeros_like(t), x[:, 10]])
     moves = [_move_metrics(run, seg, band, hold, atol, offset) for seg in segments(run)]
     return {
-        "band": float(band), "hold": float(hold), "until": _f(until), "atol": float(atol),
-        "duration": total, "samples": len(t),
+        "band": float(band),
+        "hold": float(hold),
+        "until": _f(until),
+        "atol": float(atol),
+        "duration": total,
+        "samples": len(t),
         "moves": moves,
         "iae": iae,
         "effort": effort,
         "saturation_time": saturation,
         "end_effector": {
-            "target_source": source, "offset": offset.tolist(),
+            "target_source": source,
+            "offset": offset.tolist(),
             "final_error": float(np.linalg.norm(p_e[-1] - target_end)),
             "final_error_xyz": (p_e[-1] - target_end).tolist(),
             "max_platform_error": float(np.max(np.linalg.norm(p_e - rigid, axis=1))),
@@ -300,24 +330,34 @@ def metrics_summary(metrics: dict[str, object]) -> str:
         else:
             head += " (hold)"
         lines.append(head)
-        lines.append("  vibration settles: " + ", ".join(
-            f"{n} {_fmt_time(vib[n]['settling_time'])}" for n in ("p_mz", "alpha_m", "beta_m")))
-        lines.append(f"  peak / RMS: p_mz {1e3 * vib['p_mz']['peak']:.3f} / {1e3 * vib['p_mz']['rms']:.3f} mm, "
-                     f"alpha_m {1e3 * vib['alpha_m']['peak']:.3f} / {1e3 * vib['alpha_m']['rms']:.3f} mrad, "
-                     f"beta_m {1e3 * vib['beta_m']['peak']:.3f} / {1e3 * vib['beta_m']['rms']:.3f} mrad")
+        lines.append(
+            "  vibration settles: "
+            + ", ".join(f"{n} {_fmt_time(vib[n]['settling_time'])}" for n in ("p_mz", "alpha_m", "beta_m"))
+        )
+        lines.append(
+            f"  peak / RMS: p_mz {1e3 * vib['p_mz']['peak']:.3f} / {1e3 * vib['p_mz']['rms']:.3f} mm, "
+            f"alpha_m {1e3 * vib['alpha_m']['peak']:.3f} / {1e3 * vib['alpha_m']['rms']:.3f} mrad, "
+            f"beta_m {1e3 * vib['beta_m']['peak']:.3f} / {1e3 * vib['beta_m']['rms']:.3f} mrad"
+        )
         mx = "n/a" if ee["max_error"] is None else f"{1e3 * ee['max_error']:.3f} mm"
-        lines.append(f"  end effector: final error {1e3 * ee['final_error']:.3f} mm, max after arrival {mx}, "
-                     f"max from the platform {1e3 * ee['max_platform_error']:.3f} mm")
+        lines.append(
+            f"  end effector: final error {1e3 * ee['final_error']:.3f} mm, max after arrival {mx}, "
+            f"max from the platform {1e3 * ee['max_platform_error']:.3f} mm"
+        )
     iae = m["iae"]
-    lines.append(f"IAE: p_s {iae['p_s']:.4g} m s, theta_p1 {iae['theta_p1']:.4g} rad s, "
-                 f"theta_p2 {iae['theta_p2']:.4g} rad s")
+    lines.append(
+        f"IAE: p_s {iae['p_s']:.4g} m s, theta_p1 {iae['theta_p1']:.4g} rad s, theta_p2 {iae['theta_p2']:.4g} rad s"
+    )
     eff = m["effort"]
-    lines.append("effort RMS: " + ", ".join(
-        f"{n} {eff[n]['rms']:.4g} {'N' if n == 'f_s' else 'N m'}" for n in INPUT_NAMES))
+    lines.append(
+        "effort RMS: " + ", ".join(f"{n} {eff[n]['rms']:.4g} {'N' if n == 'f_s' else 'N m'}" for n in INPUT_NAMES)
+    )
     sat = m["saturation_time"]
     lines.append("time in saturation: " + ", ".join(f"{n} {sat[n]:.2f} s" for n in INPUT_NAMES))
     ee = m["end_effector"]
-    lines.append(f"end effector at the end: error {1e3 * ee['final_error']:.3f} mm "
-                 f"(x, y, z = {', '.join(f'{1e3 * v:+.3f}' for v in ee['final_error_xyz'])} mm), "
-                 f"target from {ee['target_source']}")
+    lines.append(
+        f"end effector at the end: error {1e3 * ee['final_error']:.3f} mm "
+        f"(x, y, z = {', '.join(f'{1e3 * v:+.3f}' for v in ee['final_error_xyz'])} mm), "
+        f"target from {ee['target_source']}"
+    )
     return "\n".join(lines)

@@ -59,13 +59,26 @@ class SimPlant:
         self._u[1] = u[1] + tau_d2
         self._u[2] = u[2]
         if self.model.compiled:
-            f = _k.rk4(self.x, self._u, self._q_ext, self.model.K_ext, self._mode, v_cmd, s.slider.tau_v,
-                       s.slider.a_max, self.model.p, self.model.k, s.dt, self._substeps)
+            f = _k.rk4(
+                self.x,
+                self._u,
+                self._q_ext,
+                self.model.K_ext,
+                self._mode,
+                v_cmd,
+                s.slider.tau_v,
+                s.slider.a_max,
+                self.model.p,
+                self.model.k,
+                s.dt,
+                self._substeps,
+            )
         else:
             f_sum = 0.0
             for i in range(s.substeps):
-                self.x, fi = rk4_python(self.model, self.t + i * s.dt, self.x, self._u, s.dt, self._mode, v_cmd,
-                                         s.slider)
+                self.x, fi = rk4_python(
+                    self.model, self.t + i * s.dt, self.x, self._u, s.dt, self._mode, v_cmd, s.slider
+                )
                 f_sum += fi
             f = f_sum / s.substeps
         self.t += s.Ts

@@ -76,9 +76,13 @@ def read_csv_columns(text: str) -> dict[str, np.ndarray]:
     return {name: data[:, i] for i, name in enumerate(header)}
 
 
-def run_from_columns(cols: dict[str, np.ndarray], moves: list[tuple[float, float]] | None = None,
-                     u_min: np.ndarray | None = None, u_max: np.ndarray | None = None,
-                     meta: dict[str, object] | None = None) -> Run:
+def run_from_columns(
+    cols: dict[str, np.ndarray],
+    moves: list[tuple[float, float]] | None = None,
+    u_min: np.ndarray | None = None,
+    u_max: np.ndarray | None = None,
+    meta: dict[str, object] | None = None,
+) -> Run:
     """A Run from CSV columns (e.g. a recorded run file); missing extra columns become NaN or zero.
 
     moves default to a single move to the first p_s_ref; saturation bounds default to +-inf.
@@ -92,11 +96,17 @@ def run_from_columns(cols: dict[str, np.ndarray], moves: list[tuple[float, float
         return np.asarray(cols[name], dtype=float) if name in cols else np.full(n, default)
 
     ref = np.column_stack([cols[c] for c in REF_NAMES])
-    return Run(t=np.asarray(cols["t"], dtype=float), x=np.column_stack([cols[c] for c in STATE_NAMES]),
-               u=np.column_stack([cols[c] for c in INPUT_NAMES]), ref=ref,
-               p_e=np.column_stack([cols[c] for c in EE_NAMES]),
-               u_cmd=np.column_stack([col(f"{c}_cmd", np.nan) for c in INPUT_NAMES]),
-               tau_d=np.column_stack([col("tau_d1", 0.0), col("tau_d2", 0.0)]), v_cmd=col("v_s_cmd", np.nan),
-               u_min=np.full(3, -np.inf) if u_min is None else np.asarray(u_min, dtype=float),
-               u_max=np.full(3, np.inf) if u_max is None else np.asarray(u_max, dtype=float),
-               moves=list(moves) if moves else [(float(cols["t"][0]), float(ref[0, 0]))], meta=dict(meta or {}))
+    return Run(
+        t=np.asarray(cols["t"], dtype=float),
+        x=np.column_stack([cols[c] for c in STATE_NAMES]),
+        u=np.column_stack([cols[c] for c in INPUT_NAMES]),
+        ref=ref,
+        p_e=np.column_stack([cols[c] for c in EE_NAMES]),
+        u_cmd=np.column_stack([col(f"{c}_cmd", np.nan) for c in INPUT_NAMES]),
+        tau_d=np.column_stack([col("tau_d1", 0.0), col("tau_d2", 0.0)]),
+        v_cmd=col("v_s_cmd", np.nan),
+        u_min=np.full(3, -np.inf) if u_min is None else np.asarray(u_min, dtype=float),
+        u_max=np.full(3, np.inf) if u_max is None else np.asarray(u_max, dtype=float),
+        moves=list(moves) if moves else [(float(cols["t"][0]), float(ref[0, 0]))],
+        meta=dict(meta or {}),
+    )

@@ -57,8 +57,9 @@ def _at_position(base: Params, position: tuple[float, float]) -> tuple[Params, t
     return plant, tuple(tuple(row) for row in stiffness_at(base, *position).coupling)
 
 
-def _robustness(name: str, description: str, load: float | None, position: tuple[float, float] | None,
-                base: Params) -> Scenario:
+def _robustness(
+    name: str, description: str, load: float | None, position: tuple[float, float] | None, base: Params
+) -> Scenario:
     plant = base if load is None else base.with_load(load)
     couplings: tuple[tuple[float, ...], ...] = ()
     if position is not None:
@@ -71,25 +72,50 @@ def build(name: str, base: Params | None = None) -> Scenario:
     base = base or table1()
     table = {
         "paper-4.1": lambda: Scenario(
-            "paper-4.1", "Sec. 4.1: slider step 0 -> -0.15 m at 0.5 s, pendulum pulses at 4 s and 6 s",
-            base, base, PAPER_MOVE, PAPER_PULSES, 10.0),
+            "paper-4.1",
+            "Sec. 4.1: slider step 0 -> -0.15 m at 0.5 s, pendulum pulses at 4 s and 6 s",
+            base,
+            base,
+            PAPER_MOVE,
+            PAPER_PULSES,
+            10.0,
+        ),
         "paper-4.3-load2": lambda: _robustness(
-            "paper-4.3-load2", f"Sec. 4.3: load {LOAD2_KG} kg on the slider, unknown to the controller",
-            LOAD2_KG, None, base),
+            "paper-4.3-load2",
+            f"Sec. 4.3: load {LOAD2_KG} kg on the slider, unknown to the controller",
+            LOAD2_KG,
+            None,
+            base,
+        ),
         "paper-4.3-pos1": lambda: _robustness(
-            "paper-4.3-pos1", f"Sec. 4.3: platform at (p_mx, p_my) = {POS1} m, stiffness from the cable geometry",
-            None, POS1, base),
+            "paper-4.3-pos1",
+            f"Sec. 4.3: platform at (p_mx, p_my) = {POS1} m, stiffness from the cable geometry",
+            None,
+            POS1,
+            base,
+        ),
         "paper-4.3-pos2": lambda: _robustness(
-            "paper-4.3-pos2", f"Sec. 4.3: platform at (p_mx, p_my) = {POS2} m, stiffness from the cable geometry",
-            None, POS2, base),
+            "paper-4.3-pos2",
+            f"Sec. 4.3: platform at (p_mx, p_my) = {POS2} m, stiffness from the cable geometry",
+            None,
+            POS2,
+            base,
+        ),
         "paper-4.3-load2-pos1": lambda: _robustness(
-            "paper-4.3-load2-pos1", f"Sec. 4.3: load {LOAD2_KG} kg and position {POS1} m", LOAD2_KG, POS1, base),
+            "paper-4.3-load2-pos1", f"Sec. 4.3: load {LOAD2_KG} kg and position {POS1} m", LOAD2_KG, POS1, base
+        ),
         "paper-4.3-load2-pos2": lambda: _robustness(
-            "paper-4.3-load2-pos2", f"Sec. 4.3: load {LOAD2_KG} kg and position {POS2} m", LOAD2_KG, POS2, base),
+            "paper-4.3-load2-pos2", f"Sec. 4.3: load {LOAD2_KG} kg and position {POS2} m", LOAD2_KG, POS2, base
+        ),
         "pick-place": lambda: Scenario(
-            "pick-place", "pick-and-place: 0 -> -0.15 -> 0 -> +0.12 -> 0 -> -0.08 m, 3 s dwell each",
-            base, base, ((0.0, 0.0), (0.5, -0.15), (3.5, 0.0), (6.5, 0.12), (9.5, 0.0), (12.5, -0.08)),
-            (Pulse(2.0, 0.05, 0.3, 1), Pulse(8.0, 0.05, -0.3, 2)), 15.5),
+            "pick-place",
+            "pick-and-place: 0 -> -0.15 -> 0 -> +0.12 -> 0 -> -0.08 m, 3 s dwell each",
+            base,
+            base,
+            ((0.0, 0.0), (0.5, -0.15), (3.5, 0.0), (6.5, 0.12), (9.5, 0.0), (12.5, -0.08)),
+            (Pulse(2.0, 0.05, 0.3, 1), Pulse(8.0, 0.05, -0.3, 2)),
+            15.5,
+        ),
     }
     if name not in table:
         raise ValueError(f"scenario = {name!r}: allowed {sorted(table)}")
@@ -98,5 +124,12 @@ def build(name: str, base: Params | None = None) -> Scenario:
 
 def names() -> list[str]:
     """Scenario names, in the order they are listed."""
-    return ["paper-4.1", "paper-4.3-load2", "paper-4.3-pos1", "paper-4.3-pos2",
-            "paper-4.3-load2-pos1", "paper-4.3-load2-pos2", "pick-place"]
+    return [
+        "paper-4.1",
+        "paper-4.3-load2",
+        "paper-4.3-pos1",
+        "paper-4.3-pos2",
+        "paper-4.3-load2-pos1",
+        "paper-4.3-load2-pos2",
+        "pick-place",
+    ]

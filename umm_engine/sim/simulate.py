@@ -125,14 +125,45 @@ def _noise(settings: SimSettings, n: int) -> np.ndarray:
 
 
 def _stack(laws: list[AffineLaw]) -> tuple[np.ndarray, ...]:
-    return tuple(np.ascontiguousarray(np.stack([getattr(w, f) for w in laws]), dtype=float)
-                 for f in ("x_r", "u_r", "r", "Kx", "Kz", "Ke", "u_min", "u_max"))
+    return tuple(
+        np.ascontiguousarray(np.stack([getattr(w, f) for w in laws]), dtype=float)
+        for f in ("x_r", "u_r", "r", "Kx", "Kz", "Ke", "u_min", "u_max")
+    )
 
 
 @numba.njit(cache=True, nogil=True)
-def _fast_loop(x0, law_index, x_r, u_r, r, Kx, Kz, Ke, u_min, u_max, anti_windup, dist, noise,
-               mode, tau_v, a_max, v_max, drive_a, drive_b, p, k, K_ext, dt, n_sub, p_s_limit,
-               out_x, out_u, out_cmd, out_v, out_ref):
+def _fast_loop(
+    x0,
+    law_index,
+    x_r,
+    u_r,
+    r,
+    Kx,
+    Kz,
+    Ke,
+    u_min,
+    u_max,
+    anti_windup,
+    dist,
+    noise,
+    mode,
+    tau_v,
+    a_max,
+    v_max,
+    drive_a,
+    drive_b,
+    p,
+    k,
+    K_ext,
+    dt,
+    n_sub,
+    p_s_limit,
+    out_x,
+    out_u,
+    out_cmd,
+    out_v,
+    out_ref,
+):
     """The closed loop of `_generic_loop`, compiled; returns (samples completed, status)."""
     n = law_index.shape[0]
     x = x0.copy()
@@ -199,9 +230,16 @@ def _drive_coefficients(nominal: Model, settings: SimSettings) -> tuple[float, f
     return a, (1.0 - a) / c
 
 
-def run_closed_loop(plant: Model, nominal: Model, controller, moves: tuple[tuple[float, float], ...],
-                    pulses: tuple[Pulse, ...] = (), settings: SimSettings | None = None,
-                    x0: np.ndarray | None = None, fast: bool | None = None) -> Run:
+def run_closed_loop(
+    plant: Model,
+    nominal: Model,
+    controller,
+    moves: tuple[tuple[float, float], ...],
+    pulses: tuple[Pulse, ...] = (),
+    settings: SimSettings | None = None,
+    x0: np.ndarray | None = None,
+    fast: bool | None = None,
+) -> Run:
     """Simulate `controller` (a `controllers.ScheduledController`) on `plant` through the slider `moves`.
 
     `nominal` is the model the controller believes (it sets the stepper's force-to-velocity
@@ -235,27 +273,99 @@ def run_closed_loop(plant: Model, nominal: Model, controller, moves: tuple[tuple
     out_ref = np.zeros((n, 3))
     p_s_limit = plant.params.travel + TRAVEL_MARGIN
     if use_fast:
-        done, status = _fast_loop(x0, law_index, *_stack(laws), settings.anti_windup, dist, noise, mode,
-                                  settings.slider.tau_v, settings.slider.a_max, settings.slider.v_max, drive_a,
-                                  drive_b, plant.p, plant.k, plant.K_ext, settings.dt, settings.substeps, p_s_limit,
-                                  out_x, out_u, out_cmd, out_v, out_ref)
+        done, status = _fast_loop(
+            x0,
+            law_index,
+            *_stack(laws),
+            settings.anti_windup,
+            dist,
+            noise,
+            mode,
+            settings.slider.tau_v,
+            settings.slider.a_max,
+            settings.slider.v_max,
+            drive_a,
+            drive_b,
+            plant.p,
+            plant.k,
+            plant.K_ext,
+            settings.dt,
+            settings.substeps,
+            p_s_limit,
+            out_x,
+            out_u,
+            out_cmd,
+            out_v,
+            out_ref,
+        )
     else:
-        done, status = _generic_loop(plant, controller, moves, law_index, x0, dist, noise, mode, settings,
-                                     drive_a, drive_b, p_s_limit, out_x, out_u, out_cmd, out_v, out_ref)
+        done, status = _generic_loop(
+            plant,
+            controller,
+            moves,
+            law_index,
+            x0,
+            dist,
+            noise,
+            mode,
+            settings,
+            drive_a,
+            drive_b,
+            p_s_limit,
+            out_x,
+            out_u,
+            out_cmd,
+            out_v,
+            out_ref,
+        )
     if status == _NONFINITE:
         raise SimulationDiverged(f"the plant state became non-finite at t = {t[done - 1]:.2f} s")
     if status == _OFF_TRAVEL:
         raise SimulationDiverged(f"the slider left its travel (|p_s| > {p_s_limit:.3f} m) at t = {t[done - 1]:.2f} s")
     p_e = _k.end_effector_path(out_x, plant.p, np.empty((n, 3)))  # = plant.end_effector(x) per sample
     u_min, u_max = laws[0].u_min.copy(), laws[0].u_max.copy()
-    return Run(t=t, x=out_x, u=out_u, ref=out_ref, p_e=p_e, u_cmd=out_cmd, tau_d=dist, v_cmd=out_v,
-               u_min=u_min, u_max=u_max, moves=[(float(a), float(b)) for a, b in moves],
-               meta={"Ts": settings.Ts, "dt": settings.dt, "slider": settings.slider.mode,
-                     "noise_scale": settings.noise_scale, "compiled": bool(use_fast), "params": plant.params})
+    return Run(
+        t=t,
+        x=out_x,
+        u=out_u,
+        ref=out_ref,
+        p_e=p_e,
+        u_cmd=out_cmd,
+        tau_d=dist,
+        v_cmd=out_v,
+        u_min=u_min,
+        u_max=u_max,
+        moves=[(float(a), float(b)) for a, b in moves],
+        meta={
+            "Ts": settings.Ts,
+            "dt": settings.dt,
+            "slider": settings.slider.mode,
+            "noise_scale": settings.noise_scale,
+            "compiled": bool(use_fast),
+            "params": plant.params,
+        },
+    )
 
 
-def _generic_loop(plant: Model, controller, moves, law_index, x0, dist, noise, mode, settings,
-                  drive_a, drive_b, p_s_limit, out_x, out_u, out_cmd, out_v, out_ref) -> tuple[int, int]:
+def _generic_loop(
+    plant: Model,
+    controller,
+    moves,
+    law_index,
+    x0,
+    dist,
+    noise,
+    mode,
+    settings,
+    drive_a,
+    drive_b,
+    p_s_limit,
+    out_x,
+    out_u,
+    out_cmd,
+    out_v,
+    out_ref,
+) -> tuple[int, int]:
     """Reference path: `controller.step()` each sample, the plant (with any effects) by RK4."""
     x = x0.copy()
     current = 0
@@ -287,8 +397,9 @@ def _generic_loop(plant: Model, controller, moves, law_index, x0, dist, noise, m
     return len(law_index), _OK
 
 
-def rk4_python(plant: Model, t: float, x: np.ndarray, u: np.ndarray, dt: float, mode: int,
-                v_cmd: float, drive: SliderDrive) -> tuple[np.ndarray, float]:
+def rk4_python(
+    plant: Model, t: float, x: np.ndarray, u: np.ndarray, dt: float, mode: int, v_cmd: float, drive: SliderDrive
+) -> tuple[np.ndarray, float]:
     def f(tt: float, xx: np.ndarray) -> tuple[np.ndarray, float]:
         if mode == 0:
             return plant.rhs(tt, xx, u), float(plant.acting_input(tt, u)[2])

@@ -59,30 +59,37 @@ def test_ours_stable_across_the_whole_travel(model, name):
     assert max(rho) < 1.0, rho
     # And at the other physically consistent policy too (the open loop only has 'plumb').
     if name != "open-loop":
-        rho_plumb = [design(name, model, float(p), preset=pre, policy="plumb").spectral_radius
-                     for p in travel_grid(model, 9)]
+        rho_plumb = [
+            design(name, model, float(p), preset=pre, policy="plumb").spectral_radius for p in travel_grid(model, 9)
+        ]
         assert max(rho_plumb) < 1.0
 
 
-@pytest.mark.parametrize(("name", "preset"), [("mpc-i", "paper-sim"), ("mpc-i", "paper-exp"),
-                                              ("mpc-pi", "paper-sim"), ("mpc-pi", "paper-exp")])
+@pytest.mark.parametrize(
+    ("name", "preset"),
+    [("mpc-i", "paper-sim"), ("mpc-i", "paper-exp"), ("mpc-pi", "paper-sim"), ("mpc-pi", "paper-exp")],
+)
 def test_chosen_paper_reading_stable_across_the_travel(model, name, preset):
     rho = [design(name, model, float(p), preset=preset).spectral_radius for p in travel_grid(model, 9)]
     assert max(rho) < 1.0
 
 
-@pytest.mark.parametrize(("name", "preset", "reading"), [
-    # Table 3 as printed (P = Q), K_fbi on the integrator per eq 14's per-sample sum.
-    ("mpc-i", "paper-exp", Reading(fbi_on="z", integrator="sum", terminal="Q")),
-    # Table 2 MPC-I with P = Q, integrated: still unstable on the exact model.
-    ("mpc-i", "paper-sim", Reading(fbi_on="z", integrator="time", terminal="Q")),
-    # The slider PI summed per sample (K_i = 30 N/m per sample): the open loop itself goes unstable.
-    ("open-loop", "paper-sim", Reading(pi_integral="sum")),
-])
+@pytest.mark.parametrize(
+    ("name", "preset", "reading"),
+    [
+        # Table 3 as printed (P = Q), K_fbi on the integrator per eq 14's per-sample sum.
+        ("mpc-i", "paper-exp", Reading(fbi_on="z", integrator="sum", terminal="Q")),
+        # Table 2 MPC-I with P = Q, integrated: still unstable on the exact model.
+        ("mpc-i", "paper-sim", Reading(fbi_on="z", integrator="time", terminal="Q")),
+        # The slider PI summed per sample (K_i = 30 N/m per sample): the open loop itself goes unstable.
+        ("open-loop", "paper-sim", Reading(pi_integral="sum")),
+    ],
+)
 def test_unstable_readings_are_refused_unless_forced(model, name, preset, reading):
     with pytest.raises(UnstableGainError, match="spectral radius 1\\.0"):
-        make_controller(name, model, -0.15, preset=preset, reading=reading,
-                        policy=None if name == "open-loop" else "paper")
+        make_controller(
+            name, model, -0.15, preset=preset, reading=reading, policy=None if name == "open-loop" else "paper"
+        )
     c = make_controller(name, model, -0.15, preset=preset, reading=reading, force=True)
     assert not c.stable and c.spectral_radius > 1.0
 
@@ -105,8 +112,12 @@ def test_bad_names_raise_value_errors_naming_the_field(model):
     c = make_controller("mpc-i", model, 0.0)
     with pytest.raises(ValueError, match="p_sr"):
         c.set_target(float("nan"))
-    assert available() == {"open-loop": ["paper-sim", "paper-exp", "ours"], "mpc-i": ["paper-sim", "paper-exp", "ours"],
-                           "mpc-pi": ["paper-sim", "paper-exp", "ours"], "lqr-i": ["ours"]}
+    assert available() == {
+        "open-loop": ["paper-sim", "paper-exp", "ours"],
+        "mpc-i": ["paper-sim", "paper-exp", "ours"],
+        "mpc-pi": ["paper-sim", "paper-exp", "ours"],
+        "lqr-i": ["ours"],
+    }
 
 
 def test_set_target_redesigns_and_keeps_the_integrators(model):

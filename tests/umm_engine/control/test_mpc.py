@@ -52,7 +52,7 @@ def _rollout_residual(A, B, Q, R, P, x0, U, Np):
     x = x0.copy()
     out = []
     for i in range(Np):
-        u = U[i * m:(i + 1) * m]
+        u = U[i * m : (i + 1) * m]
         x = A @ x + B @ u
         out.append(sR @ u)
         out.append((sP if i == Np - 1 else sQ) @ x)
@@ -69,8 +69,8 @@ def test_prediction_matrices_match_a_rollout(op):
     X = F @ x0 + Phi @ U
     x = x0.copy()
     for i in range(5):
-        x = d.A @ x + d.B @ U[3 * i:3 * i + 3]
-        np.testing.assert_allclose(X[12 * i:12 * i + 12], x, rtol=1e-10, atol=1e-12)
+        x = d.A @ x + d.B @ U[3 * i : 3 * i + 3]
+        np.testing.assert_allclose(X[12 * i : 12 * i + 12], x, rtol=1e-10, atol=1e-12)
     # Control horizon shorter than the prediction horizon: inputs beyond Nc are zero.
     _, Phi3 = prediction_matrices(d.A, d.B, 5, 3)
     np.testing.assert_allclose(Phi3, Phi[:, :9])
@@ -102,8 +102,14 @@ def test_mpc_gain_matches_brute_force_minimum(op, case):
     rng = np.random.default_rng(7)
     for _ in range(3):
         x0 = rng.normal(size=n) * 1e-2
-        sol = scipy.optimize.least_squares(lambda U, x0=x0: _rollout_residual(d.A, d.B, Q, R, P, x0, U, 5),
-                                           np.zeros(5 * m), method="trf", xtol=1e-15, ftol=1e-15, gtol=1e-15)
+        sol = scipy.optimize.least_squares(
+            lambda U, x0=x0: _rollout_residual(d.A, d.B, Q, R, P, x0, U, 5),
+            np.zeros(5 * m),
+            method="trf",
+            xtol=1e-15,
+            ftol=1e-15,
+            gtol=1e-15,
+        )
         scale = max(1e-9, float(np.abs(sol.x[:m]).max()))
         np.testing.assert_allclose(K @ x0, sol.x[:m], rtol=1e-5, atol=1e-6 * scale)
 
@@ -160,9 +166,19 @@ def test_design_errors_name_the_problem(op):
 def test_mpc_laws_have_the_papers_structure(op):
     eq, lin = op
     pre = get_preset("mpc-pi", "paper-sim")
-    law, design = mpc_pi_law(lin, eq, np.diag(pre.Q), np.diag(pre.R), np.array(pre.K_fbi), pre.K_pi,
-                             np.array(pre.u_max), terminal="lyapunov", fbi_on="z", integrator="time",
-                             pi_integral="time")
+    law, design = mpc_pi_law(
+        lin,
+        eq,
+        np.diag(pre.Q),
+        np.diag(pre.R),
+        np.array(pre.K_fbi),
+        pre.K_pi,
+        np.array(pre.u_max),
+        terminal="lyapunov",
+        fbi_on="z",
+        integrator="time",
+        pi_integral="time",
+    )
     # MPC rows act on the 10 platform/pendulum states only; the slider row is the PI (eq 27).
     assert np.all(law.Kx[:2, 10:] == 0) and np.all(law.Kx[2] == 0)
     np.testing.assert_allclose(law.Kx[:2, :10], design.K)
@@ -171,8 +187,17 @@ def test_mpc_laws_have_the_papers_structure(op):
     assert law.Kz[0, 0] == pytest.approx(0.01)
     np.testing.assert_allclose(law.u_max, [3, 3, 10])
     pre_i = get_preset("mpc-i", "paper-sim")
-    law_e, _ = mpc_i_law(lin, eq, np.diag(pre_i.Q), np.diag(pre_i.R), np.array(pre_i.K_fbi),
-                         np.array(pre_i.u_max), terminal="Q", fbi_on="e", integrator="sum")
+    law_e, _ = mpc_i_law(
+        lin,
+        eq,
+        np.diag(pre_i.Q),
+        np.diag(pre_i.R),
+        np.array(pre_i.K_fbi),
+        np.array(pre_i.u_max),
+        terminal="Q",
+        fbi_on="e",
+        integrator="sum",
+    )
     # Eq 24 as printed: K_fbi on the error, no integrator at all.
     np.testing.assert_allclose(np.diag(law_e.Ke), [1, 1, 22.75])
     assert law_e.active_integrators.size == 0

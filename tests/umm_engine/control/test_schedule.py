@@ -76,13 +76,15 @@ def test_law_between_grid_points_is_the_linear_blend(ours: dict[str, GainSchedul
             got = s.law_at(p)
             for f in LAW_FIELDS:
                 a, b = getattr(s.designs[i].law, f), getattr(s.designs[i + 1].law, f)
-                np.testing.assert_allclose(got[f], (1 - w_p) * a + w_p * b, rtol=1e-12, atol=1e-13,
-                                           err_msg=f"{name} {f} @ {p}")
+                np.testing.assert_allclose(
+                    got[f], (1 - w_p) * a + w_p * b, rtol=1e-12, atol=1e-13, err_msg=f"{name} {f} @ {p}"
+                )
     # Continuous across a grid point.
     k = 20
     for f in LAW_FIELDS:
-        np.testing.assert_allclose(s.law_at(float(s.p[k]) - 1e-12)[f], s.law_at(float(s.p[k]) + 1e-12)[f],
-                                   rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(
+            s.law_at(float(s.p[k]) - 1e-12)[f], s.law_at(float(s.p[k]) + 1e-12)[f], rtol=1e-9, atol=1e-9
+        )
 
 
 def test_interpolated_law_is_stable_between_grid_points(model: Model, ours: dict[str, GainSchedule]) -> None:
@@ -120,8 +122,7 @@ def test_law_at_clamps_outside_the_travel(ours: dict[str, GainSchedule]) -> None
 
 
 @pytest.mark.parametrize("name", CONTROLLER_NAMES)
-def test_every_ours_schedule_is_stable_over_the_travel(model: Model, ours: dict[str, GainSchedule],
-                                                       name: str) -> None:
+def test_every_ours_schedule_is_stable_over_the_travel(model: Model, ours: dict[str, GainSchedule], name: str) -> None:
     s = ours[name]
     assert len(s.p) == DEFAULT_POINTS
     assert s.p[0] == -model.params.travel and s.p[-1] == model.params.travel
@@ -135,14 +136,18 @@ def test_every_ours_schedule_is_stable_over_the_travel(model: Model, ours: dict[
         assert getattr(s, f).shape == (DEFAULT_POINTS, *shape)
 
 
-PAPER_CASES = [(name, preset, policy) for name in ("mpc-i", "mpc-pi") for preset in ("paper-sim", "paper-exp")
-               for policy in ("least-tilt", "paper")] + [("open-loop", "paper-sim", "plumb"),
-                                                          ("open-loop", "paper-exp", "plumb")]
+PAPER_CASES = [
+    (name, preset, policy)
+    for name in ("mpc-i", "mpc-pi")
+    for preset in ("paper-sim", "paper-exp")
+    for policy in ("least-tilt", "paper")
+] + [("open-loop", "paper-sim", "plumb"), ("open-loop", "paper-exp", "plumb")]
 
 
 @pytest.mark.parametrize(("name", "preset", "policy"), PAPER_CASES)
-def test_paper_presets_have_the_spectral_radius_the_controllers_module_reports(model: Model, name: str, preset: str,
-                                                                             policy: str) -> None:
+def test_paper_presets_have_the_spectral_radius_the_controllers_module_reports(
+    model: Model, name: str, preset: str, policy: str
+) -> None:
     s = build_schedule(name, model, preset, policy=policy, points=9)
     report = analyze_controller(name, model, 0.0, preset=preset, policy=policy, travel_points=9)
     assert s.preset == get_preset(name, preset) and s.policy.value == policy
@@ -176,7 +181,7 @@ def test_unstable_tuning_reports_its_unstable_points_and_modes(model: Model, ops
         lam = np.linalg.eigvals(d.law.closed_loop(lin_Ts.A, lin_Ts.B))
         assert max(m["abs"] for m in modes) == pytest.approx(b["spectral_radius"], rel=1e-9)
         outside = np.sort(np.abs(lam[(np.abs(lam) >= 1.0) & (lam.imag >= -1e-12)]))[::-1]
-        np.testing.assert_allclose(sorted((m["abs"] for m in modes), reverse=True), outside[:len(modes)], rtol=1e-9)
+        np.testing.assert_allclose(sorted((m["abs"] for m in modes), reverse=True), outside[: len(modes)], rtol=1e-9)
         for m in modes:
             assert np.min(np.abs(lam - complex(m["re"], m["im"]))) < 1e-9
     assert len(s.unstable_points(modes=1)[0]["modes"]) == 1
@@ -193,8 +198,9 @@ def test_reusing_operating_points_gives_the_fresh_schedule(model: Model, ops9, n
         assert reused.linear is not ops9.linear  # the least-tilt grid does not apply to the plumb open loop
     else:
         assert reused.linear is ops9.linear
-        tuned = build_schedule(name, model, apply_tuning(get_preset(name, "ours"), {"u_max": [2.0, 2.0, 8.0]}),
-                               ops=ops9)
+        tuned = build_schedule(
+            name, model, apply_tuning(get_preset(name, "ours"), {"u_max": [2.0, 2.0, 8.0]}), ops=ops9
+        )
         np.testing.assert_array_equal(tuned.u_max, np.tile([2.0, 2.0, 8.0], (9, 1)))
         np.testing.assert_array_equal(tuned.Kx, fresh.Kx)  # the bounds are no part of the design
 

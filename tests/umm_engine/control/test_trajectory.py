@@ -1,4 +1,4 @@
-"""Slider reference trajectories (umm_engine/control/trajectory.py): boundary conditions, limits, shape, derivatives, stops.
+"""Slider reference trajectories (control/trajectory.py): boundary conditions, limits, shape, derivatives, stops.
 
 Every expectation is derived here from the definition of the move (a quintic from (p0, v0, a0) to (p1, 0, 0)) or
 from calculus (numeric derivatives), never from numbers the module prints.
@@ -42,11 +42,10 @@ BOUNDARY_CASES = [
 
 
 @pytest.mark.parametrize(("t0", "T", "p0", "p1", "v0", "a0"), BOUNDARY_CASES)
-def test_quintic_meets_its_boundary_conditions(t0: float, T: float, p0: float, p1: float, v0: float,
-                                               a0: float) -> None:
+def test_quintic_meets_its_boundary_conditions(t0: float, T: float, p0: float, p1: float, v0: float, a0: float) -> None:
     q = quintic(t0, T, p0, p1, v0, a0)
     assert (q.t0, q.T, q.p0, q.p1, q.t_end) == (t0, T, p0, p1, t0 + T)
-    scale = max(1.0, abs(p1 - p0) / T ** 2, abs(v0) / T, abs(a0))
+    scale = max(1.0, abs(p1 - p0) / T**2, abs(v0) / T, abs(a0))
     # Start: the sampled state is (p0, v0, a0) exactly (s = 0).
     np.testing.assert_allclose(q.sample(t0), (p0, v0, a0), rtol=0, atol=1e-15)
     # End: the polynomial itself reaches (p1, 0, 0) at s = T ...
@@ -60,8 +59,9 @@ def test_quintic_meets_its_boundary_conditions(t0: float, T: float, p0: float, p
 
 
 @pytest.mark.parametrize(("t0", "T", "p0", "p1", "v0", "a0"), BOUNDARY_CASES)
-def test_velocity_and_acceleration_are_the_derivatives_of_position(t0: float, T: float, p0: float, p1: float,
-                                                                  v0: float, a0: float) -> None:
+def test_velocity_and_acceleration_are_the_derivatives_of_position(
+    t0: float, T: float, p0: float, p1: float, v0: float, a0: float
+) -> None:
     q = quintic(t0, T, p0, p1, v0, a0)
     S = _samples(q, 40001, t0, q.t_end - 1e-12)
     t, p, v, a = S.T
@@ -70,14 +70,20 @@ def test_velocity_and_acceleration_are_the_derivatives_of_position(t0: float, T:
     dv = (p[2:] - p[:-2]) / (2 * h)
     da = (v[2:] - v[:-2]) / (2 * h)
     jerk = np.max(np.abs(np.diff(a))) / h
-    np.testing.assert_allclose(dv, v[1:-1], rtol=0, atol=1e-6 * max(np.max(np.abs(v)), 1e-3) + jerk * h ** 2)
+    np.testing.assert_allclose(dv, v[1:-1], rtol=0, atol=1e-6 * max(np.max(np.abs(v)), 1e-3) + jerk * h**2)
     np.testing.assert_allclose(da, a[1:-1], rtol=0, atol=1e-6 * max(np.max(np.abs(a)), 1e-3) + jerk * h)
 
 
 # (distance, max_speed, max_accel): both limits nearly together, speed-limited, acceleration-limited, slow and
 # gentle backwards, and a sub-millimetre correction (MIN_DURATION).
-LIMIT_CASES = [(0.15, 0.3, 1.0), (0.5, 0.3, 5.0), (0.02, 0.3, 0.1), (-0.3, 0.1, 0.2), (-0.59, 0.3, 1.0),
-               (1e-5, 0.3, 1.0)]
+LIMIT_CASES = [
+    (0.15, 0.3, 1.0),
+    (0.5, 0.3, 5.0),
+    (0.02, 0.3, 0.1),
+    (-0.3, 0.1, 0.2),
+    (-0.59, 0.3, 1.0),
+    (1e-5, 0.3, 1.0),
+]
 
 
 @pytest.mark.parametrize(("d", "v_max", "a_max"), LIMIT_CASES)
@@ -112,12 +118,18 @@ def test_rest_to_rest_move_is_monotone(d: float, v_max: float, a_max: float) -> 
     p_mid, v_mid, a_mid = q.sample(q.t0 + q.T / 2)
     assert p_mid == pytest.approx(p0 + d / 2, abs=1e-15)
     assert abs(v_mid) == pytest.approx(np.max(np.abs(S[:, 2])), rel=1e-12)
-    assert a_mid == pytest.approx(0.0, abs=1e-9 * max(1.0, abs(d) / q.T ** 2))
+    assert a_mid == pytest.approx(0.0, abs=1e-9 * max(1.0, abs(d) / q.T**2))
 
 
 # (p0, v0, a0, max_accel) inside the travel, where the stop point p0 + v0 T / 2 needs no clamping.
-STOP_CASES = [(0.0, 0.3, 0.0, 1.0), (0.1, -0.2, 0.5, 1.0), (-0.2, 0.0, 0.0, 1.0), (0.0, 0.3, 1.0, 1.0),
-              (0.05, -0.3, -1.0, 2.0), (-0.1, 0.15, -0.4, 0.5)]
+STOP_CASES = [
+    (0.0, 0.3, 0.0, 1.0),
+    (0.1, -0.2, 0.5, 1.0),
+    (-0.2, 0.0, 0.0, 1.0),
+    (0.0, 0.3, 1.0, 1.0),
+    (0.05, -0.3, -1.0, 2.0),
+    (-0.1, 0.15, -0.4, 0.5),
+]
 
 
 @pytest.mark.parametrize(("p0", "v0", "a0", "a_max"), STOP_CASES)
@@ -158,9 +170,17 @@ def test_quintic_rejects_a_bad_duration(T: float) -> None:
         quintic(0.0, T, 0.0, 0.1)
 
 
-@pytest.mark.parametrize(("v_max", "a_max", "field"), [(0.0, 1.0, "max_speed"), (-0.3, 1.0, "max_speed"),
-                                                        (math.nan, 1.0, "max_speed"), (0.3, 0.0, "max_accel"),
-                                                        (0.3, -1.0, "max_accel"), (0.3, math.nan, "max_accel")])
+@pytest.mark.parametrize(
+    ("v_max", "a_max", "field"),
+    [
+        (0.0, 1.0, "max_speed"),
+        (-0.3, 1.0, "max_speed"),
+        (math.nan, 1.0, "max_speed"),
+        (0.3, 0.0, "max_accel"),
+        (0.3, -1.0, "max_accel"),
+        (0.3, math.nan, "max_accel"),
+    ],
+)
 def test_move_limits_must_be_positive(v_max: float, a_max: float, field: str) -> None:
     for call in (lambda: move_duration(0.1, v_max, a_max), lambda: plan_move(0.0, 0.0, 0.1, v_max, a_max)):
         with pytest.raises(ValueError, match=field) as info:

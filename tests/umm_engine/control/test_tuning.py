@@ -1,4 +1,4 @@
-"""Remote tuning (umm_engine/control/tuning.py): which fields each controller kind takes, their checks, and that a change
+"""Remote tuning (control/tuning.py): which fields each controller kind takes, their checks, and that a change
 reaches the design (explicit terminal weight, horizons, bounds, integral gains) and nothing else."""
 
 from __future__ import annotations
@@ -86,8 +86,9 @@ def test_each_field_changes_only_that_field(name: str, field: str) -> None:
     assert tuned.name == "ours+tuned"
     changed = {k for k in before if before[k] != after[k]}
     assert changed == {stored_as, "name"}, changed
-    assert tuning_of(tuned)[field] == (list(expected) if isinstance(expected, tuple) else
-                                       ([0.0, 0.0, expected] if stored_as == "f_max" else expected))
+    assert tuning_of(tuned)[field] == (
+        list(expected) if isinstance(expected, tuple) else ([0.0, 0.0, expected] if stored_as == "f_max" else expected)
+    )
     # The original is untouched (and frozen).
     assert dataclasses.asdict(pre) == before == dataclasses.asdict(get_preset(name, "ours"))
     with pytest.raises(dataclasses.FrozenInstanceError):
@@ -163,10 +164,19 @@ def test_bad_values_are_refused_naming_field_and_value(name: str, changes: dict,
     assert dataclasses.asdict(pre) == before
 
 
-NOT_ACCEPTED = [("open-loop", "Q", [1.0] * 12), ("open-loop", "K_fbi", [1.0, 1.0, 1.0]), ("lqr-i", "K_fbi", [1, 1, 1]),
-                ("lqr-i", "Np", 5), ("lqr-i", "P", None), ("mpc-i", "Qz", [1.0, 1.0, 1.0]), ("mpc-i", "K_pi", [1, 1]),
-                ("mpc-pi", "Qz", [1.0, 1.0, 1.0]), ("mpc-i", "dT", 0.01), ("mpc-i", "name", "mine"),
-                ("open-loop", "f_max", 5.0)]
+NOT_ACCEPTED = [
+    ("open-loop", "Q", [1.0] * 12),
+    ("open-loop", "K_fbi", [1.0, 1.0, 1.0]),
+    ("lqr-i", "K_fbi", [1, 1, 1]),
+    ("lqr-i", "Np", 5),
+    ("lqr-i", "P", None),
+    ("mpc-i", "Qz", [1.0, 1.0, 1.0]),
+    ("mpc-i", "K_pi", [1, 1]),
+    ("mpc-pi", "Qz", [1.0, 1.0, 1.0]),
+    ("mpc-i", "dT", 0.01),
+    ("mpc-i", "name", "mine"),
+    ("open-loop", "f_max", 5.0),
+]
 
 
 @pytest.mark.parametrize(("name", "field", "value"), NOT_ACCEPTED)

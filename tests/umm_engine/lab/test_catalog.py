@@ -101,8 +101,11 @@ def test_validation_errors_name_effect_parameter_value_and_range() -> None:
     with pytest.raises(EffectError, match=r"'payload_mass_error'.*'delta_mass' = -0.5 kg.*load -0.3"):
         LabModel(light, (ActiveEffect("payload_mass_error", {"delta_mass": -0.5}),))
     # missing parameters take their off value
-    assert ActiveEffect("stiffness_scale", {"scale_z": 1.1}).values == {"scale_z": 1.1, "scale_alpha": 1.0,
-                                                                       "scale_beta": 1.0}
+    assert ActiveEffect("stiffness_scale", {"scale_z": 1.1}).values == {
+        "scale_z": 1.1,
+        "scale_alpha": 1.0,
+        "scale_beta": 1.0,
+    }
 
 
 def _random_states(n: int, seed: int = 3) -> np.ndarray:
@@ -112,22 +115,29 @@ def _random_states(n: int, seed: int = 3) -> np.ndarray:
 
 
 def test_compiled_forces_equal_their_formulas() -> None:
-    values = {"pendulum_coulomb_friction": {"torque": 0.013}, "slider_coulomb_friction": {"force": 2.5},
-              "cubic_stiffness_z": {"k3": 3e6}, "cubic_stiffness_alpha": {"k3": -4e4},
-              "cross_stiffness_z_beta": {"k": 37.0}, "quadratic_damping_z": {"c": 250.0}}
+    values = {
+        "pendulum_coulomb_friction": {"torque": 0.013},
+        "slider_coulomb_friction": {"force": 2.5},
+        "cubic_stiffness_z": {"k3": 3e6},
+        "cubic_stiffness_alpha": {"k3": -4e4},
+        "cross_stiffness_z_beta": {"k": 37.0},
+        "quadratic_damping_z": {"c": 250.0},
+    }
     model = LabModel(table1(), tuple(ActiveEffect(n, v) for n, v in values.items()))
     fp = model.force_vector()
     assert fp.shape == (cat.N_FORCE,) and fp[cat.FP_EPS_JOINT] == 0.01 and fp[cat.FP_EPS_SLIDER] == 0.001
     for x in _random_states(50):
         p_mz, dp_mz, alpha, beta = x[0], x[1], x[2], x[4]
-        expected = np.array([
-            3e6 * p_mz ** 3 + 37.0 * beta + 250.0 * abs(dp_mz) * dp_mz,
-            -4e4 * alpha ** 3,
-            37.0 * p_mz,
-            0.013 * math.tanh(x[7] / 0.01),
-            0.013 * math.tanh(x[9] / 0.01),
-            2.5 * math.tanh(x[11] / 0.001),
-        ])
+        expected = np.array(
+            [
+                3e6 * p_mz**3 + 37.0 * beta + 250.0 * abs(dp_mz) * dp_mz,
+                -4e4 * alpha**3,
+                37.0 * p_mz,
+                0.013 * math.tanh(x[7] / 0.01),
+                0.013 * math.tanh(x[9] / 0.01),
+                2.5 * math.tanh(x[11] / 0.001),
+            ]
+        )
         np.testing.assert_allclose(effect_forces(x, fp, np.empty(6)), expected, rtol=1e-13, atol=1e-16)
         np.testing.assert_allclose(model.generalized_force(0.0, x, np.zeros(3)), expected, rtol=1e-13, atol=1e-16)
         # each effect alone touches only its rows
@@ -142,14 +152,22 @@ def test_pendulum_friction_sign_matches_the_engine_effect() -> None:
     model = LabModel(table1(), (ActiveEffect("pendulum_coulomb_friction", {"torque": 0.01}),))
     engine = PendulumCoulombFriction(torque=0.01, omega_s=0.01)
     for x in _random_states(20, seed=5):
-        np.testing.assert_allclose(model.generalized_force(0.0, x, np.zeros(3)),
-                                   -engine.generalized_force(0.0, x, np.zeros(3), table1()), rtol=1e-14)
+        np.testing.assert_allclose(
+            model.generalized_force(0.0, x, np.zeros(3)),
+            -engine.generalized_force(0.0, x, np.zeros(3), table1()),
+            rtol=1e-14,
+        )
 
 
 def test_parameter_effects_change_params() -> None:
     base = table1()
-    model = LabModel(base, (ActiveEffect("payload_mass_error", {"delta_mass": -0.3}),
-                            ActiveEffect("stiffness_scale", {"scale_z": 1.2, "scale_alpha": 0.8, "scale_beta": 1.1})))
+    model = LabModel(
+        base,
+        (
+            ActiveEffect("payload_mass_error", {"delta_mass": -0.3}),
+            ActiveEffect("stiffness_scale", {"scale_z": 1.2, "scale_alpha": 0.8, "scale_beta": 1.1}),
+        ),
+    )
     p = model.params()
     assert p.m_s == pytest.approx(base.m_s - 0.3) and p.load_mass == pytest.approx(1.043)
     assert p.I_s[0] == pytest.approx(base.I_s[0] * (base.m_s - 0.3) / base.m_s)
@@ -173,6 +191,7 @@ def _zoh(t: np.ndarray, u: np.ndarray):
     def f(tt):
         idx = np.clip(np.floor((tt - t[0]) / (t[1] - t[0]) + 1e-9).astype(int), 0, len(t) - 1)
         return np.where(tt < t[0], u[0], u[idx])
+
     return f
 
 
@@ -229,8 +248,9 @@ def test_transform_inputs_applies_gain_lag_delay_to_the_right_columns() -> None:
     np.testing.assert_array_equal(lag[:, 2], u[:, 2])
     delay = LabModel(base, (ActiveEffect("input_delay", {"delay": 0.02}),)).transform_inputs(t, u)
     np.testing.assert_allclose(delay[2:], u[:-2])  # torques and f_s
-    both = LabModel(base, (ActiveEffect("input_delay", {"delay": 0.01}), ActiveEffect("torque_gain_error",
-                                                                                       {"gain": 2.0})))
+    both = LabModel(
+        base, (ActiveEffect("input_delay", {"delay": 0.01}), ActiveEffect("torque_gain_error", {"gain": 2.0}))
+    )
     np.testing.assert_allclose(both.transform_inputs(t, u)[1:, :2], 2.0 * u[:-1, :2])
     np.testing.assert_array_equal(LabModel(base).transform_inputs(t, u), u)
     assert u is not LabModel(base).transform_inputs(t, u)
@@ -291,8 +311,9 @@ def test_effect_sets_are_independent_values() -> None:
     from umm_engine.lab.synth import parse_effect
 
     def push(gain: float) -> CustomEffect:
-        return custom_effect("user_push", params=[ParamSpec("a", "N", 0.0, 10.0, 0.0, 1.0)],
-                             meaning=f"push x{gain}")(lambda t, x, u, p: np.full(6, gain * p["a"]))
+        return custom_effect("user_push", params=[ParamSpec("a", "N", 0.0, 10.0, 0.0, 1.0)], meaning=f"push x{gain}")(
+            lambda t, x, u, p: np.full(6, gain * p["a"])
+        )
 
     one, two = cat.EffectSet([push(1.0)]), cat.EffectSet([push(2.0)])
     assert one.names == two.names == ("user_push",) and "user_push" in one and len(two) == 1
@@ -319,8 +340,7 @@ def test_for_measurement_applies_load_and_position() -> None:
     from umm_engine.lab.measurement import measurement_from_arrays
 
     n = 20
-    cols = {c: np.zeros(n) for c in ("tau_p1", "tau_p2", "p_s", "p_mz", "alpha_m", "beta_m", "theta_p1",
-                                     "theta_p2")}
+    cols = {c: np.zeros(n) for c in ("tau_p1", "tau_p2", "p_s", "p_mz", "alpha_m", "beta_m", "theta_p1", "theta_p2")}
     t = np.arange(n) * 0.01
     m = measurement_from_arrays(t, cols, load_mass_kg=0.7, p_mx=-0.1, p_my=0.05)
     model = LabModel.for_measurement(m)

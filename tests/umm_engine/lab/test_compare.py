@@ -35,8 +35,7 @@ def test_fit_percent_is_matlab_compare_exactly() -> None:
     c = 0.1
     y = _y()
     z = 1e-3 * _y(1.0)
-    rep = compare_signals(T, {"theta_p1": y, "p_mz": z}, {"theta_p1": y - c, "p_mz": z + 0.5 * z},
-                          _quiet_inputs())
+    rep = compare_signals(T, {"theta_p1": y, "p_mz": z}, {"theta_p1": y - c, "p_mz": z + 0.5 * z}, _quiet_inputs())
     nrmse = c * math.sqrt(N) / math.sqrt(N / 2)  # = c sqrt 2
     ch = rep.channels["theta_p1"]
     assert ch.nrmse == pytest.approx(nrmse, rel=1e-12)
@@ -58,8 +57,9 @@ def test_fit_percent_is_matlab_compare_exactly() -> None:
 
 def test_constant_measurement_has_no_nrmse_and_is_left_out_of_the_mean() -> None:
     y = _y()
-    rep = compare_signals(T, {"theta_p1": y, "beta_m": np.zeros(N)},
-                          {"theta_p1": 0.9 * y, "beta_m": np.full(N, 1e-4)}, _quiet_inputs())
+    rep = compare_signals(
+        T, {"theta_p1": y, "beta_m": np.zeros(N)}, {"theta_p1": 0.9 * y, "beta_m": np.full(N, 1e-4)}, _quiet_inputs()
+    )
     assert math.isnan(rep.channels["beta_m"].nrmse)
     assert rep.mean_nrmse == pytest.approx(0.1)
     d = json.loads(json.dumps(rep.as_dict(), allow_nan=False))
@@ -72,8 +72,11 @@ def test_white_noise_residual_passes_whiteness_for_most_seeds() -> None:
     for seed in seeds:
         rng = np.random.default_rng(seed)
         y = _y()
-        inputs = {"tau_p1": rng.normal(0, 0.01, N), "tau_p2": np.convolve(rng.normal(0, 0.01, N), np.ones(20), "same"),
-                  "p_s": _min_jerk(5, 7, -0.15)}
+        inputs = {
+            "tau_p1": rng.normal(0, 0.01, N),
+            "tau_p2": np.convolve(rng.normal(0, 0.01, N), np.ones(20), "same"),
+            "p_s": _min_jerk(5, 7, -0.15),
+        }
         rep = compare_signals(T, {"theta_p1": y}, {"theta_p1": y - rng.normal(0, 1e-3, N)}, inputs)
         w = rep.channels["theta_p1"].whiteness
         assert w.bound == pytest.approx(2.58 / math.sqrt(N))
@@ -198,8 +201,9 @@ def _activity_case(burst_at: float) -> tuple[dict, dict, dict]:
     return measured, predicted, {"tau_p1": tau1, "tau_p2": tau2, "p_s": p_s}
 
 
-@pytest.mark.parametrize(("burst_at", "activity"), [(5.2, "slider moving"), (12.3, "after a pendulum impulse"),
-                                                   (16.2, "at rest")])
+@pytest.mark.parametrize(
+    ("burst_at", "activity"), [(5.2, "slider moving"), (12.3, "after a pendulum impulse"), (16.2, "at rest")]
+)
 def test_worst_window_contains_the_burst_and_names_the_activity(burst_at: float, activity: str) -> None:
     measured, predicted, inputs = _activity_case(burst_at)
     rep = compare_signals(T, measured, predicted, inputs, window_s=1.0, n_windows=3)

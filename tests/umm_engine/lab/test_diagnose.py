@@ -42,8 +42,9 @@ MAGNITUDES = {
 def _noise_floor(effects, seed: int, slider_mode: str = "kinematic") -> float:
     """Mean NRMSE of the measurement against its own noise-free truth."""
     noisy, _ = synthesize(effects, EXC, seed=seed, slider_mode=slider_mode)
-    clean, _ = synthesize(effects, EXC, seed=seed, noise=Noise(relative_std=0.0, quantise=False),
-                          slider_mode=slider_mode)
+    clean, _ = synthesize(
+        effects, EXC, seed=seed, noise=Noise(relative_std=0.0, quantise=False), slider_mode=slider_mode
+    )
     vals = []
     for c in noisy.output_channels:
         y = noisy.columns[c]
@@ -96,8 +97,10 @@ def test_no_effect_no_false_alarm(seed: int) -> None:
 
 
 def test_two_effects_found_one_after_the_other() -> None:
-    effects = [ActiveEffect("pendulum_coulomb_friction", {"torque": 0.01}),
-               ActiveEffect("cubic_stiffness_z", {"k3": 2e7})]
+    effects = [
+        ActiveEffect("pendulum_coulomb_friction", {"torque": 0.01}),
+        ActiveEffect("cubic_stiffness_z", {"k3": 2e7}),
+    ]
     meas, _ = synthesize(effects, EXC, seed=5)
     first = diagnose(meas)
     assert first.missing_effect in {"pendulum_coulomb_friction", "cubic_stiffness_z"}

@@ -23,8 +23,10 @@ def _data(tmp_path: Path, name: str = "run.csv", text: str = "t,p_mz\n0,0\n0.01,
 
 
 def _metrics(nrmse: dict[str, float]) -> dict[str, object]:
-    return {"nrmse": sum(nrmse.values()) / len(nrmse),
-            "channels": {k: {"fit_percent": 100 * (1 - v), "nrmse": v} for k, v in nrmse.items()}}
+    return {
+        "nrmse": sum(nrmse.values()) / len(nrmse),
+        "channels": {k: {"fit_percent": 100 * (1 - v), "nrmse": v} for k, v in nrmse.items()},
+    }
 
 
 def test_default_location_is_beside_the_data(tmp_path: Path) -> None:
@@ -42,10 +44,14 @@ def test_base_is_created_on_first_use_and_versions_persist_across_instances(tmp_
     assert base.base_model["values"]["K_z"] > 0
     assert led.get("v0").id == "base"
     led.evaluate("base", data, _metrics({"theta_p1": 0.30, "p_mz": 0.10}))
-    v1 = led.add_version("base", ["pendulum_coulomb_friction"],
-                         params={"pendulum_coulomb_friction": {"torque": 0.0101}},
-                         uncertainties={"pendulum_coulomb_friction": {"torque": 0.0002}},
-                         evaluations={data: _metrics({"theta_p1": 0.02, "p_mz": 0.05})}, notes="first fix")
+    v1 = led.add_version(
+        "base",
+        ["pendulum_coulomb_friction"],
+        params={"pendulum_coulomb_friction": {"torque": 0.0101}},
+        uncertainties={"pendulum_coulomb_friction": {"torque": 0.0002}},
+        evaluations={data: _metrics({"theta_p1": 0.02, "p_mz": 0.05})},
+        notes="first fix",
+    )
     assert v1.id == "v1" and v1.parent == "base"
     del led
 
@@ -70,13 +76,25 @@ def test_parent_chain_and_history_ordering(tmp_path: Path) -> None:
     data, other = _data(tmp_path), _data(tmp_path, "other.csv", "t,p_mz\n0,1\n0.01,2\n")
     led = Ledger(tmp_path / "l.sqlite")
     led.evaluate("base", data, _metrics({"theta_p1": 0.40, "p_mz": 0.20}))
-    v1 = led.add_version("base", [{"name": "cubic_stiffness_z", "params": {"k3": 2e5}, "uncertainty": {"k3": 1e3}}],
-                         evaluations={data: _metrics({"theta_p1": 0.30, "p_mz": 0.05})})
-    side = led.add_version("base", ["torque_gain_error"], params={"torque_gain_error": {"gain": 0.9}},
-                           evaluations={data: _metrics({"theta_p1": 0.35, "p_mz": 0.19})})
+    v1 = led.add_version(
+        "base",
+        [{"name": "cubic_stiffness_z", "params": {"k3": 2e5}, "uncertainty": {"k3": 1e3}}],
+        evaluations={data: _metrics({"theta_p1": 0.30, "p_mz": 0.05})},
+    )
+    side = led.add_version(
+        "base",
+        ["torque_gain_error"],
+        params={"torque_gain_error": {"gain": 0.9}},
+        evaluations={data: _metrics({"theta_p1": 0.35, "p_mz": 0.19})},
+    )
     inherited = [e.as_dict() for e in led.get(v1.id).effects]  # a version repeats its parent's effects
-    v3 = led.add_version(v1.id, [*inherited, {"name": "pendulum_coulomb_friction", "params": {"torque": 0.01},
-                                              "uncertainty": {"torque": None}}])
+    v3 = led.add_version(
+        v1.id,
+        [
+            *inherited,
+            {"name": "pendulum_coulomb_friction", "params": {"torque": 0.01}, "uncertainty": {"torque": None}},
+        ],
+    )
     led.evaluate(v3.id, data, _metrics({"theta_p1": 0.01, "p_mz": 0.01}))
     led.evaluate(v3.id, other, {"nrmse": 0.5, "fit_percent": {"p_mz": 50.0}})  # diagnose's baseline form
     assert (v1.id, side.id, v3.id) == ("v1", "v2", "v3")
@@ -134,8 +152,12 @@ def test_bad_records_are_refused(tmp_path: Path) -> None:
     with pytest.raises(LedgerError, match=r"params for \['actuator_lag'\]"):
         led.add_version("base", ["input_delay"], params={"actuator_lag": {"tau": 0.01}})
     with pytest.raises(LedgerError, match="standard deviation is >= 0"):
-        led.add_version("base", ["input_delay"], params={"input_delay": {"delay": 0.01}},
-                        uncertainties={"input_delay": {"delay": -1.0}})
+        led.add_version(
+            "base",
+            ["input_delay"],
+            params={"input_delay": {"delay": 0.01}},
+            uncertainties={"input_delay": {"delay": -1.0}},
+        )
     with pytest.raises(LedgerError, match="need 'nrmse'"):
         led.evaluate("base", DatasetKey("/x.csv", "0" * 64), {"channels": {}})
     with pytest.raises(LedgerError, match="not a file and not a dataset key"):
@@ -156,13 +178,15 @@ def test_a_file_that_is_not_a_ledger_is_refused(tmp_path: Path) -> None:
         Ledger(other).versions()
 
 
-def test_exception_inside_the_write_leaves_the_previous_content(tmp_path: Path,
-                                                                monkeypatch: pytest.MonkeyPatch) -> None:
+def test_exception_inside_the_write_leaves_the_previous_content(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     data = _data(tmp_path)
     path = tmp_path / "l.sqlite"
     led = Ledger(path)
-    led.add_version("base", ["input_delay"], params={"input_delay": {"delay": 0.02}},
-                    evaluations={data: _metrics({"p_mz": 0.1})})
+    led.add_version(
+        "base", ["input_delay"], params={"input_delay": {"delay": 0.02}}, evaluations={data: _metrics({"p_mz": 0.1})}
+    )
     before = [v.as_dict() for v in led.versions()]
 
     def boom(*args: object, **kwargs: object) -> None:
@@ -170,9 +194,12 @@ def test_exception_inside_the_write_leaves_the_previous_content(tmp_path: Path,
 
     monkeypatch.setattr(ledger_mod, "_insert_evaluation", boom)
     with pytest.raises(RuntimeError, match="disk on fire"):
-        led.add_version("v1", ["input_delay", "actuator_lag"],
-                        params={"input_delay": {"delay": 0.02}, "actuator_lag": {"tau": 0.01}},
-                        evaluations={data: _metrics({"p_mz": 0.05})})
+        led.add_version(
+            "v1",
+            ["input_delay", "actuator_lag"],
+            params={"input_delay": {"delay": 0.02}, "actuator_lag": {"tau": 0.01}},
+            evaluations={data: _metrics({"p_mz": 0.05})},
+        )
     monkeypatch.undo()
     reopened = Ledger(path)
     assert [v.as_dict() for v in reopened.versions()] == before
@@ -183,8 +210,9 @@ def test_killed_process_mid_write_leaves_the_previous_content(tmp_path: Path) ->
     data = _data(tmp_path)
     path = tmp_path / "l.sqlite"
     led = Ledger(path)
-    led.add_version("base", ["input_delay"], params={"input_delay": {"delay": 0.02}},
-                    evaluations={data: _metrics({"p_mz": 0.1})})
+    led.add_version(
+        "base", ["input_delay"], params={"input_delay": {"delay": 0.02}}, evaluations={data: _metrics({"p_mz": 0.1})}
+    )
     before = [v.as_dict() for v in led.versions()]
     child = textwrap.dedent(f"""
         import os
@@ -214,8 +242,9 @@ def test_a_compare_report_can_be_recorded_directly(tmp_path: Path) -> None:
 
     t = np.arange(500) / 100.0
     y = np.sin(2 * np.pi * t)
-    rep = compare_signals(t, {"theta_p1": y, "beta_m": np.zeros(500)}, {"theta_p1": 0.8 * y, "beta_m": np.zeros(500)},
-                          {})
+    rep = compare_signals(
+        t, {"theta_p1": y, "beta_m": np.zeros(500)}, {"theta_p1": 0.8 * y, "beta_m": np.zeros(500)}, {}
+    )
     data = _data(tmp_path)
     ev = Ledger(tmp_path / "l.sqlite").evaluate("base", data, rep)
     assert ev.nrmse == pytest.approx(0.2)

@@ -38,9 +38,17 @@ def _table(n: int = 60) -> dict[str, np.ndarray]:
     """A plausible small record in SI units (radians), 100 Hz."""
     t = np.arange(n) * 0.01
     w = 2 * np.pi * 1.5
-    return {"t": t, "tau_p1": 0.01 * np.sin(w * t), "tau_p2": -0.01 * np.sin(w * t), "p_s": 0.1 * np.sin(t),
-            "p_mz": 1e-3 * np.sin(w * t), "alpha_m": 0.01 * np.cos(w * t), "beta_m": 3e-4 * np.sin(2 * w * t),
-            "theta_p1": 0.05 * np.sin(w * t), "theta_p2": -0.05 * np.sin(w * t)}
+    return {
+        "t": t,
+        "tau_p1": 0.01 * np.sin(w * t),
+        "tau_p2": -0.01 * np.sin(w * t),
+        "p_s": 0.1 * np.sin(t),
+        "p_mz": 1e-3 * np.sin(w * t),
+        "alpha_m": 0.01 * np.cos(w * t),
+        "beta_m": 3e-4 * np.sin(2 * w * t),
+        "theta_p1": 0.05 * np.sin(w * t),
+        "theta_p2": -0.05 * np.sin(w * t),
+    }
 
 
 def _write(path: Path, cols: dict[str, np.ndarray], edit=None, meta: dict | None = None) -> Path:
@@ -77,8 +85,9 @@ def sim_run():
     sc = scenarios.build("paper-4.1")
     model = sc.nominal_model()
     ctrl = make_controller("open-loop", model, 0.0)
-    return run_closed_loop(model, model, ctrl, sc.moves, sc.pulses,
-                           SimSettings(duration=2.0, slider=SliderDrive(mode="force")))
+    return run_closed_loop(
+        model, model, ctrl, sc.moves, sc.pulses, SimSettings(duration=2.0, slider=SliderDrive(mode="force"))
+    )
 
 
 def test_a_run_csv_written_by_the_simulator_is_a_measurement(tmp_path: Path, sim_run) -> None:
@@ -100,7 +109,8 @@ def test_a_run_csv_written_by_the_simulator_is_a_measurement(tmp_path: Path, sim
 def _drop(col):
     def edit(names, rows):
         j = names.index(col)
-        return names[:j] + names[j + 1:], [r[:j] + r[j + 1:] for r in rows]
+        return names[:j] + names[j + 1 :], [r[:j] + r[j + 1 :] for r in rows]
+
     return edit
 
 
@@ -108,6 +118,7 @@ def _cell(row, col, value):
     def edit(names, rows):
         rows[row][names.index(col)] = value
         return names, rows
+
     return edit
 
 
@@ -116,6 +127,7 @@ def _cells(first, count, col, value=""):
         for i in range(first, first + count):
             rows[i][names.index(col)] = value
         return names, rows
+
     return edit
 
 
@@ -125,6 +137,7 @@ def _scale(col, factor):
         for r in rows:
             r[j] = f"{float(r[j]) * factor:.10g}"
         return names, rows
+
     return edit
 
 
@@ -132,6 +145,7 @@ def _short_row(row):
     def edit(names, rows):
         rows[row] = rows[row][:-1]
         return names, rows
+
     return edit
 
 
@@ -143,8 +157,12 @@ BAD = [
     ("time-repeats", _cell(12, "t", "0.11"), None, ["sample 12 (file line 14)", "'t'", "strictly increasing"]),
     ("time-missing", _cell(3, "t", ""), None, ["sample 3 (file line 5)", "'t'", "missing"]),
     ("irregular", _cell(20, "t", "0.2025"), None, ["sample 20 (file line 22)", "'t'", "uniform sampling"]),
-    ("long-gap", _cells(30, MAX_GAP + 1, "theta_p1"), None,
-     ["sample 30 (file line 32)", "'theta_p1'", f"{MAX_GAP + 1} missing values"]),
+    (
+        "long-gap",
+        _cells(30, MAX_GAP + 1, "theta_p1"),
+        None,
+        ["sample 30 (file line 32)", "'theta_p1'", f"{MAX_GAP + 1} missing values"],
+    ),
     ("theta-degrees", _scale("theta_p2", 180 / math.pi * 3), None, ["'theta_p2'", "looks like degrees", "file line"]),
     ("alpha-degrees", _scale("alpha_m", 180 / math.pi), None, ["'alpha_m'", "looks like degrees", "file line"]),
     ("p_s-millimetres", _scale("p_s", 1000.0), None, ["'p_s'", "millimetres"]),
@@ -196,8 +214,9 @@ def test_short_gaps_are_bridged_and_reported(tmp_path: Path) -> None:
     assert m.gaps == ((0, 2, "beta_m"), (10, 3, "p_mz"), (10, MAX_GAP, "theta_p2"), (40, 1, "tau_p1"))
     np.testing.assert_allclose(m.signal("p_mz"), cols["p_mz"], rtol=0, atol=1e-12)
     i = np.arange(9, 16)
-    np.testing.assert_allclose(m.signal("theta_p2")[10:15],
-                               np.interp(np.arange(10, 15), [9, 15], cols["theta_p2"][[9, 15]]), atol=1e-12)
+    np.testing.assert_allclose(
+        m.signal("theta_p2")[10:15], np.interp(np.arange(10, 15), [9, 15], cols["theta_p2"][[9, 15]]), atol=1e-12
+    )
     assert m.signal("tau_p1")[40] == pytest.approx(0.5 * (cols["tau_p1"][39] + cols["tau_p1"][41]), abs=1e-12)
     assert m.signal("beta_m")[0] == m.signal("beta_m")[1] == pytest.approx(cols["beta_m"][2], abs=1e-13)  # edge
     assert np.all(np.isfinite(m.signal("theta_p2")[i]))
@@ -240,15 +259,27 @@ def test_measurement_from_arrays_checks_the_same_and_copies(tmp_path: Path) -> N
 
 def test_save_and_reload_round_trip(tmp_path: Path) -> None:
     cols = _table()
-    m = measurement_from_arrays(cols["t"], dict(cols, f_s=np.ones(60)), slider_mode="force", load_mass_kg=0.7,
-                                p_mx=-0.1, p_my=0.05, notes="round trip")
+    m = measurement_from_arrays(
+        cols["t"],
+        dict(cols, f_s=np.ones(60)),
+        slider_mode="force",
+        load_mass_kg=0.7,
+        p_mx=-0.1,
+        p_my=0.05,
+        notes="round trip",
+    )
     csv_path, side = save_measurement(m, tmp_path / "rt.csv")
     assert side.name == "rt.meta.json"
     with pytest.raises(FileExistsError):
         save_measurement(m, tmp_path / "rt.csv")
     back = load_measurement(csv_path)
-    assert (back.slider_mode, back.load_mass_kg, back.p_mx, back.p_my, back.notes) == ("force", 0.7, -0.1, 0.05,
-                                                                                       "round trip")
+    assert (back.slider_mode, back.load_mass_kg, back.p_mx, back.p_my, back.notes) == (
+        "force",
+        0.7,
+        -0.1,
+        0.05,
+        "round trip",
+    )
     for c in m.columns:
         np.testing.assert_allclose(back.signal(c), m.signal(c), rtol=1e-9, atol=1e-15)
     part = back.slice(10, 40)

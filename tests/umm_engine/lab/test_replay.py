@@ -36,14 +36,21 @@ def _sim(mode: str, duration: float, plant: Model | None = None, scenario: str =
     sc = scenarios.build(scenario)
     nominal_model = sc.nominal_model()
     ctrl = make_controller("open-loop", nominal_model, 0.0)
-    return run_closed_loop(plant or sc.plant_model(), nominal_model, ctrl, sc.moves, sc.pulses,
-                           SimSettings(duration=duration, slider=SliderDrive(mode=mode)))
+    return run_closed_loop(
+        plant or sc.plant_model(),
+        nominal_model,
+        ctrl,
+        sc.moves,
+        sc.pulses,
+        SimSettings(duration=duration, slider=SliderDrive(mode=mode)),
+    )
 
 
 def _as_measurement(run, mode: str, position: tuple[float, float] = (0.0, 0.0)) -> Measurement:
     cols = run.columns()
-    return measurement_from_arrays(cols["t"], cols, slider_mode=mode, load_mass_kg=table1().load_mass,
-                                   p_mx=position[0], p_my=position[1])
+    return measurement_from_arrays(
+        cols["t"], cols, slider_mode=mode, load_mass_kg=table1().load_mass, p_mx=position[0], p_my=position[1]
+    )
 
 
 @pytest.fixture(scope="module")
@@ -133,8 +140,17 @@ def test_kinematic_replay_imposes_p_s_and_returns_the_drive_force() -> None:
     t = np.arange(n) * 0.01
     f_s = 3.0 * np.sin(2 * np.pi * 0.5 * t) + 1.0 * np.sin(2 * np.pi * 1.3 * t)
     zeros = np.zeros(n)
-    cols = {"tau_p1": 0.02 * np.sin(2 * np.pi * 2 * t), "tau_p2": zeros, "f_s": f_s, "p_s": zeros, "p_mz": zeros,
-            "alpha_m": zeros, "beta_m": zeros, "theta_p1": zeros, "theta_p2": zeros}
+    cols = {
+        "tau_p1": 0.02 * np.sin(2 * np.pi * 2 * t),
+        "tau_p2": zeros,
+        "f_s": f_s,
+        "p_s": zeros,
+        "p_mz": zeros,
+        "alpha_m": zeros,
+        "beta_m": zeros,
+        "theta_p1": zeros,
+        "theta_p2": zeros,
+    }
     model = LabModel(table1())
     forced = replay(measurement_from_arrays(t, cols, slider_mode="force"), model, x0=np.zeros(12))
     x = forced.x
@@ -151,7 +167,7 @@ def test_kinematic_replay_imposes_p_s_and_returns_the_drive_force() -> None:
     assert np.all(err[0:12:2] < 1e-3 * scale[0:12:2]), err / scale
     assert np.all(err[1:12:2] < 1e-2 * scale[1:12:2]), err / scale
     e = kin.f_s[1:-1] - f_s[1:-1]
-    assert np.sqrt(np.mean(e ** 2)) < 5e-3 * np.sqrt(np.mean(f_s ** 2))
+    assert np.sqrt(np.mean(e**2)) < 5e-3 * np.sqrt(np.mean(f_s**2))
     assert np.all(np.isnan(kin.u[:, 2]))
 
 
@@ -164,11 +180,14 @@ def test_stepper_run_replays_in_kinematic_mode(stepper_run) -> None:
 
 
 FORCE_EFFECTS = {
-    "pendulum_coulomb_friction": ({"torque": 0.02},
-                                  lambda x, v: np.array([0, 0, 0, v["torque"] * np.tanh(x[7] / 0.01),
-                                                         v["torque"] * np.tanh(x[9] / 0.01), 0])),
-    "slider_coulomb_friction": ({"force": 3.0},
-                                lambda x, v: np.array([0, 0, 0, 0, 0, v["force"] * np.tanh(x[11] / 0.001)])),
+    "pendulum_coulomb_friction": (
+        {"torque": 0.02},
+        lambda x, v: np.array([0, 0, 0, v["torque"] * np.tanh(x[7] / 0.01), v["torque"] * np.tanh(x[9] / 0.01), 0]),
+    ),
+    "slider_coulomb_friction": (
+        {"force": 3.0},
+        lambda x, v: np.array([0, 0, 0, 0, 0, v["force"] * np.tanh(x[11] / 0.001)]),
+    ),
     "cubic_stiffness_z": ({"k3": 2e7}, lambda x, v: np.array([v["k3"] * x[0] ** 3, 0, 0, 0, 0, 0])),
     "cubic_stiffness_alpha": ({"k3": 5e5}, lambda x, v: np.array([0, v["k3"] * x[2] ** 3, 0, 0, 0, 0])),
     "cross_stiffness_z_beta": ({"k": 200.0}, lambda x, v: np.array([v["k"] * x[4], 0, v["k"] * x[0], 0, 0, 0])),
@@ -194,9 +213,14 @@ def test_compiled_force_effects_equal_the_same_effect_as_a_user_function(name: s
 
 def test_python_path_equals_compiled_path_including_horizon(stepper_run) -> None:
     meas = _stepper_meas(stepper_run).slice(40, 100)
-    model = LabModel.for_measurement(meas, effects=(
-        *_friction(0.01), ActiveEffect("cubic_stiffness_z", {"k3": 1e7}),
-        ActiveEffect("sensor_bias", {"alpha_m": 1e-3, "p_s": 1e-4})))
+    model = LabModel.for_measurement(
+        meas,
+        effects=(
+            *_friction(0.01),
+            ActiveEffect("cubic_stiffness_z", {"k3": 1e7}),
+            ActiveEffect("sensor_bias", {"alpha_m": 1e-3, "p_s": 1e-4}),
+        ),
+    )
     x0 = stepper_run.x[40]
     for horizon in (None, 3):
         a = replay(meas, model, horizon=horizon, x0=x0, compiled=True)

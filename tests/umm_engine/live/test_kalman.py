@@ -81,10 +81,19 @@ def closed_loop():
     return X, XH, est, emu
 
 
-@pytest.mark.parametrize("i,name,rms,peak", [
-    (0, "p_mz", 5e-4, 1.5e-3), (1, "dp_mz", 2.5e-3, 8e-3), (2, "alpha_m", 5e-4, 1.5e-3), (3, "dalpha_m", 2e-3, 7e-3),
-    (4, "beta_m", 5e-5, 2e-4), (5, "dbeta_m", 1.5e-3, 5e-3), (6, "theta_p1", 1e-4, 3e-4), (10, "p_s", 2e-5, 5e-5),
-])
+@pytest.mark.parametrize(
+    "i,name,rms,peak",
+    [
+        (0, "p_mz", 5e-4, 1.5e-3),
+        (1, "dp_mz", 2.5e-3, 8e-3),
+        (2, "alpha_m", 5e-4, 1.5e-3),
+        (3, "dalpha_m", 2e-3, 7e-3),
+        (4, "beta_m", 5e-5, 2e-4),
+        (5, "dbeta_m", 1.5e-3, 5e-3),
+        (6, "theta_p1", 1e-4, 3e-4),
+        (10, "p_s", 2e-5, 5e-5),
+    ],
+)
 def test_estimated_states_are_within_the_stated_bounds_of_the_true_ones(closed_loop, i, name, rms, peak):
     X, XH, _, _ = closed_loop
     e = (XH - X)[100:, i]

@@ -59,15 +59,30 @@ class Trace:
         return np.array(getattr(self, name))
 
 
-def _rig(model: Model, schedule: GainSchedule, p0: float, noise: float = 0.0, seed: int = 0,
-         settings: SupervisorSettings | None = None) -> tuple[Supervisor, SimPlant]:
+def _rig(
+    model: Model,
+    schedule: GainSchedule,
+    p0: float,
+    noise: float = 0.0,
+    seed: int = 0,
+    settings: SupervisorSettings | None = None,
+) -> tuple[Supervisor, SimPlant]:
     eq = _eq.solve(model, p0, schedule.policy)
-    return (Supervisor(schedule, model, p0, settings),
-            SimPlant(model, eq.x_r, SimSettings(noise_scale=noise, seed=seed)))
+    return (
+        Supervisor(schedule, model, p0, settings),
+        SimPlant(model, eq.x_r, SimSettings(noise_scale=noise, seed=seed)),
+    )
 
 
-def _run(sup: Supervisor, plant: SimPlant, k0: int, n: int, trace: Trace | None = None, until_idle: bool = False,
-         actions: dict | None = None) -> int:
+def _run(
+    sup: Supervisor,
+    plant: SimPlant,
+    k0: int,
+    n: int,
+    trace: Trace | None = None,
+    until_idle: bool = False,
+    actions: dict | None = None,
+) -> int:
     """Run samples k0 .. k0 + n - 1 (or until the job ends); actions[k](t) runs before step k. Returns next k."""
     k = k0
     while k < k0 + n:
@@ -91,8 +106,14 @@ def _run(sup: Supervisor, plant: SimPlant, k0: int, n: int, trace: Trace | None 
     return k
 
 
-def _hand_law(model: Model, s: GainSchedule, meas: np.ndarray, ref: tuple[float, float, float], z: np.ndarray,
-              b: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _hand_law(
+    model: Model,
+    s: GainSchedule,
+    meas: np.ndarray,
+    ref: tuple[float, float, float],
+    z: np.ndarray,
+    b: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(raw, u, Kz) of the interpolated law at the reference, in numpy: u = sat(u_r + ff + Kx (x - x_r) + Kz z
     + Ke (r - C x) + b) with x_r, r following the reference and ff = m_s a_ref + c v_ref on the slider force."""
     p, v, a = ref
@@ -152,8 +173,9 @@ def test_three_move_job_ends_done(model: Model, schedules: dict[str, GainSchedul
 
 
 @pytest.mark.parametrize("name", CONTROLLER_NAMES)
-def test_step_is_the_interpolated_law_with_integral_action(model: Model, schedules: dict[str, GainSchedule],
-                                                           name: str) -> None:
+def test_step_is_the_interpolated_law_with_integral_action(
+    model: Model, schedules: dict[str, GainSchedule], name: str
+) -> None:
     s = schedules[name]
     sup, plant = _rig(model, s, -0.1, noise=1.0, seed=2)
     sup.start_job("j", (Move(0.15, 0.0), Move(-0.05, 0.0)), 0.0)
@@ -240,7 +262,7 @@ def test_bumpless_switch(model: Model, schedules: dict[str, GainSchedule], targe
     offset = ua[K] - raw_new
     # After the switch: the new law plus the offset, decaying with time constant bumpless_tau_s.
     for n in range(1, N + 1):
-        _, u_exp, _ = _hand_law(model, new, meas_[K + n], refs[K + n], zb[K + n], b=offset * fade ** n)
+        _, u_exp, _ = _hand_law(model, new, meas_[K + n], refs[K + n], zb[K + n], b=offset * fade**n)
         np.testing.assert_allclose(ub[K + n], u_exp, rtol=0, atol=1e-9, err_msg=f"{target}: sample K + {n}")
     np.testing.assert_allclose(kz_new @ zb[K + 1], kz_old @ z_at_switch + kz_new @ (zb[K + 1] - z_new), atol=1e-12)
     # The offset fades: 3 s later (three time constants) the two outputs differ far less than the bare jump.
@@ -267,8 +289,10 @@ def test_cancel_mid_move_comes_to_rest_smoothly(model: Model, schedules: dict[st
     ref = np.array(trace.ref)
     assert abs(ref[K - 1, 1]) > 0.1  # it was moving fast when cancelled
     events = sup.pop_events()
-    assert [(e.kind, e.move_index, e.reason) for e in events] == [("move_started", 0, None),
-                                                                  ("job_cancelled", 0, "operator")]
+    assert [(e.kind, e.move_index, e.reason) for e in events] == [
+        ("move_started", 0, None),
+        ("job_cancelled", 0, "operator"),
+    ]
     assert events[-1].t == pytest.approx(K * TS)
     assert not sup.busy and [r.status for r in sup.last_job.reports] == ["cancelled", "cancelled"]
     assert all(r.reason == "operator" for r in sup.last_job.reports)
@@ -287,8 +311,9 @@ def test_cancel_mid_move_comes_to_rest_smoothly(model: Model, schedules: dict[st
     assert abs(plant.x[10] - stop) < 1e-3 and abs(plant.x[11]) < 5e-3
 
 
-def test_cancel_near_the_end_of_travel_keeps_the_reference_inside(model: Model,
-                                                                  schedules: dict[str, GainSchedule]) -> None:
+def test_cancel_near_the_end_of_travel_keeps_the_reference_inside(
+    model: Model, schedules: dict[str, GainSchedule]
+) -> None:
     travel = model.params.travel
     sup, plant = _rig(model, schedules["mpc-i"], 0.0, settings=SupervisorSettings(max_accel=0.5))
     sup.start_job("j", (Move(travel),), 0.0)
@@ -297,8 +322,9 @@ def test_cancel_near_the_end_of_travel_keeps_the_reference_inside(model: Model,
     assert max(r[0] for r in trace.ref) <= travel
 
 
-def test_hold_while_settling_stops_the_job_and_holds_the_reference(model: Model,
-                                                                   schedules: dict[str, GainSchedule]) -> None:
+def test_hold_while_settling_stops_the_job_and_holds_the_reference(
+    model: Model, schedules: dict[str, GainSchedule]
+) -> None:
     sup, plant = _rig(model, schedules["mpc-pi"], 0.0)
     sup.start_job("j", (Move(0.2, 1.0), Move(-0.1)), 0.0)
     K = 150  # after the first trajectory (about 1.3 s), while settling: the reference is at rest at 0.2 m
@@ -337,8 +363,14 @@ def test_a_job_started_while_stopping_respects_its_limits(model: Model, schedule
     sup, plant = _rig(model, schedules["mpc-i"], 0.0)
     sup.start_job("first", (Move(0.2),), 0.0)
     trace = Trace()
-    _run(sup, plant, 0, 400, trace, actions={60: lambda t: sup.cancel(t),
-                                             61: lambda t: sup.start_job("next", (Move(-0.1),), t)})
+    _run(
+        sup,
+        plant,
+        0,
+        400,
+        trace,
+        actions={60: lambda t: sup.cancel(t), 61: lambda t: sup.start_job("next", (Move(-0.1),), t)},
+    )
     ref = np.array(trace.ref)
     assert ref[60, 1] > 0.25  # still moving fast when the next job starts
     assert np.max(np.abs(ref[61:, 1])) <= 0.3 + 1e-9
@@ -348,20 +380,24 @@ def test_a_job_started_while_stopping_respects_its_limits(model: Model, schedule
 # ------------------------------------------------------------------------------------------ checks and failures
 
 
-@pytest.mark.parametrize(("moves", "fragment"), [
-    ((Move(0.1), Move(0.3)), "moves[1].target_ps = 0.3"),
-    ((Move(-0.2951),), "moves[0].target_ps = -0.2951"),
-    ((Move(math.nan),), "moves[0].target_ps = nan"),
-    ((Move(math.inf),), "moves[0].target_ps = inf"),
-    ((Move(0.1), Move(0.0), Move(0.2, dwell_s=-1.0)), "moves[2].dwell_s = -1.0"),
-    ((Move(0.1, dwell_s=math.nan),), "moves[0].dwell_s = nan"),
-    ((Move(0.1, dwell_s=4000.0),), "moves[0].dwell_s = 4000.0"),
-    ((Move(0.1, max_speed=0.0),), "moves[0].max_speed = 0.0"),
-    ((Move(0.0), Move(0.1, max_speed=0.5)), "moves[1].max_speed = 0.5"),
-    ((Move(0.1, max_speed=math.nan),), "moves[0].max_speed = nan"),
-])
-def test_bad_moves_are_refused_naming_the_field(model: Model, schedules: dict[str, GainSchedule], moves: tuple,
-                                                fragment: str) -> None:
+@pytest.mark.parametrize(
+    ("moves", "fragment"),
+    [
+        ((Move(0.1), Move(0.3)), "moves[1].target_ps = 0.3"),
+        ((Move(-0.2951),), "moves[0].target_ps = -0.2951"),
+        ((Move(math.nan),), "moves[0].target_ps = nan"),
+        ((Move(math.inf),), "moves[0].target_ps = inf"),
+        ((Move(0.1), Move(0.0), Move(0.2, dwell_s=-1.0)), "moves[2].dwell_s = -1.0"),
+        ((Move(0.1, dwell_s=math.nan),), "moves[0].dwell_s = nan"),
+        ((Move(0.1, dwell_s=4000.0),), "moves[0].dwell_s = 4000.0"),
+        ((Move(0.1, max_speed=0.0),), "moves[0].max_speed = 0.0"),
+        ((Move(0.0), Move(0.1, max_speed=0.5)), "moves[1].max_speed = 0.5"),
+        ((Move(0.1, max_speed=math.nan),), "moves[0].max_speed = nan"),
+    ],
+)
+def test_bad_moves_are_refused_naming_the_field(
+    model: Model, schedules: dict[str, GainSchedule], moves: tuple, fragment: str
+) -> None:
     sup = Supervisor(schedules["mpc-i"], model, 0.0)
     with pytest.raises(ValueError) as info:
         sup.start_job("bad", moves, 0.0)

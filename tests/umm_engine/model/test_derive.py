@@ -226,8 +226,11 @@ def test_linear_forces_jit_matches_py_func(model: Model) -> None:
     rng = np.random.default_rng(3)
     for _ in range(N_SAMPLES):
         q, dq = rng.normal(size=6), rng.normal(size=6)
-        np.testing.assert_allclose(kern.linear_forces(q, dq, model.k, np.empty(6)),
-                                   kern.linear_forces.py_func(q, dq, model.k, np.empty(6)), rtol=1e-14)
+        np.testing.assert_allclose(
+            kern.linear_forces(q, dq, model.k, np.empty(6)),
+            kern.linear_forces.py_func(q, dq, model.k, np.empty(6)),
+            rtol=1e-14,
+        )
 
 
 @pytest.mark.parametrize("n", [5, 6])
@@ -284,8 +287,7 @@ def test_derivative_jit_matches_py_func(model: Model, mode: int) -> None:
         outs = []
         for fn in (kern.derivative, kern.derivative.py_func):
             dx = np.empty(12)
-            f = fn(x, u, q_ext, K_ext, mode, acc, model.p, model.k,
-                   np.empty((6, 6)), np.empty((5, 6)), np.empty(6), dx)
+            f = fn(x, u, q_ext, K_ext, mode, acc, model.p, model.k, np.empty((6, 6)), np.empty((5, 6)), np.empty(6), dx)
             outs.append((dx, f))
         np.testing.assert_allclose(outs[0][0], outs[1][0], rtol=1e-11, atol=1e-11)
         assert outs[0][1] == pytest.approx(outs[1][1], rel=1e-11, abs=1e-11)
@@ -314,8 +316,7 @@ def _rk4_textbook(x, u, mode, v_cmd, tau_v, a_max, p, k, dt, n_steps):
     def f(xx):
         dx = np.empty(12)
         a = kern.stepper_acceleration(xx[11], v_cmd, tau_v, a_max)
-        force = kern.derivative(xx, u, q_ext, K_ext, mode, a, p, k, np.empty((6, 6)), np.empty((5, 6)),
-                                np.empty(6), dx)
+        force = kern.derivative(xx, u, q_ext, K_ext, mode, a, p, k, np.empty((6, 6)), np.empty((5, 6)), np.empty(6), dx)
         return dx, force
 
     for _ in range(n_steps):
@@ -353,8 +354,7 @@ def test_rk4_propagates_nan() -> None:
         for bad in (np.nan, np.inf):
             x = np.zeros(12)
             x[3] = bad
-            kern.rk4(x, np.zeros(3), np.zeros(6), np.zeros((6, 6)), mode, 0.0, 0.05, 2.0, model.p, model.k,
-                     1e-3, 2)
+            kern.rk4(x, np.zeros(3), np.zeros(6), np.zeros((6, 6)), mode, 0.0, 0.05, 2.0, model.p, model.k, 1e-3, 2)
             assert not np.all(np.isfinite(x))
 
 
@@ -376,5 +376,5 @@ def test_stepper_acceleration_jit_matches_py_func() -> None:
 def test_linear_coefficients_order(model: Model) -> None:
     p = model.params
     np.testing.assert_array_equal(
-        linear_coefficients(p),
-        [p.K_z, p.K_a, p.K_b, p.K_za, p.B_z, p.B_a, p.B_b, p.B_p, p.B_s + p.mu_fs * p.m_s * p.g])
+        linear_coefficients(p), [p.K_z, p.K_a, p.K_b, p.K_za, p.B_z, p.B_a, p.B_b, p.B_p, p.B_s + p.mu_fs * p.m_s * p.g]
+    )

@@ -28,9 +28,15 @@ def model(params: Params) -> Model:
 def generic_params(params: Params) -> Params:
     """Not Table 1: every offset nonzero, unequal pendulums, off-centre platform, so no term hides behind a 0."""
     return params.replace(
-        p_mx=-0.1, p_my=0.05, m_p=(0.60, 0.70), I_p=(6e-4, 8e-4),
-        r_p01=(-0.17, -0.11, 0.02), r_p02=(0.18, -0.09, -0.01), r_pc0=(0.01, -0.05, 0.015),
-        r_s0=(0.02, 0.134, -0.03), I_s=(1.3e-3, 3.7e-3, 4.1e-3),
+        p_mx=-0.1,
+        p_my=0.05,
+        m_p=(0.60, 0.70),
+        I_p=(6e-4, 8e-4),
+        r_p01=(-0.17, -0.11, 0.02),
+        r_p02=(0.18, -0.09, -0.01),
+        r_pc0=(0.01, -0.05, 0.015),
+        r_s0=(0.02, 0.134, -0.03),
+        I_s=(1.3e-3, 3.7e-3, 4.1e-3),
     )
 
 
@@ -109,8 +115,16 @@ def independent_potential_energy(q: np.ndarray, P: Params) -> float:
 def _random_q(rng: np.random.Generator, big: bool = True) -> np.ndarray:
     """Pendulums anywhere in ±pi; platform angles up to ±pi/2 (big) or ±0.05 rad; slider over its travel."""
     amp = math.pi / 2 if big else 0.05
-    return np.array([rng.uniform(-0.05, 0.05), rng.uniform(-amp, amp), rng.uniform(-amp, amp),
-                     rng.uniform(-math.pi, math.pi), rng.uniform(-math.pi, math.pi), rng.uniform(-0.295, 0.295)])
+    return np.array(
+        [
+            rng.uniform(-0.05, 0.05),
+            rng.uniform(-amp, amp),
+            rng.uniform(-amp, amp),
+            rng.uniform(-math.pi, math.pi),
+            rng.uniform(-math.pi, math.pi),
+            rng.uniform(-0.295, 0.295),
+        ]
+    )
 
 
 def _random_x(rng: np.random.Generator, big: bool = True) -> np.ndarray:
@@ -283,8 +297,9 @@ def test_total_energy_matches_independent_computation(any_params: Params) -> Non
 # Energy balance in simulation
 
 
-def _integrate(model: Model, x0: np.ndarray, T: float, dt: float, n_out: int = 100,
-               mode: int = kern.SLIDER_FORCE) -> tuple[np.ndarray, np.ndarray]:
+def _integrate(
+    model: Model, x0: np.ndarray, T: float, dt: float, n_out: int = 100, mode: int = kern.SLIDER_FORCE
+) -> tuple[np.ndarray, np.ndarray]:
     """States at n_out equally spaced times over (0, T], u = 0, with the compiled RK4 (force mode)."""
     x = np.array(x0, dtype=float)
     n = round(T / dt)
@@ -428,8 +443,14 @@ def test_rhs_is_eq10(model: Model) -> None:
         dx = model.rhs(0.0, x, u)
         np.testing.assert_array_equal(dx[0::2], dq)
         F_K = [P.K_z * q[0], P.K_a * q[1] + P.K_za * q[0], P.K_b * q[2], 0, 0, 0]
-        F_B = [P.B_z * dq[0], P.B_a * dq[1] + P.B_p * (dq[3] + dq[4]), P.B_b * dq[2], P.B_p * dq[3],
-               P.B_p * dq[4], P.B_s * dq[5]]
+        F_B = [
+            P.B_z * dq[0],
+            P.B_a * dq[1] + P.B_p * (dq[3] + dq[4]),
+            P.B_b * dq[2],
+            P.B_p * dq[3],
+            P.B_p * dq[4],
+            P.B_s * dq[5],
+        ]
         F_fri = [0, 0, 0, 0, 0, P.mu_fs * P.m_s * P.g * dq[5]]
         lhs = model.mass_matrix(q) @ dx[1::2] + model.coriolis(q, dq) + model.gravity(q)
         lhs += np.array(F_K) + np.array(F_B) + np.array(F_fri)
@@ -525,8 +546,9 @@ def test_pendulum_torque_scale_scales_only_pendulum_torques(params: Params) -> N
         q, _ = split(x)
         d0, d1 = plain.rhs(0.0, x, u), scaled.rhs(0.0, x, u)
         np.testing.assert_allclose(d1, plain.rhs(0.0, x, [gain * u[0], gain * u[1], u[2]]), rtol=1e-13, atol=1e-13)
-        np.testing.assert_allclose(plain.mass_matrix(q) @ (d1[1::2] - d0[1::2]),
-                                   [0, 0, 0, (gain - 1) * u[0], (gain - 1) * u[1], 0], atol=1e-12)
+        np.testing.assert_allclose(
+            plain.mass_matrix(q) @ (d1[1::2] - d0[1::2]), [0, 0, 0, (gain - 1) * u[0], (gain - 1) * u[1], 0], atol=1e-12
+        )
         np.testing.assert_allclose(scaled.acting_input(0.0, u), [gain * u[0], gain * u[1], u[2]])
     u = np.array([1.0, 2.0, 3.0])
     scaled.acting_input(0.0, u)

@@ -32,10 +32,12 @@ def lin(model: Model):
 
 
 def _fd(model: Model, x_r: np.ndarray, u_r: np.ndarray, h: float = 1e-6) -> tuple[np.ndarray, np.ndarray]:
-    A = np.column_stack([(model.rhs(0.0, x_r + h * e, u_r) - model.rhs(0.0, x_r - h * e, u_r)) / (2 * h)
-                         for e in np.eye(12)])
-    B = np.column_stack([(model.rhs(0.0, x_r, u_r + h * e) - model.rhs(0.0, x_r, u_r - h * e)) / (2 * h)
-                         for e in np.eye(3)])
+    A = np.column_stack(
+        [(model.rhs(0.0, x_r + h * e, u_r) - model.rhs(0.0, x_r - h * e, u_r)) / (2 * h) for e in np.eye(12)]
+    )
+    B = np.column_stack(
+        [(model.rhs(0.0, x_r, u_r + h * e) - model.rhs(0.0, x_r, u_r - h * e)) / (2 * h) for e in np.eye(3)]
+    )
     return A, B
 
 
@@ -79,8 +81,9 @@ def test_discretize_equals_expm_of_augmented_matrix(lin: LinearModel, dt: float)
     assert d.dt == dt
     np.testing.assert_array_equal(d.x_r, lin.x_r)
     # the discrete poles are exp(lambda dt)
-    np.testing.assert_allclose(np.sort_complex(np.linalg.eigvals(d.A)),
-                               np.sort_complex(np.exp(np.linalg.eigvals(lin.A) * dt)), atol=1e-10)
+    np.testing.assert_allclose(
+        np.sort_complex(np.linalg.eigvals(d.A)), np.sort_complex(np.exp(np.linalg.eigvals(lin.A) * dt)), atol=1e-10
+    )
 
 
 def test_discretize_rejects_bad_requests(lin: LinearModel) -> None:
@@ -211,7 +214,7 @@ def _oscillators(w: list[float], zeta: list[float]) -> np.ndarray:
     A = np.zeros((12, 12))
     for i, (wi, zi) in enumerate(zip(w, zeta, strict=True)):
         A[2 * i, 2 * i + 1] = 1.0
-        A[2 * i + 1, 2 * i] = -wi**2
+        A[2 * i + 1, 2 * i] = -(wi**2)
         A[2 * i + 1, 2 * i + 1] = -2 * zi * wi
     return A
 

@@ -13,14 +13,33 @@ from umm_engine.model.params import ParameterError, Params, load_params, table1
 
 #: Table 1 of the paper (MODEL.md), typed in again here, independent of params.toml.
 TABLE1 = {
-    "l_fl": 3.160, "l_fh": 1.000, "l_bl": 0.365, "l_bw": 0.130, "l_bh": 0.096,
-    "m_m": 12.200, "I_m": (0.1021, 0.167, 0.1251),
-    "m_p": (0.640, 0.640), "I_p": (7.012e-4, 7.012e-4),
-    "r_p01": (-0.175, -0.100, 0.0), "r_p02": (0.175, -0.100, 0.0), "r_pc0": (0.0, -0.050, 0.0),
-    "slider_mass": 0.778, "load_mass": 1.343,
-    "I_s": (0.1258e-2, 0.3818e-2, 0.3979e-2), "r_s0": (0.0, 0.134, 0.0), "travel": 0.295,
-    "K_z": 1250.0, "K_a": 145.0, "K_b": 710.0, "K_za": 100.0,
-    "B_z": 4.0, "B_a": 0.1, "B_b": 0.01, "B_p": 0.014, "B_s": 12.9625, "mu_fs": 1.6968e-2,
+    "l_fl": 3.160,
+    "l_fh": 1.000,
+    "l_bl": 0.365,
+    "l_bw": 0.130,
+    "l_bh": 0.096,
+    "m_m": 12.200,
+    "I_m": (0.1021, 0.167, 0.1251),
+    "m_p": (0.640, 0.640),
+    "I_p": (7.012e-4, 7.012e-4),
+    "r_p01": (-0.175, -0.100, 0.0),
+    "r_p02": (0.175, -0.100, 0.0),
+    "r_pc0": (0.0, -0.050, 0.0),
+    "slider_mass": 0.778,
+    "load_mass": 1.343,
+    "I_s": (0.1258e-2, 0.3818e-2, 0.3979e-2),
+    "r_s0": (0.0, 0.134, 0.0),
+    "travel": 0.295,
+    "K_z": 1250.0,
+    "K_a": 145.0,
+    "K_b": 710.0,
+    "K_za": 100.0,
+    "B_z": 4.0,
+    "B_a": 0.1,
+    "B_b": 0.01,
+    "B_p": 0.014,
+    "B_s": 12.9625,
+    "mu_fs": 1.6968e-2,
     "g": 9.81,
 }
 
@@ -169,8 +188,9 @@ def _assert_names(err: pytest.ExceptionInfo, field: str, value_text: str) -> Non
         ("m_m", "12.2", "12.2"),
     ],
 )
-def test_invalid_value_raises_naming_field_and_value(params: Params, field: str, value: object,
-                                                     value_text: str) -> None:
+def test_invalid_value_raises_naming_field_and_value(
+    params: Params, field: str, value: object, value_text: str
+) -> None:
     with pytest.raises(ParameterError) as err:
         params.replace(**{field: value})
     _assert_names(err, field, value_text)
@@ -194,8 +214,7 @@ def test_parameter_error_is_a_value_error() -> None:
         ("I_m", '[0.1, "a", 0.1]', "a"),
     ],
 )
-def test_invalid_value_in_toml_raises(tmp_path, toml_text: str, key: str, toml_value: str,
-                                      value_text: str) -> None:
+def test_invalid_value_in_toml_raises(tmp_path, toml_text: str, key: str, toml_value: str, value_text: str) -> None:
     path = tmp_path / "bad.toml"
     path.write_text(_set_in_toml(toml_text, key, toml_value))
     with pytest.raises(ParameterError) as err:
@@ -205,8 +224,14 @@ def test_invalid_value_in_toml_raises(tmp_path, toml_text: str, key: str, toml_v
 
 @pytest.mark.parametrize(
     ("key", "toml_value"),
-    [("I_m", "[0.1021, 0.167]"), ("r_p01", "[-0.175, -0.100, 0.0, 1.0]"), ("m_p", "[0.64]"),
-     ("I_p", "[7e-4, 7e-4, 7e-4]"), ("r_pc0", "[]"), ("I_s", "0.002")],
+    [
+        ("I_m", "[0.1021, 0.167]"),
+        ("r_p01", "[-0.175, -0.100, 0.0, 1.0]"),
+        ("m_p", "[0.64]"),
+        ("I_p", "[7e-4, 7e-4, 7e-4]"),
+        ("r_pc0", "[]"),
+        ("I_s", "0.002"),
+    ],
 )
 def test_wrong_list_length_in_toml_raises(tmp_path, toml_text: str, key: str, toml_value: str) -> None:
     path = tmp_path / "bad.toml"

@@ -127,10 +127,17 @@ def test_performance_indices_reject_bad_matrices():
         performance_indices(np.array([[0.0, -1.0], [1.0, 0.0]]))
 
 
-@pytest.mark.parametrize(("pos", "field", "text"), [
-    ((1.4, 0.0), "p_mx", "1.4"), ((-1.3975, 0.0), "p_mx", "-1.3975"), ((0.0, 0.452), "p_my", "0.452"),
-    ((0.0, -0.6), "p_my", "-0.6"), ((math.nan, 0.0), "p_mx", "nan"), ((0.0, math.inf), "p_my", "inf"),
-])
+@pytest.mark.parametrize(
+    ("pos", "field", "text"),
+    [
+        ((1.4, 0.0), "p_mx", "1.4"),
+        ((-1.3975, 0.0), "p_mx", "-1.3975"),
+        ((0.0, 0.452), "p_my", "0.452"),
+        ((0.0, -0.6), "p_my", "-0.6"),
+        ((math.nan, 0.0), "p_mx", "nan"),
+        ((0.0, math.inf), "p_my", "inf"),
+    ],
+)
 def test_positions_outside_the_frame_raise(pos, field, text):
     with pytest.raises(ValueError, match=field) as err:
         stiffness_at(P, *pos)

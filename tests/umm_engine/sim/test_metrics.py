@@ -31,11 +31,20 @@ OFFSET = np.array([0.0, 0.134, 0.0])  # p_mx + x_s0, p_my + y_s0, z_s0 (Table 1,
 
 def _run(x=None, u=None, ref=None, p_e=None, u_cmd=None, tau_d=None, moves=None, n=N) -> Run:
     z = np.zeros
-    return Run(t=np.arange(n) * TS, x=z((n, 12)) if x is None else x, u=z((n, 3)) if u is None else u,
-               ref=z((n, 3)) if ref is None else ref, p_e=np.tile(OFFSET, (n, 1)) if p_e is None else p_e,
-               u_cmd=z((n, 3)) if u_cmd is None else u_cmd, tau_d=z((n, 2)) if tau_d is None else tau_d,
-               v_cmd=np.full(n, np.nan), u_min=np.array([-3.0, -3.0, -10.0]), u_max=np.array([3.0, 3.0, 10.0]),
-               moves=[(0.0, 0.0), (T0, TARGET)] if moves is None else moves, meta={"Ts": TS})
+    return Run(
+        t=np.arange(n) * TS,
+        x=z((n, 12)) if x is None else x,
+        u=z((n, 3)) if u is None else u,
+        ref=z((n, 3)) if ref is None else ref,
+        p_e=np.tile(OFFSET, (n, 1)) if p_e is None else p_e,
+        u_cmd=z((n, 3)) if u_cmd is None else u_cmd,
+        tau_d=z((n, 2)) if tau_d is None else tau_d,
+        v_cmd=np.full(n, np.nan),
+        u_min=np.array([-3.0, -3.0, -10.0]),
+        u_max=np.array([3.0, 3.0, 10.0]),
+        moves=[(0.0, 0.0), (T0, TARGET)] if moves is None else moves,
+        meta={"Ts": TS},
+    )
 
 
 def _paper_like_run() -> Run:
@@ -212,8 +221,9 @@ def test_json_serialisable_and_summary():
     assert json.loads(text) == m
     s = metrics_summary(m)
     assert "move 1 at 0.50 s" in s and "slider settles 1.17 s" in s and "IAE" in s
-    assert "not settled" in metrics_summary(compute_metrics(_run(x=np.column_stack(
-        [1e-3 * np.sin(9 * T)] + [np.zeros(N)] * 11), moves=[(0.0, 0.0)])))
+    assert "not settled" in metrics_summary(
+        compute_metrics(_run(x=np.column_stack([1e-3 * np.sin(9 * T)] + [np.zeros(N)] * 11), moves=[(0.0, 0.0)]))
+    )
 
 
 def test_bad_arguments():
@@ -250,7 +260,9 @@ def test_round_off_vibration_has_no_settling_time():
     f = math.exp(-T[-1])
     assert vib["p_mz"]["settling_time"] == pytest.approx(-math.log(0.02 * (1 - f) + f), abs=2e-5)
     # with a floor above its peak, p_mz never leaves the band either
-    assert compute_metrics(_run(x=x, moves=[(0.0, 0.0)]), atol=1e-5)["moves"][0]["vibration"]["p_mz"][
-        "settling_time"] == 0.0
+    assert (
+        compute_metrics(_run(x=x, moves=[(0.0, 0.0)]), atol=1e-5)["moves"][0]["vibration"]["p_mz"]["settling_time"]
+        == 0.0
+    )
     with pytest.raises(ValueError, match="atol"):
         compute_metrics(_run(), atol=-1.0)

@@ -77,9 +77,20 @@ def test_plant_replays_the_compiled_closed_loop_exactly(model: Model, controller
         assert f == pytest.approx(run.u[s, 2], abs=1e-10)
     # The last step against the kernel called directly with the same substeps.
     x = run.x[-1].copy()
-    K.rk4(x, run.u[-1].copy(), np.zeros(6), model.K_ext, 0 if mode == "force" else 1,
-          0.0 if mode == "force" else run.v_cmd[-1], settings.slider.tau_v, settings.slider.a_max, model.p,
-          model.k, settings.dt, settings.substeps)
+    K.rk4(
+        x,
+        run.u[-1].copy(),
+        np.zeros(6),
+        model.K_ext,
+        0 if mode == "force" else 1,
+        0.0 if mode == "force" else run.v_cmd[-1],
+        settings.slider.tau_v,
+        settings.slider.a_max,
+        model.p,
+        model.k,
+        settings.dt,
+        settings.substeps,
+    )
     np.testing.assert_allclose(plant.x, x, rtol=0, atol=1e-12)
 
 
@@ -93,8 +104,9 @@ def test_plant_matches_the_kernel_on_a_multisine(model: Model) -> None:
     U = eq.u_r + np.column_stack([0.2 * np.sin(7 * t), 0.15 * np.sin(11 * t + 1), 2.0 * np.sin(3 * t)])
     for u in U:
         plant.step(u)
-        K.rk4(x, u.copy(), np.zeros(6), model.K_ext, 0, 0.0, 0.01, 5.0, model.p, model.k, settings.dt,
-              settings.substeps)
+        K.rk4(
+            x, u.copy(), np.zeros(6), model.K_ext, 0, 0.0, 0.01, 5.0, model.p, model.k, settings.dt, settings.substeps
+        )
     np.testing.assert_allclose(plant.x, x, rtol=0, atol=1e-12)
     assert np.max(np.abs(plant.x - eq.x_r)) > 1e-3  # it did move
 
@@ -165,8 +177,9 @@ def test_noisy_closed_loop_through_the_plant_reproduces_the_simulator(model: Mod
     for s in range(len(run.t)):
         np.testing.assert_allclose(plant.x, run.x[s], rtol=0, atol=1e-11, err_msg=f"sample {s}")
         plant.step(ctrl.step(plant.measure()))
-    quiet = run_closed_loop(model, model, make_controller("mpc-i", model, 0.0), ((0.0, 0.05),), (),
-                            SimSettings(duration=2.0))
+    quiet = run_closed_loop(
+        model, model, make_controller("mpc-i", model, 0.0), ((0.0, 0.05),), (), SimSettings(duration=2.0)
+    )
     assert np.max(np.abs(quiet.x - run.x)) > 1e-6  # the noise did change the run
 
 

@@ -29,8 +29,14 @@ def _run(scenario_name: str, controller: str, preset: str = "ours", **settings) 
     sc = scenarios.build(scenario_name)
     nominal = sc.nominal_model()
     ctrl = make_controller(controller, nominal, sc.moves[0][1], preset=preset)
-    return run_closed_loop(sc.plant_model(), nominal, ctrl, sc.moves, sc.pulses,
-                           SimSettings(duration=settings.pop("duration", sc.duration), **settings))
+    return run_closed_loop(
+        sc.plant_model(),
+        nominal,
+        ctrl,
+        sc.moves,
+        sc.pulses,
+        SimSettings(duration=settings.pop("duration", sc.duration), **settings),
+    )
 
 
 @pytest.fixture(scope="module")
@@ -129,12 +135,14 @@ def test_effects_run_on_the_reference_path() -> None:
     nominal = sc.nominal_model()
     plant = Model(sc.plant, (PendulumCoulombFriction(0.05),))
     assert not plant.compiled
-    run = run_closed_loop(plant, nominal, make_controller("mpc-i", nominal, 0.0), sc.moves, sc.pulses,
-                          SimSettings(duration=2.0))
+    run = run_closed_loop(
+        plant, nominal, make_controller("mpc-i", nominal, 0.0), sc.moves, sc.pulses, SimSettings(duration=2.0)
+    )
     assert not run.meta["compiled"]
     with pytest.raises(ValueError, match="fast=True"):
-        run_closed_loop(plant, nominal, make_controller("mpc-i", nominal, 0.0), sc.moves, (),
-                        SimSettings(duration=0.1), fast=True)
+        run_closed_loop(
+            plant, nominal, make_controller("mpc-i", nominal, 0.0), sc.moves, (), SimSettings(duration=0.1), fast=True
+        )
 
 
 def test_disturbance_pulses_are_held_per_sample() -> None:
@@ -156,10 +164,15 @@ def test_unstable_forced_gains_report_divergence() -> None:
         run_closed_loop(model, model, ctrl, sc.moves, (), SimSettings(duration=60.0))
 
 
-@pytest.mark.parametrize("kwargs, field", [
-    ({"dt": 0.002}, "dt"), ({"Ts": 0.0105}, "Ts"), ({"duration": -1.0}, "duration"),
-    ({"noise_scale": -1.0}, "noise_scale"),
-])
+@pytest.mark.parametrize(
+    "kwargs, field",
+    [
+        ({"dt": 0.002}, "dt"),
+        ({"Ts": 0.0105}, "Ts"),
+        ({"duration": -1.0}, "duration"),
+        ({"noise_scale": -1.0}, "noise_scale"),
+    ],
+)
 def test_bad_settings_are_refused(kwargs: dict, field: str) -> None:
     with pytest.raises(ValueError, match=field):
         SimSettings(**kwargs)

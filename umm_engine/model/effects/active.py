@@ -78,8 +78,14 @@ class CustomEffect:
 
     @property
     def spec(self) -> EffectSpec:
-        return EffectSpec(self.name, self.meaning or f"user effect {self.name}", self.params,
-                          self.signature or "(user effect)", tuple(self.visible_in), "custom")
+        return EffectSpec(
+            self.name,
+            self.meaning or f"user effect {self.name}",
+            self.params,
+            self.signature or "(user effect)",
+            tuple(self.visible_in),
+            "custom",
+        )
 
     def __call__(self, t: float, x: np.ndarray, u: np.ndarray, values: Mapping[str, float]) -> np.ndarray:
         f = np.asarray(self.func(t, x, u, dict(values)), dtype=float)
@@ -144,8 +150,10 @@ class EffectSet:
         custom = self.get(name)
         if custom is not None:
             return custom.spec
-        raise EffectError(f"effect {name!r}: unknown; catalog {list(CATALOG)}"
-                          + (f", user effects {list(self.names)}" if self.effects else ""))
+        raise EffectError(
+            f"effect {name!r}: unknown; catalog {list(CATALOG)}"
+            + (f", user effects {list(self.names)}" if self.effects else "")
+        )
 
     def activate(self, name: str, values: Mapping[str, float] | None = None) -> ActiveEffect:
         """The catalog or user effect `name` switched on with `values` (missing ones off)."""
@@ -154,8 +162,14 @@ class EffectSet:
         return ActiveEffect(name, {} if values is None else values, custom=self.get(name))
 
 
-def custom_effect(name: str | None = None, *, params: Sequence[ParamSpec | tuple] = (), meaning: str = "",
-                  signature: str = "", visible_in: Sequence[str] = SLIDER_MODES) -> Callable[[Callable], CustomEffect]:
+def custom_effect(
+    name: str | None = None,
+    *,
+    params: Sequence[ParamSpec | tuple] = (),
+    meaning: str = "",
+    signature: str = "",
+    visible_in: Sequence[str] = SLIDER_MODES,
+) -> Callable[[Callable], CustomEffect]:
     """Decorator turning ``f(t, x, u, params) -> F_eff`` into a `CustomEffect` (named after f by default).
 
     Nothing is registered: pass the effect (or `activate` it) where it is used.
@@ -191,16 +205,19 @@ class ActiveEffect:
             if custom.name != self.name:
                 raise EffectError(f"effect {self.name!r}: custom effect is named {custom.name!r}")
         elif self.name not in CATALOG:
-            raise EffectError(f"effect {self.name!r}: unknown; catalog {list(CATALOG)} (a user effect comes with "
-                              "its CustomEffect: effect.activate(...) or ActiveEffect.of(name, values, customs))")
+            raise EffectError(
+                f"effect {self.name!r}: unknown; catalog {list(CATALOG)} (a user effect comes with "
+                "its CustomEffect: effect.activate(...) or ActiveEffect.of(name, values, customs))"
+            )
         spec = CATALOG[self.name] if custom is None else custom.spec
         if not isinstance(self.values, Mapping):
             raise EffectError(f"effect {self.name!r}: values must be a mapping of parameter -> number")
         object.__setattr__(self, "values", spec.validate(self.values))
 
     @classmethod
-    def of(cls, name: str, values: Mapping[str, float] | None = None,
-           customs: Iterable[CustomEffect] = ()) -> ActiveEffect:
+    def of(
+        cls, name: str, values: Mapping[str, float] | None = None, customs: Iterable[CustomEffect] = ()
+    ) -> ActiveEffect:
         """Catalog or user effect `name` (one of `customs`) with `values`; EffectError listing both if unknown."""
         return EffectSet.of(customs).activate(name, values)
 

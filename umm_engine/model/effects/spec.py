@@ -44,8 +44,10 @@ class ParamSpec:
             if isinstance(v, bool) or not isinstance(v, (int, float)) or math.isnan(v):
                 raise EffectError(f"parameter {self.name!r}: {key} = {v!r} must be a number")
         if not self.lower <= self.off <= self.upper or not self.lower <= self.typical <= self.upper:
-            raise EffectError(f"parameter {self.name!r}: need lower <= off, typical <= upper, got "
-                              f"[{self.lower}, {self.upper}], off {self.off}, typical {self.typical}")
+            raise EffectError(
+                f"parameter {self.name!r}: need lower <= off, typical <= upper, got "
+                f"[{self.lower}, {self.upper}], off {self.off}, typical {self.typical}"
+            )
 
     @property
     def scale(self) -> float:
@@ -55,12 +57,16 @@ class ParamSpec:
     def check(self, effect: str, value: object) -> float:
         """The value as a float, or EffectError naming effect, parameter, value and the allowed range."""
         if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
-            raise EffectError(f"effect {effect!r}: parameter {self.name!r} = {value!r}: must be a number "
-                              f"({self.unit}) in [{self.lower:g}, {self.upper:g}]")
+            raise EffectError(
+                f"effect {effect!r}: parameter {self.name!r} = {value!r}: must be a number "
+                f"({self.unit}) in [{self.lower:g}, {self.upper:g}]"
+            )
         v = float(value)
         if not (math.isfinite(v) and self.lower <= v <= self.upper):
-            raise EffectError(f"effect {effect!r}: parameter {self.name!r} = {v!r} {self.unit} is outside the "
-                              f"allowed range [{self.lower:g}, {self.upper:g}] {self.unit}")
+            raise EffectError(
+                f"effect {effect!r}: parameter {self.name!r} = {v!r} {self.unit} is outside the "
+                f"allowed range [{self.lower:g}, {self.upper:g}] {self.unit}"
+            )
         return v
 
 
@@ -98,12 +104,18 @@ class EffectSpec:
         """Every parameter's value (missing ones at their off value), each checked against its bounds."""
         unknown = sorted(set(values) - set(self.param_names))
         if unknown:
-            raise EffectError(f"effect {self.name!r}: unknown parameter(s) {unknown}; "
-                              f"allowed {list(self.param_names)}")
+            raise EffectError(f"effect {self.name!r}: unknown parameter(s) {unknown}; allowed {list(self.param_names)}")
         return {p.name: p.check(self.name, values.get(p.name, p.off)) for p in self.params}
 
     def as_dict(self) -> dict[str, object]:
-        return {"name": self.name, "meaning": self.meaning, "kind": self.kind, "signature": self.signature,
-                "visible_in": list(self.visible_in),
-                "params": [{"name": p.name, "unit": p.unit, "lower": p.lower, "upper": p.upper, "off": p.off,
-                            "typical": p.typical} for p in self.params]}
+        return {
+            "name": self.name,
+            "meaning": self.meaning,
+            "kind": self.kind,
+            "signature": self.signature,
+            "visible_in": list(self.visible_in),
+            "params": [
+                {"name": p.name, "unit": p.unit, "lower": p.lower, "upper": p.upper, "off": p.off, "typical": p.typical}
+                for p in self.params
+            ],
+        }
