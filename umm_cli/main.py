@@ -8,7 +8,22 @@ import math
 import sys
 from pathlib import Path
 
-CONTROLLERS = ("open-loop", "mpc-i", "mpc-pi", "lqr-i")
+from umm_engine.control.presets import CONTROLLER_NAMES as CONTROLLERS
+
+
+class DeprecatedAlias(argparse.Action):
+    """An option kept under its old name for one release: it works, and says which name replaces it."""
+
+    def __init__(self, option_strings: list[str], dest: str, **kwargs: object) -> None:
+        super().__init__(option_strings, dest, **kwargs)
+
+    def __call__(self, parser, namespace, values, option_string=None) -> None:
+        if option_string and option_string != self.option_strings[0]:
+            print(
+                f"umm: warning: {option_string} is deprecated; use {self.option_strings[0]} (README, Changelog)",
+                file=sys.stderr,
+            )
+        setattr(namespace, self.dest, values)
 
 
 def _fail(message: str) -> int:
@@ -124,7 +139,7 @@ def cmd_analyze(args: argparse.Namespace) -> int:
     model = Model(table1())
     policy = args.policy or "least-tilt"
     try:
-        eq = equilibrium.solve(model, args.ps_ref, policy)
+        eq = equilibrium.solve(model, args.p_s_ref, policy)
     except ValueError as exc:
         return _fail(str(exc))
     lin = linearize(model, eq.x_r, eq.u_r)
@@ -141,7 +156,7 @@ def cmd_analyze(args: argparse.Namespace) -> int:
 
         try:
             doc["controller"] = analyze_controller(
-                args.controller, model, args.ps_ref, preset=args.preset, policy=args.policy
+                args.controller, model, args.p_s_ref, preset=args.preset, policy=args.policy
             )
         except ValueError as exc:
             return _fail(str(exc))
@@ -201,7 +216,15 @@ def build_parser() -> argparse.ArgumentParser:
         description="Solve the equilibrium at a slider reference, linearise (A, B), list the modes "
         "and, with --controller, the augmented closed-loop spectral radius.",
     )
-    an.add_argument("--ps-ref", type=float, required=True, help="slider reference p_sr, m (|p_sr| <= 0.295)")
+    an.add_argument(
+        "--p-s-ref",
+        "--ps-ref",
+        type=float,
+        required=True,
+        action=DeprecatedAlias,
+        dest="p_s_ref",
+        help="slider reference p_s_ref, m (|p_s_ref| <= 0.295; --ps-ref: deprecated alias)",
+    )
     an.add_argument("--policy", help="paper, least-tilt (default), plumb")
     an.add_argument("--controller", help=f"one of {', '.join(CONTROLLERS)}")
     an.add_argument("--preset", default="ours", help="gain preset (default ours)")

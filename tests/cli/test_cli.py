@@ -90,7 +90,7 @@ def test_compare_runs_each_controller_into_one_figure(tmp_path: Path) -> None:
 
 def test_analyze_prints_equilibrium_matrices_modes_and_stability() -> None:
     res = _umm(
-        "analyze", "--ps-ref", "-0.15", "--policy", "paper", "--controller", "mpc-i", "--preset", "ours", "--json"
+        "analyze", "--p-s-ref", "-0.15", "--policy", "paper", "--controller", "mpc-i", "--preset", "ours", "--json"
     )
     assert res.returncode == 0, res.stderr
     doc = json.loads(res.stdout)
@@ -101,11 +101,20 @@ def test_analyze_prints_equilibrium_matrices_modes_and_stability() -> None:
     assert doc["stable"] is True and doc["spectral_radius"] < 1
 
 
+def test_a_renamed_flag_still_works_for_one_release_and_says_its_new_name() -> None:
+    """--ps-ref became --p-s-ref (README, Changelog): same answer, plus a warning naming the new flag."""
+    new = _umm("analyze", "--p-s-ref", "0.1", "--json")
+    old = _umm("analyze", "--ps-ref", "0.1", "--json")
+    assert new.returncode == old.returncode == 0, old.stderr
+    assert json.loads(old.stdout) == json.loads(new.stdout)
+    assert "--ps-ref is deprecated; use --p-s-ref" in old.stderr and "deprecated" not in new.stderr
+
+
 @pytest.mark.parametrize(
     "args, needle",
     [
-        (["analyze", "--ps-ref", "0.4"], "p_sr"),
-        (["analyze", "--ps-ref", "0.1", "--policy", "tallest"], "policy"),
+        (["analyze", "--p-s-ref", "0.4"], "p_sr"),
+        (["analyze", "--p-s-ref", "0.1", "--policy", "tallest"], "policy"),
         (["simulate", "--scenario", "paper-4.1", "--controller", "pid", "--out", "x.csv"], "controller"),
         (["simulate", "--scenario", "nope", "--out", "x.csv"], "scenario"),
         (["simulate", "--scenario", "paper-4.1", "--duration", "-3", "--out", "x.csv"], "duration"),
