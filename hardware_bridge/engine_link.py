@@ -38,8 +38,9 @@ import numpy as np
 from hardware_bridge import protocol as P
 from hardware_bridge.bridge import realtime_publisher, realtime_threads
 from hardware_bridge.zenoh_config import merged_config, open_session, session_report
-from umm_engine.live.kalman import EstimatorSettings, KalmanEstimator, stepper_velocity
+from umm_engine.live.kalman import EstimatorSettings, KalmanEstimator
 from umm_engine.model.dynamics import Model
+from umm_engine.sim.simulate import stepper_velocity
 
 SENT_KEPT = 256  #: own command frames remembered, to tell them from foreign ones when they loop back
 

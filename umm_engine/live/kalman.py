@@ -12,14 +12,13 @@ torques and the stepper *velocity*. The filter:
   equilibria of the controller's policy, eqs 15-20); the gain is interpolated in the estimated p_s;
 - the IMU reading at sample k depends on the input acting at k (the acceleration): y_k = h(x_k, u_{k-1}).
 
-`stepper_velocity` is the force-to-velocity conversion of the note on eq 11 (MODEL.md): the velocity that the
-model's slider would reach over one sample under f_s, V(s)/F(s) = 1/(m_s s + B_s + mu_fs m_s g).
+`sim.simulate.stepper_velocity` is the force-to-velocity conversion of the note on eq 11 (MODEL.md): the
+velocity that the model's slider would reach over one sample under f_s, V(s)/F(s) = 1/(m_s s + B_s + mu_fs m_s g).
 Pure computation: no threads, no I/O.
 """
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 
 import control
@@ -35,18 +34,6 @@ from umm_engine.sim.simulate import SliderDrive
 #: Measurement vector of the filter: encoders, then accelerometer xyz, gyro xyz.
 MEAS_NAMES = ("theta_p1", "theta_p2", "p_s", "acc_x", "acc_y", "acc_z", "gyro_x", "gyro_y", "gyro_z")
 N_X, N_B, N_Y = 12, 6, 9
-
-
-def stepper_velocity(f_s: float, dp_s: float, model: Model, Ts: float, v_max: float) -> float:
-    """v_cmd = a dp_s + (1 - a) f_s / c, a = exp(-c Ts / m_s), c = B_s + mu_fs m_s g, limited to +-v_max.
-
-    The velocity the force-driven slider of eq 10 would reach after one Ts under f_s (MODEL.md, eq 11 note);
-    the same conversion `simulate.SliderDrive` uses.
-    """
-    c = model.params.slider_drag
-    a = math.exp(-c * Ts / model.params.m_s)
-    v = a * dp_s + (1.0 - a) * f_s / c
-    return min(max(v, -v_max), v_max)
 
 
 @dataclass(frozen=True)

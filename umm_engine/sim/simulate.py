@@ -223,11 +223,19 @@ def _fast_loop(
     return n, _OK
 
 
-def _drive_coefficients(nominal: Model, settings: SimSettings) -> tuple[float, float]:
-    """(a, b) of v_cmd = a dp_s + b f_s from the controller's model of the slider."""
-    c = nominal.params.slider_drag
-    a = math.exp(-c * settings.Ts / nominal.params.m_s)
+def stepper_coefficients(model: Model, Ts: float) -> tuple[float, float]:
+    """(a, b) of the stepper command v_cmd = a dp_s + b f_s: the velocity the force-driven slider of eq 10
+    reaches after one Ts under f_s, a = exp(-c Ts / m_s), b = (1 - a) / c, c = B_s + mu_fs m_s g (MODEL.md, the
+    note on eq 11). The one force-to-velocity law: the simulator, the live estimator and the Zenoh rig use it."""
+    c = model.params.slider_drag
+    a = math.exp(-c * Ts / model.params.m_s)
     return a, (1.0 - a) / c
+
+
+def stepper_velocity(f_s: float, dp_s: float, model: Model, Ts: float, v_max: float) -> float:
+    """The stepper velocity command for the slider force f_s at slider speed dp_s, limited to +-v_max, m/s."""
+    a, b = stepper_coefficients(model, Ts)
+    return min(max(a * dp_s + b * f_s, -v_max), v_max)
 
 
 def run_closed_loop(
@@ -261,7 +269,7 @@ def run_closed_loop(
     x0 = laws[0].x_r.copy() if x0 is None else np.asarray(x0, dtype=float).copy()
     dist = disturbance_table(pulses, n, settings.Ts)
     noise = _noise(settings, n)
-    drive_a, drive_b = _drive_coefficients(nominal, settings)
+    drive_a, drive_b = stepper_coefficients(nominal, settings.Ts)
     mode = 0 if settings.slider.mode == "force" else 1
     use_fast = plant.compiled if fast is None else fast
     if use_fast and not plant.compiled:

@@ -185,3 +185,18 @@ def test_bad_slider_mode_and_scenario_are_refused() -> None:
         scenarios.build("paper-9.9")
     with pytest.raises(ValueError, match="pendulum"):
         Pulse(0.0, 0.1, 1.0, 3)
+
+
+def test_the_stepper_command_is_the_velocity_the_force_driven_slider_reaches_in_one_sample() -> None:
+    """stepper_velocity against an independent integration of m_s dv/dt = f_s - c v over Ts (eq 11 note)."""
+    from scipy.integrate import solve_ivp
+
+    from umm_engine.model.params import table1
+    from umm_engine.sim.simulate import stepper_velocity
+
+    model = Model(table1())
+    m, c, Ts = model.params.m_s, model.params.slider_drag, 0.01
+    for f_s, v0 in ((2.0, 0.0), (-3.5, 0.12), (0.4, -0.05)):
+        sol = solve_ivp(lambda t, v, f=f_s: [(f - c * v[0]) / m], (0.0, Ts), [v0], rtol=1e-12, atol=1e-14)
+        assert stepper_velocity(f_s, v0, model, Ts, 10.0) == pytest.approx(sol.y[0, -1], abs=1e-10)
+    assert stepper_velocity(1e6, 0.0, model, Ts, 0.3) == 0.3 and stepper_velocity(-1e6, 0.0, model, Ts, 0.3) == -0.3
