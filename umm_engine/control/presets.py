@@ -1,7 +1,7 @@
 """Controller gain presets: the paper's Table 2 ("paper-sim") and Table 3 ("paper-exp"), and ours.
 
 A preset holds the numbers; a `Reading` says how they enter `AffineLaw` (the tables are ambiguous, see
-docs/CONTROLLERS.md). `python -m umm_engine.control.design` prints the readings study (spectral radii of eqs 28-30).
+docs/CONTROLLERS.md). `python -m umm_engine.control.readings` prints the readings study (spectral radii of eqs 28-30).
 """
 
 from __future__ import annotations

@@ -9,17 +9,11 @@ import control
 import numpy as np
 import pytest
 
-from umm_engine.control.design import (
-    analyze_controller,
-    design,
-    format_readings_table,
-    make_controller,
-    readings_table,
-    travel_grid,
-)
+from umm_engine.control.design import analyze_controller, design, make_controller, travel_grid
 from umm_engine.control.law import UnstableGainError
 from umm_engine.control.lqr import augmented
 from umm_engine.control.presets import CONTROLLER_NAMES, PAPER_READING, Reading, available, get_preset
+from umm_engine.control.readings import format_readings_table, readings_table
 from umm_engine.model.dynamics import Model
 from umm_engine.model.linearize import linearize
 from umm_engine.model.params import table1
@@ -31,7 +25,7 @@ def model() -> Model:
 
 
 # The spectral radii docs/CONTROLLERS.md quotes for the chosen readings (p_sr = -0.15 m, policy "paper";
-# open loop at "plumb", ours at "least-tilt"), as printed by `python -m umm_engine.control.design`.
+# open loop at "plumb", ours at "least-tilt"), as printed by `python -m umm_engine.control.readings`.
 DOCUMENTED = {
     ("open-loop", "paper-sim"): 0.99591,
     ("mpc-i", "paper-sim"): 0.99977,
