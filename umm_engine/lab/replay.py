@@ -23,8 +23,8 @@ centred Savitzky-Golay fit with ``estimator="savgol"``): `umm_engine.lab.initial
 User (Python) effects run on a slower Python path (`compiled=False` forces it for any model); it
 mirrors the kernel step for step and the tests hold the two together.
 
-Here: `Replay` (the result), `Replayer` (one measurement prepared once, replayed for many models),
-`replay` and `fit_percent`. The state-estimation names are re-exported (`__all__`).
+Here: `Replay` (the result; its error figures are `umm_engine.lab.nrmse`'s), `Replayer` (one measurement
+prepared once, replayed for many models) and `replay`. The state-estimation names are re-exported (`__all__`).
 """
 
 from __future__ import annotations
@@ -54,6 +54,7 @@ from umm_engine.lab.initial_state import (
     x0_prior_width,
 )
 from umm_engine.lab.measurement import Measurement
+from umm_engine.lab.nrmse import MeanNrmse, fit_percent, mean_nrmse, nrmse
 from umm_engine.model import kernels as _k
 from umm_engine.model.dynamics import linear_coefficients
 
@@ -71,19 +72,11 @@ __all__ = [
     "Replay",
     "Replayer",
     "estimate_states",
-    "fit_percent",
     "replay",
 ]
 
 #: Default RK4 substeps per sample (1 ms at 100 Hz).
 N_SUB = 10
-
-
-def fit_percent(y: np.ndarray, y_hat: np.ndarray) -> float:
-    """NRMSE fit as MATLAB's `compare` defines it: 100 (1 - ||y - y_hat|| / ||y - mean(y)||)."""
-    y = np.asarray(y, dtype=float)
-    den = np.linalg.norm(y - y.mean())
-    return float(100.0 * (1.0 - np.linalg.norm(y - np.asarray(y_hat, dtype=float)) / den)) if den > 0 else float("nan")
 
 
 @dataclass(frozen=True, eq=False)
@@ -112,12 +105,16 @@ class Replay:
         return {c: meas.columns[c] - y for c, y in self.outputs.items()}
 
     def fit_percent(self, meas: Measurement) -> dict[str, float]:
-        """MATLAB `compare` fit % per channel."""
+        """MATLAB `compare` fit % per channel (NaN for a constant measured channel)."""
         return {c: fit_percent(meas.columns[c], y) for c, y in self.outputs.items()}
 
+    def mean_nrmse(self, meas: Measurement) -> MeanNrmse:
+        """The headline error on `meas` and the channels it skips, as `CompareReport.mean_nrmse` defines it."""
+        return mean_nrmse({c: nrmse(meas.columns[c], y) for c, y in self.outputs.items()})
+
     def nrmse(self, meas: Measurement) -> float:
-        """Mean over the channels of ||y - y_hat|| / ||y - mean(y)||."""
-        return float(np.mean([1.0 - f / 100.0 for f in self.fit_percent(meas).values()]))
+        """The headline's value: mean nrmse over the channels that have one (`umm_engine.lab.nrmse`)."""
+        return self.mean_nrmse(meas).value
 
 
 class Replayer:

@@ -12,7 +12,8 @@ import pytest
 from umm_engine.control.design import make_controller
 from umm_engine.lab.catalog import ActiveEffect, CustomEffect, LabModel, lag_series
 from umm_engine.lab.measurement import Measurement, load_measurement, measurement_from_arrays, sidecar_path
-from umm_engine.lab.replay import Replayer, fit_percent, replay
+from umm_engine.lab.nrmse import fit_percent
+from umm_engine.lab.replay import Replayer, replay
 from umm_engine.model.dynamics import Model
 from umm_engine.model.effects.base import PendulumCoulombFriction
 from umm_engine.model.params import table1
