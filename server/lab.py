@@ -170,7 +170,7 @@ class LabService:
 
     def fit(self, dataset_id: str, effects: list[str], model: str = "base") -> TaskRecord:
         """Queue a fit of `effects` on top of a model; when done, the new version is in the ledger (as `umm fit`)."""
-        from umm_engine.lab.ledger import DatasetKey
+        from umm_engine.lab.ledger_records import DatasetKey
 
         record = self.dataset(dataset_id)
         _check_effects(effects, "effects", record["slider_mode"])
@@ -227,7 +227,7 @@ class LabService:
     # ------------------------------------------------------------------------------------------- ledger
     def ledger(self, dataset_id: str | None = None) -> dict:
         """Versions with their evaluations in creation order, and with a dataset how its error fell (`umm ledger`)."""
-        from umm_engine.lab.ledger import DatasetKey
+        from umm_engine.lab.ledger_records import DatasetKey
 
         record = self.dataset(dataset_id) if dataset_id is not None else None
         by_sha = {r["sha256"]: r["id"] for r in self.datasets()}
@@ -272,7 +272,7 @@ class LabService:
     def _model(self, model: str) -> tuple[str, list[list]]:
         """(version id, [[effect, params], ...]) of a ledger version; 422 naming the existing ones if none."""
         from umm_engine.lab.catalog import CATALOG
-        from umm_engine.lab.ledger import LedgerError
+        from umm_engine.lab.ledger_records import LedgerError
 
         try:
             version = self._ledger.get(model)

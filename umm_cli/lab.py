@@ -217,7 +217,8 @@ def cmd_fit(args: argparse.Namespace) -> int:
 
 
 def cmd_ledger(args: argparse.Namespace) -> int:
-    from umm_engine.lab.ledger import Ledger, LedgerError
+    from umm_engine.lab.ledger import Ledger
+    from umm_engine.lab.ledger_records import LedgerError
 
     if not args.ledger and not args.data:
         return _fail("give the data file (the ledger lives beside it) or --ledger PATH")

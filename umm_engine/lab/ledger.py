@@ -1,10 +1,7 @@
-"""The persistent model ledger: model versions (base + effects + fitted values) and their errors.
+"""The persistent model ledger: model versions (base + effects + fitted values) and their errors, in SQLite.
 
-A version is self-contained: the base model description, the complete list of effects with their
-fitted parameters and standard deviations (a version built on a parent repeats the parent's effects,
-possibly refitted, and adds its own), the parent it was built on, when, notes, and its per-channel
-error (fit %, nrmse) on every dataset it was evaluated on. Version "base" (alias "v0") is the bare
-Table 1 model, created on first use; later versions are "v1", "v2", ... in creation order, never reused.
+Version "base" (alias "v0") is the bare Table 1 model, created on first use; later versions are "v1", "v2", ...
+in creation order, never reused.
 
 Storage: one SQLite file (standard library `sqlite3`), by default beside the data file
 (`default_ledger_path`: DATA_DIR/umm-ledger.sqlite), chosen over a JSON file because
@@ -16,35 +13,39 @@ Storage: one SQLite file (standard library `sqlite3`), by default beside the dat
 - it stays one small file any SQLite tool can read; the structured parts are JSON text columns.
 The classic rollback journal (not WAL) is used so no -wal/-shm files linger beside the user's data.
 
-Datasets. A dataset is identified by its content: `DatasetKey(path, sha256)`, key text
-"ABS_PATH@SHA256[:12]". Evaluations are stored per (version, content hash), so a dataset that is
-moved or renamed keeps its history and an edited file counts as a new dataset. Wherever a dataset is
-expected, a `DatasetKey`, a path to an existing file (hashed then) or a key text is accepted.
-
-Metrics (what `evaluate` records) are a mapping {"nrmse": mean, "channels": {channel: {"fit_percent": %,
-"nrmse": -, ...}}} (`CompareReport.metrics()` gives exactly this; extra keys are kept), or
-{"nrmse": mean, "fit_percent": {channel: %}} as in `umm diagnose --json`'s baseline. Per channel,
-fit % = 100 (1 - nrmse) supplies whichever is missing; the mean defaults to the mean channel nrmse.
+The records (versions, effects, evaluations, dataset keys) and the checks of what is recorded are
+`umm_engine.lab.ledger_records`; this module is the store.
 """
 
 from __future__ import annotations
 
 import contextlib
 import datetime as _dt
-import hashlib
 import json
-import math
-import re
 import sqlite3
 from collections.abc import Iterator, Mapping, Sequence
-from dataclasses import dataclass, field
 from pathlib import Path
+
+from umm_engine.lab.ledger_records import (
+    DatasetKey,
+    DatasetLike,
+    EffectRecord,
+    Evaluation,
+    HistoryEntry,
+    LedgerError,
+    Metrics,
+    Version,
+    dataset_key,
+    effect_records,
+    normalise_metrics,
+    number,
+    plain,
+)
 
 LEDGER_FILENAME = "umm-ledger.sqlite"
 BASE_ID = "base"
 _FORMAT = "umm-ledger"
 _SCHEMA_VERSION = 1
-_HEX = re.compile(r"^[0-9a-f]{8,64}$")
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
@@ -68,10 +69,6 @@ CREATE TABLE IF NOT EXISTS evaluations (
 """
 
 
-class LedgerError(ValueError):
-    """The ledger cannot do what was asked; the message names the file, version or dataset."""
-
-
 def default_ledger_path(data_path: str | Path) -> Path:
     """Where the ledger of a data file lives by default: beside it, DATA_DIR/umm-ledger.sqlite."""
     return Path(data_path).resolve().parent / LEDGER_FILENAME
@@ -86,150 +83,6 @@ def default_base_model() -> dict[str, object]:
         "parameters": "Table 1",
         "values": table1().flat(),
     }
-
-
-@dataclass(frozen=True)
-class DatasetKey:
-    """A dataset: its file path (absolute) and the SHA-256 of its content (hex)."""
-
-    path: str
-    sha256: str
-
-    @property
-    def key(self) -> str:
-        """ "ABS_PATH@SHA256[:12]"."""
-        return f"{self.path}@{self.sha256[:12]}"
-
-    def __str__(self) -> str:
-        return self.key
-
-    @classmethod
-    def of(cls, path: str | Path) -> DatasetKey:
-        """Hash the file at path (read in 1 MiB blocks, never modified)."""
-        p = Path(path).resolve()
-        h = hashlib.sha256()
-        try:
-            with p.open("rb") as f:
-                for block in iter(lambda: f.read(1 << 20), b""):
-                    h.update(block)
-        except OSError as exc:
-            raise LedgerError(f"dataset {str(path)!r}: cannot read it ({exc.strerror})") from exc
-        return cls(str(p), h.hexdigest())
-
-    @classmethod
-    def parse(cls, text: str) -> DatasetKey:
-        """From key text "PATH@HASH" (HASH: at least 8 hex digits of the SHA-256)."""
-        path, sep, digest = text.rpartition("@")
-        if not sep or not path or not _HEX.match(digest.lower()):
-            raise LedgerError(f"dataset {text!r}: not a file and not a dataset key 'PATH@SHA256'")
-        return cls(path, digest.lower())
-
-
-@dataclass(frozen=True)
-class EffectRecord:
-    """One effect of a version: catalog (or user) name, fitted parameters and their standard deviations."""
-
-    name: str
-    params: dict[str, float]  #: parameter -> value, in the effect's units
-    uncertainty: dict[str, float | None]  #: parameter -> standard deviation, same units (None: not estimable)
-
-    def as_dict(self) -> dict[str, object]:
-        return {"name": self.name, "params": dict(self.params), "uncertainty": dict(self.uncertainty)}
-
-
-@dataclass(frozen=True)
-class Evaluation:
-    """The error of one version on one dataset."""
-
-    dataset: DatasetKey
-    nrmse: float  #: mean over channels of ||y - y_hat|| / ||y - mean(y)||
-    fit_percent: dict[str, float]  #: channel -> %, 100 (1 - nrmse)
-    channel_nrmse: dict[str, float]  #: channel -> nrmse
-    created: str  #: ISO 8601, UTC
-    metrics: dict[str, object] = field(default_factory=dict)  #: everything recorded
-
-    def as_dict(self) -> dict[str, object]:
-        return {
-            "dataset": self.dataset.key,
-            "path": self.dataset.path,
-            "sha256": self.dataset.sha256,
-            "nrmse": self.nrmse,
-            "fit_percent": dict(self.fit_percent),
-            "channel_nrmse": dict(self.channel_nrmse),
-            "created": self.created,
-            "metrics": self.metrics,
-        }
-
-
-@dataclass(frozen=True)
-class Version:
-    """One model version of the ledger."""
-
-    id: str  #: "base", "v1", "v2", ...
-    parent: str | None  #: None for "base"
-    created: str  #: ISO 8601, UTC
-    base_model: dict[str, object]
-    effects: tuple[EffectRecord, ...]
-    notes: str = ""
-    evaluations: tuple[Evaluation, ...] = ()
-
-    @property
-    def effect_names(self) -> list[str]:
-        return [e.name for e in self.effects]
-
-    @property
-    def params(self) -> dict[str, dict[str, float]]:
-        """effect -> parameter -> value."""
-        return {e.name: dict(e.params) for e in self.effects}
-
-    @property
-    def uncertainties(self) -> dict[str, dict[str, float | None]]:
-        """effect -> parameter -> standard deviation."""
-        return {e.name: dict(e.uncertainty) for e in self.effects}
-
-    def evaluation(self, dataset: DatasetKey | str | Path) -> Evaluation | None:
-        """This version's evaluation on a dataset, or None."""
-        key = _dataset(dataset)
-        return next((ev for ev in self.evaluations if _same(ev.dataset, key)), None)
-
-    def as_dict(self) -> dict[str, object]:
-        return {
-            "id": self.id,
-            "parent": self.parent,
-            "created": self.created,
-            "base_model": self.base_model,
-            "effects": [e.as_dict() for e in self.effects],
-            "notes": self.notes,
-            "evaluations": [ev.as_dict() for ev in self.evaluations],
-        }
-
-
-@dataclass(frozen=True)
-class HistoryEntry:
-    """A version's error on one dataset, a point of "how the error fell"."""
-
-    version: str
-    parent: str | None
-    created: str
-    effects: tuple[str, ...]  #: effect names of the version
-    nrmse: float  #: mean nrmse
-    fit_percent: dict[str, float]  #: channel -> %
-    channel_nrmse: dict[str, float]  #: channel -> nrmse
-
-    def as_dict(self) -> dict[str, object]:
-        return {
-            "version": self.version,
-            "parent": self.parent,
-            "created": self.created,
-            "effects": list(self.effects),
-            "nrmse": self.nrmse,
-            "fit_percent": dict(self.fit_percent),
-            "channel_nrmse": dict(self.channel_nrmse),
-        }
-
-
-DatasetLike = DatasetKey | str | Path
-Metrics = Mapping[str, object]
 
 
 class Ledger:
@@ -286,7 +139,7 @@ class Ledger:
         Only versions evaluated on the dataset appear. With `version`, only that version's chain
         (base -> ... -> version) is followed, so a branch tried and abandoned does not show.
         """
-        key = _dataset(dataset)
+        key = dataset_key(dataset)
         versions = self.chain(version) if version is not None else self.versions()
         out = []
         for v in versions:
@@ -325,8 +178,8 @@ class Ledger:
         evaluations: dataset -> metrics (see the module docstring). base_model: default the parent's.
         The version and its evaluations are written in one transaction: all of it or nothing.
         """
-        records = _effect_records(effects, params or {}, uncertainties or {})
-        evs = [(_dataset(d), _metrics(m, d)) for d, m in (evaluations or {}).items()]
+        records = effect_records(effects, params or {}, uncertainties or {})
+        evs = [(dataset_key(d), normalise_metrics(m, d)) for d, m in (evaluations or {}).items()]
         with self._write() as con:
             parent_id = self._resolve(con, parent if parent is not None else BASE_ID)
             seq = int(con.execute("SELECT MAX(seq) FROM versions").fetchone()[0]) + 1
@@ -335,7 +188,7 @@ class Ledger:
                 row = con.execute("SELECT base_model FROM versions WHERE id = ?", (parent_id,)).fetchone()
                 base = json.loads(row[0])
             else:
-                base = _plain(dict(base_model))
+                base = plain(dict(base_model))
             _insert_version(con, seq, vid, parent_id, _now(), base, [r.as_dict() for r in records], notes)
             for key, m in evs:
                 _insert_evaluation(con, vid, key, m)
@@ -343,8 +196,8 @@ class Ledger:
 
     def evaluate(self, version_id: str, dataset: DatasetLike, metrics: Metrics | object) -> Evaluation:
         """Attach (or replace) a version's evaluation on a dataset; returns it."""
-        key = _dataset(dataset)
-        m = _metrics(metrics, dataset)
+        key = dataset_key(dataset)
+        m = normalise_metrics(metrics, dataset)
         with self._write() as con:
             vid = self._resolve(con, version_id)
             _insert_evaluation(con, vid, key, m)
@@ -430,7 +283,7 @@ class Ledger:
                 con.execute("INSERT OR IGNORE INTO meta VALUES ('format', ?)", (_FORMAT,))
                 con.execute("INSERT OR IGNORE INTO meta VALUES ('schema_version', ?)", (str(_SCHEMA_VERSION),))
                 if con.execute("SELECT 1 FROM versions WHERE id = ?", (BASE_ID,)).fetchone() is None:
-                    base = _plain(self._base_model) if self._base_model is not None else default_base_model()
+                    base = plain(self._base_model) if self._base_model is not None else default_base_model()
                     _insert_version(con, 0, BASE_ID, None, _now(), base, [], "the bare Table 1 model")
             except BaseException:
                 with contextlib.suppress(sqlite3.Error):
@@ -465,9 +318,9 @@ class Ledger:
             evs.append(
                 Evaluation(
                     DatasetKey(path, sha),
-                    _num(m.get("nrmse")),
-                    {k: _num(c.get("fit_percent")) for k, c in chans.items()},
-                    {k: _num(c.get("nrmse")) for k, c in chans.items()},
+                    number(m.get("nrmse")),
+                    {k: number(c.get("fit_percent")) for k, c in chans.items()},
+                    {k: number(c.get("nrmse")) for k, c in chans.items()},
                     created,
                     m,
                 )
@@ -515,119 +368,4 @@ def _now() -> str:
 
 
 def _json(x: object) -> str:
-    return json.dumps(_plain(x), allow_nan=False)
-
-
-def _plain(x: object) -> object:
-    """JSON types only: numpy scalars to float/int, non-finite floats to None, tuples to lists."""
-    if isinstance(x, Mapping):
-        return {str(k): _plain(v) for k, v in x.items()}
-    if isinstance(x, list | tuple):
-        return [_plain(v) for v in x]
-    if hasattr(x, "tolist") and callable(x.tolist):  # numpy arrays and scalars
-        return _plain(x.tolist())
-    if isinstance(x, bool) or x is None or isinstance(x, str):
-        return x
-    if isinstance(x, int):
-        return int(x)
-    if isinstance(x, float):
-        return float(x) if math.isfinite(x) else None
-    raise LedgerError(f"cannot record {x!r} ({type(x).__name__}) in the ledger")
-
-
-def _num(x: object) -> float:
-    return float(x) if isinstance(x, int | float) and not isinstance(x, bool) else math.nan
-
-
-def _dataset(d: DatasetLike) -> DatasetKey:
-    if isinstance(d, DatasetKey):
-        return d
-    p = Path(d)
-    if p.is_file():
-        return DatasetKey.of(p)
-    return DatasetKey.parse(str(d))
-
-
-def _same(a: DatasetKey, b: DatasetKey) -> bool:
-    n = min(len(a.sha256), len(b.sha256))
-    return a.sha256[:n] == b.sha256[:n]
-
-
-def _finite(x: object, label: str) -> float:
-    try:
-        v = float(x)  # type: ignore[arg-type]
-    except (TypeError, ValueError):
-        raise LedgerError(f"{label} = {x!r}: not a number") from None
-    if not math.isfinite(v):
-        raise LedgerError(f"{label} = {x!r}: not finite")
-    return v
-
-
-def _effect_records(
-    effects: Sequence[str | Mapping[str, object]],
-    params: Mapping[str, Mapping[str, float]],
-    uncertainties: Mapping[str, Mapping[str, float | None]],
-) -> list[EffectRecord]:
-    if isinstance(effects, str):
-        effects = [effects]
-    out: list[EffectRecord] = []
-    for e in effects:
-        if isinstance(e, str):
-            name, p, u = e, params.get(e, {}), uncertainties.get(e, {})
-        elif isinstance(e, Mapping) and isinstance(e.get("name"), str):
-            name = str(e["name"])
-            p = e.get("params", params.get(name, {}))  # type: ignore[assignment]
-            u = e.get("uncertainty", uncertainties.get(name, {}))  # type: ignore[assignment]
-        else:
-            raise LedgerError(f"effect {e!r}: give a name or a mapping with 'name', 'params', 'uncertainty'")
-        if name in (r.name for r in out):
-            raise LedgerError(f"effect {name!r} appears twice in the version")
-        vals = {str(k): _finite(v, f"{name}.{k}") for k, v in dict(p).items()}
-        unknown = set(dict(u)) - set(vals)
-        if unknown:
-            raise LedgerError(f"uncertainty of {name}.{sorted(unknown)[0]} but {name} has parameters {sorted(vals)}")
-        sds: dict[str, float | None] = {}
-        for k, v in dict(u).items():
-            sd = None if v is None or (isinstance(v, float) and not math.isfinite(v)) else _finite(v, f"sd {name}.{k}")
-            if sd is not None and sd < 0:
-                raise LedgerError(f"sd {name}.{k} = {sd!r}: a standard deviation is >= 0")
-            sds[str(k)] = sd
-        out.append(EffectRecord(name, vals, sds))
-    names = {r.name for r in out}
-    for label, given in (("params", params), ("uncertainties", uncertainties)):
-        extra = set(given) - names
-        if extra:
-            raise LedgerError(f"{label} for {sorted(extra)} but the version's effects are {sorted(names)}")
-    return out
-
-
-def _metrics(m: Metrics | object, dataset: object) -> dict[str, object]:
-    """Normalise metrics to {"nrmse": mean, "channels": {ch: {"fit_percent", "nrmse", ...}}, ...}."""
-    if hasattr(m, "metrics") and callable(m.metrics):  # a CompareReport
-        m = m.metrics()
-    if not isinstance(m, Mapping):
-        raise LedgerError(f"metrics for {str(dataset)!r}: a mapping, got {type(m).__name__}")
-    raw = _plain(m)
-    assert isinstance(raw, dict)
-    chans: dict[str, dict[str, object]] = {}
-    for k, c in dict(raw.get("channels") or {}).items():
-        if not isinstance(c, dict):
-            raise LedgerError(f"metrics for {str(dataset)!r}: channel {k!r} must map to {{fit_percent, nrmse}}")
-        chans[k] = dict(c)
-    for k, fit in dict(raw.pop("fit_percent", None) or {}).items():
-        chans.setdefault(k, {})["fit_percent"] = fit
-    for c in chans.values():
-        fit, nr = c.get("fit_percent"), c.get("nrmse")
-        if nr is None and isinstance(fit, int | float):
-            c["nrmse"] = 1.0 - fit / 100.0
-        elif fit is None and isinstance(nr, int | float):
-            c["fit_percent"] = 100.0 * (1.0 - nr)
-    mean = raw.get("nrmse")
-    if not isinstance(mean, int | float):
-        vals = [c["nrmse"] for c in chans.values() if isinstance(c.get("nrmse"), int | float)]
-        if not vals:
-            raise LedgerError(f"metrics for {str(dataset)!r}: need 'nrmse' or per-channel 'fit_percent'/'nrmse'")
-        mean = sum(vals) / len(vals)  # type: ignore[arg-type]
-    raw["nrmse"] = float(mean)
-    raw["channels"] = chans
-    return raw
+    return json.dumps(plain(x), allow_nan=False)

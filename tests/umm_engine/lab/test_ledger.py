@@ -13,7 +13,8 @@ from pathlib import Path
 import pytest
 
 from umm_engine.lab import ledger as ledger_mod
-from umm_engine.lab.ledger import BASE_ID, DatasetKey, Ledger, LedgerError, default_ledger_path
+from umm_engine.lab.ledger import BASE_ID, Ledger, default_ledger_path
+from umm_engine.lab.ledger_records import DatasetKey, LedgerError
 
 
 def _data(tmp_path: Path, name: str = "run.csv", text: str = "t,p_mz\n0,0\n0.01,1e-3\n") -> Path:
