@@ -218,7 +218,7 @@ def load_measurement(path: str | Path, slider_mode: str | None = None) -> Measur
     if slider_mode is not None:
         mode = _check_mode(slider_mode, "slider_mode argument")
     header, cells, lines = _parse_csv(text, name)
-    return _build(name, header, cells, lines, mode, load, p_mx, p_my, notes, meta, str(path))
+    return _from_cells(name, header, cells, lines, mode, (load, p_mx, p_my, notes, meta), str(path))
 
 
 def measurement_from_arrays(
@@ -248,9 +248,7 @@ def measurement_from_arrays(
     load, px, py, nt = _meta_fields(
         {"load_mass_kg": load_mass_kg, "p_mx": p_mx, "p_my": p_my, "notes": notes}, "arguments"
     )[1:]
-    header = ["t", *cols]
-    data = {"t": t, **cols}
-    return _build(name, header, data, None, mode, load, px, py, nt, dict(meta or {}), None)
+    return _from_arrays(name, {"t": t, **cols}, mode, (load, px, py, nt, dict(meta or {})))
 
 
 def save_measurement(meas: Measurement, path: str | Path, overwrite: bool = False) -> tuple[Path, Path]:
@@ -349,34 +347,45 @@ def _used_columns(mode: str) -> tuple[str, ...]:
     return REQUIRED + (("f_s",) if mode == "force" else ())
 
 
-def _build(
-    name: str,
-    header: list[str],
-    cells,
-    lines: list[int] | None,
-    mode: str,
-    load,
-    p_mx,
-    p_my,
-    notes: str,
-    meta: dict[str, object],
-    path: str | None,
-) -> Measurement:
-    """Check and assemble. `cells` is a list of rows of strings (file) or a dict of arrays (in memory)."""
+def _used_header(name: str, header: list[str], mode: str, n: int) -> tuple[str, ...]:
+    """The columns the lab uses in `mode`, after checking the header has them and there are enough rows."""
     used = _used_columns(mode)
     missing = [c for c in used if c not in header]
     if missing:
         extra = " (force mode needs the slider force f_s)" if missing == ["f_s"] else ""
         raise MeasurementError(f"{name}: missing column(s) {missing}{extra}; required {list(used)}, found {header}")
-    n = len(cells) if lines is not None else len(cells["t"])
     if n < MIN_SAMPLES:
         raise MeasurementError(f"{name}: {n} data rows; at least {MIN_SAMPLES} samples needed")
-    cols: dict[str, np.ndarray] = {}
-    for j, c in enumerate(header):
-        if lines is not None:
-            cols[c] = _column_from_cells(name, c, [row[j] for row in cells], lines, c in used)
-        else:
-            cols[c] = _column_from_array(name, c, cells[c], c in used)
+    return used
+
+
+def _from_cells(
+    name: str, header: list[str], rows: list[list[str]], lines: list[int], mode: str, fields: tuple, path: str
+) -> Measurement:
+    """A checked Measurement from a CSV file's cells (`lines`: file line of each row, for the messages)."""
+    used = _used_header(name, header, mode, len(rows))
+    cols = {c: _column_from_cells(name, c, [row[j] for row in rows], lines, c in used) for j, c in enumerate(header)}
+    return _checked(name, cols, used, lines, mode, fields, path)
+
+
+def _from_arrays(name: str, data: dict[str, np.ndarray], mode: str, fields: tuple) -> Measurement:
+    """A checked Measurement from in-memory columns (`data`: "t" first, then the columns)."""
+    header = list(data)
+    used = _used_header(name, header, mode, len(data["t"]))
+    cols = {c: _column_from_array(name, c, data[c], c in used) for c in header}
+    return _checked(name, cols, used, None, mode, fields, None)
+
+
+def _checked(
+    name: str,
+    cols: dict[str, np.ndarray],
+    used: tuple[str, ...],
+    lines: list[int] | None,
+    mode: str,
+    fields: tuple,
+    path: str | None,
+) -> Measurement:
+    """Check time, gaps and units of parsed columns and assemble. `fields`: (load, p_mx, p_my, notes, meta)."""
     t = cols["t"]
     _check_time(name, t, lines)
     gaps: list[tuple[int, int, str]] = []
@@ -385,6 +394,7 @@ def _build(
         gaps.extend(found)
     _check_units(name, cols, lines)
     gaps.sort()
+    load, p_mx, p_my, notes, meta = fields
     return _finish(t, cols, mode, load, p_mx, p_my, notes, path, tuple(gaps), meta)
 
 
