@@ -13,7 +13,7 @@ from starlette.requests import HTTPConnection
 from server.schemas import ControllerIn, DisturbanceIn, JobIn, LeaseIn, RenewIn, TuningIn, error_responses
 from server.security import LEASE_HEADER, require_token, require_write
 from server.service import LOOP_WAIT_S, Service, ServiceError
-from server.store import SIGNALS
+from umm_engine.sim.run import SIGNALS
 
 MAX_TELEMETRY_HZ = 100.0
 

@@ -9,167 +9,40 @@ deque, and disk writes happen in the recorder thread. Each tick's step time and 
 from __future__ import annotations
 
 import math
-import os
 import queue
 import threading
 import time
 from collections import deque
-from dataclasses import dataclass, field
 
 import numpy as np
 
-from server.store import SIGNALS
-from umm_engine.control.schedule import GainSchedule
+from server.loop_commands import AckAlarm, CancelJob, Disturbance, JobView, SetSchedule, Stop
+from server.realtime import REALTIME_PRIORITY, LoopStats, service_priority
+from server.sample_ring import N_SIGNALS, SampleRing
 from umm_engine.live.supervisor import Event, Move, Supervisor
 from umm_engine.model import kernels as _k
+from umm_engine.model.dynamics import INPUT_NAMES, STATE_NAMES
+from umm_engine.sim.run import EE_NAMES, REF_NAMES, SIGNALS
 from umm_engine.sim.simulate import SimulationDiverged
 
-N_SIGNALS = len(SIGNALS)
-#: SCHED_FIFO priority of the loop thread when the OS allows it (1-99; kernel threads sit around 50).
-REALTIME_PRIORITY = 20
-#: SCHED_FIFO priority of every other thread of the service (HTTP, recorder, console), below the loop's.
-SERVICE_PRIORITY = 10
-_COL = {name: i for i, name in enumerate(SIGNALS)}
+
+def _span(names: tuple[str, ...]) -> slice:
+    """The columns of `names` in a SIGNALS row, which must be adjacent and in that order."""
+    i = SIGNALS.index(names[0])
+    if SIGNALS[i : i + len(names)] != names:
+        raise ImportError(f"the run schema no longer holds {names} side by side: {SIGNALS}")
+    return slice(i, i + len(names))
 
 
-def service_priority(priority: int = SERVICE_PRIORITY) -> str:
-    """Put the calling thread, and every thread it starts later, in SCHED_FIFO `priority` (by default below the
-    loop, which asks for REALTIME_PRIORITY the same way); what the OS granted, as text.
-
-    Why: the loop needs the GIL each tick. A normal-priority thread holding the GIL and preempted by some
-    other busy process stalls the real-time loop behind it (priority inversion: 80 ms gaps under load).
-    Threads that may hold the GIL therefore all run real-time; spawned worker processes drop back to normal
-    (`tasks._child_main`). Without privilege nothing changes.
-    """
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-        return f"SCHED_FIFO priority {priority}"
-    except (AttributeError, OSError) as exc:
-        return f"normal ({type(exc).__name__}: real-time scheduling not permitted)"
-
-
-class SampleRing:
-    """The last `capacity` samples (rows of SIGNALS); `seq` counts every sample ever written."""
-
-    def __init__(self, capacity: int = 1 << 16) -> None:
-        self.capacity = capacity
-        self.data = np.zeros((capacity, N_SIGNALS))
-        self.seq = 0  #: number of samples written; the newest is seq - 1
-
-    def write(self, row: np.ndarray) -> None:
-        self.data[self.seq % self.capacity] = row
-        self.seq += 1  # published after the row is complete
-
-    def latest(self) -> tuple[int, np.ndarray] | None:
-        s = self.seq
-        return None if s == 0 else (s - 1, self.data[(s - 1) % self.capacity].copy())
-
-    def since(self, start: int, stop: int | None = None) -> np.ndarray:
-        """Rows with sequence numbers in [start, stop) still held (a copy)."""
-        stop = self.seq if stop is None else min(stop, self.seq)
-        start = max(start, stop - self.capacity + 1)
-        if stop <= start:
-            return np.zeros((0, N_SIGNALS))
-        idx = np.arange(start, stop) % self.capacity
-        return self.data[idx].copy()
-
-
-class LoopStats:
-    """Step-time and lateness statistics over the last `window` ticks, and counts since start."""
-
-    def __init__(self, period: float, window: int = 6000) -> None:
-        self.period = period
-        self.ticks = 0
-        self.misses = 0  #: ticks that ended after their deadline (the next tick's start), skipped ticks included
-        self.skipped = 0  #: ticks dropped to catch up after falling a whole period behind
-        self._step = np.zeros(window)
-        self._late = np.zeros(window)
-        self._n = 0
-        self.max_step = 0.0
-
-    def record(self, step_s: float, late_s: float) -> None:
-        i = self._n % len(self._step)
-        self._step[i] = step_s
-        self._late[i] = late_s
-        self._n += 1
-        self.ticks += 1
-        if step_s > self.max_step:
-            self.max_step = step_s
-
-    def summary(self) -> dict[str, object]:
-        n = min(self._n, len(self._step))
-        step = self._step[:n] * 1e6
-        late = self._late[:n] * 1e6
-
-        def pct(a: np.ndarray, q: float) -> float | None:
-            return float(np.percentile(a, q)) if len(a) else None
-
-        return {
-            "period_s": self.period,
-            "ticks": self.ticks,
-            "deadline_misses": self.misses,
-            "skipped_ticks": self.skipped,
-            "miss_ratio": self.misses / self.ticks if self.ticks else 0.0,
-            "step_us": {"p50": pct(step, 50), "p99": pct(step, 99), "max": float(self.max_step * 1e6)},
-            "wake_late_us": {"p50": pct(late, 50), "p99": pct(late, 99), "max": pct(late, 100)},
-            "window_ticks": n,
-        }
-
-
-# Commands into the loop. `lease_id` is the control lease the request came with: the loop checks it again when
-# it applies the change (`EngineLoop.authorize`), so a change accepted before someone else took the lease is
-# refused, not applied under their lease. `done` is set once the loop has acted; `error` then says why not.
-@dataclass(frozen=True)
-class SetSchedule:
-    schedule: GainSchedule
-    info: dict  #: what /controller reports once applied
-    lease_id: str | None = None
-    done: threading.Event = field(default_factory=threading.Event)
-    error: list[str] = field(default_factory=list)
-
-
-@dataclass(frozen=True)
-class CancelJob:
-    job_id: str
-    reason: str = "cancelled by the operator"
-
-
-@dataclass(frozen=True)
-class Stop:
-    """A safe stop: never refused (a stop is always allowed once the request passed its checks)."""
-
-    done: threading.Event = field(default_factory=threading.Event)
-    error: list[str] = field(default_factory=list)
-
-
-@dataclass(frozen=True)
-class Disturbance:
-    pendulum: int  #: 1 or 2
-    torque: float  #: N m
-    duration_s: float
-    lease_id: str | None = None
-    done: threading.Event = field(default_factory=threading.Event)
-    error: list[str] = field(default_factory=list)
-
-
-@dataclass(frozen=True)
-class AckAlarm:
-    """The operator acknowledges the alarm: refused while its cause is still present."""
-
-    lease_id: str | None = None
-    done: threading.Event = field(default_factory=threading.Event)
-    error: list[str] = field(default_factory=list)
-    acknowledged: list[str] = field(default_factory=list)
-
-
-@dataclass(frozen=True)
-class JobView:
-    """What /status shows of the running job, published by the loop (immutable: readers never see it half-made)."""
-
-    job_id: str
-    move_index: int
-    moves: int
-    phase: str
+# Where `_write_row` puts each signal: looked up by name in the schema once, at import (the tick pays nothing).
+_T = SIGNALS.index("t")
+_X = _span(STATE_NAMES)
+_TAU_P1, _TAU_P2, _F_S = (SIGNALS.index(n) for n in INPUT_NAMES)
+_P_REF, _THETA_P1_REF, _THETA_P2_REF = (SIGNALS.index(n) for n in REF_NAMES)
+_EE = _span(EE_NAMES)
+_TAU_D1, _TAU_D2 = SIGNALS.index("tau_d1"), SIGNALS.index("tau_d2")
+_RAW = _span(tuple(f"{n}_cmd" for n in INPUT_NAMES))
+_V_S_CMD = SIGNALS.index("v_s_cmd")
 
 
 def _no_lease_check(lease_id: str | None) -> str | None:
@@ -449,24 +322,24 @@ class EngineLoop:
         measurement; the input that acted (disturbance included), references, end effector, raw command."""
         row = self._row
         x = self.rig.x if hasattr(self.rig, "x") else meas
-        row[0] = t
-        row[1:13] = x
+        row[_T] = t
+        row[_X] = x
         if self._watching:  # a read-only rig: the inputs seen on the wire, not this engine's idle controller
-            row[13], row[14], _ = self.rig.observed_input()
+            row[_TAU_P1], row[_TAU_P2], _ = self.rig.observed_input()
         else:
-            row[13] = u[0] + td1
-            row[14] = u[1] + td2
-        row[15] = f_s
-        row[16] = self.sup.p_ref
-        row[17] = self.sup.r[0]
-        row[18] = self.sup.r[1]
+            row[_TAU_P1] = u[0] + td1
+            row[_TAU_P2] = u[1] + td2
+        row[_F_S] = f_s
+        row[_P_REF] = self.sup.p_ref
+        row[_THETA_P1_REF] = self.sup.r[0]
+        row[_THETA_P2_REF] = self.sup.r[1]
         self._q[:] = x[0::2]
         _k.end_effector(self._q, self.sup.model.p, self._pe)
-        row[19:22] = self._pe
-        row[22] = td1
-        row[23] = td2
-        row[24:27] = self.sup.raw
-        row[27] = getattr(self.rig, "last_v_cmd", math.nan)  # the stepper velocity sent (a networked rig)
+        row[_EE] = self._pe
+        row[_TAU_D1] = td1
+        row[_TAU_D2] = td2
+        row[_RAW] = self.sup.raw
+        row[_V_S_CMD] = getattr(self.rig, "last_v_cmd", math.nan)  # the stepper velocity sent (a networked rig)
         self.ring.write(row)
 
     def _disturbance(self) -> tuple[float, float]:

@@ -17,11 +17,12 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from server.designs import Designer
-from server.loop import AckAlarm, CancelJob, Disturbance, EngineLoop, SetSchedule, Stop
+from server.loop import EngineLoop
+from server.loop_commands import AckAlarm, CancelJob, Disturbance, SetSchedule, Stop
 from server.recorder import Recorder
 from server.rigs.sim import SimRig
 from server.security import LEASE_HEADER, LEASE_REFUSAL
-from server.store import SIGNALS, Store
+from server.store import Store
 from umm_engine.control.mpc import MPCDesignError
 from umm_engine.control.presets import get_preset
 from umm_engine.control.schedule import GainSchedule, build_schedule, headroom_shortfalls, operating_points
@@ -30,6 +31,7 @@ from umm_engine.live.supervisor import Move, Supervisor, SupervisorSettings
 from umm_engine.model.dynamics import Model
 from umm_engine.model.equilibrium import EquilibriumError, Policy
 from umm_engine.model.params import Params, table1
+from umm_engine.sim.run import SIGNALS
 
 #: Where the simulated rig starts, and where the slider rests after a restart: the middle of the rail, m.
 HOME_P_S = 0.0

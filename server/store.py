@@ -1,9 +1,9 @@
 """What the service keeps on disk: jobs and runs in SQLite (WAL), each run's samples in an append-only CSV.
 
 Layout of the data dir: `umm.sqlite` (tables jobs, runs), `runs/<run_id>.csv` (the engine's run CSV format,
-`umm_engine.sim.run.CSV_COLUMNS` then `EXTRA_COLUMNS`, t from the run's start). The recorder appends and fsyncs a
-run file at least every `FLUSH_S`, so a kill -9 loses at most that much. On open, jobs and runs left running
-by a crash are marked interrupted: the restarted server never resumes motion on its own.
+columns `umm_engine.sim.run.SIGNALS`, t from the run's start). The recorder appends and fsyncs a run file at least
+every `FLUSH_S`, so a kill -9 loses at most that much. On open, jobs and runs left running by a crash are marked
+interrupted: the restarted server never resumes motion on its own.
 """
 
 from __future__ import annotations
@@ -18,10 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
-from umm_engine.sim.run import CSV_COLUMNS, EXTRA_COLUMNS
+from umm_engine.sim.run import SIGNALS
 
-#: Signals of a sample, in run-CSV column order (the same names in JSON, telemetry and plots).
-SIGNALS = (*CSV_COLUMNS, *EXTRA_COLUMNS)
 #: Longest time between two fsyncs of a recording run file, s.
 FLUSH_S = 0.25
 _SCHEMA = """

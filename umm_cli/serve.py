@@ -62,7 +62,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
     import uvicorn
 
     from server.app import create_app
-    from server.loop import service_priority
+    from server.realtime import service_priority
     from server.service import ServiceConfig, ServiceError
 
     # The loop thread needs the GIL within ~1 ms of waking, whatever the HTTP threads do (default: 5 ms).
@@ -86,7 +86,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
     if args.noise < 0:
         print(f"umm serve: error: --noise {args.noise}: must be >= 0", file=sys.stderr)
         return 2
-    sched = service_priority()  # before any thread starts: they all inherit it (server/loop.py says why)
+    sched = service_priority()  # before any thread starts: they all inherit it (server/realtime.py says why)
     from hardware_bridge.protocol import DEFAULT_ENDPOINT
     from hardware_bridge.zenoh_config import resolve_config_file
 

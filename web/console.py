@@ -10,7 +10,7 @@ the plots and the end-effector trail from the last 10 s (250 points per series);
 it refreshes the status, renews leases and re-locks browsers whose lease went away. Each frame's updates
 go out as one batch (`server.atomic()`); viser drops superseded updates for a client that falls behind.
 The console's threads run below the loop's real-time priority and above everything else
-(`server.loop.service_priority`: a preempted GIL holder would stall the loop).
+(`server.realtime.service_priority`: a preempted GIL holder would stall the loop).
 """
 
 from __future__ import annotations
@@ -25,10 +25,10 @@ import numpy as np
 import viser
 
 from server.lab import LabService
-from server.loop import service_priority
+from server.realtime import service_priority
 from server.security import Security
 from server.service import Service
-from server.store import SIGNALS
+from umm_engine.sim.run import SIGNALS
 from web.geometry import RigGeometry
 from web.lab_tab import LabControls, LabTab
 from web.lease import OperatorSession

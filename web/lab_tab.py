@@ -20,7 +20,7 @@ import numpy as np
 import viser
 
 from server.lab import LabError, LabService
-from server.loop import service_priority
+from server.realtime import service_priority
 from umm_engine.lab.measurement import OUTPUT_CHANNELS
 from web.lease import Locked, OperatorSession
 
@@ -137,7 +137,7 @@ class LabTab:
         self._ops.put(op)
 
     def _worker(self) -> None:
-        service_priority()  # it parses results and sets plot data while the loop runs (server/loop.py)
+        service_priority()  # it parses results and sets plot data while the loop runs (server/realtime.py)
         while not self._stop.is_set():
             op = self._ops.get()
             if op is None:

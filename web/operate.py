@@ -237,7 +237,7 @@ class OperatePanel:
         try:
             self.session.authorize()
             self._say(f"*{what}...*")
-            self._say(action())  # this thread runs SCHED_FIFO below the loop (server.loop.service_priority)
+            self._say(action())  # this thread runs SCHED_FIFO below the loop (server.realtime.service_priority)
         except Locked as exc:
             self._say(f"**{what} refused:** {exc}")
             self.refresh_lock()

@@ -15,7 +15,7 @@ import numpy as np
 import viser
 import viser.uplot as uplot
 
-from server.store import SIGNALS
+from umm_engine.sim.run import SIGNALS
 
 WINDOW_S = 10.0
 DECIMATE = 4  #: 100 Hz samples -> 25 Hz points: 250 per series over 10 s

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from server.loop import SetSchedule
+from server.loop_commands import SetSchedule
 from server.service import Service, ServiceConfig, ServiceError
 
 

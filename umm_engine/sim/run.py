@@ -16,6 +16,9 @@ EE_NAMES = ("x_e", "y_e", "z_e")
 CSV_COLUMNS = ("t", *STATE_NAMES, *INPUT_NAMES, *REF_NAMES, *EE_NAMES)
 #: Columns that may follow: the disturbance alone and the controller's unsaturated output.
 EXTRA_COLUMNS = ("tau_d1", "tau_d2", "tau_p1_cmd", "tau_p2_cmd", "f_s_cmd", "v_s_cmd")
+#: The run schema: the signals of a sample, in run-CSV column order (the same names in the service's JSON,
+#: telemetry, recorded run files and the console's plots).
+SIGNALS = (*CSV_COLUMNS, *EXTRA_COLUMNS)
 
 
 @dataclass
