@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
-from server.tasks import JobError, WorkerProcess
+from server.worker import WorkerError, WorkerProcess
 from umm_engine.control.mpc import MPCDesignError
 from umm_engine.control.presets import Preset
 from umm_engine.control.schedule import GainSchedule, OperatingPoints, build_schedule, operating_points
@@ -62,7 +62,7 @@ class Designer:
         """The schedule; ValueError when ill-posed, RuntimeError when the worker failed."""
         try:
             return self._worker.call(_build, self._args(name, preset, policy), DESIGN_TIMEOUT_S)
-        except JobError as exc:
+        except WorkerError as exc:
             if exc.value_error:
                 raise ValueError(str(exc)) from None
             raise RuntimeError(f"the design worker failed: {exc}") from None

@@ -18,21 +18,12 @@ import uuid
 from collections.abc import Callable, Mapping
 from pathlib import Path
 
-from server import lab_jobs
-from server.lab_jobs import META_FIELDS
-from server.tasks import (
-    JobError,
-    QueueFull,
-    TaskRecord,
-    TaskRunner,
-    TaskStateError,
-    WorkerProcess,
-    atomic_write,
-    json_bytes,
-    now_iso,
-    plain_json,
-    write_synced,
-)
+from server import lab_tasks
+from server.files import atomic_write, json_bytes, now_iso, write_synced
+from server.lab_tasks import META_FIELDS
+from server.tasks import QueueFull, TaskRecord, TaskRunner, TaskStateError
+from server.worker import WorkerError, WorkerProcess
+from umm_engine.jsonable import jsonable
 
 MAX_UPLOAD_BYTES = 50 * 2**20
 VALIDATE_TIMEOUT_S = 120.0
@@ -86,8 +77,8 @@ class LabService:
             write_synced(csv_tmp, body)
             write_synced(staging / "upload.meta.json", json.dumps(side).encode())
             try:
-                summary = self._validator.call(lab_jobs.run_validate, {"path": str(csv_tmp)}, VALIDATE_TIMEOUT_S)
-            except (JobError, TimeoutError) as exc:
+                summary = self._validator.call(lab_tasks.run_validate, {"path": str(csv_tmp)}, VALIDATE_TIMEOUT_S)
+            except (WorkerError, TimeoutError) as exc:
                 raise LabError(422, "body", f"{label}: could not be checked ({exc})") from None
             assert isinstance(summary, dict)
             if "refused" in summary:
@@ -157,7 +148,7 @@ class LabService:
             )
         vid, effects = self._model(model)
         args = {**self._job_args(record, vid, effects), "horizon": horizon}
-        return self._submit("compare", record, {"model": vid, "horizon": horizon}, lab_jobs.run_compare, args)
+        return self._submit("compare", record, {"model": vid, "horizon": horizon}, lab_tasks.run_compare, args)
 
     def diagnose(self, dataset_id: str, model: str = "base", candidates: list[str] | None = None) -> TaskRecord:
         """Queue a diagnosis: which catalog effect (of `candidates`, default all) is missing from the model."""
@@ -166,7 +157,7 @@ class LabService:
             _check_effects(candidates, "candidates", record["slider_mode"])
         vid, effects = self._model(model)
         args = {**self._job_args(record, vid, effects), "candidates": candidates}
-        return self._submit("diagnose", record, {"model": vid, "candidates": candidates}, lab_jobs.run_diagnose, args)
+        return self._submit("diagnose", record, {"model": vid, "candidates": candidates}, lab_tasks.run_diagnose, args)
 
     def fit(self, dataset_id: str, effects: list[str], model: str = "base") -> TaskRecord:
         """Queue a fit of `effects` on top of a model; when done, the new version is in the ledger (as `umm fit`)."""
@@ -200,7 +191,7 @@ class LabService:
             }
             return json_bytes(doc)
 
-        return self._submit("fit", record, {"model": vid, "effects": list(effects)}, lab_jobs.run_fit, args, finish)
+        return self._submit("fit", record, {"model": vid, "effects": list(effects)}, lab_tasks.run_fit, args, finish)
 
     def tasks(self) -> list[TaskRecord]:
         """Every lab task, in creation order."""
@@ -241,14 +232,14 @@ class LabService:
         if record is not None:
             key = DatasetKey(str(self.dataset_file(record["id"]).resolve()), record["sha256"])
             history = [h.as_dict() for h in self._ledger.history(key)]
-        return plain_json({"versions": versions, "history": history})
+        return jsonable({"versions": versions, "history": history})
 
     @staticmethod
     def effects() -> list[dict]:
         """The effect catalog: name, meaning, parameters with units and bounds, where it is visible."""
         from umm_engine.lab.catalog import CATALOG
 
-        return plain_json([spec.as_dict() for spec in CATALOG.values()])
+        return jsonable([spec.as_dict() for spec in CATALOG.values()])
 
     # ------------------------------------------------------------------------------------------ private
     def _load_datasets(self) -> dict[str, dict]:

@@ -1,24 +1,24 @@
-"""The model lab's jobs: engine work run inside the lab's worker process, never in the server's.
+"""The model lab's task functions: engine work run inside the lab's worker process, never in the server's.
 
 Each takes (args, progress) and returns JSON-ready data (or bytes of JSON); what they return mirrors the CLI's
-`--json` (umm_cli/lab.py). `server.lab.LabService` queues them through `server.tasks`.
+`--json` (umm_cli/lab.py). `server.lab.LabService` queues them through `server.tasks` (run by `server.worker`).
 """
 
 from __future__ import annotations
 
 import math
 import re
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 
 import numpy as np
 
-from server.tasks import json_bytes
+from server.files import json_bytes
+from server.worker import Progress
 
 #: Points per channel in a compare result's series (every k-th sample).
 SERIES_POINTS = 2000
 #: Sidecar fields an upload may set (query parameters of POST /datasets).
 META_FIELDS = ("slider_mode", "load_mass_kg", "p_mx", "p_my", "notes")
-Progress = Callable[[float | None, str], None]
 
 
 def run_validate(args: dict, progress: Progress) -> dict:
