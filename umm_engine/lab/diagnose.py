@@ -24,6 +24,7 @@ from umm_engine.lab.catalog import CATALOG, EffectError, LabModel
 from umm_engine.lab.compare import CompareReport, compare_signals
 from umm_engine.lab.fitting import FitResult, channel_scales, effective_n, fit_effects, residual_vector
 from umm_engine.lab.measurement import Measurement
+from umm_engine.lab.nrmse import mean_nrmse, nrmse
 from umm_engine.lab.replay import Replayer
 
 
@@ -106,12 +107,8 @@ def _split(meas: Measurement, fraction: float) -> tuple[Measurement, slice]:
 
 
 def _segment_nrmse(meas: Measurement, outputs: dict[str, np.ndarray], rows: slice) -> float:
-    vals = []
-    for c in meas.output_channels:
-        y = meas.columns[c][rows]
-        den = np.linalg.norm(y - y.mean()) or 1.0
-        vals.append(np.linalg.norm(y - outputs[c][rows]) / den)
-    return float(np.mean(vals))
+    """The headline error (`umm_engine.lab.nrmse`) on the samples `rows`."""
+    return mean_nrmse({c: nrmse(meas.columns[c][rows], outputs[c][rows]) for c in meas.output_channels}).value
 
 
 def _bic_gain(r0: np.ndarray, r1: np.ndarray, k: int, n_channels: int) -> float:
