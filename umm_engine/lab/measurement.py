@@ -33,6 +33,7 @@ column). Rows are counted as *sample* ``i`` (0-based, the index into the arrays)
   Likewise ``|p_s| > 1 m`` (the rail is +-0.295 m) is refused as "looks like millimetres".
 
 The reader opens the file read-only and never writes beside it; ``save_measurement`` writes new files only.
+The column checks themselves (and their limits, ``MAX_GAP`` etc.) are `umm_engine.lab.measurement_checks`.
 """
 
 from __future__ import annotations
@@ -46,6 +47,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+
+from umm_engine.lab.measurement_checks import (
+    MeasurementError,
+    bridge_gaps,
+    check_time,
+    check_units,
+    column_from_array,
+    column_from_cells,
+)
 
 REQUIRED = ("t", "tau_p1", "tau_p2", "p_s", "p_mz", "alpha_m", "beta_m", "theta_p1", "theta_p2")
 #: Measured outputs in kinematic mode (p_s is imposed, so it is an input there).
@@ -65,19 +75,7 @@ UNITS = {
 }
 SLIDER_MODES = ("kinematic", "force")
 META_KEYS = ("slider_mode", "load_mass_kg", "p_mx", "p_my", "notes")
-#: Longest run of missing samples that is bridged by interpolation.
-MAX_GAP = 5
 MIN_SAMPLES = 10
-#: Largest allowed deviation of a time step from the median step (fraction).
-SAMPLING_TOLERANCE = 0.01
-#: Magnitudes beyond which a column is taken to be in degrees (or mm): |value| > limit anywhere.
-DEGREE_LIMITS = {"theta_p1": 2 * math.pi, "theta_p2": 2 * math.pi, "alpha_m": 0.3, "beta_m": 0.3}
-P_S_LIMIT = 1.0
-_MISSING = {"", "nan", "-nan", "+nan", "na", "n/a"}
-
-
-class MeasurementError(ValueError):
-    """A measurement file (or array set) is refused; the message names the row and the column."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -339,10 +337,6 @@ def _parse_csv(text: str, name: str) -> tuple[list[str], list[list[str]], list[i
     return header, rows, lines
 
 
-def _where(i: int, lines: list[int] | None) -> str:
-    return f"sample {i}" if lines is None else f"sample {i} (file line {lines[i]})"
-
-
 def _used_columns(mode: str) -> tuple[str, ...]:
     return REQUIRED + (("f_s",) if mode == "force" else ())
 
@@ -364,7 +358,7 @@ def _from_cells(
 ) -> Measurement:
     """A checked Measurement from a CSV file's cells (`lines`: file line of each row, for the messages)."""
     used = _used_header(name, header, mode, len(rows))
-    cols = {c: _column_from_cells(name, c, [row[j] for row in rows], lines, c in used) for j, c in enumerate(header)}
+    cols = {c: column_from_cells(name, c, [row[j] for row in rows], lines, c in used) for j, c in enumerate(header)}
     return _checked(name, cols, used, lines, mode, fields, path)
 
 
@@ -372,7 +366,7 @@ def _from_arrays(name: str, data: dict[str, np.ndarray], mode: str, fields: tupl
     """A checked Measurement from in-memory columns (`data`: "t" first, then the columns)."""
     header = list(data)
     used = _used_header(name, header, mode, len(data["t"]))
-    cols = {c: _column_from_array(name, c, data[c], c in used) for c in header}
+    cols = {c: column_from_array(name, c, data[c], c in used) for c in header}
     return _checked(name, cols, used, None, mode, fields, None)
 
 
@@ -387,12 +381,12 @@ def _checked(
 ) -> Measurement:
     """Check time, gaps and units of parsed columns and assemble. `fields`: (load, p_mx, p_my, notes, meta)."""
     t = cols["t"]
-    _check_time(name, t, lines)
+    check_time(name, t, lines)
     gaps: list[tuple[int, int, str]] = []
     for c in used[1:]:
-        cols[c], found = _bridge(name, c, cols[c], lines)
+        cols[c], found = bridge_gaps(name, c, cols[c], lines)
         gaps.extend(found)
-    _check_units(name, cols, lines)
+    check_units(name, cols, lines)
     gaps.sort()
     load, p_mx, p_my, notes, meta = fields
     return _finish(t, cols, mode, load, p_mx, p_my, notes, path, tuple(gaps), meta)
@@ -415,115 +409,3 @@ def _finish(t, cols, mode, load, p_mx, p_my, notes, path, gaps, meta) -> Measure
         gaps=gaps,
         meta=meta,
     )
-
-
-def _column_from_cells(name: str, col: str, values: list[str], lines: list[int], used: bool) -> np.ndarray:
-    out = np.empty(len(values))
-    for i, raw in enumerate(values):
-        s = raw.strip()
-        if s.lower() in _MISSING:
-            out[i] = np.nan
-            continue
-        try:
-            v = float(s)
-        except ValueError:
-            if not used:
-                return np.array([v.strip() for v in values])  # a text column the lab does not use: kept
-            raise MeasurementError(f"{name}: {_where(i, lines)}, column {col!r}: {raw!r} is not a number") from None
-        if used and not math.isfinite(v):
-            raise MeasurementError(f"{name}: {_where(i, lines)}, column {col!r}: {raw!r} is not a finite number")
-        out[i] = v
-    return out
-
-
-def _column_from_array(name: str, col: str, arr: np.ndarray, used: bool) -> np.ndarray:
-    try:
-        out = np.array(arr, dtype=float)
-    except (TypeError, ValueError):
-        if not used:
-            return np.array(arr).copy()
-        for i, v in enumerate(arr):
-            try:
-                float(v)
-            except (TypeError, ValueError):
-                raise MeasurementError(f"{name}: sample {i}, column {col!r}: {v!r} is not a number") from None
-        raise
-    if used:
-        bad = np.flatnonzero(np.isinf(out))
-        if bad.size:
-            i = int(bad[0])
-            raise MeasurementError(f"{name}: sample {i}, column {col!r}: {out[i]!r} is not a finite number")
-    return out
-
-
-def _check_time(name: str, t: np.ndarray, lines: list[int] | None) -> None:
-    nan = np.flatnonzero(np.isnan(t))
-    if nan.size:
-        raise MeasurementError(f"{name}: {_where(int(nan[0]), lines)}, column 't': time is missing")
-    dt = np.diff(t)
-    bad = np.flatnonzero(dt <= 0)
-    if bad.size:
-        i = int(bad[0]) + 1
-        raise MeasurementError(
-            f"{name}: {_where(i, lines)}, column 't': time {t[i]!r} s does not increase "
-            f"(previous sample {t[i - 1]!r} s); time must be strictly increasing"
-        )
-    Ts = float(np.median(dt))
-    off = np.abs(dt - Ts) > SAMPLING_TOLERANCE * Ts
-    bad = np.flatnonzero(off)
-    if bad.size:
-        i = int(bad[0]) + 1
-        raise MeasurementError(
-            f"{name}: {_where(i, lines)}, column 't': step {dt[i - 1]:.6g} s from the previous sample differs from "
-            f"the sampling period {Ts:.6g} s by {abs(dt[i - 1] - Ts) / Ts:.1%}; uniform sampling is required "
-            f"(tolerance {SAMPLING_TOLERANCE:.0%})"
-        )
-
-
-def _bridge(name: str, col: str, y: np.ndarray, lines: list[int] | None) -> tuple[np.ndarray, list]:
-    """Linear interpolation over runs of <= MAX_GAP missing samples; longer runs are refused."""
-    bad = np.isnan(y)
-    if not bad.any():
-        return y, []
-    if bad.all():
-        raise MeasurementError(f"{name}: column {col!r}: every value is missing")
-    edges = np.diff(np.concatenate(([0], bad.astype(np.int8), [0])))
-    starts = np.flatnonzero(edges == 1)
-    stops = np.flatnonzero(edges == -1)
-    gaps = []
-    for a, b in zip(starts, stops, strict=True):
-        length = int(b - a)
-        if length > MAX_GAP:
-            raise MeasurementError(
-                f"{name}: {_where(int(a), lines)}, column {col!r}: {length} missing values in a row "
-                f"(samples {a}..{b - 1}); at most {MAX_GAP} are bridged by interpolation"
-            )
-        gaps.append((int(a), length, col))
-    good = np.flatnonzero(~bad)
-    out = y.copy()
-    idx = np.flatnonzero(bad)
-    out[idx] = np.interp(idx, good, y[good])  # ends: the nearest value (np.interp clamps)
-    return out, gaps
-
-
-def _check_units(name: str, cols: dict[str, np.ndarray], lines: list[int] | None) -> None:
-    for col, limit in DEGREE_LIMITS.items():
-        y = cols[col]
-        i = int(np.argmax(np.abs(y)))
-        if abs(y[i]) > limit:
-            what = (
-                "more than a full turn of the pendulum"
-                if col.startswith("theta")
-                else "far beyond any tilt the cables allow"
-            )
-            raise MeasurementError(
-                f"{name}: {_where(i, lines)}, column {col!r}: {y[i]!r} looks like degrees ({what}: "
-                f"|{col}| > {limit:.4g} rad); angles must be in radians (SI)"
-            )
-    y = cols["p_s"]
-    i = int(np.argmax(np.abs(y)))
-    if abs(y[i]) > P_S_LIMIT:
-        raise MeasurementError(
-            f"{name}: {_where(i, lines)}, column 'p_s': {y[i]!r} looks like millimetres (|p_s| > {P_S_LIMIT} m, "
-            f"the rail is +-0.295 m); positions must be in metres (SI)"
-        )

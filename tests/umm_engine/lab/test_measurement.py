@@ -13,15 +13,14 @@ import pytest
 
 from umm_engine.control.design import make_controller
 from umm_engine.lab.measurement import (
-    MAX_GAP,
     OUTPUT_CHANNELS,
     REQUIRED,
-    MeasurementError,
     load_measurement,
     measurement_from_arrays,
     save_measurement,
     sidecar_path,
 )
+from umm_engine.lab.measurement_checks import MAX_GAP, MeasurementError
 from umm_engine.sim import scenarios
 from umm_engine.sim.run import CSV_COLUMNS, EXTRA_COLUMNS
 from umm_engine.sim.simulate import SimSettings, SliderDrive, run_closed_loop
