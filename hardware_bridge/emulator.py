@@ -7,10 +7,12 @@
   limit v_max; pendulum servo torque limits +-tau_max;
 - the rail's hard end stops at +-(travel + end_stop): the slider cannot pass them, it stops dead there
   (its velocity zeroed, checked every 1 ms RK4 step near a stop; status bit ST_END_STOP);
-- optionally hidden effects from the model lab's catalog (`umm_engine.lab.catalog`): parameter effects
-  (payload_mass_error, stiffness_scale) and the cable coupling change the plant, force-type and user effects
-  add generalised forces at every RK4 stage, input effects (torque_gain_error, actuator_lag, input_delay)
-  act on the commands at the rig's sample rate, sensor_bias offsets the encoders it names.
+- optionally hidden effects from the model lab's catalog, as the physical model of a `LabModel`
+  (`LabModel.model()`, the engine's one effect model `PlantEffects`): parameter effects (payload_mass_error,
+  stiffness_scale) and the cable coupling change the plant, force-type and user effects add generalised
+  forces at every RK4 stage, input effects (torque_gain_error, actuator_lag, input_delay) act on the
+  commands [tau_p1, tau_p2, v_cmd] at the rig's sample rate (`Model.input_stream`, the rig at rest before
+  the first), sensor_bias offsets the encoders it names.
 
 `sample()` reads the sensors at the current instant (the acceleration under the input acting now);
 `advance(tau_p1, tau_p2, v_cmd, safe_after_s)` integrates one Ts (RK4 at 1 ms), switching to the safe state
@@ -21,7 +23,6 @@ the bridge process owns the clock and the network.
 from __future__ import annotations
 
 import math
-from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -30,9 +31,8 @@ from hardware_bridge.protocol import ST_EMULATED, ST_END_STOP, ST_SAFE, ST_SPEED
 from umm_engine.lab.catalog import LabModel
 from umm_engine.model import kernels as _k
 from umm_engine.model.dynamics import Model
-from umm_engine.model.effects.base import Effect, ExtraStiffness
 from umm_engine.model.imu import EncoderModel, ImuModel
-from umm_engine.model.params import Params, table1
+from umm_engine.model.params import table1
 from umm_engine.sim.simulate import TRAVEL_MARGIN, SliderDrive, rk4_python
 
 
@@ -59,33 +59,9 @@ class EmulatorSettings:
             raise ValueError(f"emulator: end_stop = {self.end_stop!r} m: allowed [0, {TRAVEL_MARGIN})")
 
 
-class _LabForces(Effect):
-    """The catalog's force-type and user effects as a plant effect (catalog F_eff is LEFT-hand side: minus)."""
-
-    name = "lab_forces"
-
-    def __init__(self, lab: LabModel) -> None:
-        self.lab = lab
-
-    def generalized_force(self, t: float, x: np.ndarray, u: np.ndarray, params: Params) -> np.ndarray:
-        return -self.lab.generalized_force(t, x, u)
-
-
-def _has_forces(lab: LabModel) -> bool:
-    return bool(np.any(lab.force_vector()[:6] != 0.0)) or bool(lab.custom_effects)
-
-
 def plant_of(lab: LabModel | None) -> Model:
-    """The emulator's plant: Table 1 (or the lab model's parameters), coupling and force-type effects."""
-    if lab is None:
-        return Model(table1())
-    effects: list[Effect] = []
-    if lab.coupling:
-        K = lab.K_ext()
-        effects.append(ExtraStiffness(tuple(tuple(float(v) for v in row) for row in K)))
-    if _has_forces(lab):
-        effects.append(_LabForces(lab))
-    return Model(lab.params(), tuple(effects))
+    """The emulator's plant: Table 1, or the lab model's physical model (`LabModel.model()`, all its effects)."""
+    return Model(table1()) if lab is None else lab.model()
 
 
 class RigEmulator:
@@ -110,17 +86,8 @@ class RigEmulator:
         self.faults = 0  #: times the emulated rig left its envelope and was reset to rest
         self.at_end_stop = False  #: the slider is against an end stop (after the last advance)
         self.end_stop_hits = 0  #: RK4 steps that ended with the slider pushed back to a stop
-        # input effects at the sample rate
-        lab_ = lab
-        self._gain = lab_.value("torque_gain_error", "gain") if lab_ else 1.0
-        self._lag_tau = lab_.value("actuator_lag", "tau") if lab_ else 0.0
-        delay = lab_.value("input_delay", "delay") if lab_ else 0.0
-        self._delay_n = delay / self.s.Ts
-        self._fifo: deque[tuple[float, float, float]] = deque(
-            [(0.0, 0.0, 0.0)] * (int(self._delay_n) + 2), maxlen=int(self._delay_n) + 2
-        )
-        self._lagged = np.zeros(2)
-        self._bias = lab_.bias() if lab_ else {}
+        #: the input effects on [tau_p1, tau_p2, v_cmd] at the rig's sample rate; the rig starts at rest, commands 0
+        self._inputs = None if self.model.effects.inputs.identity else self.model.input_stream(self.s.Ts, np.zeros(3))
 
     # ------------------------------------------------------------------------------------ sensors
     def accelerations(self) -> np.ndarray:
@@ -131,30 +98,20 @@ class RigEmulator:
 
     def sample(self, seq: int = 0, epoch: int = 0) -> SensorFrame:
         """The sensors now, as a sensor frame."""
-        x = self.x
-        acc, gyro = self.s.imu.measure(x, self.accelerations(), self.rng)
-        th1 = x[6] + self._bias.get("theta_p1", 0.0)
-        th2 = x[8] + self._bias.get("theta_p2", 0.0)
-        p_s = x[10] + self._bias.get("p_s", 0.0)
-        th1, th2, p_s = self.s.encoders.measure(th1, th2, p_s)
+        acc, gyro = self.s.imu.measure(self.x, self.accelerations(), self.rng)
+        y = self.model.measure(self.t, self.x)  # the encoders see the sensor effects (the IMU the true motion)
+        th1, th2, p_s = self.s.encoders.measure(y[6], y[8], y[10])
         return SensorFrame(
             seq, self.t, th1, th2, p_s, tuple(float(a) for a in acc), tuple(float(g) for g in gyro), self.status, epoch
         )
 
     # ------------------------------------------------------------------------------------ actuators
     def _shape(self, tau1: float, tau2: float, v: float) -> tuple[float, float, float]:
-        """Input effects at the sample rate: delay (interpolated), lag, gain."""
-        if self._delay_n > 0:
-            self._fifo.append((tau1, tau2, v))
-            n = int(self._delay_n)
-            w = self._delay_n - n
-            a, b = self._fifo[-1 - n], self._fifo[-2 - n]
-            tau1, tau2, v = ((1 - w) * a[i] + w * b[i] for i in range(3))
-        if self._lag_tau > 0:
-            c = 1.0 - math.exp(-self.s.Ts / self._lag_tau)
-            self._lagged += c * (np.array([tau1, tau2]) - self._lagged)
-            tau1, tau2 = float(self._lagged[0]), float(self._lagged[1])
-        return self._gain * tau1, self._gain * tau2, v
+        """The command as it acts over this period (the model's input effects: gain, lag, delay)."""
+        if self._inputs is None:
+            return tau1, tau2, v
+        a = self._inputs.step(np.array([tau1, tau2, v]))
+        return float(a[0]), float(a[1]), float(a[2])
 
     def advance(self, tau1: float, tau2: float, v_cmd: float, safe_after_s: float | None = None) -> None:
         """Integrate one Ts under the command (limited), safe state from `safe_after_s` into the period on.

@@ -1,13 +1,16 @@
 """The model lab's effects, one import away: re-exports of the modules that hold them.
 
+- `umm_engine.model.effects` (the package docstring): the one sign convention;
 - `umm_engine.model.effects.spec`: how an effect is described (`EffectSpec`, `ParamSpec`, `EffectError`) and the
   lab's shared names (slider modes, effect kinds, output channels);
-- `umm_engine.model.effects.builtin`: the catalog of built-in effects (`CATALOG`), the sign convention, and the
-  compiled force-type kernel (`effect_forces`, `FORCE_LAYOUT`);
+- `umm_engine.model.effects.builtin`: the catalog of built-in effects (`CATALOG`) and the compiled force-type
+  kernel (`effect_forces`, `FORCE_LAYOUT`);
 - `umm_engine.model.effects.active`: user-defined effects (`CustomEffect`, `custom_effect`, `EffectSet`, `lookup`);
-- `umm_engine.lab.lab_model`: `LabModel` (base parameters plus `ActiveEffect`s) and how each kind of effect
-  reaches the model;
-- `umm_engine.model.effects.transforms`: the delay and lag of the input series (`delay_series`, `lag_series`).
+- `umm_engine.model.effects.plant`: `PlantEffects`, the effects acting on one plant (the engine's one effect
+  model), and how each kind of effect reaches the model;
+- `umm_engine.lab.lab_model`: `LabModel` (base parameters plus `ActiveEffect`s, the lab's side of them);
+- `umm_engine.model.effects.transforms`: the input effects as a series and as a stream (`InputTransform`,
+  `InputStream`, `delay_series`, `lag_series`).
 
 ``from umm_engine.lab.catalog import X`` keeps working for every name in `__all__`.
 """
@@ -27,6 +30,7 @@ from umm_engine.model.effects.builtin import (
     effect_forces,
     zero_force_vector,
 )
+from umm_engine.model.effects.plant import PlantEffects
 from umm_engine.model.effects.spec import (
     CHANNEL_STATE_INDEX,
     CHANNEL_UNITS,
@@ -36,7 +40,7 @@ from umm_engine.model.effects.spec import (
     EffectSpec,
     ParamSpec,
 )
-from umm_engine.model.effects.transforms import delay_series, lag_series
+from umm_engine.model.effects.transforms import InputStream, InputTransform, delay_series, lag_series
 
 __all__ = [
     "CATALOG",
@@ -55,8 +59,11 @@ __all__ = [
     "EffectError",
     "EffectSet",
     "EffectSpec",
+    "InputStream",
+    "InputTransform",
     "LabModel",
     "ParamSpec",
+    "PlantEffects",
     "custom_effect",
     "delay_series",
     "effect_forces",

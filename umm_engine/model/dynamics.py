@@ -7,7 +7,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from umm_engine.model import kernels as _k
-from umm_engine.model.effects.base import Effect
+from umm_engine.model.effects.plant import PlantEffects
+from umm_engine.model.effects.spec import EffectError
+from umm_engine.model.effects.transforms import InputStream
 from umm_engine.model.params import Params
 
 STATE_NAMES = (
@@ -66,33 +68,42 @@ def join(q: np.ndarray, dq: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True)
 class Model:
-    """The UMM plant: Table 1 parameters plus optional effects (see `effects.py`)."""
+    """The UMM plant: parameters plus the effects acting on it (`PlantEffects`, umm_engine.model.effects.plant).
+
+    `rhs` is the dynamics under the input that acts: the force-type and user effects (left-hand side of
+    eq 10) and the constant stiffness enter it. Input effects act on the sampled commands (`input_stream`),
+    sensor effects on what is measured (`measure`). `effects` may be given as an iterable of active effects.
+    Parameter-changing effects are refused: pass their parameters (`PlantEffects.params(base)`) as `params`.
+    """
 
     params: Params
-    effects: tuple[Effect, ...] = ()
+    effects: PlantEffects = field(default_factory=PlantEffects)
     _p: np.ndarray = field(init=False, repr=False, compare=False)
     _k: np.ndarray = field(init=False, repr=False, compare=False)
-    _K_ext: np.ndarray = field(init=False, repr=False, compare=False)
+    _fp: np.ndarray = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
+        effects = PlantEffects.of(self.effects)
+        if effects.has_params:
+            names = [e.name for e in effects.active if e.kind == "params"]
+            raise EffectError(
+                f"Model: effect(s) {names} change the parameters; pass effects.params(base) as params and "
+                "effects.without_params() as effects (LabModel.model() does)"
+            )
+        object.__setattr__(self, "effects", effects)
         object.__setattr__(self, "_p", self.params.vector())
         object.__setattr__(self, "_k", linear_coefficients(self.params))
-        K_ext = np.zeros((6, 6))
-        for e in self.effects:
-            K = e.stiffness(self.params)
-            if K is not None:
-                K_ext = K_ext + np.asarray(K, dtype=float)
-        object.__setattr__(self, "_K_ext", K_ext)
+        object.__setattr__(self, "_fp", effects.force_vector() if effects.has_forces else None)
 
     @property
     def K_ext(self) -> np.ndarray:
-        """Sum of the effects' constant linear stiffness matrices (6x6), compiled into the kernels."""
-        return self._K_ext
+        """The effects' constant stiffness (6x6; shared, do not modify), compiled into the kernels."""
+        return self.effects.K
 
     @property
     def compiled(self) -> bool:
-        """True when every effect is a constant linear stiffness, so the compiled kernels cover the plant."""
-        return all(e.stiffness_only for e in self.effects)
+        """True when the compiled kernels cover the dynamics: no force-type or user effect (K_ext is compiled in)."""
+        return self._fp is None
 
     @property
     def p(self) -> np.ndarray:
@@ -104,41 +115,31 @@ class Model:
         """Stiffness/damping coefficient vector (read-only use)."""
         return self._k
 
-    def acting_input(self, t: float, u: np.ndarray) -> np.ndarray:
-        """The input that acts after every effect's input transform."""
-        u = np.asarray(u, dtype=float)
-        for e in self.effects:
-            u = e.transform_input(t, u)
-        return u
-
-    def extra_force(self, t: float, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """Sum of the effects' generalised forces (6,)."""
-        total = np.zeros(6)
-        for e in self.effects:
-            f = e.generalized_force(t, x, u, self.params)
-            if f is not None:
-                total += f
-        return total
+    def input_stream(self, Ts: float, initial: np.ndarray | None = None) -> InputStream:
+        """The input effects at sample period Ts: `step(u_cmd)` gives the input acting over the sample."""
+        return self.effects.input_stream(Ts, initial)
 
     def measure(self, t: float, x: np.ndarray) -> np.ndarray:
-        """The state as the sensors report it (every effect's output transform)."""
-        for e in self.effects:
-            x = e.transform_output(t, x)
-        return x
+        """The state as the sensors report it (sensor effects applied; x itself when there are none)."""
+        return self.effects.measure(x)
+
+    def _ext(self, t: float, x: np.ndarray, u: np.ndarray, q_ext: np.ndarray | None) -> np.ndarray:
+        """The right-hand-side generalised force for the kernels: q_ext - F_eff."""
+        if self._fp is None:
+            return np.zeros(6) if q_ext is None else np.asarray(q_ext, dtype=float)
+        ext = -self.effects.generalized_force(t, x, u)
+        return ext if q_ext is None else ext + q_ext
 
     def rhs(self, t: float, x: np.ndarray, u: np.ndarray, q_ext: np.ndarray | None = None) -> np.ndarray:
-        """dx/dt = f(t, x, u) (eq 12) with the slider force-driven; q_ext adds generalised forces."""
+        """dx/dt = f(t, x, u) (eq 12) with the slider force-driven, u acting; q_ext adds external forces (right)."""
         x = np.ascontiguousarray(x, dtype=float)
-        u = self.acting_input(t, u)
-        ext = self.extra_force(t, x, u)
-        if q_ext is not None:
-            ext = ext + q_ext
+        u = np.asarray(u, dtype=float)
         dx = np.empty(12)
         _k.derivative(
             x,
             u,
-            ext,
-            self._K_ext,
+            self._ext(t, x, u, q_ext),
+            self.effects.K,
             _k.SLIDER_FORCE,
             0.0,
             self._p,
@@ -155,16 +156,13 @@ class Model:
     ) -> tuple[np.ndarray, float]:
         """dx/dt with the slider's acceleration imposed (stepper, measured position); also the slider force."""
         x = np.ascontiguousarray(x, dtype=float)
-        u = self.acting_input(t, u)
-        ext = self.extra_force(t, x, u)
-        if q_ext is not None:
-            ext = ext + q_ext
+        u = np.asarray(u, dtype=float)
         dx = np.empty(12)
         f = _k.derivative(
             x,
             u,
-            ext,
-            self._K_ext,
+            self._ext(t, x, u, q_ext),
+            self.effects.K,
             _k.SLIDER_KINEMATIC,
             float(slider_acc),
             self._p,
@@ -195,7 +193,7 @@ class Model:
     def static_force(self, q: np.ndarray) -> np.ndarray:
         """G(q) + F_K(q) (+ the effects' linear stiffness): what the inputs must balance at rest (eq 15-20)."""
         q = np.asarray(q, dtype=float)
-        return self.gravity(q) + self.elastic(q) + self._K_ext @ q
+        return self.gravity(q) + self.elastic(q) + self.effects.K @ q
 
     def end_effector(self, x: np.ndarray) -> np.ndarray:
         """End-effector position p_e = [x_e, y_e, z_e] (eq 3c)."""
@@ -220,7 +218,7 @@ class Model:
             np.ascontiguousarray(x, dtype=float),
             np.asarray(u, dtype=float),
             np.zeros(6),
-            self._K_ext,
+            self.effects.K,
             self._p,
             self._k,
             A,

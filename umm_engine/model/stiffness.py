@@ -20,9 +20,10 @@ docs/STIFFNESS.md):
   symmetric positive semi-definite and keeps the geometric correlation K_ij / sqrt(K_ii K_jj);
 - K_za (Table 1, identified by response matching, not geometric) is kept at its table value.
 
-The couplings are exposed (`CableStiffness.coupling`) and can be applied to a plant through
-`CableCoupling`, an `Effect` whose constant stiffness adds -K_coupling [p_mz, alpha, beta] to rows 1-3
-of eq 10. `python -m umm_engine.model.stiffness` prints the table quoted in docs/STIFFNESS.md.
+The couplings are exposed (`CableStiffness.coupling`) and applied to a plant as the constant stiffness
+of its effects (`CableStiffness.effect()`, a `PlantEffects`): K_coupling [p_mz, alpha, beta] on the
+left-hand side of rows 1-3 of eq 10, compiled into the kernels and included in the Jacobians.
+`python -m umm_engine.model.stiffness` prints the table quoted in docs/STIFFNESS.md.
 """
 
 from __future__ import annotations
@@ -32,7 +33,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from umm_engine.model.effects.base import Effect
+from umm_engine.model.effects.plant import PlantEffects
 from umm_engine.model.params import ParameterError, Params
 
 #: The four cable sets, in the order of `CableStiffness.lengths`: (sign of x, sign of y) of their corner.
@@ -87,9 +88,9 @@ class CableStiffness:
         """Position-induced part, K(p) - K(0) (our reading of K_md(p_mx, p_my) in eq B.2-B.3)."""
         return self.matrix - np.diag(self.table)
 
-    def effect(self) -> CableCoupling:
-        """An `Effect` that applies `coupling` to a plant (rows 1-3 of eq 10)."""
-        return CableCoupling.from_matrix(self.coupling)
+    def effect(self) -> PlantEffects:
+        """Plant effects applying `coupling` as a constant stiffness (rows 1-3 of eq 10): Model(params, s.effect())."""
+        return PlantEffects(stiffness=self.coupling)
 
     def as_dict(self) -> dict[str, object]:
         """JSON-serialisable view (plain floats and lists)."""
@@ -105,42 +106,6 @@ class CableStiffness:
             "lengths": dict(zip(CABLE_SETS, self.lengths, strict=True)),
             "cables_per_set": CABLES_PER_SET,
         }
-
-
-@dataclass(frozen=True)
-class CableCoupling(Effect):
-    """Off-centre cable couplings: adds -K_c [p_mz, alpha_m, beta_m] to rows 1-3 of eq 10.
-
-    The coupling is a constant linear stiffness, so it goes through `Effect.stiffness` (compiled into the
-    kernels and included in the Jacobians); `generalized_force` gives the same force for direct use.
-    """
-
-    matrix: tuple[tuple[float, float, float], ...] = ((0.0,) * 3,) * 3  #: K_c (3, 3), units of CableStiffness.matrix
-    name = "cable_coupling"
-    stiffness_only = True
-
-    @classmethod
-    def from_matrix(cls, K: np.ndarray) -> CableCoupling:
-        K = np.asarray(K, dtype=float)
-        if K.shape != (3, 3):
-            raise ValueError(f"matrix: shape {K.shape}, must be 3x3")
-        return cls(matrix=tuple(tuple(float(v) for v in row) for row in K))
-
-    def stiffness(self, params: Params) -> np.ndarray:
-        """The 6x6 stiffness on q with K_c in the (p_mz, alpha_m, beta_m) block."""
-        K = np.zeros((6, 6))
-        K[:3, :3] = np.asarray(self.matrix, dtype=float)
-        return K
-
-    def generalized_force(self, t: float, x: np.ndarray, u: np.ndarray, params: Params) -> None:
-        """None: the force -K_c q is applied through `stiffness()` (see `force()` for its value)."""
-        return None
-
-    def force(self, x: np.ndarray) -> np.ndarray:
-        """The generalised force (6,) this coupling adds at state x: -K_c [p_mz, alpha_m, beta_m] in rows 1-3."""
-        f = np.zeros(6)
-        f[:3] = -np.asarray(self.matrix, dtype=float) @ np.asarray(x, dtype=float)[[0, 2, 4]]
-        return f
 
 
 def _check_position(params: Params, p_mx: float, p_my: float) -> None:

@@ -2,7 +2,9 @@
 
 `SimPlant.step(u)` advances the state by one Ts with the input [tau_p1, tau_p2, f_s] held (ZOH), adding any
 pendulum torque disturbance, and `measure()` returns the state as the sensors see it (plus optional noise).
-The compiled path allocates nothing per step; a plant with non-compiled effects uses the reference RK4.
+The compiled path allocates nothing per step; a plant with force-type or user effects uses the reference RK4.
+The model's input effects act on the held command sample by sample (`Model.input_stream`), its sensor
+effects on `measure()`.
 """
 
 from __future__ import annotations
@@ -36,10 +38,14 @@ class SimPlant:
         self._mode = 0 if self.settings.slider.mode == "force" else 1
         self._limit = model.params.travel + TRAVEL_MARGIN
         self._substeps = self.settings.substeps
+        self._sensors = bool(model.effects.bias())
+        #: the model's input effects, sample by sample, settled at the first command (None: there are none)
+        self._stream = None if model.effects.inputs.identity else model.input_stream(self.settings.Ts)
+        self._cmd = np.zeros(3)
 
     def measure(self) -> np.ndarray:
         """The state as measured now (a view reused on the next call: copy it to keep it)."""
-        x = self.x if self.model.compiled else self.model.measure(self.t, self.x)
+        x = self.model.measure(self.t, self.x) if self._sensors else self.x
         if self.settings.noise_scale > 0:
             self._rng.standard_normal(out=self._noise)
             np.multiply(self._noise, self._std, out=self._noise)
@@ -58,6 +64,13 @@ class SimPlant:
         self._u[0] = u[0] + tau_d1
         self._u[1] = u[1] + tau_d2
         self._u[2] = u[2]
+        if self._stream is not None:  # the input effects act on the command (f_s, or v_cmd in stepper mode)
+            self._cmd[:] = self._u
+            if self._mode == 1:
+                self._cmd[2] = v_cmd
+            self._stream.step(self._cmd, out=self._u)
+            if self._mode == 1:
+                v_cmd, self._u[2] = float(self._u[2]), u[2]
         if self.model.compiled:
             f = _k.rk4(
                 self.x,

@@ -4,10 +4,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-import numpy as np
-
 from umm_engine.model.dynamics import Model
-from umm_engine.model.effects.base import ExtraStiffness
+from umm_engine.model.effects.plant import PlantEffects
 from umm_engine.model.params import Params, table1
 from umm_engine.sim.simulate import Pulse
 
@@ -30,12 +28,8 @@ class Scenario:
         return tuple(p for _, p in self.moves)
 
     def plant_model(self) -> Model:
-        """The true plant: its parameters plus the off-centre cable couplings as an extra stiffness."""
-        if not self.couplings:
-            return Model(self.plant)
-        K = np.zeros((6, 6))
-        K[:3, :3] = np.asarray(self.couplings, dtype=float)
-        return Model(self.plant, (ExtraStiffness(tuple(map(tuple, K))),))
+        """The true plant: its parameters plus the off-centre cable couplings as an extra constant stiffness."""
+        return Model(self.plant, PlantEffects(stiffness=self.couplings))
 
     def nominal_model(self) -> Model:
         """The model the controller is designed with."""

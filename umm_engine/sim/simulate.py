@@ -263,8 +263,9 @@ def run_closed_loop(
     noise = _noise(settings, n)
     drive_a, drive_b = _drive_coefficients(nominal, settings)
     mode = 0 if settings.slider.mode == "force" else 1
-    use_fast = plant.compiled if fast is None else fast
-    if use_fast and not plant.compiled:
+    coverable = plant.compiled and not plant.effects.per_sample  # the compiled loop has no input/sensor effects
+    use_fast = coverable if fast is None else fast
+    if use_fast and not coverable:
         raise ValueError("fast=True: the plant has effects outside the compiled kernels")
     out_x = np.zeros((n, 12))
     out_u = np.zeros((n, 3))
@@ -366,10 +367,16 @@ def _generic_loop(
     out_v,
     out_ref,
 ) -> tuple[int, int]:
-    """Reference path: `controller.step()` each sample, the plant (with any effects) by RK4."""
+    """Reference path: `controller.step()` each sample, the plant (with any effects) by RK4.
+
+    The plant's input effects act on the command [tau_p1 + disturbance, tau_p2 + disturbance, f_s or the
+    stepper's v_cmd], starting settled at the first one (the run starts at rest under it); the run records
+    the command, so a replay of it with the same effects reproduces it.
+    """
     x = x0.copy()
     current = 0
     dt, n_sub, drive = settings.dt, settings.substeps, settings.slider
+    stream = None if plant.effects.inputs.identity else plant.input_stream(settings.Ts)
     for s in range(len(law_index)):
         if law_index[s] != current:
             current = int(law_index[s])
@@ -382,11 +389,16 @@ def _generic_loop(
         v_cmd = math.nan
         if mode == 1:
             v_cmd = min(max(drive_a * meas[11] + drive_b * u[2], -drive.v_max), drive.v_max)
+        acting, v_acting = u, v_cmd
+        if stream is not None:
+            acting = stream.step(np.array([u[0], u[1], u[2] if mode == 0 else v_cmd]))
+            v_acting = acting[2] if mode == 1 else v_cmd
         f_sum = 0.0
         for i in range(n_sub):
-            x, f = rk4_python(plant, (s * n_sub + i) * dt, x, u, dt, mode, v_cmd, drive)
+            x, f = rk4_python(plant, (s * n_sub + i) * dt, x, acting, dt, mode, v_acting, drive)
             f_sum += f
-        out_u[s] = (u[0], u[1], f_sum / n_sub)
+        # the commanded input; in stepper mode f_s is the drive force that acted
+        out_u[s] = (u[0], u[1], u[2] if mode == 0 and stream is not None else f_sum / n_sub)
         out_v[s] = v_cmd
         law = controller.law
         out_ref[s] = (law.r[2], law.r[0], law.r[1])
@@ -400,9 +412,14 @@ def _generic_loop(
 def rk4_python(
     plant: Model, t: float, x: np.ndarray, u: np.ndarray, dt: float, mode: int, v_cmd: float, drive: SliderDrive
 ) -> tuple[np.ndarray, float]:
+    """One RK4 step of dt of the plant (Python path, any effects) under the acting input u (and v_cmd, stepper).
+
+    Returns the new state and the slider force (the input f_s when force-driven, the stepper's reaction else).
+    """
+
     def f(tt: float, xx: np.ndarray) -> tuple[np.ndarray, float]:
         if mode == 0:
-            return plant.rhs(tt, xx, u), float(plant.acting_input(tt, u)[2])
+            return plant.rhs(tt, xx, u), float(u[2])
         acc = _k.stepper_acceleration(xx[11], v_cmd, drive.tau_v, drive.a_max)
         return plant.rhs_kinematic(tt, xx, u, acc)
 

@@ -21,7 +21,7 @@ from umm_engine.lab.catalog import (
     effect_forces,
     lag_series,
 )
-from umm_engine.model.effects.base import PendulumCoulombFriction
+from umm_engine.model.dynamics import Model
 from umm_engine.model.params import table1
 
 #: The issue's table, verbatim: name -> parameters.
@@ -147,16 +147,15 @@ def test_compiled_forces_equal_their_formulas() -> None:
     np.testing.assert_array_equal(LabModel(table1()).force_vector()[:6], 0.0)
 
 
-def test_pendulum_friction_sign_matches_the_engine_effect() -> None:
-    """Left-hand-side F_eff = minus the engine's right-hand-side generalised force of the same friction."""
+def test_pendulum_friction_sign_matches_the_physical_model() -> None:
+    """Left-hand-side F_eff: the lab model's friction is what the physical Model of it subtracts on the right."""
     model = LabModel(table1(), (ActiveEffect("pendulum_coulomb_friction", {"torque": 0.01}),))
-    engine = PendulumCoulombFriction(torque=0.01, omega_s=0.01)
+    plant, plain = model.model(), Model(table1())
     for x in _random_states(20, seed=5):
-        np.testing.assert_allclose(
-            model.generalized_force(0.0, x, np.zeros(3)),
-            -engine.generalized_force(0.0, x, np.zeros(3), table1()),
-            rtol=1e-14,
-        )
+        f = model.generalized_force(0.0, x, np.zeros(3))
+        np.testing.assert_allclose(f[3:5], 0.01 * np.tanh(x[[7, 9]] / 0.01), rtol=1e-14)  # sign of the velocity
+        dd = plant.rhs(0.0, x, np.zeros(3))[1::2] - plain.rhs(0.0, x, np.zeros(3))[1::2]
+        np.testing.assert_allclose(plain.mass_matrix(x[0::2]) @ dd, -f, atol=1e-12)  # opposes the motion
 
 
 def test_parameter_effects_change_params() -> None:
@@ -348,3 +347,7 @@ def test_for_measurement_applies_load_and_position() -> None:
     assert np.any(model.K_ext() != 0) and np.all(model.K_ext()[3:] == 0)
     centred = LabModel.for_measurement(measurement_from_arrays(t, cols, p_mx=0.0, p_my=0.0))
     assert centred.params() == table1() and not np.any(centred.K_ext())
+    # the physical model of the same plant: the changed parameters, the coupling as its constant stiffness
+    plant = model.with_effect("payload_mass_error", delta_mass=0.1).model()
+    assert plant.params == model.params().with_load(0.7 + 0.1) and plant.compiled
+    np.testing.assert_array_equal(plant.K_ext, model.K_ext())

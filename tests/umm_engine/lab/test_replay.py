@@ -14,9 +14,9 @@ from umm_engine.lab.catalog import ActiveEffect, CustomEffect, LabModel, lag_ser
 from umm_engine.lab.measurement import Measurement, load_measurement, measurement_from_arrays, sidecar_path
 from umm_engine.lab.replay import Replayer, fit_percent, replay
 from umm_engine.model.dynamics import Model
-from umm_engine.model.effects.base import PendulumCoulombFriction
 from umm_engine.model.params import table1
 from umm_engine.sim import scenarios
+from umm_engine.sim.plant import SimPlant
 from umm_engine.sim.simulate import SimSettings, SliderDrive, run_closed_loop
 
 DATA = Path("/work/shared/data")
@@ -124,14 +124,32 @@ def test_force_mode_replay_of_a_simulator_csv_reproduces_its_states(tmp_path: Pa
 
 
 def test_replay_matches_the_engine_simulating_pendulum_friction() -> None:
-    """Sign and magnitude of the compiled friction against the engine's own effect (generic simulator path)."""
-    plant = Model(table1(), (PendulumCoulombFriction(torque=0.01, omega_s=0.01),))
-    run = _sim("force", 1.5, plant=plant)
+    """Sign and magnitude of the compiled friction against the physical Model of the same effects (the simulator's
+    generic path), with and without input effects: the simulator streams them, the replay applies the series."""
+    effects = _friction(0.01)
+    run = _sim("force", 1.5, plant=Model(table1(), effects))
     meas = _as_measurement(run, "force")
-    r = replay(meas, LabModel(table1(), _friction(0.01)), x0=run.x[0])
+    r = replay(meas, LabModel(table1(), effects), x0=run.x[0])
     np.testing.assert_allclose(r.x, run.x, rtol=0, atol=1e-10)
     r0 = replay(meas, LabModel(table1()), x0=run.x[0])
     assert np.abs(r0.x[:, 7] - run.x[:, 7]).max() > 1e-2  # without it the pendulums move differently
+    inputs = (
+        ActiveEffect("torque_gain_error", {"gain": 0.9}),
+        ActiveEffect("actuator_lag", {"tau": 0.015}),
+        ActiveEffect("input_delay", {"delay": 0.013}),
+    )
+    plant = Model(table1(), (*effects, *inputs))
+    run = _sim("force", 1.5, plant=plant)
+    assert not run.meta["compiled"]
+    meas = _as_measurement(run, "force")  # the commanded inputs, as the rig records them
+    r = replay(meas, LabModel(table1(), (*effects, *inputs)), x0=run.x[0])
+    np.testing.assert_allclose(r.x, run.x, rtol=0, atol=1e-10)
+    acting = SimPlant(plant, run.x[0], SimSettings(duration=1.5))
+    for s in range(len(run.t) - 1):
+        f = acting.step(run.u[s] - np.r_[run.tau_d[s], 0.0], *run.tau_d[s])
+        assert f == pytest.approx(r.u[s, 2], abs=1e-12)  # the f_s that acted: the plant's stream = the series
+    r1 = replay(meas, LabModel(table1(), effects), x0=run.x[0])
+    assert np.abs(r1.x[:, 7] - run.x[:, 7]).max() > 1e-3  # the input effects act
 
 
 def test_kinematic_replay_imposes_p_s_and_returns_the_drive_force() -> None:

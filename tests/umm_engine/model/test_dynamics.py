@@ -10,7 +10,10 @@ import pytest
 
 from umm_engine.model import kernels as kern
 from umm_engine.model.dynamics import C_OUT, Model, join, split
-from umm_engine.model.effects.base import ExtraStiffness, PendulumCoulombFriction, PendulumTorqueScale
+from umm_engine.model.effects.active import ActiveEffect
+from umm_engine.model.effects.builtin import EPS_JOINT
+from umm_engine.model.effects.plant import PlantEffects
+from umm_engine.model.effects.spec import EffectError
 from umm_engine.model.params import Params, table1
 
 
@@ -509,58 +512,72 @@ def test_output_matrix_selects_pendulum_angles_and_slider() -> None:
 
 
 def test_pendulum_coulomb_friction_adds_the_stated_torque(params: Params) -> None:
-    T, w_s = 0.02, 0.05
-    fric = PendulumCoulombFriction(torque=T, omega_s=w_s)
+    """The catalog's friction (left-hand side F_eff) in the physical model: -F_eff on the right, dissipative."""
+    T, w_s = 0.02, EPS_JOINT
+    fric = ActiveEffect("pendulum_coulomb_friction", {"torque": T})
     plain, with_fric = Model(params), Model(params, effects=(fric,))
+    assert not with_fric.compiled and plain.compiled
     rng = np.random.default_rng(14)
     for _ in range(10):
         x = _random_x(rng)
-        x[7], x[9] = rng.uniform(-0.2, 0.2, 2)
+        x[7], x[9] = rng.uniform(-0.05, 0.05, 2)
         u = rng.uniform(-1, 1, 3)
         q, dq = split(x)
-        force = np.array([0, 0, 0, -T * math.tanh(dq[3] / w_s), -T * math.tanh(dq[4] / w_s), 0])
+        force = np.array([0, 0, 0, -T * math.tanh(dq[3] / w_s), -T * math.tanh(dq[4] / w_s), 0])  # right-hand side
+        np.testing.assert_allclose(with_fric.effects.generalized_force(0.0, x, u), -force, rtol=1e-14, atol=1e-16)
         d0, d1 = plain.rhs(0.0, x, u), with_fric.rhs(0.0, x, u)
         np.testing.assert_array_equal(d1[0::2], d0[0::2])
         # M (ddq_with - ddq_without) is exactly the friction torque, in rows 4 and 5 only
         np.testing.assert_allclose(plain.mass_matrix(q) @ (d1[1::2] - d0[1::2]), force, atol=1e-12)
         np.testing.assert_allclose(d1, plain.rhs(0.0, x, u, q_ext=force), rtol=1e-13, atol=1e-13)
         assert force @ dq <= 0.0  # dissipative
+        # an external force (right-hand side) adds to it: minus the friction cancels it
+        np.testing.assert_allclose(with_fric.rhs(0.0, x, u, q_ext=-force), d0, rtol=1e-13, atol=1e-13)
         # kinematic slider path sees it too
         dk1, f1 = with_fric.rhs_kinematic(0.0, x, u, 0.3)
         dk0, f0 = plain.rhs_kinematic(0.0, x, u, 0.3, q_ext=force)
         np.testing.assert_allclose(dk1, dk0, rtol=1e-13, atol=1e-13)
         assert f1 == pytest.approx(f0, rel=1e-12, abs=1e-12)
-    # the smooth sign saturates at the friction torque
+    # the smooth sign saturates at the friction torque (left-hand side: it has the sign of the velocity)
     x = np.zeros(12)
     x[7], x[9] = 10.0, -10.0
-    np.testing.assert_allclose(fric.generalized_force(0.0, x, np.zeros(3), params), [0, 0, 0, -T, T, 0], atol=1e-15)
+    np.testing.assert_allclose(
+        with_fric.effects.generalized_force(0.0, x, np.zeros(3)), [0, 0, 0, T, -T, 0], atol=1e-15
+    )
 
 
-def test_pendulum_torque_scale_scales_only_pendulum_torques(params: Params) -> None:
+def test_torque_gain_error_scales_only_pendulum_torques(params: Params) -> None:
+    """The catalog's torque gain acts on the sampled command (the input stream); rhs takes the acting input."""
     gain = 0.8
-    plain, scaled = Model(params), Model(params, effects=(PendulumTorqueScale(gain=gain),))
+    plain, scaled = Model(params), Model(params, effects=(ActiveEffect("torque_gain_error", {"gain": gain}),))
+    assert scaled.compiled and scaled.effects.per_sample  # dynamics compiled, the input effect per sample
+    stream = scaled.input_stream(0.01)
     rng = np.random.default_rng(15)
     for _ in range(10):
         x = _random_x(rng)
         u = rng.uniform(-3, 3, 3)
         q, _ = split(x)
-        d0, d1 = plain.rhs(0.0, x, u), scaled.rhs(0.0, x, u)
+        acting = stream.step(u)
+        np.testing.assert_allclose(acting, [gain * u[0], gain * u[1], u[2]], rtol=1e-15)
+        d0, d1 = plain.rhs(0.0, x, u), scaled.rhs(0.0, x, acting)
         np.testing.assert_allclose(d1, plain.rhs(0.0, x, [gain * u[0], gain * u[1], u[2]]), rtol=1e-13, atol=1e-13)
         np.testing.assert_allclose(
             plain.mass_matrix(q) @ (d1[1::2] - d0[1::2]), [0, 0, 0, (gain - 1) * u[0], (gain - 1) * u[1], 0], atol=1e-12
         )
-        np.testing.assert_allclose(scaled.acting_input(0.0, u), [gain * u[0], gain * u[1], u[2]])
     u = np.array([1.0, 2.0, 3.0])
-    scaled.acting_input(0.0, u)
+    stream.step(u)
     np.testing.assert_array_equal(u, [1.0, 2.0, 3.0])  # the commanded input is not modified in place
-    assert PendulumTorqueScale().transform_input(0.0, u).tolist() == [1.0, 2.0, 3.0]  # default gain 1
+    unity = Model(params, effects=(ActiveEffect("torque_gain_error", {}),))  # default gain 1
+    assert unity.input_stream(0.01).step(u).tolist() == [1.0, 2.0, 3.0] and not unity.effects.per_sample
 
 
 def test_extra_stiffness_adds_minus_K_q(params: Params) -> None:
     rng = np.random.default_rng(16)
     K = rng.uniform(-50, 50, (6, 6))
-    stiff = Model(params, effects=(ExtraStiffness(matrix=tuple(map(tuple, K))),))
+    stiff = Model(params, effects=PlantEffects(stiffness=K))
     plain = Model(params)
+    assert stiff.compiled
+    np.testing.assert_array_equal(stiff.K_ext, K)
     for _ in range(5):
         x = _random_x(rng)
         u = rng.uniform(-1, 1, 3)
@@ -571,12 +588,23 @@ def test_extra_stiffness_adds_minus_K_q(params: Params) -> None:
         _assert_close_rel(A, A_fd, 1e-6)
 
 
-def test_effects_compose_in_order(params: Params) -> None:
-    fric = PendulumCoulombFriction(torque=0.01, omega_s=0.1)
-    both = Model(params, effects=(PendulumTorqueScale(gain=0.5), fric))
+def test_effects_compose(params: Params) -> None:
+    """Input, force and sensor effects together: each acts where it belongs; parameter effects are refused."""
+    fric = ActiveEffect("pendulum_coulomb_friction", {"torque": 0.01})
+    both = Model(params, effects=(ActiveEffect("torque_gain_error", {"gain": 0.5}), fric))
     plain = Model(params)
     x = _random_x(np.random.default_rng(17))
     u = np.array([1.0, -1.0, 2.0])
-    force = fric.generalized_force(0.0, x, u, params)
-    np.testing.assert_allclose(both.rhs(0.0, x, u), plain.rhs(0.0, x, [0.5, -0.5, 2.0], q_ext=force), rtol=1e-13)
-    np.testing.assert_array_equal(both.measure(0.0, x), x)  # neither effect changes the sensors
+    acting = both.input_stream(0.01).step(u)
+    np.testing.assert_array_equal(acting, [0.5, -0.5, 2.0])
+    force = -both.effects.generalized_force(0.0, x, acting)
+    np.testing.assert_allclose(both.rhs(0.0, x, acting), plain.rhs(0.0, x, acting, q_ext=force), rtol=1e-13)
+    assert both.measure(0.0, x) is x  # neither effect changes the sensors
+    biased = Model(params, effects=(ActiveEffect("sensor_bias", {"theta_p1": 2e-3, "p_s": -1e-4}),))
+    expected = x.copy()
+    expected[6] += 2e-3
+    expected[10] -= 1e-4
+    np.testing.assert_array_equal(biased.measure(0.0, x), expected)
+    np.testing.assert_array_equal(biased.rhs(0.0, x, u), plain.rhs(0.0, x, u))  # the bias is not physics
+    with pytest.raises(EffectError, match="payload_mass_error"):
+        Model(params, effects=(ActiveEffect("payload_mass_error", {"delta_mass": 0.2}),))

@@ -9,7 +9,7 @@ import pytest
 from scipy.optimize import fsolve
 
 from umm_engine.model.dynamics import Model
-from umm_engine.model.effects.base import ExtraStiffness
+from umm_engine.model.effects.plant import PlantEffects
 from umm_engine.model.equilibrium import EquilibriumError, Policy, paper_theta, solve
 from umm_engine.model.params import table1
 
@@ -161,7 +161,7 @@ def test_load_and_position_variants_balance() -> None:
 def test_equilibrium_with_extra_stiffness_is_at_rest() -> None:
     K = np.zeros((6, 6))
     K[:3, :3] = [[30.0, 5.0, 0.0], [5.0, 8.0, 0.0], [0.0, 0.0, 20.0]]
-    m = Model(table1(), (ExtraStiffness(tuple(map(tuple, K))),))
+    m = Model(table1(), PlantEffects(stiffness=K))
     e = solve(m, -0.15, "least-tilt")
     assert np.max(np.abs(m.rhs(0.0, e.x_r, e.u_r))) < 1e-9
 

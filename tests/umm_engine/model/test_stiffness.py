@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 
 from umm_engine.model.dynamics import Model
+from umm_engine.model.effects.plant import PlantEffects
 from umm_engine.model.params import table1
 from umm_engine.model.stiffness import (
     CABLE_SETS,
-    CableCoupling,
     main,
     params_at,
     performance_indices,
@@ -149,17 +149,19 @@ def test_positions_outside_the_frame_raise(pos, field, text):
 def test_coupling_effect_adds_minus_k_q_to_rows_1_to_3():
     s = stiffness_at(P, -0.1, 0.05)
     eff = s.effect()
-    assert isinstance(eff, CableCoupling)
-    K6 = eff.stiffness(P)
+    assert isinstance(eff, PlantEffects) and not eff.active
+    K6 = eff.K
     assert np.array_equal(K6[:3, :3], s.coupling) and not np.any(K6[3:, :]) and not np.any(K6[:, 3:])
     x = np.zeros(12)
     x[[0, 2, 4]] = [1e-3, 2e-3, -1e-3]
-    assert eff.force(x)[:3] == pytest.approx(-s.coupling @ [1e-3, 2e-3, -1e-3], rel=1e-14)
-    # in the plant: the acceleration difference is M^-1 (-K_c q)
-    plain, coupled = Model(params_at(P, -0.1, 0.05)), Model(params_at(P, -0.1, 0.05), effects=(eff,))
+    force = -K6 @ x[0::2]  # right-hand side: K q stands on the left
+    assert force[:3] == pytest.approx(-s.coupling @ [1e-3, 2e-3, -1e-3], rel=1e-14)
+    # in the plant: the acceleration difference is M^-1 (-K_c q), on the compiled path
+    plain, coupled = Model(params_at(P, -0.1, 0.05)), Model(params_at(P, -0.1, 0.05), effects=eff)
+    assert coupled.compiled
     dd = coupled.rhs(0.0, x, np.zeros(3))[1::2] - plain.rhs(0.0, x, np.zeros(3))[1::2]
     M = plain.mass_matrix(x[0::2])
-    assert dd == pytest.approx(np.linalg.solve(M, eff.force(x)), rel=1e-9, abs=1e-15)
+    assert dd == pytest.approx(np.linalg.solve(M, force), rel=1e-9, abs=1e-15)
 
 
 def test_printed_table(capsys):

@@ -10,7 +10,8 @@ from umm_engine.control.design import make_controller
 from umm_engine.model import equilibrium as _eq
 from umm_engine.model import kernels as K
 from umm_engine.model.dynamics import Model
-from umm_engine.model.effects.base import ExtraStiffness, PendulumCoulombFriction
+from umm_engine.model.effects.active import ActiveEffect
+from umm_engine.model.effects.plant import PlantEffects
 from umm_engine.model.params import table1
 from umm_engine.sim.plant import SimPlant
 from umm_engine.sim.simulate import (
@@ -114,7 +115,7 @@ def test_plant_matches_the_kernel_on_a_multisine(model: Model) -> None:
 def test_stiffness_effects_stay_on_the_compiled_path(model: Model) -> None:
     K6 = np.zeros((6, 6))
     K6[0, 0] = 200.0
-    stiff = Model(table1(), effects=(ExtraStiffness(matrix=tuple(map(tuple, K6))),))
+    stiff = Model(table1(), effects=PlantEffects(stiffness=K6))
     assert stiff.compiled
     settings = SimSettings(duration=1.0)
     run = run_closed_loop(stiff, stiff, make_controller("lqr-i", stiff, 0.0), MOVES, PULSES, settings)
@@ -127,7 +128,7 @@ def test_stiffness_effects_stay_on_the_compiled_path(model: Model) -> None:
 
 
 def test_non_compiled_effect_takes_the_python_path_and_agrees_with_the_generic_loop(model: Model) -> None:
-    friction = Model(table1(), effects=(PendulumCoulombFriction(torque=0.02),))
+    friction = Model(table1(), effects=(ActiveEffect("pendulum_coulomb_friction", {"torque": 0.02}),))
     assert not friction.compiled
     settings = SimSettings(duration=1.0)
     run = run_closed_loop(friction, friction, make_controller("mpc-i", friction, 0.0), MOVES, PULSES, settings)
@@ -143,6 +144,35 @@ def test_non_compiled_effect_takes_the_python_path_and_agrees_with_the_generic_l
         assert f == pytest.approx(run.u[s, 2], abs=1e-12)
     # The friction torque (0.02 N m) really acted: the same inputs give a different pendulum motion without it.
     assert np.max(np.abs(frictionless.x[[6, 7, 8, 9]] - plant.x[[6, 7, 8, 9]])) > 1e-4
+
+
+@pytest.mark.parametrize("mode", ["force", "stepper"])
+def test_input_and_sensor_effects_act_sample_by_sample_as_in_the_generic_loop(mode: str) -> None:
+    """The plant's input effects (gain, lag, delay) stream the held command, its sensor bias shows in measure()."""
+    effects = (
+        ActiveEffect("pendulum_coulomb_friction", {"torque": 0.01}),
+        ActiveEffect("torque_gain_error", {"gain": 0.85}),
+        ActiveEffect("actuator_lag", {"tau": 0.02}),
+        ActiveEffect("input_delay", {"delay": 0.015}),
+    )
+    plant_model = Model(table1(), effects)
+    nominal = Model(table1())
+    settings = SimSettings(duration=1.0, slider=SliderDrive(mode=mode))
+    run = run_closed_loop(plant_model, nominal, make_controller("mpc-i", nominal, 0.0), MOVES, PULSES, settings)
+    assert not run.meta["compiled"]
+    plant = SimPlant(plant_model, run.x[0], settings)
+    for s in range(len(run.t)):
+        np.testing.assert_allclose(plant.x, run.x[s], rtol=0, atol=1e-12, err_msg=f"sample {s}")
+        u = run.u[s].copy()
+        u[:2] -= run.tau_d[s]
+        f = plant.step(u, run.tau_d[s, 0], run.tau_d[s, 1], v_cmd=0.0 if mode == "force" else run.v_cmd[s])
+        if mode == "stepper":  # the drive force that acted (force mode records the commanded f_s)
+            assert f == pytest.approx(run.u[s, 2], abs=1e-12)
+    plain = run_closed_loop(nominal, nominal, make_controller("mpc-i", nominal, 0.0), MOVES, PULSES, settings)
+    assert np.max(np.abs(plain.x[:, 6] - run.x[:, 6])) > 1e-3  # the effects act
+    biased = SimPlant(Model(table1(), (ActiveEffect("sensor_bias", {"theta_p2": 1e-3}),)), run.x[0], settings)
+    np.testing.assert_allclose(biased.measure() - run.x[0], [0] * 8 + [1e-3] + [0] * 3, rtol=0, atol=1e-15)
+    assert biased.model.compiled and biased.model.effects.per_sample
 
 
 def test_noise_has_the_configured_std_and_is_reproducible(model: Model) -> None:

@@ -9,7 +9,7 @@ from umm_engine.control.design import make_controller
 from umm_engine.control.presets import Reading
 from umm_engine.model import kernels as K
 from umm_engine.model.dynamics import Model
-from umm_engine.model.effects.base import PendulumCoulombFriction
+from umm_engine.model.effects.active import ActiveEffect
 from umm_engine.sim import scenarios
 from umm_engine.sim.metrics import compute_metrics
 from umm_engine.sim.run import CSV_COLUMNS, read_csv_columns
@@ -133,7 +133,7 @@ def test_noise_is_seeded() -> None:
 def test_effects_run_on_the_reference_path() -> None:
     sc = scenarios.build("paper-4.1")
     nominal = sc.nominal_model()
-    plant = Model(sc.plant, (PendulumCoulombFriction(0.05),))
+    plant = Model(sc.plant, (ActiveEffect("pendulum_coulomb_friction", {"torque": 0.05}),))
     assert not plant.compiled
     run = run_closed_loop(
         plant, nominal, make_controller("mpc-i", nominal, 0.0), sc.moves, sc.pulses, SimSettings(duration=2.0)
@@ -143,6 +143,18 @@ def test_effects_run_on_the_reference_path() -> None:
         run_closed_loop(
             plant, nominal, make_controller("mpc-i", nominal, 0.0), sc.moves, (), SimSettings(duration=0.1), fast=True
         )
+    # input and sensor effects act per sample: the compiled loop does not take them
+    for effect in (ActiveEffect("actuator_lag", {"tau": 0.01}), ActiveEffect("sensor_bias", {"p_s": 1e-4})):
+        per_sample = Model(sc.plant, (effect,))
+        assert per_sample.compiled  # its dynamics are
+        run = run_closed_loop(
+            per_sample, nominal, make_controller("mpc-i", nominal, 0.0), sc.moves, (), SimSettings(duration=0.1)
+        )
+        assert not run.meta["compiled"]
+        with pytest.raises(ValueError, match="fast=True"):
+            run_closed_loop(
+                per_sample, nominal, make_controller("mpc-i", nominal, 0.0), sc.moves, (), SimSettings(0.1), fast=True
+            )
 
 
 def test_disturbance_pulses_are_held_per_sample() -> None:

@@ -1,12 +1,12 @@
 """Effects switched on (`ActiveEffect`) and user-defined effects (`CustomEffect`, `custom_effect`, `EffectSet`).
 
-A user effect is a Python function ``f(t, x, u, params) -> F_eff`` (6,) in the same LEFT-hand-side
-convention as the catalog (umm_engine.model.effects.builtin), with declared parameters. ``x`` is the state of
-eq 12 (``x[2i]`` = q_i,
-``x[2i + 1]`` = dq_i, order p_mz, alpha_m, beta_m, theta_p1, theta_p2, p_s), ``u`` the acting input
-[tau_p1, tau_p2, f_s] (f_s is NaN in kinematic mode, where the drive force is a result), ``params`` a dict
-of the effect's parameter values. It runs on the replay's slower Python path (about 50x slower than the
-compiled one, a few seconds for 30 s of data), and is fitted exactly like a catalog effect::
+A user effect is a Python function ``f(t, x, u, params) -> F_eff`` (6,) in the package's sign convention
+(umm_engine.model.effects: left-hand side of eq 10, as the catalog), with declared parameters. ``x`` is the
+state of eq 12 (``x[2i]`` = q_i, ``x[2i + 1]`` = dq_i, order p_mz, alpha_m, beta_m, theta_p1, theta_p2,
+p_s), ``u`` the acting input [tau_p1, tau_p2, f_s] (f_s is NaN in kinematic mode, where the drive force is
+a result), ``params`` a dict of the effect's parameter values. It runs on the replay's slower Python path
+(about 50x slower than the compiled one, a few seconds for 30 s of data), and is fitted exactly like a
+catalog effect::
 
     import numpy as np
     from umm_engine.lab.catalog import ActiveEffect, LabModel, ParamSpec, custom_effect

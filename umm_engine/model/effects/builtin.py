@@ -1,18 +1,18 @@
 """The model lab's catalog of built-in physical effects (`CATALOG`) and the compiled force-type kernel.
 
 Every effect is a candidate explanation for what the nominal model (eq 10, Table 1) misses; each entry is
-an `EffectSpec` (umm_engine.model.effects.spec). How an active set of them reaches the model: `lab.lab_model`.
+an `EffectSpec` (umm_engine.model.effects.spec). How an active set of them reaches the model:
+`umm_engine.model.effects.plant`.
 
-Sign convention (issue 3): a force-type effect adds a generalised force ``F_eff`` to the LEFT-hand side
-of eq 10, ``M ddq + C + G + F_K + F_B + F_fri + F_eff = u``, i.e. it is subtracted on the right. So a
-positive friction opposes the motion. Smooth sign: ``sgn(v) ~ tanh(v / eps)`` with ``eps = 0.01 rad/s``
-for the joints and ``0.001 m/s`` for the slider. The pendulum friction acts on the theta rows only (a
-joint torque in a relative coordinate does virtual work on theta_pk alone; the paper's viscous F_B also
-puts B_p in the alpha row, the catalog entry follows the issue's table and does not).
+Sign convention: the one of the package (umm_engine.model.effects): ``F_eff`` on the LEFT-hand side of
+eq 10, so a positive friction opposes the motion. Smooth sign: ``sgn(v) ~ tanh(v / eps)`` with
+``eps = 0.01 rad/s`` for the joints and ``0.001 m/s`` for the slider. The pendulum friction acts on the theta
+rows only (a joint torque in a relative coordinate does virtual work on theta_pk alone; the paper's viscous
+F_B also puts B_p in the alpha row, the catalog entry follows the issue's table and does not).
 
 The force-type effects (coulomb frictions, cubic and cross stiffness, quadratic damping) compile into a
-fixed-layout parameter vector (layout `FORCE_LAYOUT`, built by `LabModel.force_vector()`) read by the numba
-kernel `effect_forces(x, fp, out)`, which the replay kernel calls inside every RK4 stage.
+fixed-layout parameter vector (layout `FORCE_LAYOUT`, built by `PlantEffects.force_vector()`) read by the
+numba kernel `effect_forces(x, fp, out)`, which the replay kernel calls inside every RK4 stage.
 """
 
 from __future__ import annotations
@@ -153,7 +153,7 @@ CATALOG: dict[str, EffectSpec] = {
     )
 }
 
-#: Where each force-type parameter sits in `LabModel.force_vector()`.
+#: Where each force-type parameter sits in `PlantEffects.force_vector()`.
 FORCE_LAYOUT = {
     ("pendulum_coulomb_friction", "torque"): 0,
     ("slider_coulomb_friction", "force"): 1,
