@@ -80,7 +80,7 @@ class Model:
     effects: PlantEffects = field(default_factory=PlantEffects)
     _p: np.ndarray = field(init=False, repr=False, compare=False)
     _k: np.ndarray = field(init=False, repr=False, compare=False)
-    _fp: np.ndarray = field(init=False, repr=False, compare=False)
+    _forces: bool = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         effects = PlantEffects.of(self.effects)
@@ -93,7 +93,7 @@ class Model:
         object.__setattr__(self, "effects", effects)
         object.__setattr__(self, "_p", self.params.vector())
         object.__setattr__(self, "_k", linear_coefficients(self.params))
-        object.__setattr__(self, "_fp", effects.force_vector() if effects.has_forces else None)
+        object.__setattr__(self, "_forces", effects.has_forces)
 
     @property
     def K_ext(self) -> np.ndarray:
@@ -103,7 +103,7 @@ class Model:
     @property
     def compiled(self) -> bool:
         """True when the compiled kernels cover the dynamics: no force-type or user effect (K_ext is compiled in)."""
-        return self._fp is None
+        return not self._forces
 
     @property
     def p(self) -> np.ndarray:
@@ -125,7 +125,7 @@ class Model:
 
     def _ext(self, t: float, x: np.ndarray, u: np.ndarray, q_ext: np.ndarray | None) -> np.ndarray:
         """The right-hand-side generalised force for the kernels: q_ext - F_eff."""
-        if self._fp is None:
+        if not self._forces:
             return np.zeros(6) if q_ext is None else np.asarray(q_ext, dtype=float)
         ext = -self.effects.generalized_force(t, x, u)
         return ext if q_ext is None else ext + q_ext
