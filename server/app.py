@@ -1,4 +1,9 @@
-"""The FastAPI application of `umm serve`: the service's lifespan, error shapes, routes and the front page."""
+"""The FastAPI application of `umm serve`: the service's lifespan, the routers, errors mapped to HTTP, the front page.
+
+Every refusal reaches the client through the handlers here: a `ServiceError` raised anywhere in the domain, a
+request the models refuse (422) and FastAPI's own (404 unknown path, 405) all answer the same body,
+`{"detail": {"field", "message", ...}}`.
+"""
 
 from __future__ import annotations
 
@@ -11,25 +16,30 @@ from contextlib import asynccontextmanager
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import HTMLResponse, JSONResponse
+from pydantic_core import PydanticSerializationError, to_json
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from server.api import add_telemetry, make_router
+from server.errors import ServiceError
 from server.lab import LabService
-from server.lab_api import make_lab_router
+from server.routes import controller, jobs, lab, lease, runs, status, telemetry
 from server.security import Security, load_token
-from server.service import Service, ServiceConfig, ServiceError
+from server.service import Service, ServiceConfig
 
 API_PREFIX = "/api/v1"
 
 
 class SafeJSONResponse(JSONResponse):
-    """JSON whatever the strings hold: a lone surrogate echoed in an error (JSON "\\ud800" is valid input, not
-    valid UTF-8) is written as the escape it came in as; plain JSONResponse raised and the answer was a 500."""
+    """JSON as the response models write it (compact, non-finite floats as null), whatever the strings hold: a
+    lone surrogate echoed in an error (JSON "\\ud800" is valid input, not valid UTF-8) is written as the escape
+    it came in as; plain JSONResponse raised and the answer was a 500."""
 
     def render(self, content: object) -> bytes:
-        return json.dumps(content, ensure_ascii=False, allow_nan=False, separators=(",", ":")).encode(
-            "utf-8", "backslashreplace"
-        )
+        try:
+            return to_json(content, inf_nan_mode="null")
+        except PydanticSerializationError:  # a lone surrogate: not UTF-8, escaped instead
+            return json.dumps(content, ensure_ascii=False, allow_nan=False, separators=(",", ":")).encode(
+                "utf-8", "backslashreplace"
+            )
 
 
 def _where(loc: tuple | list) -> str:
@@ -122,7 +132,7 @@ def create_app(config: ServiceConfig, token: str | None = None, console_port: in
 
     @app.exception_handler(ServiceError)
     async def _service_error(request: Request, exc: ServiceError) -> JSONResponse:
-        return SafeJSONResponse(exc.body(), status_code=exc.status)
+        return SafeJSONResponse(exc.body(), status_code=exc.status, headers=exc.headers)
 
     @app.exception_handler(RequestValidationError)
     async def _validation(request: Request, exc: RequestValidationError) -> JSONResponse:
@@ -133,10 +143,8 @@ def create_app(config: ServiceConfig, token: str | None = None, console_port: in
         detail = exc.detail if isinstance(exc.detail, dict) else {"field": None, "message": str(exc.detail)}
         return SafeJSONResponse({"detail": detail}, status_code=exc.status_code, headers=exc.headers)
 
-    router = make_router()
-    add_telemetry(router)
-    app.include_router(router, prefix=API_PREFIX)
-    app.include_router(make_lab_router(), prefix=API_PREFIX)
+    for module in (status, jobs, controller, runs, lease, telemetry, lab):
+        app.include_router(module.router, prefix=API_PREFIX)
 
     @app.get("/", response_class=HTMLResponse, include_in_schema=False)
     async def front(request: Request) -> str:

@@ -19,6 +19,7 @@ from collections.abc import Callable, Mapping
 from pathlib import Path
 
 from server import lab_jobs
+from server.errors import ServiceError
 from server.lab_jobs import META_FIELDS
 from server.tasks import (
     JobError,
@@ -30,21 +31,12 @@ from server.tasks import (
     atomic_write,
     json_bytes,
     now_iso,
-    plain_json,
     write_synced,
 )
 
 MAX_UPLOAD_BYTES = 50 * 2**20
 VALIDATE_TIMEOUT_S = 120.0
 Progress = Callable[[float | None, str], None]
-
-
-class LabError(Exception):
-    """A request the lab refuses: HTTP status, the field at fault and a message saying what is allowed."""
-
-    def __init__(self, status: int, field: str, message: str, headers: dict[str, str] | None = None) -> None:
-        super().__init__(message)
-        self.status, self.field, self.message, self.headers = status, field, message, headers
 
 
 class LabService:
@@ -71,11 +63,11 @@ class LabService:
     def add_dataset(
         self, body: bytes | bytearray, name: str | None = None, meta: Mapping[str, object] | None = None
     ) -> dict:
-        """Check an uploaded CSV with the engine's reader and store it; LabError (nothing stored) if refused."""
+        """Check an uploaded CSV with the engine's reader and store it; ServiceError (nothing stored) if refused."""
         if len(body) > MAX_UPLOAD_BYTES:
-            raise LabError(413, "body", f"the upload has {len(body)} bytes; at most {MAX_UPLOAD_BYTES} allowed")
+            raise ServiceError(413, "body", f"the upload has {len(body)} bytes; at most {MAX_UPLOAD_BYTES} allowed")
         if not body or body.isspace():
-            raise LabError(422, "body", "the body is empty; send the measurement CSV (Content-Type: text/csv)")
+            raise ServiceError(422, "body", "the body is empty; send the measurement CSV (Content-Type: text/csv)")
         side = {k: v for k, v in dict(meta or {}).items() if k in META_FIELDS and v is not None}
         ds_id = f"d{uuid.uuid4().hex[:12]}"
         label = name or "the uploaded CSV"
@@ -88,11 +80,11 @@ class LabService:
             try:
                 summary = self._validator.call(lab_jobs.run_validate, {"path": str(csv_tmp)}, VALIDATE_TIMEOUT_S)
             except (JobError, TimeoutError) as exc:
-                raise LabError(422, "body", f"{label}: could not be checked ({exc})") from None
+                raise ServiceError(422, "body", f"{label}: could not be checked ({exc})") from None
             assert isinstance(summary, dict)
             if "refused" in summary:
                 text = str(summary["message"]).replace(str(csv_tmp), label).replace("upload.meta.json", "query")
-                raise LabError(422, str(summary["refused"]), text)
+                raise ServiceError(422, str(summary["refused"]), text)
             record = {
                 "id": ds_id,
                 "name": name or f"{ds_id}.csv",
@@ -116,11 +108,11 @@ class LabService:
             return sorted((dict(r) for r in self._datasets.values()), key=lambda r: r["created_at"])
 
     def dataset(self, dataset_id: str) -> dict:
-        """One dataset record; LabError 404 if unknown."""
+        """One dataset record; ServiceError 404 if unknown."""
         with self._lock:
             record = self._datasets.get(dataset_id)
         if record is None:
-            raise LabError(404, "dataset_id", f"no dataset {dataset_id!r}; GET /datasets lists them")
+            raise ServiceError(404, "dataset_id", f"no dataset {dataset_id!r}; GET /datasets lists them")
         return dict(record)
 
     def dataset_file(self, dataset_id: str) -> Path:
@@ -132,7 +124,7 @@ class LabService:
         record = self.dataset(dataset_id)
         busy = self._tasks.active_for(record["id"])
         if busy:
-            raise LabError(
+            raise ServiceError(
                 409,
                 "dataset_id",
                 f"dataset {dataset_id} is in use by task(s) {busy}; wait for them or cancel them first",
@@ -149,7 +141,7 @@ class LabService:
         """Queue a compare of the dataset against a model version (free run, or `horizon`-step prediction)."""
         record = self.dataset(dataset_id)
         if horizon is not None and not 1 <= horizon < record["n_samples"]:
-            raise LabError(
+            raise ServiceError(
                 422,
                 "horizon",
                 f"horizon = {horizon}: allowed 1 .. {record['n_samples'] - 1} samples "
@@ -207,11 +199,11 @@ class LabService:
         return self._tasks.records()
 
     def task(self, task_id: str) -> TaskRecord:
-        """One task; LabError 404 if unknown."""
+        """One task; ServiceError 404 if unknown."""
         try:
             return self._tasks.get(task_id)
         except KeyError:
-            raise LabError(404, "task_id", f"no task {task_id!r}; GET /tasks lists them") from None
+            raise ServiceError(404, "task_id", f"no task {task_id!r}; GET /tasks lists them") from None
 
     def task_result(self, task_id: str) -> bytes | None:
         """The result JSON of a finished task (None if it has none)."""
@@ -222,7 +214,7 @@ class LabService:
         try:
             return self._tasks.cancel(self.task(task_id).id)
         except TaskStateError as exc:
-            raise LabError(409, "task_id", str(exc)) from None
+            raise ServiceError(409, "task_id", str(exc)) from None
 
     # ------------------------------------------------------------------------------------------- ledger
     def ledger(self, dataset_id: str | None = None) -> dict:
@@ -241,14 +233,14 @@ class LabService:
         if record is not None:
             key = DatasetKey(str(self.dataset_file(record["id"]).resolve()), record["sha256"])
             history = [h.as_dict() for h in self._ledger.history(key)]
-        return plain_json({"versions": versions, "history": history})
+        return {"versions": versions, "history": history}  # non-finite floats: null on the wire (LedgerOut)
 
     @staticmethod
     def effects() -> list[dict]:
         """The effect catalog: name, meaning, parameters with units and bounds, where it is visible."""
         from umm_engine.lab.catalog import CATALOG
 
-        return plain_json([spec.as_dict() for spec in CATALOG.values()])
+        return [spec.as_dict() for spec in CATALOG.values()]
 
     # ------------------------------------------------------------------------------------------ private
     def _load_datasets(self) -> dict[str, dict]:
@@ -277,7 +269,7 @@ class LabService:
         try:
             version = self._ledger.get(model)
         except LedgerError:
-            raise LabError(
+            raise ServiceError(
                 422,
                 "model",
                 f"model = {model!r}: no such version; allowed: "
@@ -285,7 +277,7 @@ class LabService:
             ) from None
         user = [e.name for e in version.effects if e.name not in CATALOG]
         if user:
-            raise LabError(
+            raise ServiceError(
                 422,
                 "model",
                 f"model {version.id} uses user effects {user}, which the service cannot "
@@ -313,7 +305,7 @@ class LabService:
         try:
             return self._tasks.submit(kind, record["id"], params, func, args, finish)
         except QueueFull as exc:
-            raise LabError(429, "tasks", str(exc), headers={"Retry-After": "10"}) from None
+            raise ServiceError(429, "tasks", str(exc), headers={"Retry-After": "10"}) from None
 
 
 def _check_effects(names: list[str], field: str, slider_mode: str) -> None:
@@ -322,13 +314,13 @@ def _check_effects(names: list[str], field: str, slider_mode: str) -> None:
 
     for name in names:
         if name not in CATALOG:
-            raise LabError(422, field, f"{field}: effect {name!r} is unknown; allowed: {', '.join(CATALOG)}")
+            raise ServiceError(422, field, f"{field}: effect {name!r} is unknown; allowed: {', '.join(CATALOG)}")
         if not CATALOG[name].visible(slider_mode):
-            raise LabError(
+            raise ServiceError(
                 422,
                 field,
                 f"{field}: effect {name!r} cannot show in a {slider_mode} record (it needs "
                 f"slider_mode {' or '.join(CATALOG[name].visible_in)})",
             )
     if len(set(names)) != len(names):
-        raise LabError(422, field, f"{field}: {names} names an effect twice; give each once")
+        raise ServiceError(422, field, f"{field}: {names} names an effect twice; give each once")

@@ -17,8 +17,10 @@ import uuid
 from dataclasses import dataclass
 from pathlib import Path
 
-from fastapi import HTTPException, Request
+from fastapi import Request
 from starlette.requests import HTTPConnection
+
+from server.errors import ServiceError
 
 TOKEN_ENV = "UMM_TOKEN"
 TOKEN_FILE = "token"
@@ -87,13 +89,11 @@ class Security:
 
     def require_token(self, request: HTTPConnection) -> None:
         if not self.token_ok(request):
-            raise HTTPException(
+            raise ServiceError(
                 401,
-                detail={
-                    "field": "Authorization",
-                    "message": "state changes need the header 'Authorization: Bearer <token>' "
-                    "(UMM_TOKEN, or the token file in the data dir)",
-                },
+                "Authorization",
+                "state changes need the header 'Authorization: Bearer <token>' "
+                "(UMM_TOKEN, or the token file in the data dir)",
                 headers={"WWW-Authenticate": "Bearer"},
             )
 
@@ -119,17 +119,15 @@ class Security:
             return None
         return f"{LEASE_REFUSAL} {lease.holder!r} now (taken after this request was accepted)"
 
-    def _busy(self, lease: Lease) -> HTTPException:
-        return HTTPException(
+    def _busy(self, lease: Lease) -> ServiceError:
+        return ServiceError(
             409,
-            detail={
-                "field": LEASE_HEADER,
-                "holder": lease.holder,
-                "expires_at": lease.expires_at,
-                "message": f"the control lease is held by {lease.holder!r} until "
-                f"{time.strftime('%H:%M:%S', time.localtime(lease.expires_at))}"
-                f"; send its lease id in {LEASE_HEADER} or wait",
-            },
+            LEASE_HEADER,
+            f"the control lease is held by {lease.holder!r} until "
+            f"{time.strftime('%H:%M:%S', time.localtime(lease.expires_at))}"
+            f"; send its lease id in {LEASE_HEADER} or wait",
+            holder=lease.holder,
+            expires_at=lease.expires_at,
         )
 
     def acquire(self, holder: str, ttl_s: float) -> Lease:
@@ -144,9 +142,7 @@ class Security:
     def _own(self, lease_id: str) -> Lease:
         lease = self._live()
         if lease is None:
-            raise HTTPException(
-                404, detail={"field": "lease_id", "message": f"lease {lease_id!r} is not held (released or expired)"}
-            )
+            raise ServiceError(404, "lease_id", f"lease {lease_id!r} is not held (released or expired)")
         if not hmac.compare_digest(lease.lease_id.encode(), lease_id.encode()):
             raise self._busy(lease)
         return lease
@@ -176,12 +172,8 @@ class Security:
         """`require_write` for in-process callers (the console): 401 unless the token matches, then 409 if a
         lease is held under another id (no lease held: the token suffices)."""
         if not self.token_matches(token):
-            raise HTTPException(
-                401,
-                detail={
-                    "field": "token",
-                    "message": "state changes need the service token (UMM_TOKEN, or the token file in the data dir)",
-                },
+            raise ServiceError(
+                401, "token", "state changes need the service token (UMM_TOKEN, or the token file in the data dir)"
             )
         with self._lock:
             lease = self._live()

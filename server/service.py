@@ -1,14 +1,14 @@
 """The operator service: the engine loop, its controller and tuning, jobs and runs, behind one object.
 
-HTTP handlers (api.py) call these methods; every refusal is a `ServiceError` (status, field, message) so the
-API can answer 4xx with the field named. A change's schedule is built in a worker process (`designs.py`: the
-loop keeps its deadlines) and judged here, and only a checked schedule reaches the loop, so a refused change
-leaves the running controller untouched.
+HTTP handlers (server/routes/) call these methods; every refusal is a `ServiceError` (status, field, message) so
+the API can answer 4xx with the field named. The answers are plain dicts; the routes' response models
+(server/schemas.py) document them and write non-finite floats as null. A change's schedule is built in a worker
+process (`designs.py`: the loop keeps its deadlines) and judged here, and only a checked schedule reaches the
+loop, so a refused change leaves the running controller untouched.
 """
 
 from __future__ import annotations
 
-import math
 import threading
 import time
 from collections.abc import Iterator
@@ -17,6 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from server.designs import Designer
+from server.errors import ServiceError
 from server.loop import AckAlarm, CancelJob, Disturbance, EngineLoop, SetSchedule, Stop
 from server.recorder import Recorder
 from server.rigs.sim import SimRig
@@ -26,6 +27,7 @@ from umm_engine.control.mpc import MPCDesignError
 from umm_engine.control.presets import get_preset
 from umm_engine.control.schedule import GainSchedule, build_schedule, headroom_shortfalls, operating_points
 from umm_engine.control.tuning import accepted_fields, apply_tuning, tuning_of
+from umm_engine.errors import FieldError
 from umm_engine.live.supervisor import Move, Supervisor, SupervisorSettings
 from umm_engine.model.dynamics import Model
 from umm_engine.model.equilibrium import EquilibriumError, Policy
@@ -40,20 +42,10 @@ MAX_PENDING_DESIGNS = 4
 LOOP_WAIT_S = 2.0
 
 
-class ServiceError(Exception):
-    """A refused request: HTTP status, the field at fault, a message, and any details (e.g. unstable modes)."""
-
-    def __init__(self, status: int, field: str, message: str, **extra: object) -> None:
-        super().__init__(message)
-        self.status, self.field, self.message, self.extra = status, field, message, extra
-
-    def body(self) -> dict[str, object]:
-        return {"detail": {"field": self.field, "message": self.message, **self.extra}}
-
-
 @dataclass(frozen=True)
 class ServiceConfig:
-    """How `umm serve` runs (settings; the token is resolved separately)."""
+    """What the service runs with: built from the validated `umm serve` settings (server/settings.py), or by
+    tests directly; the token is resolved separately."""
 
     data_dir: Path
     host: str = "127.0.0.1"
@@ -74,27 +66,10 @@ class ServiceConfig:
     Ts: float = 0.01
 
 
-def _clean(v: object) -> object:
-    """JSON-safe: non-finite floats become None."""
-    if isinstance(v, float):
-        return v if math.isfinite(v) else None
-    if isinstance(v, dict):
-        return {k: _clean(x) for k, x in v.items()}
-    if isinstance(v, (list, tuple)):
-        return [_clean(x) for x in v]
-    return v
-
-
 class Service:
     """Owns the loop, the recorder, the store and the controller configuration."""
 
     def __init__(self, config: ServiceConfig, params: Params | None = None) -> None:
-        if config.backend not in ("sim", "zenoh"):
-            raise ServiceError(422, "backend", f"backend = {config.backend!r}: allowed 'sim', 'zenoh'")
-        if config.backend == "zenoh" and not config.robot:
-            raise ServiceError(422, "robot", "backend 'zenoh' needs a robot id (--robot)")
-        if config.read_only and config.backend != "zenoh":
-            raise ServiceError(422, "read_only", "read-only watches a robot over Zenoh: needs backend 'zenoh'")
         self.config = config
         self.params = params or table1()
         self.model = Model(self.params)
@@ -197,18 +172,16 @@ class Service:
             raise ServiceError(503, "tuning", f"{exc}; the running controller is unchanged") from None
 
     def _info(self, s: GainSchedule) -> dict[str, object]:
-        return _clean(
-            {
-                "name": s.name,
-                "preset": s.preset.name,
-                "policy": s.policy.value,
-                "max_spectral_radius": s.max_spectral_radius,
-                "stable": s.stable,
-                "grid_points": len(s.p),
-                "source": s.preset.source,
-                "bounds": {"u_min": s.u_min[0].tolist(), "u_max": s.u_max[0].tolist()},
-            }
-        )
+        return {
+            "name": s.name,
+            "preset": s.preset.name,
+            "policy": s.policy.value,
+            "max_spectral_radius": s.max_spectral_radius,
+            "stable": s.stable,
+            "grid_points": len(s.p),
+            "source": s.preset.source,
+            "bounds": {"u_min": s.u_min[0].tolist(), "u_max": s.u_max[0].tolist()},
+        }
 
     def controller(self) -> dict[str, object]:
         return {**self._info(self.schedule), "tunable": list(accepted_fields(self.schedule.preset))}
@@ -217,7 +190,7 @@ class Service:
         report = {
             "stable": s.stable,
             "max_spectral_radius": s.max_spectral_radius,
-            "spectral_radius": _clean(s.rho.tolist()),
+            "spectral_radius": s.rho.tolist(),
             "p_sr": s.p.tolist(),
         }
         move = SupervisorSettings()
@@ -240,7 +213,7 @@ class Service:
                 f"refused: the closed loop is unstable at {len(bad)} of {len(s.p)} "
                 f"slider positions (max spectral radius {s.max_spectral_radius:.6f} >= 1); the "
                 "running controller is unchanged",
-                unstable=_clean(bad),
+                unstable=bad,
                 max_spectral_radius=s.max_spectral_radius,
             )
         return report
@@ -322,9 +295,8 @@ class Service:
             current = self.schedule
             try:
                 pre = apply_tuning(current.preset, changes)
-            except ValueError as exc:
-                field = str(exc).split(" ", 1)[0].split("[", 1)[0].rstrip(":")
-                raise ServiceError(422, field, str(exc)) from None
+            except FieldError as exc:
+                raise ServiceError(422, exc.field, str(exc)) from None
             s = self._design(current.name, pre, current.policy.value)
             report = self._judge(s)
             if not dry_run:
@@ -348,8 +320,8 @@ class Service:
             mv = Move(float(m["target_ps"]), float(m["dwell_s"]), float(m["max_speed"]))
             try:
                 mv.check(self.params.travel, f"moves[{i}]")
-            except ValueError as exc:
-                raise ServiceError(422, f"moves[{i}]", str(exc)) from None
+            except FieldError as exc:
+                raise ServiceError(422, exc.field, str(exc)) from None
             parsed.append(mv)
         if len(self.loop.queued_ids()) >= MAX_QUEUED_JOBS:
             raise ServiceError(429, "moves", f"{MAX_QUEUED_JOBS} jobs are queued already; wait or cancel some")
@@ -367,7 +339,7 @@ class Service:
             job["status"] = "running"
             job["reports"] = [r.as_dict() for r in live.reports]
             job["move_index"] = live.index
-        return _clean(job)
+        return job
 
     def cancel_job(self, jid: str) -> dict:
         job = self.job(jid)
@@ -434,7 +406,7 @@ class Service:
         if got is None:
             raise ServiceError(503, "state", "no sample yet: the loop is starting")
         seq, row = got
-        return _clean({"seq": seq, **{n: float(v) for n, v in zip(SIGNALS, row, strict=True)}})
+        return {"seq": seq, **{n: float(v) for n, v in zip(SIGNALS, row, strict=True)}}
 
     def status(self) -> dict[str, object]:
         view = self.loop.job_view  # one immutable snapshot the loop publishes (never the live job)
@@ -443,34 +415,32 @@ class Service:
             if view is None
             else {"id": view.job_id, "move_index": view.move_index, "moves": view.moves, "phase": view.phase}
         )
-        return _clean(
-            {
-                "backend": self.rig.name,
-                "read_only": self.config.read_only,
-                "controller": self.loop.controller,
-                "job": job,
-                "queued_jobs": self.loop.queued_ids(),
-                "t": self.loop.t,
-                "loop": {
-                    "running": self.loop.running,
-                    "scheduling": self.loop.scheduling,
-                    "failures": self.loop.failures,
-                    "last_failure": self.loop.last_failure,
-                    **self.loop.stats.summary(),
-                },
-                "alarm": self.loop.alarm,
-                "alarm_unacknowledged": self.loop.unacknowledged,
-                "recorder_errors": self.recorder.errors,
-                "lease": None,
-                "console_url": None,
-                "uptime_s": time.time() - self.started_at,
-                "bridge": self.rig.bridge_status() if hasattr(self.rig, "bridge_status") else None,
-                "recovered_after_restart": self.recovered,
-            }
-        )
+        return {
+            "backend": self.rig.name,
+            "read_only": self.config.read_only,
+            "controller": self.loop.controller,
+            "job": job,
+            "queued_jobs": self.loop.queued_ids(),
+            "t": self.loop.t,
+            "loop": {
+                "running": self.loop.running,
+                "scheduling": self.loop.scheduling,
+                "failures": self.loop.failures,
+                "last_failure": self.loop.last_failure,
+                **self.loop.stats.summary(),
+            },
+            "alarm": self.loop.alarm,
+            "alarm_unacknowledged": self.loop.unacknowledged,
+            "recorder_errors": self.recorder.errors,
+            "lease": None,
+            "console_url": None,
+            "uptime_s": time.time() - self.started_at,
+            "bridge": self.rig.bridge_status() if hasattr(self.rig, "bridge_status") else None,
+            "recovered_after_restart": self.recovered,
+        }
 
     def run(self, rid: str) -> dict:
         r = self.store.run(rid)
         if r is None:
             raise ServiceError(404, "run_id", f"run {rid!r} not found")
-        return _clean(r)
+        return r

@@ -1,10 +1,17 @@
-"""`umm serve`: the live operator service (FastAPI + the real-time engine loop) on the simulator or a Zenoh rig."""
+"""`umm serve`: the live operator service (FastAPI + the real-time engine loop) on the simulator or a Zenoh rig.
+
+The flags only say what was given: the settings (defaults, ranges, the rules between them, the `UMM_*`
+environment variables and the TOML settings file) are one model, server/settings.py, validated once.
+"""
 
 from __future__ import annotations
 
 import argparse
 import sys
-from pathlib import Path
+
+#: An absent flag sets nothing: the environment, the file or the default then decides. The flags take text and
+#: the settings model converts and checks it (no `type=` or `choices=` here: one validation, one error style).
+_S = argparse.SUPPRESS
 
 
 def add_parser(sub) -> None:
@@ -16,20 +23,23 @@ def add_parser(sub) -> None:
         "--read-only to watch one another engine drives) and "
         "serve pick-and-place jobs, tuning, runs and the model lab under /api/v1 "
         "(OpenAPI at /docs). State changes need the token: UMM_TOKEN, else the file "
-        "DATA_DIR/token (generated and printed on first start).",
+        "DATA_DIR/token (generated and printed on first start). Every setting can also come from "
+        "the environment (UMM_<SETTING>, e.g. UMM_PORT=8001, UMM_CONNECT='[\"tcp/10.0.0.2:7447\"]') or a "
+        "TOML settings file (--settings FILE or UMM_SETTINGS_FILE; keys as the flags, e.g. data_dir = "
+        '"/srv/umm"); a flag wins over the environment, which wins over the file.',
+        argument_default=_S,
     )
-    sv.add_argument("--host", default="127.0.0.1", help="bind address (default 127.0.0.1: loopback only)")
-    sv.add_argument("--port", type=int, default=8000, help="TCP port (default 8000)")
-    sv.add_argument("--backend", default="sim", choices=("sim", "zenoh"), help="rig: sim (default) or zenoh")
+    sv.add_argument("--host", help="bind address (default 127.0.0.1: loopback only)")
+    sv.add_argument("--port", help="TCP port (default 8000)")
+    sv.add_argument("--backend", metavar="{sim,zenoh}", help="rig: sim (default) or zenoh")
     sv.add_argument("--robot", help="zenoh: the robot id the bridge serves (umm bridge --robot ID)")
     sv.add_argument(
         "--connect",
         action="append",
-        default=[],
         help="zenoh: endpoint to connect to (repeatable; "
         "with neither --connect nor --listen: tcp/127.0.0.1:7447, where `umm bridge` listens by default)",
     )
-    sv.add_argument("--listen", action="append", default=[], help="zenoh: endpoint to listen on (repeatable)")
+    sv.add_argument("--listen", action="append", help="zenoh: endpoint to listen on (repeatable)")
     sv.add_argument(
         "--zenoh-config",
         metavar="FILE",
@@ -42,92 +52,74 @@ def add_parser(sub) -> None:
         action="store_true",
         help="zenoh: only watch the robot another engine drives (estimate, record, show; jobs and commands refused)",
     )
-    sv.add_argument("--data-dir", default="umm-data", help="runs, datasets, ledger, token (default ./umm-data)")
-    sv.add_argument("--controller", default="mpc-pi", help="controller at start (default mpc-pi)")
-    sv.add_argument("--preset", default="ours", help="preset at start (default ours)")
-    sv.add_argument("--noise", type=float, default=1.0, help="simulator sensor-noise scale (0 = off, default 1)")
+    sv.add_argument("--data-dir", help="runs, datasets, ledger, token (default ./umm-data)")
+    sv.add_argument("--controller", help="controller at start (default mpc-pi)")
+    sv.add_argument("--preset", help="preset at start (default ours)")
+    sv.add_argument("--noise", help="simulator sensor-noise scale (0 = off, default 1)")
     sv.add_argument("--guard-reads", action="store_true", help="reads need the token too")
-    sv.add_argument("--cors-origin", action="append", default=[], help="allow this browser origin (repeatable)")
+    sv.add_argument(
+        "--cors-origin",
+        dest="cors_origins",
+        metavar="CORS_ORIGIN",
+        action="append",
+        help="allow this browser origin (repeatable)",
+    )
     sv.add_argument(
         "--console-port",
-        type=int,
-        default=8080,
         help="port of the browser console (3D view, plots, operating, lab; default 8080, 0 = none)",
     )
-    sv.add_argument("--log-level", default="warning", help="uvicorn log level (default warning)")
+    sv.add_argument("--log-level", help="uvicorn log level (default warning)")
+    sv.add_argument(
+        "--settings", dest="settings_file", metavar="FILE", help="TOML file of these settings (default: none)"
+    )
     sv.set_defaults(func=cmd_serve)
 
 
 def cmd_serve(args: argparse.Namespace) -> int:
+    from pydantic import ValidationError
+
+    from server.settings import ServeSettings, describe
+
+    given = {k: v for k, v in vars(args).items() if k in ServeSettings.model_fields}
+    try:
+        settings = ServeSettings(**given)
+    except ValidationError as exc:
+        print(f"umm serve: error: {describe(exc)}", file=sys.stderr)
+        return 2
+    except ValueError as exc:  # the settings file named does not exist or is not TOML
+        print(f"umm serve: error: {exc}", file=sys.stderr)
+        return 2
+    return run(settings)
+
+
+def run(settings) -> int:
+    """Serve with validated settings (server.settings.ServeSettings) until interrupted."""
     import uvicorn
 
     from server.app import create_app
+    from server.errors import ServiceError
     from server.loop import service_priority
-    from server.service import ServiceConfig, ServiceError
 
     # The loop thread needs the GIL within ~1 ms of waking, whatever the HTTP threads do (default: 5 ms).
     sys.setswitchinterval(0.001)
-    if args.backend == "zenoh" and not args.robot:
-        print("umm serve: error: --backend zenoh needs --robot ID", file=sys.stderr)
-        return 2
-    if args.read_only and args.backend != "zenoh":
-        print("umm serve: error: --read-only watches a robot over Zenoh: needs --backend zenoh", file=sys.stderr)
-        return 2
-    if not 0 < args.port < 65536:
-        print(f"umm serve: error: --port {args.port}: must be in 1..65535", file=sys.stderr)
-        return 2
-    if not 0 <= args.console_port < 65536 or args.console_port == args.port:
-        print(
-            f"umm serve: error: --console-port {args.console_port}: must be in 1..65535 (0 = no console) and "
-            "differ from --port",
-            file=sys.stderr,
-        )
-        return 2
-    if args.noise < 0:
-        print(f"umm serve: error: --noise {args.noise}: must be >= 0", file=sys.stderr)
-        return 2
     sched = service_priority()  # before any thread starts: they all inherit it (server/loop.py says why)
-    from hardware_bridge.protocol import DEFAULT_ENDPOINT
-    from hardware_bridge.zenoh_config import resolve_config_file
-
-    zfile, zsource = resolve_config_file(args.zenoh_config) if args.backend == "zenoh" else (None, None)
-    if args.zenoh_config and args.backend != "zenoh":
-        print("umm serve: error: --zenoh-config configures the Zenoh link: needs --backend zenoh", file=sys.stderr)
-        return 2
-    config = ServiceConfig(
-        data_dir=Path(args.data_dir),
-        host=args.host,
-        port=args.port,
-        backend=args.backend,
-        controller=args.controller,
-        preset=args.preset,
-        noise_scale=args.noise,
-        guard_reads=args.guard_reads,
-        cors_origins=tuple(args.cors_origin),
-        robot=args.robot,
-        connect=tuple(args.connect),
-        listen=tuple(args.listen),
-        read_only=args.read_only,
-        zenoh_config=str(zfile) if zfile else None,
-        zenoh_config_source=zsource,
-        zenoh_default_endpoint=DEFAULT_ENDPOINT if args.backend == "zenoh" else None,
-    )
+    config = settings.service_config()
     try:
-        app = create_app(config, console_port=args.console_port)
+        app = create_app(config, console_port=settings.console_port)
     except ServiceError as exc:
         print(f"umm serve: error: {exc.message}", file=sys.stderr)
         return 2
     print(
-        f"umm serve: http://{args.host}:{args.port}/  (API /api/v1, docs /docs, data {config.data_dir}; "
+        f"umm serve: http://{settings.host}:{settings.port}/  (API /api/v1, docs /docs, data {config.data_dir}; "
         f"threads {sched})",
         file=sys.stderr,
         flush=True,
     )
-    if args.console_port:
+    if settings.console_port:
         print(
-            f"umm serve: console http://{args.host}:{args.console_port}/  (3D view, live plots, operate, lab)",
+            f"umm serve: console http://{settings.host}:{settings.console_port}/  (3D view, live plots, operate, lab)",
             file=sys.stderr,
             flush=True,
         )
-    uvicorn.run(app, host=args.host, port=args.port, log_level=args.log_level, ws="websockets-sansio")
+    uvicorn.run(app, host=settings.host, port=settings.port, log_level=settings.log_level, ws="websockets-sansio")
     return 0

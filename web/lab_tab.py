@@ -19,7 +19,8 @@ from collections.abc import Callable
 import numpy as np
 import viser
 
-from server.lab import LabError, LabService
+from server.errors import ServiceError
+from server.lab import LabService
 from server.loop import service_priority
 from umm_engine.lab.measurement import OUTPUT_CHANNELS
 from web.lease import Locked, OperatorSession
@@ -144,7 +145,7 @@ class LabTab:
                 return
             try:
                 op()
-            except LabError as exc:
+            except ServiceError as exc:
                 self.status.content = f"**Refused ({exc.status}, {exc.field}):** {exc.message}"
             except Exception as exc:  # a failed task: say so, keep the console alive
                 self.status.content = f"**Failed:** {exc}"

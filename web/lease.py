@@ -11,9 +11,9 @@ from __future__ import annotations
 import threading
 import time
 
-from fastapi import HTTPException
 from pydantic import ValidationError
 
+from server.errors import ServiceError
 from server.schemas import LeaseIn
 from server.security import Lease, Security
 
@@ -24,12 +24,6 @@ RENEW_MARGIN_S = 20.0
 
 class Locked(Exception):
     """A command from a browser that does not hold the lease; the message says why."""
-
-
-def message(exc: HTTPException) -> str:
-    """The human part of a security refusal."""
-    detail = exc.detail
-    return str(detail.get("message", detail)) if isinstance(detail, dict) else str(detail)
 
 
 class OperatorSession:
@@ -44,23 +38,17 @@ class OperatorSession:
         self._lease: Lease | None = None
 
     def take(self, token: str, holder: str) -> Lease:
-        """Check the token and acquire the lease under `holder`; HTTPException 401 / 409 as REST gives."""
+        """Check the token and acquire the lease under `holder`; ServiceError 401 / 409 / 422 as REST gives."""
         with self._lock:
             token = token.strip()
             if not self._sec.token_matches(token):
-                raise HTTPException(
-                    401,
-                    detail={
-                        "field": "token",
-                        "message": "wrong token: enter the service token (UMM_TOKEN, or the file DATA_DIR/token)",
-                    },
+                raise ServiceError(
+                    401, "token", "wrong token: enter the service token (UMM_TOKEN, or the file DATA_DIR/token)"
                 )
             try:
                 body = LeaseIn(holder=holder.strip() or "console", ttl_s=self._ttl)  # REST's bounds on the name
             except ValidationError as exc:
-                raise HTTPException(
-                    422, detail={"field": "holder", "message": f"your name: {exc.errors()[0]['msg']}"}
-                ) from None
+                raise ServiceError(422, "holder", f"your name: {exc.errors()[0]['msg']}") from None
             self._lease = self._sec.acquire(body.holder, body.ttl_s)
             self._token = token
             return self._lease
@@ -72,7 +60,7 @@ class OperatorSession:
         if lease is not None and self._holds(lease):
             try:
                 self._sec.release(lease.lease_id)
-            except HTTPException:
+            except ServiceError:
                 pass
 
     def _holds(self, lease: Lease | None) -> bool:
@@ -100,7 +88,7 @@ class OperatorSession:
             if lease.expires_at - self._clock() < RENEW_MARGIN_S:
                 try:
                     self._lease = self._sec.renew(lease.lease_id, self._ttl)
-                except HTTPException:
+                except ServiceError:
                     self._lease, self._token = None, ""
                     return False
             return True
@@ -113,5 +101,5 @@ class OperatorSession:
         assert lease is not None
         try:
             self._sec.check(token, lease.lease_id)
-        except HTTPException as exc:
-            raise Locked(message(exc)) from None
+        except ServiceError as exc:
+            raise Locked(exc.message) from None

@@ -15,14 +15,14 @@ import time
 from collections.abc import Callable
 
 import viser
-from fastapi import HTTPException
 from pydantic import ValidationError
 
+from server.errors import ServiceError
 from server.schemas import ControllerIn, DisturbanceIn, JobIn, TuningIn
 from server.security import Security
-from server.service import Service, ServiceError
+from server.service import Service
 from umm_engine.control.presets import CONTROLLER_NAMES, available
-from web.lease import Locked, OperatorSession, message
+from web.lease import Locked, OperatorSession
 
 #: Every field any controller can tune (the running controller shows its own; the others are hidden).
 TUNABLE = ("Q", "R", "P", "Np", "Nc", "K_fbi", "K_pi", "u_max", "Qz")
@@ -200,8 +200,8 @@ class OperatePanel:
             return  # the button is disabled; a scripted client pressing it anyway gets nothing
         try:
             lease = self.session.take(self.token.value, self.holder.value)
-        except HTTPException as exc:
-            self.lock_note.content = f"**Not unlocked:** {message(exc)}"
+        except ServiceError as exc:
+            self.lock_note.content = f"**Not unlocked:** {exc.message}"
             return
         self.token.value = ""  # do not leave it on screen
         self.lock_note.content = f"**You hold control** as *{lease.holder}* (renewed while this page is open)."

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -117,3 +118,105 @@ def test_bad_input_is_a_clear_error(args: list[str], needle: str, tmp_path: Path
     assert res.returncode == 2
     assert needle in res.stderr and "Traceback" not in res.stderr
     assert not (tmp_path / "x.csv").exists()
+
+
+# ------------------------------------------------------------------------------------------ umm serve settings
+def test_serve_settings_come_from_flags_then_environment_then_file(tmp_path: Path, monkeypatch) -> None:
+    from server.settings import ServeSettings
+
+    file = tmp_path / "serve.toml"
+    file.write_text('port = 9001\nnoise = 0.5\ndata_dir = "/srv/umm"\nconnect = ["tcp/10.0.0.2:7447"]\n')
+    monkeypatch.setenv("UMM_SETTINGS_FILE", str(file))
+    s = ServeSettings()
+    assert (s.port, s.noise, s.data_dir, s.connect, s.host) == (
+        9001,
+        0.5,
+        Path("/srv/umm"),
+        ["tcp/10.0.0.2:7447"],
+        "127.0.0.1",
+    )
+    monkeypatch.setenv("UMM_PORT", "9002")  # the environment wins over the file
+    monkeypatch.setenv("UMM_GUARD_READS", "true")
+    s = ServeSettings()
+    assert (s.port, s.guard_reads, s.noise) == (9002, True, 0.5)
+    s = ServeSettings(port=9003)  # a flag wins over both
+    assert (s.port, s.guard_reads, s.noise) == (9003, True, 0.5)
+    cfg = s.service_config()
+    assert (cfg.noise_scale, cfg.guard_reads, cfg.data_dir, cfg.backend) == (0.5, True, Path("/srv/umm"), "sim")
+
+
+@pytest.mark.parametrize(
+    "given, needles",
+    [
+        ({"backend": "zen"}, ["backend = 'zen'", "'sim' or 'zenoh'"]),
+        ({"backend": "zenoh"}, ["robot", "needs a robot id"]),
+        ({"read_only": True}, ["read_only", "needs backend 'zenoh'"]),
+        ({"zenoh_config": "z.json5"}, ["zenoh_config", "needs backend 'zenoh'"]),
+        ({"noise": -1.0}, ["noise = -1.0", "greater than or equal to 0"]),
+        ({"controller": "pid"}, ["controller = 'pid'", "'mpc-pi'"]),
+        ({"preset": "fastest"}, ["preset = 'fastest'", "paper-sim, paper-exp, ours"]),
+        ({"port": 8000, "console_port": 8000}, ["console_port = 8000", "must differ from port"]),
+        ({"log_level": "loud"}, ["log_level = 'loud'", "'warning'"]),
+    ],
+)
+def test_a_bad_serve_setting_names_the_setting_the_value_and_what_is_allowed(given: dict, needles: list[str]) -> None:
+    from pydantic import ValidationError
+
+    from server.settings import ServeSettings, describe
+
+    with pytest.raises(ValidationError) as err:
+        ServeSettings(**given)
+    text = describe(err.value)
+    for needle in needles:
+        assert needle in text, (needle, text)
+
+
+@pytest.mark.parametrize(
+    "env, args, needles",
+    [
+        ({"UMM_PORT": "70000"}, [], ["port = '70000'", "65535"]),
+        ({}, ["--backend", "zenoh"], ["robot", "needs a robot id"]),
+        ({"UMM_SETTINGS_FILE": "FILE"}, [], ["bogus", "not a setting", "data_dir"]),
+        ({}, ["--settings", "missing.toml"], ["settings_file = 'missing.toml'", "no such file"]),
+    ],
+)
+def test_serve_bad_setting_is_a_clear_error(env: dict, args: list[str], needles: list[str], tmp_path: Path) -> None:
+    """From the environment, a flag or the file: exit 2 naming the setting, before anything starts."""
+    (tmp_path / "bad.toml").write_text("port = 8001\nbogus = 1\n")
+    env = {k: (str(tmp_path / "bad.toml") if v == "FILE" else v) for k, v in env.items()}
+    exe = shutil.which("umm", path=str(Path(sys.executable).parent))
+    cmd = [exe] if exe else [sys.executable, "-m", "umm_cli.main"]
+    res = subprocess.run(
+        [*cmd, "serve", "--data-dir", str(tmp_path / "data"), *args],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=tmp_path,
+        env={**os.environ, **env},
+    )
+    assert res.returncode == 2, (res.returncode, res.stderr)
+    assert res.stderr.startswith("umm serve: error: ") and "Traceback" not in res.stderr, res.stderr
+    for needle in needles:
+        assert needle in res.stderr, (needle, res.stderr)
+    assert not (tmp_path / "data").exists()  # refused before anything started
+
+
+def test_serve_runs_with_settings_from_the_environment_and_a_file(tmp_path: Path, monkeypatch) -> None:
+    """A real `umm serve`: the file allows a CORS origin, the environment picks the controller; both in force."""
+    import httpx
+    from procs import LiveServer
+
+    file = tmp_path / "serve.toml"
+    file.write_text('cors_origins = ["http://console.example"]\ncontroller = "mpc-pi"\nnoise = 0.0\n')
+    monkeypatch.setenv("UMM_SETTINGS_FILE", str(file))
+    monkeypatch.setenv("UMM_CONTROLLER", "mpc-i")  # the environment wins over the file
+    srv = LiveServer(tmp_path / "data")
+    srv.start()
+    try:
+        r = httpx.get(f"{srv.api}/controller", headers={"Origin": "http://console.example"}, timeout=10)
+        assert r.status_code == 200 and r.json()["name"] == "mpc-i", r.text
+        assert r.headers["access-control-allow-origin"] == "http://console.example"
+        r = httpx.get(f"{srv.api}/controller", headers={"Origin": "http://other.example"}, timeout=10)
+        assert "access-control-allow-origin" not in r.headers
+    finally:
+        srv.terminate()

@@ -4,8 +4,8 @@ the token is checked, the one lease is shared with REST, renewal keeps it, expir
 from __future__ import annotations
 
 import pytest
-from fastapi import HTTPException
 
+from server.errors import ServiceError
 from server.security import Security
 from web.lease import LEASE_TTL_S, Locked, OperatorSession
 
@@ -27,9 +27,9 @@ def sec() -> tuple[Security, Clock]:
 def test_wrong_token_unlocks_nothing(sec) -> None:
     security, clock = sec
     s = OperatorSession(security, clock=clock)
-    with pytest.raises(HTTPException) as err:
+    with pytest.raises(ServiceError) as err:
         s.take("wrong", "mallory")
-    assert err.value.status_code == 401
+    assert err.value.status == 401
     assert security.current() is None and not s.holding
     with pytest.raises(Locked):
         s.authorize()
@@ -67,23 +67,23 @@ def test_one_lease_for_console_and_rest(sec) -> None:
     security, clock = sec
     rest = security.acquire("bob (REST)", 60.0)
     s = OperatorSession(security, clock=clock)
-    with pytest.raises(HTTPException) as err:
+    with pytest.raises(ServiceError) as err:
         s.take("right-token", "alice")
-    assert err.value.status_code == 409 and "bob (REST)" in err.value.detail["message"]
+    assert err.value.status == 409 and "bob (REST)" in err.value.message
     security.release(rest.lease_id)
     s.take("right-token", "alice")
-    with pytest.raises(HTTPException) as err:  # REST with the token alone is now refused, naming alice
+    with pytest.raises(ServiceError) as err:  # REST with the token alone is now refused, naming alice
         security.check("right-token", None)
-    assert err.value.status_code == 409 and err.value.detail["holder"] == "alice"
-    with pytest.raises(HTTPException) as err:
+    assert err.value.status == 409 and err.value.extra["holder"] == "alice"
+    with pytest.raises(ServiceError) as err:
         security.check("not-the-token", s.lease.lease_id)
-    assert err.value.status_code == 401
+    assert err.value.status == 401
 
 
 def test_the_holder_name_has_rests_bounds(sec) -> None:
     security, clock = sec
     s = OperatorSession(security, clock=clock)
-    with pytest.raises(HTTPException) as err:
+    with pytest.raises(ServiceError) as err:
         s.take("right-token", "x" * 101)
-    assert err.value.status_code == 422 and security.current() is None
+    assert err.value.status == 422 and security.current() is None
     assert s.take("right-token", "   ").holder == "console"

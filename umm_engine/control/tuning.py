@@ -1,8 +1,9 @@
 """Remote tuning: which preset fields an operator may change, their checks, and applying a change.
 
 A change is a mapping of field name to value; `apply_tuning` returns a new frozen preset (the old one is
-untouched) or raises ValueError naming the field, the value and what is allowed. Whether the result is
-*stable* is judged by building its `GainSchedule` over the travel (schedule.py), not here.
+untouched) or raises FieldError (a ValueError whose `.field` names the field; the message says the value and
+what is allowed). Whether the result is *stable* is judged by building its `GainSchedule` over the travel
+(schedule.py), not here.
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ from collections.abc import Mapping
 from dataclasses import replace
 
 from umm_engine.control.presets import LQRIPreset, MPCIPreset, MPCPIPreset, OpenLoopPreset, Preset
+from umm_engine.errors import FieldError
 
 #: Field -> what it is, per preset kind (the lengths follow from the kind).
 FIELDS: dict[str, str] = {
@@ -55,23 +57,23 @@ def tuning_of(preset: Preset) -> dict[str, object]:
 
 def _vector(name: str, value: object, n: int, *, positive: bool = False) -> tuple[float, ...]:
     if isinstance(value, (str, bytes)) or not hasattr(value, "__len__"):
-        raise ValueError(f"{name} = {value!r}: must be a list of {n} numbers ({FIELDS[name]})")
+        raise FieldError(name, f"{name} = {value!r}: must be a list of {n} numbers ({FIELDS[name]})")
     vals = list(value)  # type: ignore[arg-type]
     if len(vals) != n:
-        raise ValueError(f"{name} = {vals!r}: got {len(vals)} values, need {n} ({FIELDS[name]})")
+        raise FieldError(name, f"{name} = {vals!r}: got {len(vals)} values, need {n} ({FIELDS[name]})")
     out = []
     for i, v in enumerate(vals):
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-            raise ValueError(f"{name}[{i}] = {v!r}: must be a finite number ({FIELDS[name]})")
+            raise FieldError(name, f"{name}[{i}] = {v!r}: must be a finite number ({FIELDS[name]})")
         if v < 0 or (positive and v == 0):
-            raise ValueError(f"{name}[{i}] = {v!r}: must be {'> 0' if positive else '>= 0'} ({FIELDS[name]})")
+            raise FieldError(name, f"{name}[{i}] = {v!r}: must be {'> 0' if positive else '>= 0'} ({FIELDS[name]})")
         out.append(float(v))
     return tuple(out)
 
 
 def _horizon(name: str, value: object) -> int:
     if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= MAX_HORIZON:
-        raise ValueError(f"{name} = {value!r}: must be an integer in 1..{MAX_HORIZON}")
+        raise FieldError(name, f"{name} = {value!r}: must be an integer in 1..{MAX_HORIZON}")
     return value
 
 
@@ -80,7 +82,7 @@ def apply_tuning(preset: Preset, changes: Mapping[str, object]) -> Preset:
     allowed = accepted_fields(preset)
     for f in changes:
         if f not in allowed:
-            raise ValueError(f"{f}: not tunable on this controller; allowed {list(allowed)}")
+            raise FieldError(f, f"{f}: not tunable on this controller; allowed {list(allowed)}")
     n_state = len(preset.Q) if hasattr(preset, "Q") else 0
     n_in = len(preset.R) if hasattr(preset, "R") else 0
     new: dict[str, object] = {}
@@ -103,15 +105,16 @@ def apply_tuning(preset: Preset, changes: Mapping[str, object]) -> Preset:
             um = _vector(f, v, 3, positive=not isinstance(preset, OpenLoopPreset))
             for i, (a, lim) in enumerate(zip(um, U_MAX_LIMIT, strict=True)):
                 if a > lim:
-                    raise ValueError(f"u_max[{i}] = {a!r}: at most {lim} (the rig's limit)")
+                    raise FieldError("u_max", f"u_max[{i}] = {a!r}: at most {lim} (the rig's limit)")
             if isinstance(preset, OpenLoopPreset):
                 if um[0] or um[1]:
-                    raise ValueError(
+                    raise FieldError(
+                        "u_max",
                         f"u_max = {list(um)!r}: the open loop applies no pendulum torque, so "
-                        "u_max[0] and u_max[1] must be 0"
+                        "u_max[0] and u_max[1] must be 0",
                     )
                 if um[2] <= 0:
-                    raise ValueError(f"u_max[2] = {um[2]!r}: must be > 0 (the slider force bound, N)")
+                    raise FieldError("u_max", f"u_max[2] = {um[2]!r}: must be > 0 (the slider force bound, N)")
                 new["f_max"] = um[2]
             else:
                 new[f] = um
@@ -119,6 +122,6 @@ def apply_tuning(preset: Preset, changes: Mapping[str, object]) -> Preset:
         Np = new.get("Np", getattr(preset, "Np", None))
         Nc = new.get("Nc", getattr(preset, "Nc", None))
         if Nc > Np:
-            raise ValueError(f"Nc = {Nc!r}: must be <= Np = {Np!r}")
+            raise FieldError("Nc", f"Nc = {Nc!r}: must be <= Np = {Np!r}")
     name = preset.name if preset.name.endswith("+tuned") else f"{preset.name}+tuned"
     return replace(preset, name=name, **new)

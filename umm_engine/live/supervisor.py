@@ -19,6 +19,7 @@ import numpy as np
 
 from umm_engine.control.schedule import GainSchedule
 from umm_engine.control.trajectory import Quintic, plan_move, plan_stop
+from umm_engine.errors import FieldError
 from umm_engine.model.dynamics import Model
 
 #: Slowest reference speed a move may ask for, m/s: the whole travel in under 10 minutes. Slower is a typo (a
@@ -38,13 +39,21 @@ class Move:
     max_speed: float = MAX_SPEED  #: reference speed limit, m/s
 
     def check(self, travel: float, where: str = "move") -> None:
-        """ValueError naming the field, the value and what is allowed."""
+        """FieldError (a ValueError) naming the field, the value and what is allowed."""
         if not (math.isfinite(self.target_ps) and abs(self.target_ps) <= travel):
-            raise ValueError(f"{where}.target_ps = {self.target_ps!r} m: must be within +-{travel} m (slider travel)")
+            raise FieldError(
+                f"{where}.target_ps",
+                f"{where}.target_ps = {self.target_ps!r} m: must be within +-{travel} m (slider travel)",
+            )
         if not (math.isfinite(self.dwell_s) and 0.0 <= self.dwell_s <= MAX_DWELL_S):
-            raise ValueError(f"{where}.dwell_s = {self.dwell_s!r} s: must be in [0, {MAX_DWELL_S:g}]")
+            raise FieldError(
+                f"{where}.dwell_s", f"{where}.dwell_s = {self.dwell_s!r} s: must be in [0, {MAX_DWELL_S:g}]"
+            )
         if not (math.isfinite(self.max_speed) and MIN_SPEED <= self.max_speed <= MAX_SPEED):
-            raise ValueError(f"{where}.max_speed = {self.max_speed!r} m/s: must be in [{MIN_SPEED:g}, {MAX_SPEED:g}]")
+            raise FieldError(
+                f"{where}.max_speed",
+                f"{where}.max_speed = {self.max_speed!r} m/s: must be in [{MIN_SPEED:g}, {MAX_SPEED:g}]",
+            )
 
 
 @dataclass(frozen=True)
