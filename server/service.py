@@ -20,7 +20,7 @@ from server.designs import Designer
 from server.errors import ServiceError
 from server.loop import AckAlarm, CancelJob, Disturbance, EngineLoop, SetSchedule, Stop
 from server.recorder import Recorder
-from server.rigs.sim import SimRig
+from server.rigs.open import open_rig
 from server.security import LEASE_HEADER, LEASE_REFUSAL
 from server.store import SIGNALS, Store
 from umm_engine.control.mpc import MPCDesignError
@@ -84,44 +84,7 @@ class Service:
             )
         self.schedule = schedule
         x0 = schedule.law_at(HOME_P_S)["x_r"]
-        if config.backend == "zenoh":
-            from hardware_bridge.engine_link import ZenohRig, ZenohRigConfig
-            from hardware_bridge.zenoh_config import ZenohConfigError
-
-            try:
-                self.rig = ZenohRig(
-                    self.model,
-                    ZenohRigConfig(
-                        config.robot,
-                        config.connect,
-                        config.listen,
-                        read_only=config.read_only,
-                        zenoh_config=config.zenoh_config,
-                        zenoh_config_source=config.zenoh_config_source,
-                        default_endpoint=config.zenoh_default_endpoint,
-                    ),
-                    Ts=config.Ts,
-                    policy=schedule.policy.value,
-                )
-            except ZenohConfigError as exc:
-                raise ServiceError(422, "zenoh_config", str(exc)) from None
-            except ValueError as exc:
-                raise ServiceError(422, "robot", str(exc)) from None
-            except Exception as exc:  # zenoh.ZError: a listen endpoint taken, a watcher's bridge not reachable
-                raise ServiceError(503, "zenoh", f"the Zenoh session did not open: {exc}") from None
-            import sys
-
-            z = self.rig.bridge_status()["zenoh"]
-            for note in z["ignored_flags"]:
-                print(f"umm serve: warning: ignored {note}", file=sys.stderr, flush=True)
-            print(
-                f"umm serve: Zenoh {z['mode']} {z['zid']}, config {z['config_file'] or 'built in'}, listening on "
-                f"{z['listening']}, connecting to {z['connect']}",
-                file=sys.stderr,
-                flush=True,
-            )
-        else:
-            self.rig = SimRig(self.model, x0, noise_scale=config.noise_scale)
+        self.rig = open_rig(config, self.model, x0, schedule.policy.value)
         self.supervisor = Supervisor(schedule, self.model, HOME_P_S)
         self.loop = EngineLoop(self.rig, self.supervisor, self._info(schedule), Ts=config.Ts)
         self.recorder = Recorder(self.loop, self.store, self.params)

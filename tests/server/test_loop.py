@@ -11,8 +11,9 @@ from pathlib import Path
 
 import pytest
 
+from server.errors import ServiceError
 from server.loop import SetSchedule
-from server.service import Service, ServiceConfig, ServiceError
+from server.service import Service, ServiceConfig
 
 
 def _until(pred, timeout: float, what: str):
