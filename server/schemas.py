@@ -1,6 +1,6 @@
 """Request and response models of the live service's REST API (pydantic; the model lab's are in lab_schemas.py).
 
-Requests: strict, units in the descriptions, NaN and inf refused, the bounds the engine's constants. Responses:
+Requests: strict, units in the descriptions, NaN and inf refused, bounded by the engine's constants. Responses:
 what the service's methods answer, documented in the OpenAPI; a non-finite float is written as null.
 """
 
@@ -109,6 +109,18 @@ class ErrorDetail(BaseModel):
     field: str | None = Field(description="the request field, query parameter or header at fault")
     message: str = Field(description="what was wrong and what is allowed")
     errors: list[dict[str, Any]] | None = Field(None, description="every validation error (422 from the schema)")
+    # Details some refusals carry (server.errors.ServiceError's extras):
+    holder: str | None = Field(None, description="409 lease: who holds the control lease")
+    expires_at: float | None = Field(None, description="409 lease: when it ends, unix time s")
+    unstable: list[dict[str, Any]] | None = Field(
+        None, description="409 tuning: the unstable grid points {p_sr, spectral_radius, modes}"
+    )
+    max_spectral_radius: float | None = Field(None, description="409 tuning: the largest spectral radius")
+    saturation: list[dict[str, Any]] | None = Field(
+        None, description="409 u_max: where the bounds cannot hold the rig {input, p_sr, need, bounds, message}"
+    )
+    alarm: str | None = Field(None, description="409/503 alarm: the alarm that keeps jobs out")
+    last_failure: str | None = Field(None, description="503 loop: the loop's last failure")
 
 
 class ErrorOut(BaseModel):

@@ -9,6 +9,7 @@ error naming the setting, the value and what is allowed. `service_config()` give
 from __future__ import annotations
 
 import os
+import tomllib
 from pathlib import Path
 from typing import Annotated, Literal
 
@@ -61,7 +62,11 @@ class ServeSettings(BaseSettings):
         named = getattr(init_settings, "init_kwargs", {}).get("settings_file") or os.environ.get(SETTINGS_FILE_ENV)
         if named and not Path(named).is_file():
             raise ValueError(f"settings_file = {str(named)!r}: no such file (a TOML file of serve settings)")
-        return init_settings, env_settings, TomlConfigSettingsSource(settings_cls, toml_file=named or None)
+        try:
+            file = TomlConfigSettingsSource(settings_cls, toml_file=named or None)
+        except tomllib.TOMLDecodeError as exc:
+            raise ValueError(f"settings_file = {str(named)!r}: not TOML ({exc})") from None
+        return init_settings, env_settings, file
 
     @model_validator(mode="after")
     def _consistent(self) -> ServeSettings:

@@ -143,6 +143,9 @@ def test_serve_settings_come_from_flags_then_environment_then_file(tmp_path: Pat
     assert (s.port, s.guard_reads, s.noise) == (9003, True, 0.5)
     cfg = s.service_config()
     assert (cfg.noise_scale, cfg.guard_reads, cfg.data_dir, cfg.backend) == (0.5, True, Path("/srv/umm"), "sim")
+    file.write_text("port = \n")
+    with pytest.raises(ValueError, match=r"serve.toml': not TOML \(Invalid value"):
+        ServeSettings()
 
 
 @pytest.mark.parametrize(
