@@ -11,7 +11,9 @@ import gc
 import json
 import math
 import sys
+from collections.abc import Callable
 from contextlib import asynccontextmanager
+from typing import Protocol
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
@@ -71,8 +73,21 @@ def _validation_body(exc: RequestValidationError) -> dict:
     return {"detail": {"field": first["field"], "message": first["message"], "errors": errors}}
 
 
-def create_app(config: ServiceConfig, token: str | None = None, console_port: int = 0) -> FastAPI:
-    """The app; the engine loop (and with `console_port` the 3D console, web/) starts with its lifespan."""
+class Console(Protocol):
+    """What the app needs of a console it hosts (web.console.Console): where it is, and how to stop it."""
+
+    url: str
+
+    def stop(self) -> None: ...
+
+
+#: Builds and starts a console on the live service: (service, security, lab) -> Console. The front door
+#: (umm_cli/serve.py) passes web's; the service never imports the console (data flows one way).
+ConsoleFactory = Callable[[Service, Security, LabService], Console]
+
+
+def create_app(config: ServiceConfig, token: str | None = None, console: ConsoleFactory | None = None) -> FastAPI:
+    """The app; the engine loop (and with `console` the 3D console) starts with its lifespan."""
     if token is None:
         token, generated = load_token(config.data_dir)
         if generated:
@@ -88,27 +103,18 @@ def create_app(config: ServiceConfig, token: str | None = None, console_port: in
         service.loop.authorize = app.state.security.refusal  # the lease checked again when a change is applied
         lab = LabService(config.data_dir)
         app.state.service, app.state.lab = service, lab
-        console = None
-        if console_port:  # built before the loop starts: importing viser and building the scene hold the GIL
-            from web.console import Console
-
-            console = Console(service, app.state.security, lab, host=config.host, port=console_port)
-            console.start()
-            app.state.console_url = console.url
-            if console.url != f"http://{config.host}:{console_port}/":
-                print(
-                    f"umm serve: console port {console_port} is busy; the console is at {console.url}",
-                    file=sys.stderr,
-                    flush=True,
-                )
+        hosted = None
+        if console is not None:  # built before the loop starts: importing viser and building the scene hold the GIL
+            hosted = console(service, app.state.security, lab)
+            app.state.console_url = hosted.url
         gc.collect()  # what start-up built lives on: keep it out of later full collections (100 ms pauses)
         gc.freeze()
         service.start()
         try:
             yield
         finally:
-            if console is not None:
-                console.stop()
+            if hosted is not None:
+                hosted.stop()
             service.close()
             lab.close()
 

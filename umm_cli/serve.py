@@ -92,6 +92,23 @@ def cmd_serve(args: argparse.Namespace) -> int:
     return run(settings)
 
 
+def _console(host: str, port: int):
+    """The console factory the service hosts (web/ depends on server/, never the reverse: the front door joins them)."""
+
+    def start(service, security, lab):
+        from web.console import Console
+
+        console = Console(service, security, lab, host=host, port=port)
+        console.start()
+        if console.url != f"http://{host}:{port}/":
+            print(
+                f"umm serve: console port {port} is busy; the console is at {console.url}", file=sys.stderr, flush=True
+            )
+        return console
+
+    return start
+
+
 def run(settings) -> int:
     """Serve with validated settings (server.settings.ServeSettings) until interrupted."""
     import uvicorn
@@ -105,7 +122,9 @@ def run(settings) -> int:
     sched = service_priority()  # before any thread starts: they all inherit it (server/realtime.py says why)
     config = settings.service_config()
     try:
-        app = create_app(config, console_port=settings.console_port)
+        app = create_app(
+            config, console=_console(settings.host, settings.console_port) if settings.console_port else None
+        )
     except ServiceError as exc:
         print(f"umm serve: error: {exc.message}", file=sys.stderr)
         return 2
