@@ -14,6 +14,10 @@ import websockets
 
 from umm_engine.sim.run import CSV_COLUMNS, read_csv_columns
 
+#: A controller change or retune designs over the whole travel in a worker process: seconds on a quiet machine,
+#: seen past httpx's default 5 s with the machine loaded (load 8-13 on 2 cores). What it waits for is a verdict.
+DESIGN_WAIT_S = 120.0
+
 pytestmark = pytest.mark.xdist_group("service")  # one worker: the module shares one server (pytest -n)
 
 
@@ -156,11 +160,16 @@ def test_control_lease_one_holder_at_a_time(shared_server) -> None:
 def test_unstable_tuning_is_refused_and_the_loop_keeps_running(shared_server) -> None:
     srv = shared_server
     h = srv.headers
-    assert httpx.put(f"{srv.api}/controller", json={"name": "mpc-pi", "preset": "ours"}, headers=h).status_code == 200
+    assert (
+        httpx.put(
+            f"{srv.api}/controller", json={"name": "mpc-pi", "preset": "ours"}, headers=h, timeout=DESIGN_WAIT_S
+        ).status_code
+        == 200
+    )
     before = httpx.get(f"{srv.api}/tuning").json()
     ticks0 = httpx.get(f"{srv.api}/status").json()["loop"]["ticks"]
     # A slider PI far too stiff for Ts = 0.01 s: the closed loop is unstable everywhere.
-    r = httpx.patch(f"{srv.api}/tuning", json={"K_pi": [40.0, 20000.0]}, headers=h)
+    r = httpx.patch(f"{srv.api}/tuning", json={"K_pi": [40.0, 20000.0]}, headers=h, timeout=DESIGN_WAIT_S)
     assert r.status_code == 409, r.text
     d = r.json()["detail"]
     assert d["field"] == "tuning" and d["max_spectral_radius"] >= 1.0
@@ -178,14 +187,14 @@ def test_unstable_tuning_is_refused_and_the_loop_keeps_running(shared_server) ->
         ({"Qz": [1, 1, 1]}, "Qz"),
         ({}, "body"),
     ]:
-        r = httpx.patch(f"{srv.api}/tuning", json=body, headers=h)
+        r = httpx.patch(f"{srv.api}/tuning", json=body, headers=h, timeout=DESIGN_WAIT_S)
         assert r.status_code == 422, (body, r.text)
         assert r.json()["detail"]["field"] == field, r.text
     # A sound change: dry run reports without applying, then it is applied.
-    r = httpx.patch(f"{srv.api}/tuning?dry_run=true", json={"K_pi": [30.0, 50.0]}, headers=h)
+    r = httpx.patch(f"{srv.api}/tuning?dry_run=true", json={"K_pi": [30.0, 50.0]}, headers=h, timeout=DESIGN_WAIT_S)
     assert r.status_code == 200 and r.json()["applied"] is False and r.json()["check"]["stable"]
     assert httpx.get(f"{srv.api}/tuning").json() == before
-    r = httpx.patch(f"{srv.api}/tuning", json={"K_pi": [30.0, 50.0]}, headers=h)
+    r = httpx.patch(f"{srv.api}/tuning", json={"K_pi": [30.0, 50.0]}, headers=h, timeout=DESIGN_WAIT_S)
     assert r.status_code == 200 and r.json()["applied"] is True
     now = httpx.get(f"{srv.api}/tuning").json()
     assert now["values"]["K_pi"] == [30.0, 50.0] and now["preset"] == "ours+tuned"
@@ -199,7 +208,12 @@ def test_retuning_mid_job_is_bumpless(shared_server) -> None:
     jid = r.json()["id"]
     time.sleep(1.0)
     t_switch = httpx.get(f"{srv.api}/state").json()["t"]
-    assert httpx.put(f"{srv.api}/controller", json={"name": "lqr-i", "preset": "ours"}, headers=h).status_code == 200
+    assert (
+        httpx.put(
+            f"{srv.api}/controller", json={"name": "lqr-i", "preset": "ours"}, headers=h, timeout=DESIGN_WAIT_S
+        ).status_code
+        == 200
+    )
     job = _wait(lambda: _job_ended(srv, jid), 40.0, 0.25)
     assert job["status"] == "done", job
     run = _wait(
