@@ -107,7 +107,7 @@ def one_run(cycles: int) -> dict:
             st = httpx.get(f"{api}/status", timeout=2).json()
             if st["job"] is None and not st["queued_jobs"]:
                 httpx.post(
-                    f"{api}/jobs", json={"moves": [{"target_ps": targets[0], "dwell_s": 0.5}]}, headers=auth, timeout=2
+                    f"{api}/jobs", json={"moves": [{"p_s_target": targets[0], "dwell_s": 0.5}]}, headers=auth, timeout=2
                 )
                 targets.reverse()
             time.sleep(0.5)

@@ -193,7 +193,7 @@ def jobs_main(api: str, token: str, duration: float, ready: Any, start_at: Any, 
                     "/jobs",
                     json={
                         "name": "bench",
-                        "moves": [{"target_ps": 0.2, "dwell_s": 0.3}, {"target_ps": -0.15, "dwell_s": 0.3}],
+                        "moves": [{"p_s_target": 0.2, "dwell_s": 0.3}, {"p_s_target": -0.15, "dwell_s": 0.3}],
                     },
                 )
                 jobs += r.status_code == 201

@@ -39,7 +39,7 @@ def one_run(calls: int, hogs: int) -> dict:
                 f"{srv.api}/jobs",
                 headers=srv.headers,
                 timeout=10,
-                json={"moves": [{"target_ps": 0.2, "dwell_s": 60.0}]},
+                json={"moves": [{"p_s_target": 0.2, "dwell_s": 60.0}]},
             )
             procs = [subprocess.Popen([sys.executable, "-c", HOG]) for _ in range(hogs)]
             before = httpx.get(f"{srv.api}/status", timeout=10).json()["loop"]

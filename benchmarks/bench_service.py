@@ -186,7 +186,7 @@ def load_main(
                 r = await client.get("/state")
             elif kind == "POST /jobs":
                 r = await client.post(
-                    "/jobs", headers=headers, json={"moves": [{"target_ps": rng.uniform(-0.2, 0.2), "dwell_s": 0}]}
+                    "/jobs", headers=headers, json={"moves": [{"p_s_target": rng.uniform(-0.2, 0.2), "dwell_s": 0}]}
                 )
             else:
                 r = await client.post("/stop", headers=headers)
@@ -436,7 +436,7 @@ def _warm_up(srv: Server) -> None:
         for i in range(20):
             c.get("/state")
             if i % 5 == 0:
-                c.post("/jobs", json={"moves": [{"target_ps": 0.01 * (i % 3), "dwell_s": 0}]})
+                c.post("/jobs", json={"moves": [{"p_s_target": 0.01 * (i % 3), "dwell_s": 0}]})
         c.post("/stop")
     time.sleep(1.0)
 

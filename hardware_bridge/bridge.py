@@ -103,7 +103,7 @@ class Backend(Protocol):
 
     def sample(self, seq: int, epoch: int) -> P.SensorFrame: ...
 
-    def apply(self, tau_p1: float, tau_p2: float, v_s: float, safe_after_s: float | None) -> None: ...
+    def apply(self, tau_p1: float, tau_p2: float, v_s_cmd: float, safe_after_s: float | None) -> None: ...
 
     def close(self) -> None: ...
 
@@ -128,8 +128,8 @@ class EmulatorBackend:
     def sample(self, seq: int, epoch: int) -> P.SensorFrame:
         return self.rig.sample(seq, epoch)
 
-    def apply(self, tau_p1: float, tau_p2: float, v_s: float, safe_after_s: float | None) -> None:
-        self.rig.advance(tau_p1, tau_p2, v_s, safe_after_s)
+    def apply(self, tau_p1: float, tau_p2: float, v_s_cmd: float, safe_after_s: float | None) -> None:
+        self.rig.advance(tau_p1, tau_p2, v_s_cmd, safe_after_s)
 
     def close(self) -> None:
         pass
@@ -322,7 +322,7 @@ class Bridge:
                 self.safe_reason = None
             self.safe = safe_after is not None
             if enabled:
-                self.backend.apply(*self.guard.limit(cmd.tau_p1, cmd.tau_p2, cmd.v_s, frame.p_s), safe_after)
+                self.backend.apply(*self.guard.limit(cmd.tau_p1, cmd.tau_p2, cmd.v_s_cmd, frame.p_s), safe_after)
             else:
                 self.backend.apply(0.0, 0.0, 0.0, 0.0)
             self.seq += 1

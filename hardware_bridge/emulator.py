@@ -11,11 +11,11 @@
   (`LabModel.model()`, the engine's one effect model `PlantEffects`): parameter effects (payload_mass_error,
   stiffness_scale) and the cable coupling change the plant, force-type and user effects add generalised
   forces at every RK4 stage, input effects (torque_gain_error, actuator_lag, input_delay) act on the
-  commands [tau_p1, tau_p2, v_cmd] at the rig's sample rate (`Model.input_stream`, the rig at rest before
+  commands [tau_p1, tau_p2, v_s_cmd] at the rig's sample rate (`Model.input_stream`, the rig at rest before
   the first), sensor_bias offsets the encoders it names.
 
 `sample()` reads the sensors at the current instant (the acceleration under the input acting now);
-`advance(tau_p1, tau_p2, v_cmd, safe_after_s)` integrates one Ts (RK4 at 1 ms), switching to the safe state
+`advance(tau_p1, tau_p2, v_s_cmd, safe_after_s)` integrates one Ts (RK4 at 1 ms), switching to the safe state
 (torques 0, stepper velocity 0) `safe_after_s` into the period when the watchdog says so. No threads, no I/O:
 the bridge process owns the clock and the network.
 """
@@ -86,7 +86,7 @@ class RigEmulator:
         self.faults = 0  #: times the emulated rig left its envelope and was reset to rest
         self.at_end_stop = False  #: the slider is against an end stop (after the last advance)
         self.end_stop_hits = 0  #: RK4 steps that ended with the slider pushed back to a stop
-        #: the input effects on [tau_p1, tau_p2, v_cmd] at the rig's sample rate; the rig starts at rest, commands 0
+        #: the input effects on [tau_p1, tau_p2, v_s_cmd] at the rig's sample rate; the rig starts at rest, commands 0
         self._inputs = None if self.model.effects.inputs.identity else self.model.input_stream(self.s.Ts, np.zeros(3))
 
     # ------------------------------------------------------------------------------------ sensors
@@ -113,7 +113,7 @@ class RigEmulator:
         a = self._inputs.step(np.array([tau1, tau2, v]))
         return float(a[0]), float(a[1]), float(a[2])
 
-    def advance(self, tau1: float, tau2: float, v_cmd: float, safe_after_s: float | None = None) -> None:
+    def advance(self, tau1: float, tau2: float, v_s_cmd: float, safe_after_s: float | None = None) -> None:
         """Integrate one Ts under the command (limited), safe state from `safe_after_s` into the period on.
 
         safe_after_s = 0: safe for the whole period; None: never.
@@ -123,12 +123,12 @@ class RigEmulator:
         lim = s.tau_max
         if abs(tau1) > lim or abs(tau2) > lim:
             status |= ST_TORQUE_LIMIT
-        if abs(v_cmd) > s.slider.v_max:
+        if abs(v_s_cmd) > s.slider.v_max:
             status |= ST_SPEED_LIMIT
         tau1, tau2 = min(max(tau1, -lim), lim), min(max(tau2, -lim), lim)
-        v_cmd = min(max(v_cmd, -s.slider.v_max), s.slider.v_max)
+        v_s_cmd = min(max(v_s_cmd, -s.slider.v_max), s.slider.v_max)
         n_cmd = self._n_sub if safe_after_s is None else min(self._n_sub, max(0, math.ceil(safe_after_s / s.dt - 1e-9)))
-        a1, a2, av = self._shape(tau1, tau2, v_cmd)
+        a1, a2, av = self._shape(tau1, tau2, v_s_cmd)
         f_sum = 0.0
         if n_cmd > 0:
             f_sum += self._integrate(a1, a2, av, n_cmd) * n_cmd

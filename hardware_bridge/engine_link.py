@@ -96,7 +96,7 @@ class ZenohRig:
         self.connections = 0  #: times the bridge (re)appeared
         self.lost_at: float | None = None  #: time.monotonic() when the bridge was last judged lost
         self.frame_rx: float | None = None  #: arrival time of the frame the last measure() used
-        self.last_v_cmd = 0.0  #: the last stepper velocity command, m/s
+        self.v_s_cmd = 0.0  #: the last stepper velocity command, m/s
         self._empty_ticks = 0  #: consecutive ticks without a fresh frame
         self._y = np.zeros(9)
         self._x = np.zeros(12)
@@ -277,11 +277,11 @@ class ZenohRig:
         return None
 
     def observed_input(self) -> tuple[float, float, float]:
-        """Read-only: (tau_p1 N m, tau_p2 N m, v_s m/s) the rig is applying as far as the wire shows."""
+        """Read-only: (tau_p1 N m, tau_p2 N m, v_s_cmd m/s) the rig is applying as far as the wire shows."""
         c = self.observed
         if c is None or not c.flags & P.CMD_ENABLE:
             return 0.0, 0.0, 0.0
-        return c.tau_p1, c.tau_p2, c.v_s
+        return c.tau_p1, c.tau_p2, c.v_s_cmd
 
     def _on_alive(self, sample) -> None:
         import zenoh
@@ -359,7 +359,7 @@ class ZenohRig:
         """Read-only: one Ts ahead under the command seen on the wire (by now the one answering the last frame)."""
         tau1, tau2, v = self.observed_input()
         self.est.predict(tau1, tau2, v)
-        self.last_v_cmd = v
+        self.v_s_cmd = v
 
     def step(self, u: np.ndarray, tau_d1: float = 0.0, tau_d2: float = 0.0) -> float:
         """Send the command answering the last frame (unless lost or read-only); predict; returns f_s (N)."""
@@ -375,7 +375,7 @@ class ZenohRig:
             self._sent.pop(self.cmd_seq - SENT_KEPT, None)
             self.pub.put(frame)
             self.commands_sent += 1
-        self.last_v_cmd = v
+        self.v_s_cmd = v
         self.est.predict(float(u[0]), float(u[1]), v)
         return float(u[2])
 

@@ -104,23 +104,23 @@ class Guard:
             self.tripped, self._inside_since = None, None
         return self.tripped
 
-    def limit(self, tau_p1: float, tau_p2: float, v_s: float, p_s: float) -> tuple[float, float, float]:
+    def limit(self, tau_p1: float, tau_p2: float, v_s_cmd: float, p_s: float) -> tuple[float, float, float]:
         """The command within the rig's limits at the measured slider position p_s (m)."""
         s = self.s
         if abs(tau_p1) > s.tau_max or abs(tau_p2) > s.tau_max:
             self.clamps["torque"] += 1
             tau_p1 = min(max(tau_p1, -s.tau_max), s.tau_max)
             tau_p2 = min(max(tau_p2, -s.tau_max), s.tau_max)
-        if abs(v_s) > s.v_max:
+        if abs(v_s_cmd) > s.v_max:
             self.clamps["speed"] += 1
-            v_s = math.copysign(s.v_max, v_s)
-        if v_s != 0.0:
-            d = s.soft_limit - p_s if v_s > 0 else s.soft_limit + p_s  # distance left towards the end it heads to
+            v_s_cmd = math.copysign(s.v_max, v_s_cmd)
+        if v_s_cmd != 0.0:
+            d = s.soft_limit - p_s if v_s_cmd > 0 else s.soft_limit + p_s  # distance left towards the end it heads to
             v_ok = stopping_speed(d, s.decel, s.reaction_s)
-            if abs(v_s) > v_ok:
+            if abs(v_s_cmd) > v_ok:
                 self.clamps["end_stop"] += 1
-                v_s = math.copysign(v_ok, v_s)
-        return tau_p1, tau_p2, v_s
+                v_s_cmd = math.copysign(v_ok, v_s_cmd)
+        return tau_p1, tau_p2, v_s_cmd
 
     def status(self) -> dict[str, object]:
         s = self.s

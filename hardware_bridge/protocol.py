@@ -22,7 +22,7 @@ KIND_TRUTH = 4
 #: accelerometer xyz m/s^2, gyro xyz rad/s (f64 each): 92 bytes.
 SENSORS = struct.Struct("<BBHII10d")
 #: version u8, kind u8, flags u16, epoch u32 (the engine's), seq u32, answers u32 (the sensor seq),
-#: sensor_epoch u32, tau_p1 N m, tau_p2 N m, v_s m/s (f64 each): 44 bytes.
+#: sensor_epoch u32, tau_p1 N m, tau_p2 N m, v_s_cmd m/s (f64 each): 44 bytes.
 COMMAND = struct.Struct("<BBHIIII3d")
 #: emulator only (diagnostics, tests): version u8, kind u8, pad u16, epoch u32, seq u32, the true state x (12 f64)
 TRUTH = struct.Struct("<BBHII12d")
@@ -44,7 +44,7 @@ SENSOR_RANGES = {
     "acc": (-3.6 * 9.81, 3.6 * 9.81),  # m/s^2: the ADXL335 full scale (+-3.6 g typical)
     "gyro": (-math.radians(300.0), math.radians(300.0)),  # rad/s: the ENC-03R full scale (+-300 deg/s)
 }
-COMMAND_RANGES = {"tau": (-10.0, 10.0), "v_s": (-1.0, 1.0)}  #: N m, m/s: beyond is garbage, not a command
+COMMAND_RANGES = {"tau": (-10.0, 10.0), "v_s_cmd": (-1.0, 1.0)}  #: N m, m/s: beyond is garbage, not a command
 #: Why the bridge refuses a well-formed command frame (`authority.CommandAuthority`): no engine bound, not the
 #: bound engine's epoch, another bridge epoch, an `answers` that is not the current or a recent sensor seq.
 AUTHORITY_REASONS = ("no_commander", "epoch", "sensor_epoch", "answers")
@@ -128,7 +128,7 @@ class CommandFrame:
     answers: int  #: the sensor frame's seq this command was computed from
     tau_p1: float
     tau_p2: float
-    v_s: float
+    v_s_cmd: float
     flags: int = CMD_ENABLE
     epoch: int = 0  #: the engine's run id
     sensor_epoch: int = 0  #: the bridge epoch of the sensor frame answered
@@ -144,7 +144,7 @@ class CommandFrame:
             self.sensor_epoch,
             self.tau_p1,
             self.tau_p2,
-            self.v_s,
+            self.v_s_cmd,
         )
 
 
@@ -187,7 +187,7 @@ def decode_command(buf: bytes) -> CommandFrame:
     _, _, flags, epoch, seq, answers, s_epoch, t1, t2, v = COMMAND.unpack(buf)
     _in("tau_p1", t1, *COMMAND_RANGES["tau"])
     _in("tau_p2", t2, *COMMAND_RANGES["tau"])
-    _in("v_s", v, *COMMAND_RANGES["v_s"])
+    _in("v_s_cmd", v, *COMMAND_RANGES["v_s_cmd"])
     return CommandFrame(seq, answers, t1, t2, v, flags, epoch, s_epoch)
 
 

@@ -14,6 +14,7 @@ import math
 import re
 import time
 import tomllib
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -21,7 +22,7 @@ from hardware_bridge.protocol import ST_SAFE, ST_SPEED_LIMIT, ST_TORQUE_LIMIT, S
 
 DEFAULT_SYMBOLS = Path(__file__).with_name("twincat_symbols.toml")
 SENSORS = ("theta_p1", "theta_p2", "p_s", "acc_x", "acc_y", "acc_z", "gyro_x", "gyro_y", "gyro_z")
-COMMANDS = ("tau_p1", "tau_p2", "v_s")
+COMMANDS = ("tau_p1", "tau_p2", "v_s_cmd")
 TAU_MAX = 3.0  #: pendulum torque limit, N m (EmulatorSettings.tau_max)
 V_MAX = 0.3  #: stepper speed limit, m/s (SliderDrive.v_max)
 READ_MODES = ("sum", "per_symbol")
@@ -87,7 +88,12 @@ class SymbolMap:
     def from_dict(cls, doc: dict, source: str = "<symbols>") -> SymbolMap:
         _keys(source, "top level", doc, {"sensors", "commands", "control"})
         sensors = _signals(source, "sensors", doc.get("sensors"), SENSORS, ("t_rig",))
-        commands = _signals(source, "commands", doc.get("commands"), COMMANDS, ())
+        commands_doc = doc.get("commands")
+        if isinstance(commands_doc, dict) and "v_s" in commands_doc and "v_s_cmd" not in commands_doc:
+            # the name before 0.2 (README, Changelog): accepted for one release
+            warnings.warn(f"{source}: [commands] v_s is deprecated; name it v_s_cmd", FutureWarning, stacklevel=2)
+            commands_doc = {("v_s_cmd" if k == "v_s" else k): v for k, v in commands_doc.items()}
+        commands = _signals(source, "commands", commands_doc, COMMANDS, ())
         control = doc.get("control", {})
         _keys(source, "[control]", control, {"enable", "heartbeat"})
         for k, v in control.items():
@@ -279,18 +285,18 @@ class TwinCATBackend:
             epoch,
         )
 
-    def apply(self, tau_p1: float, tau_p2: float, v_s: float, safe_after_s: float | None) -> None:
+    def apply(self, tau_p1: float, tau_p2: float, v_s_cmd: float, safe_after_s: float | None) -> None:
         """Write the limited command (one ADS sum-write); the safe state from this cycle when safe_after_s is set."""
         bits = ST_TORQUE_LIMIT if abs(tau_p1) > TAU_MAX or abs(tau_p2) > TAU_MAX else 0
-        bits |= ST_SPEED_LIMIT if abs(v_s) > V_MAX else 0
-        safe = safe_after_s is not None or not all(map(math.isfinite, (tau_p1, tau_p2, v_s)))
+        bits |= ST_SPEED_LIMIT if abs(v_s_cmd) > V_MAX else 0
+        safe = safe_after_s is not None or not all(map(math.isfinite, (tau_p1, tau_p2, v_s_cmd)))
         u = (
             (0.0, 0.0, 0.0)
             if safe
             else (
                 min(max(tau_p1, -TAU_MAX), TAU_MAX),
                 min(max(tau_p2, -TAU_MAX), TAU_MAX),
-                min(max(v_s, -V_MAX), V_MAX),
+                min(max(v_s_cmd, -V_MAX), V_MAX),
             )
         )
         self._write(u, not safe)

@@ -45,7 +45,7 @@ class SafeJSONResponse(JSONResponse):
 
 
 def _where(loc: tuple | list) -> str:
-    """pydantic location ('body', 'moves', 0, 'target_ps') -> 'moves[0].target_ps'."""
+    """pydantic location ('body', 'moves', 0, 'p_s_target') -> 'moves[0].p_s_target'."""
     out = ""
     for part in loc:
         if part in ("body", "query", "path", "header"):

@@ -1,7 +1,7 @@
 """The model lab as a service: stored datasets, the model ledger, and compare / diagnose / fit as background tasks.
 
 Layout in the data dir: `datasets/<id>.csv` + `<id>.meta.json` (the engine's sidecar) + `<id>.record.json`
-(what the API lists; written last, atomically, so it is the commit point of an upload), `ledger.sqlite`
+(what the API lists; written last, atomically, so it is the commit point of an upload), `umm-ledger.sqlite`
 (umm_engine.lab.ledger: one transaction per write), `tasks/` (server.tasks). Every engine call runs in a worker
 process (a light one checks uploads, another runs the tasks), never in the server's process; what the
 tasks return mirrors the CLI's `--json` (umm_cli/lab.py), fit records its version in the ledger as `umm fit`.
@@ -30,6 +30,17 @@ VALIDATE_TIMEOUT_S = 120.0
 Progress = Callable[[float | None, str], None]
 
 
+def _ledger_file(data_dir: Path) -> Path:
+    """DATA_DIR/umm-ledger.sqlite, the name the CLI uses too (LEDGER_FILENAME); a ledger a server before 0.2 kept
+    as DATA_DIR/ledger.sqlite is renamed to it once (README, Changelog), so no history is lost."""
+    from umm_engine.lab.ledger import LEDGER_FILENAME
+
+    path, old = data_dir / LEDGER_FILENAME, data_dir / "ledger.sqlite"
+    if old.exists() and not path.exists():
+        old.rename(path)
+    return path
+
+
 class LabService:
     """Datasets, ledger and lab tasks under one data dir; thread-safe, as HTTP handlers run in several threads."""
 
@@ -41,7 +52,7 @@ class LabService:
         self._ds_dir.mkdir(parents=True, exist_ok=True)
         self._lock = threading.Lock()
         self._datasets = self._load_datasets()
-        self._ledger = Ledger(self.data_dir / "ledger.sqlite")
+        self._ledger = Ledger(_ledger_file(self.data_dir))
         self._validator = WorkerProcess("umm-lab-check", nice=5)
         self._tasks = TaskRunner(self.data_dir / "tasks", WorkerProcess("umm-lab-worker", nice=10), max_queued)
 

@@ -213,7 +213,7 @@ class EngineLoop:
         self.current_job = None
         if not self._stepped and not self._paced:  # a networked rig goes safe by itself (the bridge watchdog)
             try:
-                self.rig.step(self.sup.schedule.law_at(self.sup.p_ref)["u_r"], 0.0, 0.0)
+                self.rig.step(self.sup.schedule.law_at(self.sup.p_s_ref)["u_r"], 0.0, 0.0)
             except Exception:
                 pass
 
@@ -330,7 +330,7 @@ class EngineLoop:
             row[_TAU_P1] = u[0] + td1
             row[_TAU_P2] = u[1] + td2
         row[_F_S] = f_s
-        row[_P_REF] = self.sup.p_ref
+        row[_P_REF] = self.sup.p_s_ref
         row[_THETA_P1_REF] = self.sup.r[0]
         row[_THETA_P2_REF] = self.sup.r[1]
         self._q[:] = x[0::2]
@@ -339,7 +339,7 @@ class EngineLoop:
         row[_TAU_D1] = td1
         row[_TAU_D2] = td2
         row[_RAW] = self.sup.raw
-        row[_V_S_CMD] = getattr(self.rig, "last_v_cmd", math.nan)  # the stepper velocity sent (a networked rig)
+        row[_V_S_CMD] = getattr(self.rig, "v_s_cmd", math.nan)  # the stepper velocity sent (a networked rig)
         self.ring.write(row)
 
     def _disturbance(self) -> tuple[float, float]:
@@ -432,7 +432,7 @@ class EngineLoop:
         if self.sup.busy:
             self.sup.cancel(t, why)
             self._handle(self.sup.pop_events())
-        law = self.sup.schedule.law_at(self.sup.p_ref)
+        law = self.sup.schedule.law_at(self.sup.p_s_ref)
         self.rig.reset(law["x_r"])
         self.sup.z[:] = 0.0
         self.sup.b[:] = 0.0

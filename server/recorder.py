@@ -93,7 +93,7 @@ class Recorder:
         elif kind in ("move_started", "move_arrived", "move_done"):
             ev = payload["event"]
             if kind == "move_started" and self.active is not None:
-                target = self._job_moves(ev.job_id)[ev.move_index]["target_ps"]
+                target = self._job_moves(ev.job_id)[ev.move_index]["p_s_target"]
                 self.active.moves.append((ev.t - self.active.t0, float(target)))
             if payload["reports"] is not None:
                 self.store.update_job(ev.job_id, reports=payload["reports"])

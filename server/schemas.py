@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Literal
 
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field, create_model
+from pydantic import AfterValidator, AliasChoices, BaseModel, ConfigDict, Field, create_model
 
 from server.security import LEASE_TTL_DEFAULT, LEASE_TTL_MAX, LEASE_TTL_MIN
 from server.store import SIGNALS
@@ -43,7 +43,13 @@ class MoveIn(BaseModel):
     """One pick-and-place move."""
 
     model_config = _STRICT
-    target_ps: float = Field(description=f"slider target, m (within the travel +-{TRAVEL} m)", ge=-TRAVEL, le=TRAVEL)
+    p_s_target: float = Field(
+        description=f"slider target, m (within the travel +-{TRAVEL} m; `target_ps`, its name before 0.2, is "
+        "accepted for one release)",
+        ge=-TRAVEL,
+        le=TRAVEL,
+        validation_alias=AliasChoices("p_s_target", "target_ps"),
+    )
     dwell_s: float = Field(0.0, description="wait after arrival, s", ge=0.0, le=MAX_DWELL_S)
     max_speed: float = Field(MAX_SPEED, description="reference speed limit, m/s", ge=MIN_SPEED, le=MAX_SPEED)
 
@@ -113,11 +119,11 @@ class ErrorDetail(BaseModel):
     holder: str | None = Field(None, description="409 lease: who holds the control lease")
     expires_at: float | None = Field(None, description="409 lease: when it ends, unix time s")
     unstable: list[dict[str, Any]] | None = Field(
-        None, description="409 tuning: the unstable grid points {p_sr, spectral_radius, modes}"
+        None, description="409 tuning: the unstable grid points {p_s_ref, spectral_radius, modes}"
     )
     max_spectral_radius: float | None = Field(None, description="409 tuning: the largest spectral radius")
     saturation: list[dict[str, Any]] | None = Field(
-        None, description="409 u_max: where the bounds cannot hold the rig {input, p_sr, need, bounds, message}"
+        None, description="409 u_max: where the bounds cannot hold the rig {input, p_s_ref, need, bounds, message}"
     )
     alarm: str | None = Field(None, description="409/503 alarm: the alarm that keeps jobs out")
     last_failure: str | None = Field(None, description="503 loop: the loop's last failure")
@@ -175,7 +181,7 @@ class StabilityCheck(BaseModel):
     stable: bool
     max_spectral_radius: Number
     spectral_radius: list[Number] = Field(description="closed-loop spectral radius at each grid point")
-    p_sr: list[float] = Field(description="the grid's slider positions, m")
+    p_s_ref: list[float] = Field(description="the grid's slider positions, m")
 
 
 class TuneOut(BaseModel):
@@ -185,7 +191,7 @@ class TuneOut(BaseModel):
 
 
 class MoveOut(BaseModel):
-    target_ps: float = Field(description="slider target, m")
+    p_s_target: float = Field(description="slider target, m")
     dwell_s: float = Field(description="wait after arrival, s")
     max_speed: float = Field(description="reference speed limit, m/s")
 
@@ -194,13 +200,13 @@ class MoveReportOut(BaseModel):
     """Per-move metrics, filled in as the move runs (lengths mm, angles deg, times s from the move's start)."""
 
     index: int
-    target_ps: float
+    p_s_target: float
     dwell_s: float
     max_speed: float
     status: Literal["pending", "moving", "settling", "dwell", "done", "failed", "cancelled"]
     t_start: Number = Field(description="loop time at start, s")
     trajectory_s: Number = Field(description="planned reference duration, s")
-    settle_time_s: Number = Field(description="from start until arrived and held, s")
+    arrival_time_s: Number = Field(description="from start until arrived and held, s")
     duration_s: Number = Field(description="from start until done (dwell included), s")
     final_error_mm: Number
     overshoot_mm: Number

@@ -156,7 +156,7 @@ class Service:
             "stable": s.stable,
             "max_spectral_radius": s.max_spectral_radius,
             "spectral_radius": s.rho.tolist(),
-            "p_sr": s.p.tolist(),
+            "p_s_ref": s.p.tolist(),
         }
         move = SupervisorSettings()
         short = headroom_shortfalls(s, self.params.m_s, self.params.slider_drag, Move(0.0).max_speed, move.max_accel)
@@ -282,7 +282,7 @@ class Service:
             )
         parsed = []
         for i, m in enumerate(moves):
-            mv = Move(float(m["target_ps"]), float(m["dwell_s"]), float(m["max_speed"]))
+            mv = Move(float(m["p_s_target"]), float(m["dwell_s"]), float(m["max_speed"]))
             try:
                 mv.check(self.params.travel, f"moves[{i}]")
             except FieldError as exc:

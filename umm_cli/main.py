@@ -165,7 +165,7 @@ def cmd_analyze(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(doc, indent=2))
     else:
-        print(f"p_sr = {eq.p_sr} m, policy {eq.policy.value}: {equilibrium.POLICY_DOC[eq.policy]}")
+        print(f"p_s_ref = {eq.p_s_ref} m, policy {eq.policy.value}: {equilibrium.POLICY_DOC[eq.policy]}")
         print(
             f"  theta_r = {math.degrees(eq.theta_r):.3f} deg, alpha_r = {math.degrees(eq.alpha_r):.4f} deg, "
             f"u_r = {[round(float(v), 5) for v in eq.u_r]}, residual {eq.residual:.1e}"

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 
 class FieldError(ValueError):
-    """A bad value: `.field` names it ('Q', 'moves[0].target_ps'); the message says the value and what is allowed."""
+    """A bad value: `.field` names it ('Q', 'moves[0].p_s_target'); the message says the value and what is allowed."""
 
     def __init__(self, field: str, message: str) -> None:
         super().__init__(message)

@@ -59,7 +59,7 @@ def _presets(controller: str, running: str | None = None) -> tuple[str, ...]:
 
 
 def invalid(exc: ValidationError) -> str:
-    """The first error of a request model, worded as the REST API words it ('moves[0].target_ps = 0.5: ...')."""
+    """The first error of a request model, worded as the REST API words it ('moves[0].p_s_target = 0.5: ...')."""
     e = exc.errors()[0]
     where = ""
     for part in e.get("loc", ()):
@@ -77,7 +77,7 @@ def describe_unstable(exc: ServiceError) -> str:
             f"|z| {m['abs']:.4f}" + (f" at {m['frequency_hz']:.2f} Hz" if m.get("frequency_hz") else "")
             for m in (b.get("modes") or [])[:3]
         )
-        lines.append(f"- p_s = {b['p_sr']:+.3f} m: rho = {b['spectral_radius']:.5f}; unstable modes {modes}")
+        lines.append(f"- p_s = {b['p_s_ref']:+.3f} m: rho = {b['spectral_radius']:.5f}; unstable modes {modes}")
     return "\n".join(lines)
 
 
@@ -270,7 +270,7 @@ class OperatePanel:
         body = JobIn(
             name=f"console ({self.session.lease.holder if self.session.lease else 'console'})",
             moves=[
-                {"target_ps": v, "dwell_s": float(self.dwell.value), "max_speed": float(self.speed.value)}
+                {"p_s_target": v, "dwell_s": float(self.dwell.value), "max_speed": float(self.speed.value)}
                 for v in values
             ],
         )
@@ -330,7 +330,7 @@ class OperatePanel:
         self._checked = changes
         self.check_note.content = (
             f"**Stable** with {', '.join(changes)} changed: max closed-loop spectral radius "
-            f"**{rho:.6f}** < 1 at all {len(report['check']['p_sr'])} slider positions. "
+            f"**{rho:.6f}** < 1 at all {len(report['check']['p_s_ref'])} slider positions. "
             "Apply to switch it in (bumplessly)."
         )
         self.refresh_lock()

@@ -44,7 +44,7 @@ class PacedRig(Rig, Protocol):
     lost: bool  #: no valid frame for too long, or the bridge's liveliness token is gone
     connections: int  #: how many times the bridge was (re)connected
     alarm: str | None  #: the rig's own alarm (second commander, guard holding the rig safe, ...)
-    last_v_cmd: float  #: the stepper velocity last sent, m/s
+    v_s_cmd: float  #: the stepper velocity last sent, m/s
 
     def wait(self, until: float) -> float | None:
         """Block until the next sensor frame or `until` (monotonic s); the frame's arrival time or None."""

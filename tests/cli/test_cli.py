@@ -114,7 +114,7 @@ def test_a_renamed_flag_still_works_for_one_release_and_says_its_new_name() -> N
 @pytest.mark.parametrize(
     "args, needle",
     [
-        (["analyze", "--p-s-ref", "0.4"], "p_sr"),
+        (["analyze", "--p-s-ref", "0.4"], "p_s_ref"),
         (["analyze", "--p-s-ref", "0.1", "--policy", "tallest"], "policy"),
         (["simulate", "--scenario", "paper-4.1", "--controller", "pid", "--out", "x.csv"], "controller"),
         (["simulate", "--scenario", "nope", "--out", "x.csv"], "scenario"),

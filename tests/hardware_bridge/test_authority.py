@@ -173,7 +173,7 @@ def test_a_second_commander_cancels_the_running_job_and_jobs_wait_for_the_acknow
             "earlier alarm acknowledged",
         )
     job = httpx.post(
-        f"{srv.api}/jobs", json={"moves": [{"target_ps": 0.05, "dwell_s": 30.0}]}, headers=h, timeout=5
+        f"{srv.api}/jobs", json={"moves": [{"p_s_target": 0.05, "dwell_s": 30.0}]}, headers=h, timeout=5
     ).json()
     srv.wait_status(lambda s: s["job"] is not None and s["job"]["id"] == job["id"], 10, "job running")
     rogue = Rogue(bridge.endpoint)
@@ -183,7 +183,7 @@ def test_a_second_commander_cancels_the_running_job_and_jobs_wait_for_the_acknow
         ended = httpx.get(f"{srv.api}/jobs/{job['id']}", timeout=5).json()
         assert ended["status"] == "cancelled" and "second commander" in (ended["error"] or ""), ended
         assert "second commander" in st["alarm_unacknowledged"], st
-        refused = httpx.post(f"{srv.api}/jobs", json={"moves": [{"target_ps": 0.0}]}, headers=h, timeout=5)
+        refused = httpx.post(f"{srv.api}/jobs", json={"moves": [{"p_s_target": 0.0}]}, headers=h, timeout=5)
         assert refused.status_code == 409, refused.text
         ack = httpx.post(f"{srv.api}/alarm/ack", headers=h, timeout=5)
         assert ack.status_code == 409 and "still present" in ack.json()["detail"]["message"], ack.text
@@ -195,7 +195,7 @@ def test_a_second_commander_cancels_the_running_job_and_jobs_wait_for_the_acknow
         15,
         "acknowledged once the rival is gone",
     )
-    r = httpx.post(f"{srv.api}/jobs", json={"moves": [{"target_ps": 0.0}]}, headers=h, timeout=5)
+    r = httpx.post(f"{srv.api}/jobs", json={"moves": [{"p_s_target": 0.0}]}, headers=h, timeout=5)
     assert r.status_code == 201, r.text
 
 

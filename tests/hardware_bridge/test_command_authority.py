@@ -69,7 +69,7 @@ def test_a_second_token_is_a_rival_and_the_commander_changes_only_when_the_first
 
 # ------------------------------------------------------------------------------------ the bridge loop
 class RecordingBackend:
-    """A rig that reports what the test sets and records every apply (tau_p1, tau_p2, v_s, safe_after_s)."""
+    """A rig that reports what the test sets and records every apply (tau_p1, tau_p2, v_s_cmd, safe_after_s)."""
 
     name = "recording"
 
@@ -80,8 +80,8 @@ class RecordingBackend:
     def sample(self, seq: int, epoch: int) -> P.SensorFrame:
         return P.SensorFrame(seq, seq * 0.01, self.theta_p1, 0.0, self.p_s, (0.0, 9.81, 0.0), (0.0, 0.0, 0.0), 0, epoch)
 
-    def apply(self, tau_p1: float, tau_p2: float, v_s: float, safe_after_s: float | None) -> None:
-        self.applied.append((tau_p1, tau_p2, v_s, safe_after_s))
+    def apply(self, tau_p1: float, tau_p2: float, v_s_cmd: float, safe_after_s: float | None) -> None:
+        self.applied.append((tau_p1, tau_p2, v_s_cmd, safe_after_s))
 
     def close(self) -> None:
         pass

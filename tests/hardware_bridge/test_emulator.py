@@ -59,14 +59,14 @@ def test_a_hidden_catalog_effect_changes_the_rig():
     assert abs(hidden.x[6] - plain.x[6]) > 0.01
 
 
-def _emulate(lab: LabModel | None, tau1: np.ndarray, tau2: np.ndarray, v_cmd: np.ndarray):
+def _emulate(lab: LabModel | None, tau1: np.ndarray, tau2: np.ndarray, v_s_cmd: np.ndarray):
     """The emulated rig (noise off) under the commands: true states and encoder frames at each sample."""
     emu = RigEmulator(np.zeros(12), EmulatorSettings(noise=False), lab=lab)
     states, frames = [], []
     for k in range(len(tau1)):
         states.append(emu.x.copy())
         frames.append(emu.sample(k))
-        emu.advance(float(tau1[k]), float(tau2[k]), float(v_cmd[k]))
+        emu.advance(float(tau1[k]), float(tau2[k]), float(v_s_cmd[k]))
     return np.array(states), frames
 
 

@@ -160,7 +160,7 @@ def test_over_mutual_tls_a_job_runs_to_done_and_nothing_listens_unasked(secure):
     (link,) = z["links"]
     assert link["dst"] == f"tls/127.0.0.1:{secure.port}" and link["auth"] == "umm-r1-bridge", z
     job = httpx.post(
-        f"{srv.api}/jobs", json={"moves": [{"target_ps": 0.05, "dwell_s": 0.2}]}, headers=srv.headers, timeout=5
+        f"{srv.api}/jobs", json={"moves": [{"p_s_target": 0.05, "dwell_s": 0.2}]}, headers=srv.headers, timeout=5
     ).json()
     deadline = time.monotonic() + 30
     while (j := httpx.get(f"{srv.api}/jobs/{job['id']}", timeout=5).json())["status"] in ("queued", "running"):

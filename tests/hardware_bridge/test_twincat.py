@@ -148,7 +148,7 @@ def test_scale_and_offset_convert_counts_and_degrees_in_one_ads_call_per_cycle(t
         + "".join(f'{n} = "MAIN.{n}"\n' for n in SENSORS[2:])
         + 't_rig = { symbol = "MAIN.nMs", scale = 0.001 }\n'
         '[commands]\ntau_p1 = { symbol = "MAIN.fTau1mNm", scale = 0.001 }\ntau_p2 = "MAIN.fTau2"\n'
-        'v_s = { symbol = "MAIN.fVmm", scale = 0.001, offset = 0.0 }\n'
+        'v_s_cmd = { symbol = "MAIN.fVmm", scale = 0.001, offset = 0.0 }\n'
     )
     (tmp_path / "m.toml").write_text(doc)
     smap = SymbolMap.load(tmp_path / "m.toml")
@@ -322,6 +322,15 @@ def _doc(**changes) -> dict:
     return doc
 
 
+def test_the_stepper_command_under_its_old_key_loads_for_one_release_and_warns():
+    """[commands] v_s became v_s_cmd (README, Changelog): the same map, with a warning naming the new key."""
+    doc = _doc()
+    doc["commands"]["v_s"] = doc["commands"].pop("v_s_cmd")
+    with pytest.warns(FutureWarning, match=r"\[commands\] v_s is deprecated; name it v_s_cmd"):
+        old = SymbolMap.from_dict(doc)
+    assert old == SymbolMap.from_dict(_doc())
+
+
 def test_the_default_map_loads_with_every_signal():
     m = SymbolMap.load(DEFAULT_SYMBOLS)
     assert [s.name for s in m.sensors] == list(SENSORS) and [s.name for s in m.commands] == list(COMMANDS)
@@ -332,7 +341,7 @@ def test_the_default_map_loads_with_every_signal():
     "changes, message",
     [
         ({"sensors__p_s": None}, r"\[sensors\] missing p_s \(required: theta_p1, "),
-        ({"commands__v_s": None}, r"\[commands\] missing v_s"),
+        ({"commands__v_s_cmd": None}, r"\[commands\] missing v_s_cmd"),
         ({"sensors__theta_p3": "X.y"}, r"\[sensors\]: unknown key 'theta_p3' \(= 'X.y'\); allowed: acc_x"),
         (
             {"sensors__p_s": {"symbol": "S.p", "gain": 2}},

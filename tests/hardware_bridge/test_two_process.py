@@ -26,7 +26,7 @@ def zenoh_pair(tmp_path_factory):
     yield from zenoh_pair_of(tmp_path_factory)
 
 
-MOVES = [{"target_ps": 0.15, "dwell_s": 0.3}, {"target_ps": -0.1, "dwell_s": 0.3}]
+MOVES = [{"p_s_target": 0.15, "dwell_s": 0.3}, {"p_s_target": -0.1, "dwell_s": 0.3}]
 
 
 def _run_job(srv, timeout: float = 30.0) -> dict:
@@ -54,7 +54,7 @@ def _sim_reference() -> tuple[float, float]:
     sch = build_schedule("mpc-pi", model, pre, pre.policy)
     rig = SimRig(model, sch.law_at(0.0)["x_r"], noise_scale=0.0)
     sup = Supervisor(sch, model, 0.0)
-    sup.start_job("ref", tuple(Move(m["target_ps"], m["dwell_s"]) for m in MOVES), 0.0)
+    sup.start_job("ref", tuple(Move(m["p_s_target"], m["dwell_s"]) for m in MOVES), 0.0)
     k = 0
     while sup.busy and k < 6000:
         u = sup.step(k * 0.01, rig.measure())
@@ -79,8 +79,8 @@ def test_pick_and_place_through_the_bridge_matches_the_simulator(zenoh_pair):
     job = _run_job(srv)
     assert job["status"] == "done", (job.get("error"), [r.get("reason") for r in job["reports"]])
     state = httpx.get(f"{srv.api}/state", timeout=5).json()
-    p_ref, z_ref = _sim_reference()
-    assert abs(state["p_s"] - p_ref) < 2e-3, (state["p_s"], p_ref)
+    p_s_ref, z_ref = _sim_reference()
+    assert abs(state["p_s"] - p_s_ref) < 2e-3, (state["p_s"], p_s_ref)
     assert abs(state["z_e"] - z_ref) < 2e-3, (state["z_e"], z_ref)
     st = srv.status()
     frames = st["bridge"]["sensor_frames"]
@@ -112,7 +112,7 @@ def test_a_read_only_engine_watches_the_robot_another_engine_drives(zenoh_pair, 
         assert refused.status_code == 409 and "only watches robot 'r1'" in refused.json()["detail"]["message"]
         assert httpx.post(f"{watcher.api}/stop", headers=watcher.headers, timeout=5).status_code == 409
         job = httpx.post(
-            f"{srv.api}/jobs", json={"moves": [{"target_ps": 0.12, "dwell_s": 0.5}]}, headers=srv.headers, timeout=5
+            f"{srv.api}/jobs", json={"moves": [{"p_s_target": 0.12, "dwell_s": 0.5}]}, headers=srv.headers, timeout=5
         ).json()
         seen, deadline = [], time.monotonic() + 30
         while time.monotonic() < deadline:
@@ -170,7 +170,7 @@ def test_kill9_of_the_bridge_alarms_and_stops_jobs_then_resumes(zenoh_pair):
     bridge, srv = zenoh_pair
     srv.wait_status(lambda s: s["bridge"]["connected"], 20, "connected")
     job = httpx.post(
-        f"{srv.api}/jobs", json={"moves": [{"target_ps": 0.2, "dwell_s": 2.0}]}, headers=srv.headers, timeout=5
+        f"{srv.api}/jobs", json={"moves": [{"p_s_target": 0.2, "dwell_s": 2.0}]}, headers=srv.headers, timeout=5
     ).json()
     srv.wait_status(lambda s: s["job"] is not None, 5, "job running")
     t_kill = bridge.kill9()
@@ -192,7 +192,7 @@ def test_kill9_of_the_bridge_alarms_and_stops_jobs_then_resumes(zenoh_pair):
     assert st["bridge"]["connections"] >= 2 and st["bridge"]["sensor_frames"]["epochs"] >= 1
     # nothing starts by itself after an alarm: a job is refused until the operator acknowledges
     assert st["alarm_unacknowledged"] is not None and "bridge r1 lost" in st["alarm_unacknowledged"], st
-    refused = httpx.post(f"{srv.api}/jobs", json={"moves": [{"target_ps": 0.1}]}, headers=srv.headers, timeout=5)
+    refused = httpx.post(f"{srv.api}/jobs", json={"moves": [{"p_s_target": 0.1}]}, headers=srv.headers, timeout=5)
     assert refused.status_code == 409 and "acknowledge" in refused.json()["detail"]["message"], refused.text
     _ack(srv)
     job = _run_job(srv)

@@ -69,12 +69,12 @@ def test_the_service_refuses_with_the_engines_field(tmp_path: Path) -> None:
         with pytest.raises(ServiceError) as err:  # in-process callers skip the API models: the engine still checks
             svc.submit_job(
                 [
-                    {"target_ps": 0.1, "dwell_s": 0.0, "max_speed": 0.3},
-                    {**dict.fromkeys(("dwell_s",), 0.0), "target_ps": 0.5, "max_speed": 0.3},
+                    {"p_s_target": 0.1, "dwell_s": 0.0, "max_speed": 0.3},
+                    {**dict.fromkeys(("dwell_s",), 0.0), "p_s_target": 0.5, "max_speed": 0.3},
                 ],
                 "too far",
             )
-        assert (err.value.status, err.value.field) == (422, "moves[1].target_ps") and "0.295" in err.value.message
+        assert (err.value.status, err.value.field) == (422, "moves[1].p_s_target") and "0.295" in err.value.message
         with pytest.raises(ServiceError) as err:
             svc.tune({"K_pi": [1.0, -2.0]})
         assert (err.value.status, err.value.field) == (422, "K_pi") and "K_pi[1] = -2.0" in err.value.message
@@ -84,15 +84,30 @@ def test_the_service_refuses_with_the_engines_field(tmp_path: Path) -> None:
 
 
 def test_error_bodies_write_non_finite_floats_as_null_and_escape_lone_surrogates() -> None:
-    exc = ServiceError(409, "tuning", "unstable", unstable=[{"spectral_radius": math.inf, "p_sr": 0.1}], x=math.nan)
+    exc = ServiceError(409, "tuning", "unstable", unstable=[{"spectral_radius": math.inf, "p_s_ref": 0.1}], x=math.nan)
     body = json.loads(SafeJSONResponse(exc.body()).body)
     assert body == {
         "detail": {
             "field": "tuning",
             "message": "unstable",
-            "unstable": [{"spectral_radius": None, "p_sr": 0.1}],
+            "unstable": [{"spectral_radius": None, "p_s_ref": 0.1}],
             "x": None,
         }
     }
     raw = SafeJSONResponse({"detail": {"field": "name", "message": "bad \ud800"}}).body
     assert b"\\ud800" in raw and json.loads(raw)["detail"]["message"] == "bad \ud800"
+
+
+def test_a_move_target_under_its_old_name_is_still_accepted_for_one_release() -> None:
+    """`target_ps` became `p_s_target` (README, Changelog): both parse to the same move; both at once is refused."""
+    from pydantic import ValidationError
+
+    from server.schemas import JobIn
+
+    new = JobIn.model_validate({"moves": [{"p_s_target": 0.1, "dwell_s": 0.5}]})
+    old = JobIn.model_validate({"moves": [{"target_ps": 0.1, "dwell_s": 0.5}]})
+    assert old == new and new.moves[0].p_s_target == 0.1
+    with pytest.raises(ValidationError):
+        JobIn.model_validate({"moves": [{"target_ps": 0.1, "p_s_target": 0.2}]})
+    with pytest.raises(ValidationError):
+        JobIn.model_validate({"moves": [{"target_ps": 0.5}]})  # the bounds hold under either name

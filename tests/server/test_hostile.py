@@ -57,14 +57,14 @@ def _job_ends(srv, job_id: str, timeout: float = 60.0) -> dict:
 @pytest.mark.parametrize(
     "move, field, allowed",
     [
-        ({"target_ps": 0.1, "max_speed": 1e-100}, "moves[0].max_speed", "0.001"),  # overflowed the planner: loop died
-        ({"target_ps": 0.1, "max_speed": 0.31}, "moves[0].max_speed", "0.3"),
-        ({"target_ps": 0.1, "dwell_s": -1}, "moves[0].dwell_s", "0"),
-        ({"target_ps": 0.1, "dwell_s": 1e9}, "moves[0].dwell_s", "3600"),
-        ({"target_ps": 0.4}, "moves[0].target_ps", "0.295"),
-        ({"target_ps": "0.1"}, "moves[0].target_ps", "number"),  # strict: no coercion from a string
-        ({"target_ps": True}, "moves[0].target_ps", "number"),
-        ({"target_ps": None}, "moves[0].target_ps", "number"),
+        ({"p_s_target": 0.1, "max_speed": 1e-100}, "moves[0].max_speed", "0.001"),  # overflowed the planner: loop died
+        ({"p_s_target": 0.1, "max_speed": 0.31}, "moves[0].max_speed", "0.3"),
+        ({"p_s_target": 0.1, "dwell_s": -1}, "moves[0].dwell_s", "0"),
+        ({"p_s_target": 0.1, "dwell_s": 1e9}, "moves[0].dwell_s", "3600"),
+        ({"p_s_target": 0.4}, "moves[0].p_s_target", "0.295"),
+        ({"p_s_target": "0.1"}, "moves[0].p_s_target", "number"),  # strict: no coercion from a string
+        ({"p_s_target": True}, "moves[0].p_s_target", "number"),
+        ({"p_s_target": None}, "moves[0].p_s_target", "number"),
     ],
 )
 def test_a_bad_move_gets_422_naming_field_value_and_bound(shared_server, move, field, allowed) -> None:
@@ -81,8 +81,8 @@ def test_a_bad_move_gets_422_naming_field_value_and_bound(shared_server, move, f
 @pytest.mark.parametrize(
     "path, method, raw, field",
     [
-        ("/jobs", "POST", '{"moves":[{"target_ps":0}],"name":"\\ud800"}', "name"),
-        ("/jobs", "POST", '{"moves":[{"target_ps":0}],"name":"ok \\udfff end"}', "name"),
+        ("/jobs", "POST", '{"moves":[{"p_s_target":0}],"name":"\\ud800"}', "name"),
+        ("/jobs", "POST", '{"moves":[{"p_s_target":0}],"name":"ok \\udfff end"}', "name"),
         ("/controller", "PUT", '{"name":"\\ud800"}', "name"),
         ("/lease", "POST", '{"holder":"\\ud800"}', "holder"),
         ("/disturbance", "POST", '{"pendulum":true,"torque":0.1}', "pendulum"),
@@ -206,6 +206,6 @@ def test_health_answers_200_while_the_loop_runs(shared_server) -> None:
 
 def test_after_all_of_it_a_valid_job_still_runs_to_done(shared_server) -> None:
     srv = shared_server
-    r = httpx.post(f"{srv.api}/jobs", json={"moves": [{"target_ps": 0.05}]}, headers=srv.headers, timeout=10)
+    r = httpx.post(f"{srv.api}/jobs", json={"moves": [{"p_s_target": 0.05}]}, headers=srv.headers, timeout=10)
     assert r.status_code == 201, r.text
     assert _job_ends(srv, r.json()["id"])["status"] == "done"

@@ -242,3 +242,19 @@ def test_cancel_queue_limit_and_delete(live_server, hidden_friction) -> None:
         assert done["status"] == "done" and (done["result"]["model"], done["result"]["horizon"]) == ("base", 5)
         assert c.delete(f"/datasets/{ds['id']}").status_code == 200
         assert c.get("/datasets").json() == [] and c.get(f"/datasets/{ds['id']}").status_code == 404
+
+
+def test_a_ledger_kept_under_its_old_name_is_taken_over_with_its_history(tmp_path: Path) -> None:
+    """DATA_DIR/ledger.sqlite (before 0.2) becomes DATA_DIR/umm-ledger.sqlite, the CLI's name: nothing is lost."""
+    from server.lab import LabService
+    from umm_engine.lab.ledger import LEDGER_FILENAME, Ledger
+
+    old = Ledger(tmp_path / "ledger.sqlite")
+    v = old.add_version(None, [{"name": "pendulum_coulomb_friction", "params": {"torque": 0.01}}], notes="kept")
+    lab = LabService(tmp_path)
+    try:
+        versions = {x["id"]: x for x in lab.ledger()["versions"]}
+        assert versions[v.id]["notes"] == "kept"
+        assert (tmp_path / LEDGER_FILENAME).exists() and not (tmp_path / "ledger.sqlite").exists()
+    finally:
+        lab.close()

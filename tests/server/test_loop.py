@@ -38,7 +38,7 @@ def service(tmp_path: Path):
 
 def test_an_exception_in_a_tick_fails_the_job_holds_the_rig_and_alarms_until_acknowledged(service) -> None:
     svc = service
-    job = svc.submit_job([{"target_ps": 0.2, "dwell_s": 0.0, "max_speed": 0.3}], "doomed")
+    job = svc.submit_job([{"p_s_target": 0.2, "dwell_s": 0.0, "max_speed": 0.3}], "doomed")
     _until(lambda: svc.loop.job_view is not None, 5, "job started")
     real_step = svc.supervisor.step
     calls = {"n": 0}
@@ -70,7 +70,7 @@ def test_an_exception_in_a_tick_fails_the_job_holds_the_rig_and_alarms_until_ack
     s2 = svc.state()
     assert abs(s2["p_s"] - p1) < 1e-3 and abs(s2["dp_s"]) < 0.01 and -0.01 < s2["p_s"] < 0.21, (p1, s2)
     with pytest.raises(ServiceError) as refused:
-        svc.submit_job([{"target_ps": 0.0, "dwell_s": 0.0, "max_speed": 0.3}], "while alarmed")
+        svc.submit_job([{"p_s_target": 0.0, "dwell_s": 0.0, "max_speed": 0.3}], "while alarmed")
     assert refused.value.status == 409 and "acknowledge" in refused.value.message
     with pytest.raises(ServiceError) as down:
         svc.health()
@@ -79,7 +79,7 @@ def test_an_exception_in_a_tick_fails_the_job_holds_the_rig_and_alarms_until_ack
     assert "loop failure" in out["acknowledged"] and svc.status()["alarm"] is None
     with pytest.raises(ServiceError, match="no alarm"):
         svc.ack_alarm()
-    again = svc.submit_job([{"target_ps": 0.0, "dwell_s": 0.0, "max_speed": 0.3}], "after the ack")
+    again = svc.submit_job([{"p_s_target": 0.0, "dwell_s": 0.0, "max_speed": 0.3}], "after the ack")
     done = _until(
         lambda: svc.store.job(again["id"])["status"] in ("done", "failed") and svc.store.job(again["id"]),
         30,

@@ -62,13 +62,13 @@ def _wait_for(fetch, ok, timeout_s: float, what: str) -> Any:
 def real_ids(shared_server) -> dict[str, list[str]]:
     """Real resources on the fuzzed server: path-parameter name -> ids (the dataset first, then a spare)."""
     with httpx.Client(base_url=shared_server.api, headers=shared_server.headers, timeout=REQUEST_TIMEOUT_S) as c:
-        r = c.post("/jobs", json={"moves": [{"target_ps": 0.02, "dwell_s": 0.0}], "name": "fuzz seed"})
+        r = c.post("/jobs", json={"moves": [{"p_s_target": 0.02, "dwell_s": 0.0}], "name": "fuzz seed"})
         assert r.status_code == 201, r.text
         done = r.json()["id"]
         _wait_for(lambda: c.get(f"/jobs/{done}").json()["status"], lambda s: s == "done", 60.0, "the seed job")
         runs = _wait_for(lambda: c.get("/runs").json(), bool, 30.0, "the seed run")
         run = runs[0]["id"]
-        queued = c.post("/jobs", json={"moves": [{"target_ps": -0.02, "dwell_s": 600.0}]}).json()["id"]
+        queued = c.post("/jobs", json={"moves": [{"p_s_target": -0.02, "dwell_s": 600.0}]}).json()["id"]
         csv = c.get(f"/runs/{run}/data.csv")
         assert csv.status_code == 200, csv.text
         datasets = []
@@ -159,5 +159,5 @@ def test_server_still_serves(shared_server) -> None:
     assert r.json()["loop"]["running"] is True
     assert httpx.get(f"{api}/lease", timeout=10.0).json()["lease"] is None
     assert httpx.post(f"{api}/stop", headers=headers, timeout=10.0).status_code == 200
-    r = httpx.post(f"{api}/jobs", json={"moves": [{"target_ps": 0.05}]}, headers=headers, timeout=10.0)
+    r = httpx.post(f"{api}/jobs", json={"moves": [{"p_s_target": 0.05}]}, headers=headers, timeout=10.0)
     assert r.status_code == 201, r.text

@@ -36,7 +36,7 @@ def _job_ended(srv, jid: str):
 def test_pick_and_place_job_reaches_each_target_and_is_recorded(shared_server) -> None:
     srv = shared_server
     targets = [0.12, -0.18, 0.05]
-    body = {"moves": [{"target_ps": p, "dwell_s": 0.5, "max_speed": 0.3} for p in targets], "name": "three"}
+    body = {"moves": [{"p_s_target": p, "dwell_s": 0.5, "max_speed": 0.3} for p in targets], "name": "three"}
     r = httpx.post(f"{srv.api}/jobs", json=body, headers=srv.headers)
     assert r.status_code == 201, r.text
     jid = r.json()["id"]
@@ -44,9 +44,9 @@ def test_pick_and_place_job_reaches_each_target_and_is_recorded(shared_server) -
     job = _wait(lambda: _job_ended(srv, jid), 60.0, 0.25)
     assert job["status"] == "done", job
     for rep, p in zip(job["reports"], targets, strict=True):
-        assert rep["status"] == "done" and rep["target_ps"] == p
+        assert rep["status"] == "done" and rep["p_s_target"] == p
         assert rep["final_error_mm"] < 1.0, rep
-        assert 0 < rep["settle_time_s"] < 15.0
+        assert 0 < rep["arrival_time_s"] < 15.0
     run = _wait(
         lambda: (lambda x: x if x["status"] == "done" else None)(httpx.get(f"{srv.api}/runs/{job['run_id']}").json()),
         10.0,
@@ -62,7 +62,7 @@ def test_pick_and_place_job_reaches_each_target_and_is_recorded(shared_server) -
     for rep in job["reports"]:
         t_done = rep["t_start"] + rep["duration_s"] - job["reports"][0]["t_start"]
         i = int(np.argmin(np.abs(cols["t"] - t_done)))
-        assert abs(cols["p_s"][i] - rep["target_ps"]) < 1e-3
+        assert abs(cols["p_s"][i] - rep["p_s_target"]) < 1e-3
     assert abs(httpx.get(f"{srv.api}/state").json()["p_s"] - targets[-1]) < 1e-3
 
 
@@ -70,11 +70,11 @@ def test_bad_jobs_are_refused_with_the_field_named_and_nothing_queued(shared_ser
     srv = shared_server
     before = len(httpx.get(f"{srv.api}/jobs").json())
     cases = [
-        ({"moves": [{"target_ps": 0.5}]}, "moves[0].target_ps"),
-        ({"moves": [{"target_ps": 0.1}, {"target_ps": 0.1, "dwell_s": -1}]}, "moves[1].dwell_s"),
-        ({"moves": [{"target_ps": 0.1, "max_speed": 0}]}, "moves[0].max_speed"),
+        ({"moves": [{"p_s_target": 0.5}]}, "moves[0].p_s_target"),
+        ({"moves": [{"p_s_target": 0.1}, {"p_s_target": 0.1, "dwell_s": -1}]}, "moves[1].dwell_s"),
+        ({"moves": [{"p_s_target": 0.1, "max_speed": 0}]}, "moves[0].max_speed"),
         ({"moves": []}, "moves"),
-        ({"moves": [{"target_ps": 0.1, "speed": 1}]}, "moves[0].speed"),
+        ({"moves": [{"p_s_target": 0.1, "speed": 1}]}, "moves[0].speed"),
     ]
     for body, field in cases:
         r = httpx.post(f"{srv.api}/jobs", json=body, headers=srv.headers)
@@ -84,7 +84,7 @@ def test_bad_jobs_are_refused_with_the_field_named_and_nothing_queued(shared_ser
     # NaN is not JSON, but Python clients send it: refused, not parsed into the queue.
     r = httpx.post(
         f"{srv.api}/jobs",
-        content='{"moves": [{"target_ps": NaN}]}',
+        content='{"moves": [{"p_s_target": NaN}]}',
         headers={**srv.headers, "content-type": "application/json"},
     )
     assert r.status_code == 422, r.text
@@ -99,7 +99,7 @@ def test_bad_jobs_are_refused_with_the_field_named_and_nothing_queued(shared_ser
 
 def test_state_changes_need_the_token_reads_do_not(shared_server) -> None:
     srv = shared_server
-    job = {"moves": [{"target_ps": 0.0}]}
+    job = {"moves": [{"p_s_target": 0.0}]}
     assert httpx.post(f"{srv.api}/jobs", json=job).status_code == 401
     r = httpx.post(f"{srv.api}/jobs", json=job, headers={"Authorization": "Bearer wrong"})
     assert r.status_code == 401 and r.headers["www-authenticate"] == "Bearer"
@@ -195,7 +195,7 @@ def test_unstable_tuning_is_refused_and_the_loop_keeps_running(shared_server) ->
 def test_retuning_mid_job_is_bumpless(shared_server) -> None:
     srv = shared_server
     h = srv.headers
-    r = httpx.post(f"{srv.api}/jobs", json={"moves": [{"target_ps": -0.1, "dwell_s": 2.0}]}, headers=h)
+    r = httpx.post(f"{srv.api}/jobs", json={"moves": [{"p_s_target": -0.1, "dwell_s": 2.0}]}, headers=h)
     jid = r.json()["id"]
     time.sleep(1.0)
     t_switch = httpx.get(f"{srv.api}/state").json()["t"]
@@ -223,9 +223,9 @@ def test_disturbance_stop_and_cancel(shared_server) -> None:
     seen = _wait(lambda: httpx.get(f"{srv.api}/state").json()["tau_d2"] == 0.5, 2.0, 0.02)
     assert seen
     assert httpx.post(f"{srv.api}/disturbance", json={"pendulum": 3, "torque": 0.5}, headers=h).status_code == 422
-    a = httpx.post(f"{srv.api}/jobs", json={"moves": [{"target_ps": 0.25, "max_speed": 0.05}]}, headers=h).json()
-    b = httpx.post(f"{srv.api}/jobs", json={"moves": [{"target_ps": -0.25}]}, headers=h).json()
-    c = httpx.post(f"{srv.api}/jobs", json={"moves": [{"target_ps": 0.0}]}, headers=h).json()
+    a = httpx.post(f"{srv.api}/jobs", json={"moves": [{"p_s_target": 0.25, "max_speed": 0.05}]}, headers=h).json()
+    b = httpx.post(f"{srv.api}/jobs", json={"moves": [{"p_s_target": -0.25}]}, headers=h).json()
+    c = httpx.post(f"{srv.api}/jobs", json={"moves": [{"p_s_target": 0.0}]}, headers=h).json()
     _wait(lambda: httpx.get(f"{srv.api}/jobs/{a['id']}").json()["status"] == "running", 30.0)
     r = httpx.delete(f"{srv.api}/jobs/{c['id']}", headers=h)
     assert r.status_code == 200 and r.json()["status"] == "cancelled"
@@ -309,12 +309,12 @@ async def _connect_once(url: str) -> None:
 def test_kill9_keeps_runs_and_restarts_safe(live_server) -> None:
     srv = live_server
     h = srv.headers
-    first = httpx.post(f"{srv.api}/jobs", json={"moves": [{"target_ps": 0.05}]}, headers=h).json()
+    first = httpx.post(f"{srv.api}/jobs", json={"moves": [{"p_s_target": 0.05}]}, headers=h).json()
     done = _wait(lambda: _job_ended(srv, first["id"]), 30.0)
     assert done["status"] == "done"
     _wait(lambda: httpx.get(f"{srv.api}/runs/{done['run_id']}").json()["status"] == "done", 5.0)
     second = httpx.post(
-        f"{srv.api}/jobs", json={"moves": [{"target_ps": -0.25, "max_speed": 0.05, "dwell_s": 5}]}, headers=h
+        f"{srv.api}/jobs", json={"moves": [{"p_s_target": -0.25, "max_speed": 0.05, "dwell_s": 5}]}, headers=h
     ).json()
     _wait(lambda: httpx.get(f"{srv.api}/jobs/{second['id']}").json()["status"] == "running", 10.0)
     time.sleep(3.0)

@@ -201,7 +201,7 @@ def test_pick_and_place_from_the_console_moves_the_slider(page, browser, console
         viewer_ctx.close()  # (two software-rendered pages would slow this machine to a crawl)
     lease = httpx.get(f"{console.api}/lease").json()["lease"]
     assert lease["holder"] == "alice"
-    refused = httpx.post(f"{console.api}/jobs", json={"moves": [{"target_ps": 0.0}]}, headers=console.headers)
+    refused = httpx.post(f"{console.api}/jobs", json={"moves": [{"p_s_target": 0.0}]}, headers=console.headers)
     assert refused.status_code == 409 and "alice" in refused.json()["detail"]["message"]  # one lease for all
 
     field(page, "targets p_s (m)").fill("0.25, -0.2")
@@ -222,7 +222,7 @@ def test_pick_and_place_from_the_console_moves_the_slider(page, browser, console
     assert reached and abs(seen[-1] + 0.2) < 0.005, f"the slider did not go to 0.25, then -0.2: {seen[::10]}"
     jobs = httpx.get(f"{console.api}/jobs").json()
     assert jobs[0]["name"] == "console (alice)"
-    assert [m["target_ps"] for m in jobs[0]["moves"]] == [0.25, -0.2]
+    assert [m["p_s_target"] for m in jobs[0]["moves"]] == [0.25, -0.2]
     assert shot is not None
     save_png(shot, "console-mid-move.png", artifacts)
     if os.environ.get("UMM_CONSOLE_SHOT"):

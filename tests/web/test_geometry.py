@@ -100,7 +100,7 @@ def test_the_loops_samples_end_effector_is_where_the_slider_is_drawn(tmp_path) -
 
     svc = Service(ServiceConfig(data_dir=tmp_path, noise_scale=0.0))  # its loop thread is never started
     svc.loop.tick()
-    svc.submit_job([{"target_ps": 0.2, "dwell_s": 0.0, "max_speed": 0.3}], "geometry test")
+    svc.submit_job([{"p_s_target": 0.2, "dwell_s": 0.0, "max_speed": 0.3}], "geometry test")
     for _ in range(150):
         svc.loop.tick()
     rows = svc.loop.ring.since(0)

@@ -136,7 +136,7 @@ def _run_job_from_console(page, srv, artifacts: Path, tag: str) -> tuple[dict, d
     else:
         raise AssertionError(f"{tag}: job {job_id} did not end within {JOB_TIMEOUT_S} s")
     assert job["status"] == "done", job
-    assert [(m["target_ps"], m["dwell_s"]) for m in job["moves"]] == [(t, DWELL_S) for t in TARGETS], job["moves"]
+    assert [(m["p_s_target"], m["dwell_s"]) for m in job["moves"]] == [(t, DWELL_S) for t in TARGETS], job["moves"]
     runs = {r["id"]: r for r in httpx.get(f"{srv.api}/runs", timeout=5).json()}
     assert job["run_id"] in runs, f"run {job['run_id']} of {job_id} not listed: {list(runs)}"
     return job, _read_run(srv, job["run_id"])

@@ -1,8 +1,8 @@
 """Controller factory: named controllers with presets, gain-scheduled over the slider target.
 
-`make_controller(name, model, p_sr)` designs the named controller at the operating point of slider
-reference p_sr (exact equilibrium, linearisation, Ts-discrete closed-loop check of eqs 28-30) and returns a
-`ScheduledController` with the uniform interface `step(measurement) -> u`. `set_target(p_sr)` re-designs at a
+`make_controller(name, model, p_s_ref)` designs the named controller at the operating point of slider
+reference p_s_ref (exact equilibrium, linearisation, Ts-discrete closed-loop check of eqs 28-30) and returns a
+`ScheduledController` with the uniform interface `step(measurement) -> u`. `set_target(p_s_ref)` re-designs at a
 new operating point (gain scheduling) and keeps the integrator state. `analyze_controller` reports a design
 for `umm analyze`; the readings study of docs/CONTROLLERS.md is `control.readings`.
 """
@@ -42,7 +42,7 @@ PAPER_P_SR = -0.15
 class Design:
     """A law designed at one operating point, with its stability verdict (eqs 28-30 at Ts)."""
 
-    p_sr: float  #: slider reference, m
+    p_s_ref: float  #: slider reference, m
     equilibrium: Equilibrium
     law: AffineLaw
     spectral_radius: float  #: of the augmented closed loop on the Ts-discrete linearisation
@@ -141,35 +141,35 @@ def design_from(name: str, pre: Preset, eq: Equilibrium, lin: LinearModel, readi
     law, mpc = _law(name, pre, lin, eq, reading)
     lin_Ts = lin.discretize(law.Ts)
     return Design(
-        p_sr=eq.p_sr, equilibrium=eq, law=law, spectral_radius=law.spectral_radius(lin_Ts.A, lin_Ts.B), mpc=mpc
+        p_s_ref=eq.p_s_ref, equilibrium=eq, law=law, spectral_radius=law.spectral_radius(lin_Ts.A, lin_Ts.B), mpc=mpc
     )
 
 
-def operating_point(model: Model, p_sr: float, policy: Policy) -> tuple[Equilibrium, LinearModel]:
-    """The exact equilibrium at p_sr and the continuous linearisation there."""
-    eq = _eq.solve(model, p_sr, policy)
+def operating_point(model: Model, p_s_ref: float, policy: Policy) -> tuple[Equilibrium, LinearModel]:
+    """The exact equilibrium at p_s_ref and the continuous linearisation there."""
+    eq = _eq.solve(model, p_s_ref, policy)
     return eq, linearize(model, eq.x_r, eq.u_r)
 
 
 def design(
     name: str,
     model: Model,
-    p_sr: float,
+    p_s_ref: float,
     *,
     preset: str | Preset = "ours",
     policy: str | Policy | None = None,
     reading: Reading | None = None,
 ) -> Design:
-    """Design controller `name` at slider reference p_sr (m) and judge it (no refusal here)."""
+    """Design controller `name` at slider reference p_s_ref (m) and judge it (no refusal here)."""
     pre = resolve_preset(name, preset)
-    eq, lin = operating_point(model, p_sr, resolve_policy(name, pre, policy))
+    eq, lin = operating_point(model, p_s_ref, resolve_policy(name, pre, policy))
     return design_from(name, pre, eq, lin, reading)
 
 
 class ScheduledController:
     """A named controller, re-designed at each slider target (gain scheduling), run by `LinearController`.
 
-    Designs are cached by p_sr; the integrator state z is kept across target changes, so the integrators
+    Designs are cached by p_s_ref; the integrator state z is kept across target changes, so the integrators
     carry over what they have learnt (e.g. an unmodelled load) to the new operating point.
     """
 
@@ -177,7 +177,7 @@ class ScheduledController:
         self,
         name: str,
         model: Model,
-        p_sr: float,
+        p_s_ref: float,
         *,
         preset: str | Preset = "ours",
         policy: str | Policy | None = None,
@@ -192,20 +192,20 @@ class ScheduledController:
         self.reading = reading
         self.force = bool(force)
         self._cache: dict[float, Design] = {}
-        self._design = self._design_at(p_sr)
+        self._design = self._design_at(p_s_ref)
         self._runner = LinearController(self._design.law, name=name, anti_windup=anti_windup)
 
-    def _design_at(self, p_sr: float) -> Design:
-        if isinstance(p_sr, bool) or not isinstance(p_sr, (int, float)) or not math.isfinite(p_sr):
-            raise ValueError(f"p_sr = {p_sr!r}: must be a finite number (m)")
-        key = round(float(p_sr), 12)
+    def _design_at(self, p_s_ref: float) -> Design:
+        if isinstance(p_s_ref, bool) or not isinstance(p_s_ref, (int, float)) or not math.isfinite(p_s_ref):
+            raise ValueError(f"p_s_ref = {p_s_ref!r}: must be a finite number (m)")
+        key = round(float(p_s_ref), 12)
         d = self._cache.get(key)
         if d is None:
             d = design(self.name, self.model, key, preset=self.preset, policy=self.policy, reading=self.reading)
             self._cache[key] = d
         if not d.stable and not self.force:
             raise UnstableGainError(
-                f"controller {self.name!r} preset {self.preset.name!r} at p_sr = {key} m (policy "
+                f"controller {self.name!r} preset {self.preset.name!r} at p_s_ref = {key} m (policy "
                 f"{self.policy.value!r}): augmented closed-loop spectral radius {d.spectral_radius:.6f} >= 1 "
                 f"(eqs 28-30, Ts = {d.law.Ts} s); refused, pass force=True to use it anyway"
             )
@@ -221,8 +221,8 @@ class ScheduledController:
         return self._design
 
     @property
-    def p_sr(self) -> float:
-        return self._design.p_sr
+    def p_s_ref(self) -> float:
+        return self._design.p_s_ref
 
     @property
     def equilibrium(self) -> Equilibrium:
@@ -254,9 +254,9 @@ class ScheduledController:
         """Input [tau_p1, tau_p2, f_s] for the measured state (12,), held over the next Ts."""
         return self._runner.step(measurement)
 
-    def set_target(self, p_sr: float) -> None:
-        """Move the operating point to slider reference p_sr (m): re-solve, re-design, keep z."""
-        d = self._design_at(p_sr)
+    def set_target(self, p_s_ref: float) -> None:
+        """Move the operating point to slider reference p_s_ref (m): re-solve, re-design, keep z."""
+        d = self._design_at(p_s_ref)
         self._design = d
         self._runner.law = d.law
 
@@ -264,20 +264,20 @@ class ScheduledController:
 def make_controller(
     name: str,
     model: Model,
-    p_sr: float,
+    p_s_ref: float,
     *,
     preset: str | Preset = "ours",
     policy: str | Policy | None = None,
     force: bool = False,
     reading: Reading | None = None,
 ) -> ScheduledController:
-    """The named controller ('open-loop', 'mpc-i', 'mpc-pi', 'lqr-i') designed at p_sr (m).
+    """The named controller ('open-loop', 'mpc-i', 'mpc-pi', 'lqr-i') designed at p_s_ref (m).
 
     preset: 'paper-sim' (Table 2), 'paper-exp' (Table 3) or 'ours' (or a preset object); policy: equilibrium
     policy (default: the preset's); reading: override of the preset's reading of the tables. An unstable gain
     set raises `UnstableGainError` unless force=True.
     """
-    return ScheduledController(name, model, p_sr, preset=preset, policy=policy, reading=reading, force=force)
+    return ScheduledController(name, model, p_s_ref, preset=preset, policy=policy, reading=reading, force=force)
 
 
 def travel_grid(model: Model, points: int = 25) -> np.ndarray:
@@ -312,7 +312,7 @@ def slowest_modes(law: AffineLaw, lin_Ts: LinearModel, top: int) -> list[dict[st
 def analyze_controller(
     name: str,
     model: Model,
-    p_sr: float,
+    p_s_ref: float,
     *,
     preset: str | Preset = "ours",
     policy: str | Policy | None = None,
@@ -325,7 +325,7 @@ def analyze_controller(
     Never refuses: an unstable design is reported with stable = False.
     """
     pre = resolve_preset(name, preset)
-    d = design(name, model, p_sr, preset=pre, policy=policy, reading=reading)
+    d = design(name, model, p_s_ref, preset=pre, policy=policy, reading=reading)
     law = d.law
     lin_Ts = linearize(model, d.equilibrium.x_r, d.equilibrium.u_r).discretize(law.Ts)
     rd = getattr(pre, "reading", None) if reading is None else reading
@@ -335,7 +335,7 @@ def analyze_controller(
         "source": pre.source,
         "policy": d.equilibrium.policy.value,
         "reading": None if rd is None or name == "lqr-i" else rd.label(),
-        "p_sr": d.p_sr,
+        "p_s_ref": d.p_s_ref,
         "spectral_radius": d.spectral_radius,
         "stable": d.stable,
         "slowest_modes": slowest_modes(law, lin_Ts, 6),
@@ -355,7 +355,7 @@ def analyze_controller(
         rows = []
         for p in travel_grid(model, travel_points):
             dp = design(name, model, float(p), preset=pre, policy=policy, reading=reading)
-            rows.append({"p_sr": float(p), "spectral_radius": dp.spectral_radius, "stable": dp.stable})
+            rows.append({"p_s_ref": float(p), "spectral_radius": dp.spectral_radius, "stable": dp.stable})
         out["travel"] = rows
         out["travel_max_spectral_radius"] = max(r["spectral_radius"] for r in rows)
     return out

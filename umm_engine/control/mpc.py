@@ -228,7 +228,7 @@ def mpc_pi_law(
     The MPC (eq 26) sees the 10 platform/pendulum states and the two pendulum torques: the continuous
     linearisation with the slider's rows, columns and input removed (`LinearModel.reduced`: the slider's state
     frozen at its operating point), then discretised at dT (eq 25b). The slider force is the PI of eq 27,
-    f_s = f_sr + K_i sum(p_sr - p_s) + K_p (p_sr - p_s) with K_pi = [K_i, K_p]; K_fbi adds on all three errors.
+    f_s = f_sr + K_i sum(p_s_ref - p_s) + K_p (p_s_ref - p_s) with K_pi = [K_i, K_p]; K_fbi adds on all three errors.
     The PI's sum is the slider's integrator z_3, so K_i lands in Kz[2, 2] (scaled per `pi_integral`).
     """
     reduced = lin.reduced(REDUCED_STATES, REDUCED_INPUTS).discretize(dT)

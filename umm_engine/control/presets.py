@@ -75,7 +75,7 @@ class MPCPIPreset:
     Q: tuple[float, ...]  #: diagonal of the 10x10 state weight (platform and pendulums)
     R: tuple[float, float]  #: diagonal of the pendulum torque weight
     K_fbi: tuple[float, float, float]  #: integral compensator gains on [theta_p1, theta_p2, p_s] errors
-    K_pi: tuple[float, float]  #: slider PI [K_i, K_p] on p_sr - p_s (eq 27): N/(m sample or s), N/m
+    K_pi: tuple[float, float]  #: slider PI [K_i, K_p] on p_s_ref - p_s (eq 27): N/(m sample or s), N/m
     u_max: tuple[float, float, float]  #: +-[tau_p1, tau_p2, f_s] bounds: N m, N m, N (f_s: ours, see module)
     reading: Reading
     policy: str

@@ -47,8 +47,10 @@ def _readings_for(pre: Preset) -> list[Reading]:
     return out
 
 
-def readings_table(model: Model | None = None, p_sr: float = PAPER_P_SR, points: int = 25) -> list[dict[str, object]]:
-    """The readings study: for every paper preset and reading, and for ours, the spectral radius at p_sr and
+def readings_table(
+    model: Model | None = None, p_s_ref: float = PAPER_P_SR, points: int = 25
+) -> list[dict[str, object]]:
+    """The readings study: for every paper preset and reading, and for ours, the spectral radius at p_s_ref and
     its maximum over `points` designs across the travel (paper presets at policy 'paper', open loop at 'plumb',
     ours at their own policy)."""
     if model is None:
@@ -73,7 +75,7 @@ def readings_table(model: Model | None = None, p_sr: float = PAPER_P_SR, points:
             pol = resolve_policy(name, pre, None)
             readings = _readings_for(pre) if pname != "ours" else [getattr(pre, "reading", None)]
             for rd in readings:
-                here = design_from(name, pre, *op(p_sr, pol), rd)
+                here = design_from(name, pre, *op(p_s_ref, pol), rd)
                 across = [design_from(name, pre, *op(float(p), pol), rd).spectral_radius for p in grid]
                 rows.append(
                     {
@@ -95,9 +97,9 @@ def readings_table(model: Model | None = None, p_sr: float = PAPER_P_SR, points:
     return rows
 
 
-def policy_table(model: Model | None = None, p_sr: float = PAPER_P_SR, points: int = 25) -> list[dict[str, object]]:
+def policy_table(model: Model | None = None, p_s_ref: float = PAPER_P_SR, points: int = 25) -> list[dict[str, object]]:
     """Every shipped preset with its chosen reading, at every equilibrium policy it accepts: the spectral
-    radius and slowest closed-loop time constant at p_sr, and the largest spectral radius across the travel."""
+    radius and slowest closed-loop time constant at p_s_ref, and the largest spectral radius across the travel."""
     if model is None:
         from umm_engine.model.params import table1
 
@@ -110,7 +112,7 @@ def policy_table(model: Model | None = None, p_sr: float = PAPER_P_SR, points: i
             except ValueError:
                 continue
             for pol in [Policy.PLUMB] if name == "open-loop" else list(Policy):
-                here = design(name, model, p_sr, preset=pre, policy=pol)
+                here = design(name, model, p_s_ref, preset=pre, policy=pol)
                 lin_Ts = linearize(model, here.equilibrium.x_r, here.equilibrium.u_r).discretize(here.law.Ts)
                 tau = slowest_modes(here.law, lin_Ts, 1)[0]["time_constant_s"]
                 across = [
@@ -148,18 +150,18 @@ def format_policy_table(rows: list[dict[str, object]]) -> str:
     return "\n".join(lines)
 
 
-def slider_mode_facts(model: Model | None = None, p_sr: float = PAPER_P_SR) -> dict[str, float]:
-    """The free slider mode at p_sr (policy 'paper') and what it does to the MPC-I terminal weights."""
+def slider_mode_facts(model: Model | None = None, p_s_ref: float = PAPER_P_SR) -> dict[str, float]:
+    """The free slider mode at p_s_ref (policy 'paper') and what it does to the MPC-I terminal weights."""
     if model is None:
         from umm_engine.model.params import table1
 
         model = Model(table1())
-    eq, lin = operating_point(model, p_sr, Policy.PAPER)
+    eq, lin = operating_point(model, p_s_ref, Policy.PAPER)
     lam = np.linalg.eigvals(lin.A)
     unstable = lam[np.argmax(lam.real)]
     pre = get_preset("mpc-i", "paper-sim")
     out: dict[str, float] = {
-        "p_sr": p_sr,
+        "p_s_ref": p_s_ref,
         "eig_re": float(unstable.real),
         "eig_im": float(unstable.imag),
         "eig_hz": float(abs(unstable) / (2 * math.pi)),
@@ -207,7 +209,7 @@ def main() -> None:
     """Print the readings study (`python -m umm_engine.control.readings`)."""
     facts = slider_mode_facts()
     print(
-        f"Free slider mode at p_sr = {facts['p_sr']} m (policy paper): continuous eigenvalue "
+        f"Free slider mode at p_s_ref = {facts['p_s_ref']} m (policy paper): continuous eigenvalue "
         f"{facts['eig_re']:+.5f}{facts['eig_im']:+.5f}j rad/s ({facts['eig_hz']:.4f} Hz); max |eig| of A at "
         f"Delta_T {facts['max_abs_eig_dT']:.6f}, at Ts {facts['max_abs_eig_Ts']:.6f}; 10-state MPC+PI model at "
         f"Delta_T {facts['max_abs_eig_reduced_dT']:.6f}"

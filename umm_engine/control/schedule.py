@@ -86,13 +86,13 @@ class GainSchedule:
         return bool(np.all(self.rho < 1.0))
 
     def unstable_points(self, modes: int = 4) -> list[dict[str, object]]:
-        """Every grid point with spectral radius >= 1: p_sr, rho and its eigenvalues outside the unit circle."""
+        """Every grid point with spectral radius >= 1: p_s_ref, rho and its eigenvalues outside the unit circle."""
         out: list[dict[str, object]] = []
         for i in np.flatnonzero(self.rho >= 1.0):
             d = self.designs[i]
             lin_Ts = self.linear[i].discretize(d.law.Ts)
             bad = [m for m in slowest_modes(d.law, lin_Ts, 2 * modes) if m["abs"] >= 1.0][:modes]
-            out.append({"p_sr": float(self.p[i]), "spectral_radius": float(self.rho[i]), "modes": bad})
+            out.append({"p_s_ref": float(self.p[i]), "spectral_radius": float(self.rho[i]), "modes": bad})
         return out
 
     def law_at(self, p_s: float) -> dict[str, np.ndarray]:
@@ -185,7 +185,7 @@ def headroom_shortfalls(
             out.append(
                 {
                     "input": name,
-                    "p_sr": float(s.p[i]),
+                    "p_s_ref": float(s.p[i]),
                     "need": float(need[i, j]),
                     "bounds": [float(s.u_min[i, j]), float(s.u_max[i, j])],
                     "units": _INPUT_UNITS[j],

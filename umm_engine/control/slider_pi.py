@@ -1,6 +1,6 @@
 """The slider's PI controller (eq 27) and the paper's open-loop baseline built on it (Sec. 4.1).
 
-Open loop means: the slider runs the same PI as the MPC+PI (K_pi = [K_i, K_p] on p_sr - p_s) and the
+Open loop means: the slider runs the same PI as the MPC+PI (K_pi = [K_i, K_p] on p_s_ref - p_s) and the
 pendulums get no input at all (tau = 0: they hang passively). With zero pendulum torque the only consistent
 operating point is the "plumb" equilibrium (pendulums vertical, the cables carry the slider's moment).
 """
@@ -30,9 +30,9 @@ def integral_scale(mode: str, Ts: float) -> float:
 
 
 def pi_gains(K_pi: tuple[float, float], pi_integral: str, Ts: float) -> tuple[float, float]:
-    """(per-sample gain on the slider integrator z_3, proportional gain on p_sr - p_s) for K_pi = [K_i, K_p].
+    """(per-sample gain on the slider integrator z_3, proportional gain on p_s_ref - p_s) for K_pi = [K_i, K_p].
 
-    Eq 27 writes the PI as K_pi [sum_0^k (p_sr - p_s); p_sr - p_s], so K_pi[0] = K_i multiplies the sum and
+    Eq 27 writes the PI as K_pi [sum_0^k (p_s_ref - p_s); p_s_ref - p_s], so K_pi[0] = K_i multiplies the sum and
     K_pi[1] = K_p the error; units N/m (K_p) and N/(m sample) or N/(m s) (K_i, per `pi_integral`).
     """
     K_i, K_p = (float(v) for v in K_pi)

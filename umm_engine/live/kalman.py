@@ -7,7 +7,7 @@ torques and the stepper *velocity*. The filter:
 - predicts with the exact nonlinear model (the compiled RK4 of eq 10) with the slider as a velocity-mode
   stepper (imposed motion, `SliderDrive`), under the torques and the velocity command that acted;
 - corrects with a steady-state Kalman gain designed from the linearised model (eq 13) re-written for the
-  stepper (inputs tau_p1, tau_p2, v_cmd), ZOH-discretised at Ts and augmented with constant accelerometer and
+  stepper (inputs tau_p1, tau_p2, v_s_cmd), ZOH-discretised at Ts and augmented with constant accelerometer and
   gyro biases (6 random-walk states), using python-control's `dlqe` at a grid of slider positions (the
   equilibria of the controller's policy, eqs 15-20); the gain is interpolated in the estimated p_s;
 - the IMU reading at sample k depends on the input acting at k (the acceleration): y_k = h(x_k, u_{k-1}).
@@ -60,10 +60,10 @@ class EstimatorSettings:
 def kinematic_slider_model(
     model: Model, x_r: np.ndarray, u_r: np.ndarray, slider: SliderDrive
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Continuous (A, B) of eq 13 with the slider as a velocity-mode stepper: inputs [tau_p1, tau_p2, v_cmd].
+    """Continuous (A, B) of eq 13 with the slider as a velocity-mode stepper: inputs [tau_p1, tau_p2, v_s_cmd].
 
     From the force-driven linearisation: the slider row fixes df_s = (a_s - A_11 dx - B_11,tau dtau) / B_11,f
-    with a_s = (v_cmd - dp_s) / tau_v; substituting it into the other acceleration rows gives the stepper form.
+    with a_s = (v_s_cmd - dp_s) / tau_v; substituting it into the other acceleration rows gives the stepper form.
     """
     A, B = model.jacobians(x_r, u_r)
     tv = slider.tau_v
@@ -112,10 +112,10 @@ class KalmanEstimator:
         f, w = self.s.imu.true(x, dx[1::2])
         return np.concatenate(([x[6], x[8], x[10]], f, w))
 
-    def _design(self, p_sr: float) -> tuple[np.ndarray, np.ndarray]:
-        """Filtered-form gain M (18x9) at the equilibrium for p_sr, and the filter's poles."""
+    def _design(self, p_s_ref: float) -> tuple[np.ndarray, np.ndarray]:
+        """Filtered-form gain M (18x9) at the equilibrium for p_s_ref, and the filter's poles."""
         s = self.s
-        eq = solve(self.model, float(p_sr), Policy(s.policy))
+        eq = solve(self.model, float(p_s_ref), Policy(s.policy))
         x_r, u_r = eq.x_r, eq.u_r
         Ac, Bc = kinematic_slider_model(self.model, x_r, u_r, s.slider)
         n = N_X + 3
@@ -183,12 +183,12 @@ class KalmanEstimator:
         self.b += dz[N_X:]
         return self.x
 
-    def predict(self, tau_p1: float, tau_p2: float, v_cmd: float) -> np.ndarray:
+    def predict(self, tau_p1: float, tau_p2: float, v_s_cmd: float) -> np.ndarray:
         """Advance the estimate one Ts under the commands (limited as the rig limits them)."""
         lim = self.s.tau_max
         self._u[0] = min(max(tau_p1, -lim), lim)
         self._u[1] = min(max(tau_p2, -lim), lim)
-        self._v = min(max(v_cmd, -self.s.slider.v_max), self.s.slider.v_max)
+        self._v = min(max(v_s_cmd, -self.s.slider.v_max), self.s.slider.v_max)
         d = self.s.slider
         _k.rk4(
             self.x,

@@ -3,7 +3,7 @@
 `Supervisor.step(t, measurement) -> u` is what the real-time loop calls every Ts. It follows the current
 move's minimum-jerk slider reference (`trajectory.py`), evaluates the `GainSchedule` interpolated at the
 reference (eqs 24/27 as an `AffineLaw`, with integral action eq 14 and conditional-integration anti-windup),
-adds the slider's force feed-forward m_s a_ref + c v_ref, and judges each move: arrived (within tolerance and at
+adds the slider's force feed-forward m_s ddp_s_ref + c dp_s_ref, and judges each move: arrived (within tolerance and at
 rest), dwelt, done; or failed after a timeout. A new schedule (retune, another controller) is switched in
 bumplessly: the integral action carries over and the remaining jump in u fades out with time constant
 `bumpless_tau_s`. Pure computation: the caller owns threads, clocks and I/O.
@@ -32,18 +32,18 @@ MAX_DWELL_S = 3600.0
 
 @dataclass(frozen=True)
 class Move:
-    """One pick-and-place move: go to target_ps, settle, wait dwell_s."""
+    """One pick-and-place move: go to p_s_target, settle, wait dwell_s."""
 
-    target_ps: float  #: slider target, m
+    p_s_target: float  #: slider target, m
     dwell_s: float = 0.0  #: wait after arrival, s
     max_speed: float = MAX_SPEED  #: reference speed limit, m/s
 
     def check(self, travel: float, where: str = "move") -> None:
         """FieldError (a ValueError) naming the field, the value and what is allowed."""
-        if not (math.isfinite(self.target_ps) and abs(self.target_ps) <= travel):
+        if not (math.isfinite(self.p_s_target) and abs(self.p_s_target) <= travel):
             raise FieldError(
-                f"{where}.target_ps",
-                f"{where}.target_ps = {self.target_ps!r} m: must be within +-{travel} m (slider travel)",
+                f"{where}.p_s_target",
+                f"{where}.p_s_target = {self.p_s_target!r} m: must be within +-{travel} m (slider travel)",
             )
         if not (math.isfinite(self.dwell_s) and 0.0 <= self.dwell_s <= MAX_DWELL_S):
             raise FieldError(
@@ -65,7 +65,7 @@ class SupervisorSettings:
     settle_hold_s: float = 0.3  #: ... continuously for this long, s (at rest: a moving slider leaves the band)
     settle_timeout_s: float = 30.0  #: a move not arrived this long after its trajectory ends has failed, s
     bumpless_tau_s: float = 1.0  #: fade-out time constant of the input offset left by a schedule switch, s
-    feedforward: bool = True  #: add m_s a_ref + c v_ref to the slider force
+    feedforward: bool = True  #: add m_s ddp_s_ref + c dp_s_ref to the slider force
 
 
 @dataclass
@@ -73,13 +73,13 @@ class MoveReport:
     """Per-move metrics, filled in as the move runs (lengths mm, angles deg, times s from the move's start)."""
 
     index: int
-    target_ps: float
+    p_s_target: float
     dwell_s: float
     max_speed: float
     status: str = "pending"  #: pending, moving, settling, dwell, done, failed, cancelled
     t_start: float | None = None  #: loop time at start, s
     trajectory_s: float | None = None  #: planned reference duration, s
-    settle_time_s: float | None = None  #: from start until arrived (within tolerance for settle_hold_s)
+    arrival_time_s: float | None = None  #: from start until arrived (within tolerance for settle_hold_s)
     duration_s: float | None = None  #: from start until done (dwell included)
     final_error_mm: float | None = None  #: |p_s - target| when done
     overshoot_mm: float = 0.0  #: largest excursion past the target in the direction of travel
@@ -123,30 +123,30 @@ class _Job:
 
 @numba.njit(cache=True, nogil=True)
 def _law(
-    meas, p_ref, v_ref, ff, b, z, grid, X_r, U_r, R, KX, KZ, KE, UMIN, UMAX, out_raw, out_u, out_xr, out_r, out_kz
+    meas, p_s_ref, dp_s_ref, ff, b, z, grid, X_r, U_r, R, KX, KZ, KE, UMIN, UMAX, out_raw, out_u, out_xr, out_r, out_kz
 ):
-    """u = sat(u_r + Kx (x - x_r) + Kz z + Ke (r - C x) + b), the schedule interpolated at p_ref.
+    """u = sat(u_r + Kx (x - x_r) + Kz z + Ke (r - C x) + b), the schedule interpolated at p_s_ref.
 
-    x_r and r follow the reference (x_r[10] = p_ref, x_r[11] = v_ref, r[2] = p_ref); u_r[2] gets ff.
+    x_r and r follow the reference (x_r[10] = p_s_ref, x_r[11] = dp_s_ref, r[2] = p_s_ref); u_r[2] gets ff.
     Fills out_raw, out_u, out_xr (12), out_r (3) and out_kz (3x3, the interpolated Kz).
     """
     n = grid.shape[0]
-    if p_ref <= grid[0]:
+    if p_s_ref <= grid[0]:
         i, w = 0, 0.0
-    elif p_ref >= grid[n - 1]:
+    elif p_s_ref >= grid[n - 1]:
         i, w = n - 2, 1.0
     else:
-        i = np.searchsorted(grid, p_ref, side="right") - 1
+        i = np.searchsorted(grid, p_s_ref, side="right") - 1
         i = min(max(i, 0), n - 2)
-        w = (p_ref - grid[i]) / (grid[i + 1] - grid[i])
+        w = (p_s_ref - grid[i]) / (grid[i + 1] - grid[i])
     a = 1.0 - w
     for m in range(12):
         out_xr[m] = a * X_r[i, m] + w * X_r[i + 1, m]
-    out_xr[10] = p_ref
-    out_xr[11] = v_ref
+    out_xr[10] = p_s_ref
+    out_xr[11] = dp_s_ref
     for m in range(3):
         out_r[m] = a * R[i, m] + w * R[i + 1, m]
-    out_r[2] = p_ref
+    out_r[2] = p_s_ref
     e0 = out_r[0] - meas[6]
     e1 = out_r[1] - meas[8]
     e2 = out_r[2] - meas[10]
@@ -204,7 +204,7 @@ class Supervisor:
         if not (math.isfinite(p0) and abs(p0) <= self.travel):
             raise ValueError(f"p0 = {p0!r} m: must be within +-{self.travel} m (slider travel)")
         self._pending: GainSchedule | None = None
-        self.p_ref, self.v_ref, self.a_ref = float(p0), 0.0, 0.0
+        self.p_s_ref, self.dp_s_ref, self.ddp_s_ref = float(p0), 0.0, 0.0
         self._traj: Quintic | None = None
         self.z = np.zeros(3)
         self.b = np.zeros(3)  #: bumpless offset, fading
@@ -235,7 +235,7 @@ class Supervisor:
             raise ValueError("moves: need at least one move")
         for i, m in enumerate(moves):
             m.check(self.travel, f"moves[{i}]")
-        reports = [MoveReport(i, m.target_ps, m.dwell_s, m.max_speed) for i, m in enumerate(moves)]
+        reports = [MoveReport(i, m.p_s_target, m.dwell_s, m.max_speed) for i, m in enumerate(moves)]
         self.job = _Job(job_id, tuple(moves), reports)
         if self._traj is None:  # else the first move starts once the reference has come to rest (step())
             self._begin_move(t)
@@ -251,7 +251,7 @@ class Supervisor:
             self.events.append(Event("job_cancelled", job.job_id, t, job.index, reason))
             self.job, self.last_job = None, job
         self._traj = plan_stop(
-            t, self.p_ref, self.v_ref, self.a_ref, self.settings.max_accel, -self.travel, self.travel
+            t, self.p_s_ref, self.dp_s_ref, self.ddp_s_ref, self.settings.max_accel, -self.travel, self.travel
         )
 
     def hold(self, t: float) -> None:
@@ -264,8 +264,8 @@ class Supervisor:
         after the rig stood in its safe state without us (a lost and returned bridge), hold where it is."""
         if self.job is not None:
             raise RuntimeError(f"job {self.job.job_id!r} is running: cancel it first")
-        self.p_ref = float(min(max(p_s, -self.travel), self.travel))
-        self.v_ref = self.a_ref = 0.0
+        self.p_s_ref = float(min(max(p_s, -self.travel), self.travel))
+        self.dp_s_ref = self.ddp_s_ref = 0.0
         self._traj = None
         self.z[:] = 0.0
         self.b[:] = 0.0
@@ -281,7 +281,7 @@ class Supervisor:
     @property
     def rest_position(self) -> float:
         """Where the slider reference comes to rest: the current trajectory's end, or the reference itself, m."""
-        return self.p_ref if self._traj is None else self._traj.p1
+        return self.p_s_ref if self._traj is None else self._traj.p1
 
     @property
     def moving(self) -> bool:
@@ -296,21 +296,21 @@ class Supervisor:
         unsaturated output, operating point and output reference.
         """
         if self._traj is not None:
-            p, self.v_ref, self.a_ref = self._traj.sample(t)
-            self.p_ref = min(max(p, -self.travel), self.travel)  # a safety net: plans stay inside already
+            p, self.dp_s_ref, self.ddp_s_ref = self._traj.sample(t)
+            self.p_s_ref = min(max(p, -self.travel), self.travel)  # a safety net: plans stay inside already
             if t >= self._traj.t_end:
                 self._traj = None
         job = self.job
         if job is not None and job.traj is None and self._traj is None:
             self._begin_move(t)  # a job queued while the reference was still stopping
-        ff = self._m_s * self.a_ref + self._c * self.v_ref if self.settings.feedforward else 0.0
+        ff = self._m_s * self.ddp_s_ref + self._c * self.dp_s_ref if self.settings.feedforward else 0.0
         if self._pending is not None:
             self._switch(meas, ff)
         s = self.schedule
         _law(
             meas,
-            self.p_ref,
-            self.v_ref,
+            self.p_s_ref,
+            self.dp_s_ref,
             ff,
             self.b,
             self.z,
@@ -342,8 +342,8 @@ class Supervisor:
         u_old, raw, xr, r, kz_old = np.zeros(3), np.zeros(3), np.zeros(12), np.zeros(3), np.zeros((3, 3))
         _law(
             meas,
-            self.p_ref,
-            self.v_ref,
+            self.p_s_ref,
+            self.dp_s_ref,
             ff,
             self.b,
             self.z,
@@ -367,8 +367,8 @@ class Supervisor:
         zero = np.zeros(3)
         _law(
             meas,
-            self.p_ref,
-            self.v_ref,
+            self.p_s_ref,
+            self.dp_s_ref,
             ff,
             zero,
             zero,
@@ -390,8 +390,8 @@ class Supervisor:
         z_new = np.linalg.lstsq(kz_new, integral, rcond=1e-9)[0] if np.any(kz_new) else np.zeros(3)
         _law(
             meas,
-            self.p_ref,
-            self.v_ref,
+            self.p_s_ref,
+            self.dp_s_ref,
             ff,
             zero,
             z_new,
@@ -418,10 +418,12 @@ class Supervisor:
     def _begin_move(self, t: float) -> None:
         job = self.job
         m = job.moves[job.index]
-        self._traj = plan_move(t, self.p_ref, m.target_ps, m.max_speed, self.settings.max_accel, self.v_ref, self.a_ref)
+        self._traj = plan_move(
+            t, self.p_s_ref, m.p_s_target, m.max_speed, self.settings.max_accel, self.dp_s_ref, self.ddp_s_ref
+        )
         job.traj = self._traj
         job.settle_count = 0
-        job.sign = 1.0 if m.target_ps >= self.p_ref else -1.0
+        job.sign = 1.0 if m.p_s_target >= self.p_s_ref else -1.0
         rep = job.reports[job.index]
         rep.status, rep.t_start, rep.trajectory_s = "moving", t, self._traj.T
         self.events.append(Event("move_started", job.job_id, t, job.index))
@@ -431,9 +433,9 @@ class Supervisor:
         m = job.moves[job.index]
         rep = job.reports[job.index]
         cfg = self.settings
-        err = x[10] - m.target_ps
+        err = x[10] - m.p_s_target
         rep.overshoot_mm = max(rep.overshoot_mm, job.sign * err * 1e3)
-        rep.max_tracking_error_mm = max(rep.max_tracking_error_mm, abs(x[10] - self.p_ref) * 1e3)
+        rep.max_tracking_error_mm = max(rep.max_tracking_error_mm, abs(x[10] - self.p_s_ref) * 1e3)
         dz = abs(x[0] - self.x_r[0]) * 1e3
         rep.max_p_mz_mm = max(rep.max_p_mz_mm, dz)
         rep.max_alpha_m_deg = max(rep.max_alpha_m_deg, math.degrees(abs(x[2] - self.x_r[2])))
@@ -450,13 +452,13 @@ class Supervisor:
             else:
                 job.settle_count = 0
             if job.settle_count * self.Ts >= cfg.settle_hold_s - 1e-9:
-                rep.status, rep.settle_time_s = "dwell", t - rep.t_start
+                rep.status, rep.arrival_time_s = "dwell", t - rep.t_start
                 job.dwell_end = t + m.dwell_s
                 self.events.append(Event("move_arrived", job.job_id, t, job.index))
             elif t > traj_end + cfg.settle_timeout_s:
                 rep.status = "failed"
                 rep.reason = (
-                    f"not settled within {cfg.settle_tol * 1e3:.1f} mm of {m.target_ps} m "
+                    f"not settled within {cfg.settle_tol * 1e3:.1f} mm of {m.p_s_target} m "
                     f"{cfg.settle_timeout_s:.0f} s after the reference arrived (p_s = {x[10]:.4f} m)"
                 )
                 rep.final_error_mm = abs(err) * 1e3

@@ -207,9 +207,9 @@ def derivative(x, u, q_ext, K_ext, mode, slider_acc, p, k, work_m, work_v, ddq, 
 
 
 @_jit_inline
-def stepper_acceleration(dp_s, v_cmd, tau_v, a_max):
+def stepper_acceleration(dp_s, v_s_cmd, tau_v, a_max):
     """Velocity-mode stepper: first-order velocity tracking with bounded acceleration."""
-    a = (v_cmd - dp_s) / tau_v
+    a = (v_s_cmd - dp_s) / tau_v
     if a > a_max:
         return a_max
     if a < -a_max:
@@ -218,7 +218,7 @@ def stepper_acceleration(dp_s, v_cmd, tau_v, a_max):
 
 
 @numba.njit(cache=True, nogil=True, fastmath=_FASTMATH)
-def _rk4_steps(x, u, q_ext, K_ext, mode, v_cmd, tau_v, a_max, p, k, dt, n_steps):
+def _rk4_steps(x, u, q_ext, K_ext, mode, v_s_cmd, tau_v, a_max, p, k, dt, n_steps):
     """`rk4` for one slider mode; called with mode a compile-time constant (see `rk4`)."""
     work_m = np.empty((6, 6))
     work_v = np.empty((5, 6))
@@ -234,7 +234,7 @@ def _rk4_steps(x, u, q_ext, K_ext, mode, v_cmd, tau_v, a_max, p, k, dt, n_steps)
             xs[i] = x[i]
         f_step = 0.0
         for stage in range(4):
-            a = stepper_acceleration(xs[11], v_cmd, tau_v, a_max)
+            a = stepper_acceleration(xs[11], v_s_cmd, tau_v, a_max)
             f = derivative(xs, u, q_ext, K_ext, mode, a, p, k, work_m, work_v, ddq, k_stage)
             if stage == 0:
                 for i in range(12):
@@ -255,16 +255,16 @@ def _rk4_steps(x, u, q_ext, K_ext, mode, v_cmd, tau_v, a_max, p, k, dt, n_steps)
 
 
 @_jit
-def rk4(x, u, q_ext, K_ext, mode, v_cmd, tau_v, a_max, p, k, dt, n_steps):
+def rk4(x, u, q_ext, K_ext, mode, v_s_cmd, tau_v, a_max, p, k, dt, n_steps):
     """Advance x in place by n_steps classical RK4 steps of dt with u held (ZOH).
 
-    In SLIDER_KINEMATIC mode the stepper tracks v_cmd; returns the mean slider force over the interval.
+    In SLIDER_KINEMATIC mode the stepper tracks v_s_cmd; returns the mean slider force over the interval.
     Each mode is compiled separately (the constant argument specialises `_rk4_steps`): with both
     slider branches in one loop the compiler keeps reference counting that costs ~40% more per step.
     """
     if mode == SLIDER_FORCE:
-        return _rk4_steps(x, u, q_ext, K_ext, SLIDER_FORCE, v_cmd, tau_v, a_max, p, k, dt, n_steps)
-    return _rk4_steps(x, u, q_ext, K_ext, SLIDER_KINEMATIC, v_cmd, tau_v, a_max, p, k, dt, n_steps)
+        return _rk4_steps(x, u, q_ext, K_ext, SLIDER_FORCE, v_s_cmd, tau_v, a_max, p, k, dt, n_steps)
+    return _rk4_steps(x, u, q_ext, K_ext, SLIDER_KINEMATIC, v_s_cmd, tau_v, a_max, p, k, dt, n_steps)
 
 
 @_jit

@@ -231,7 +231,7 @@ def _truncate(run: Run, until: float) -> Run:
         p_e=run.p_e[:n],
         u_cmd=run.u_cmd[:n],
         tau_d=run.tau_d[:n],
-        v_cmd=run.v_cmd[:n],
+        v_s_cmd=run.v_s_cmd[:n],
         u_min=run.u_min,
         u_max=run.u_max,
         moves=[m for m in run.moves if m[0] <= until + _EPS_T],

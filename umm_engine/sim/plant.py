@@ -54,23 +54,23 @@ class SimPlant:
             self._meas[:] = x
         return self._meas
 
-    def step(self, u: np.ndarray, tau_d1: float = 0.0, tau_d2: float = 0.0, v_cmd: float = 0.0) -> float:
+    def step(self, u: np.ndarray, tau_d1: float = 0.0, tau_d2: float = 0.0, v_s_cmd: float = 0.0) -> float:
         """Advance one Ts under u (+ pendulum disturbances, N m); returns the slider force that acted, N.
 
-        v_cmd is the stepper's velocity command (m/s), used in stepper mode only. Raises SimulationDiverged
+        v_s_cmd is the stepper's velocity command (m/s), used in stepper mode only. Raises SimulationDiverged
         when the state turns non-finite or the slider leaves its rail.
         """
         s = self.settings
         self._u[0] = u[0] + tau_d1
         self._u[1] = u[1] + tau_d2
         self._u[2] = u[2]
-        if self._stream is not None:  # the input effects act on the command (f_s, or v_cmd in stepper mode)
+        if self._stream is not None:  # the input effects act on the command (f_s, or v_s_cmd in stepper mode)
             self._cmd[:] = self._u
             if self._mode == 1:
-                self._cmd[2] = v_cmd
+                self._cmd[2] = v_s_cmd
             self._stream.step(self._cmd, out=self._u)
             if self._mode == 1:
-                v_cmd, self._u[2] = float(self._u[2]), u[2]
+                v_s_cmd, self._u[2] = float(self._u[2]), u[2]
         if self.model.compiled:
             f = _k.rk4(
                 self.x,
@@ -78,7 +78,7 @@ class SimPlant:
                 self._q_ext,
                 self.model.K_ext,
                 self._mode,
-                v_cmd,
+                v_s_cmd,
                 s.slider.tau_v,
                 s.slider.a_max,
                 self.model.p,
@@ -90,7 +90,7 @@ class SimPlant:
             f_sum = 0.0
             for i in range(s.substeps):
                 self.x, fi = rk4_python(
-                    self.model, self.t + i * s.dt, self.x, self._u, s.dt, self._mode, v_cmd, s.slider
+                    self.model, self.t + i * s.dt, self.x, self._u, s.dt, self._mode, v_s_cmd, s.slider
                 )
                 f_sum += fi
             f = f_sum / s.substeps

@@ -32,7 +32,7 @@ class Run:
     p_e: np.ndarray  #: (N, 3) end-effector position, m
     u_cmd: np.ndarray  #: (N, 3) controller output before saturation
     tau_d: np.ndarray  #: (N, 2) pendulum torque disturbance, N m
-    v_cmd: np.ndarray  #: (N,) stepper velocity command, m/s (NaN with a force-driven slider)
+    v_s_cmd: np.ndarray  #: (N,) stepper velocity command, m/s (NaN with a force-driven slider)
     u_min: np.ndarray  #: (3,) saturation bounds used
     u_max: np.ndarray  #: (3,)
     moves: list[tuple[float, float]] = field(default_factory=list)  #: (start time s, slider target m)
@@ -53,7 +53,7 @@ class Run:
         cols.update({n: self.p_e[:, i] for i, n in enumerate(EE_NAMES)})
         cols["tau_d1"], cols["tau_d2"] = self.tau_d[:, 0], self.tau_d[:, 1]
         cols.update({f"{n}_cmd": self.u_cmd[:, i] for i, n in enumerate(INPUT_NAMES)})
-        cols["v_s_cmd"] = self.v_cmd
+        cols["v_s_cmd"] = self.v_s_cmd
         return cols
 
     def to_csv(self) -> str:
@@ -107,7 +107,7 @@ def run_from_columns(
         p_e=np.column_stack([cols[c] for c in EE_NAMES]),
         u_cmd=np.column_stack([col(f"{c}_cmd", np.nan) for c in INPUT_NAMES]),
         tau_d=np.column_stack([col("tau_d1", 0.0), col("tau_d2", 0.0)]),
-        v_cmd=col("v_s_cmd", np.nan),
+        v_s_cmd=col("v_s_cmd", np.nan),
         u_min=np.full(3, -np.inf) if u_min is None else np.asarray(u_min, dtype=float),
         u_max=np.full(3, np.inf) if u_max is None else np.asarray(u_max, dtype=float),
         moves=list(moves) if moves else [(float(cols["t"][0]), float(ref[0, 0]))],

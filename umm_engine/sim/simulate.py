@@ -40,9 +40,9 @@ class SliderDrive:
     """How the slider is driven: by the force f_s (eq 10) or as on the rig, a velocity-mode stepper.
 
     In stepper mode the controller's force command is turned into the velocity the model slider would
-    reach over one sample, v_cmd = a dp_s + (1 - a) f_s / c with c = B_s + mu_fs m_s g and
+    reach over one sample, v_s_cmd = a dp_s + (1 - a) f_s / c with c = B_s + mu_fs m_s g and
     a = exp(-c Ts / m_s) (V(s)/F(s) = 1/(m_s s + c), the note on eq 11), limited to v_max; the stepper
-    tracks v_cmd with time constant tau_v and acceleration limit a_max, and the force it exerts is the
+    tracks v_s_cmd with time constant tau_v and acceleration limit a_max, and the force it exerts is the
     reaction of the imposed motion.
     """
 
@@ -203,15 +203,15 @@ def _fast_loop(
                 z[m] += e[m]
         u[0] += dist[s, 0]
         u[1] += dist[s, 1]
-        v_cmd = np.nan
+        v_s_cmd = np.nan
         if mode == 1:
-            v_cmd = drive_a * meas[11] + drive_b * u[2]
-            v_cmd = min(max(v_cmd, -v_max), v_max)
-        f = _k.rk4(x, u, q_ext, K_ext, mode, 0.0 if mode == 0 else v_cmd, tau_v, a_max, p, k, dt, n_sub)
+            v_s_cmd = drive_a * meas[11] + drive_b * u[2]
+            v_s_cmd = min(max(v_s_cmd, -v_max), v_max)
+        f = _k.rk4(x, u, q_ext, K_ext, mode, 0.0 if mode == 0 else v_s_cmd, tau_v, a_max, p, k, dt, n_sub)
         out_u[s, 0] = u[0]
         out_u[s, 1] = u[1]
         out_u[s, 2] = f
-        out_v[s] = v_cmd
+        out_v[s] = v_s_cmd
         out_ref[s, 0] = r[j, 2]
         out_ref[s, 1] = r[j, 0]
         out_ref[s, 2] = r[j, 1]
@@ -224,7 +224,7 @@ def _fast_loop(
 
 
 def stepper_coefficients(model: Model, Ts: float) -> tuple[float, float]:
-    """(a, b) of the stepper command v_cmd = a dp_s + b f_s: the velocity the force-driven slider of eq 10
+    """(a, b) of the stepper command v_s_cmd = a dp_s + b f_s: the velocity the force-driven slider of eq 10
     reaches after one Ts under f_s, a = exp(-c Ts / m_s), b = (1 - a) / c, c = B_s + mu_fs m_s g (MODEL.md, the
     note on eq 11). The one force-to-velocity law: the simulator, the live estimator and the Zenoh rig use it."""
     c = model.params.slider_drag
@@ -341,7 +341,7 @@ def run_closed_loop(
         p_e=p_e,
         u_cmd=out_cmd,
         tau_d=dist,
-        v_cmd=out_v,
+        v_s_cmd=out_v,
         u_min=u_min,
         u_max=u_max,
         moves=[(float(a), float(b)) for a, b in moves],
@@ -378,7 +378,7 @@ def _generic_loop(
     """Reference path: `controller.step()` each sample, the plant (with any effects) by RK4.
 
     The plant's input effects act on the command [tau_p1 + disturbance, tau_p2 + disturbance, f_s or the
-    stepper's v_cmd], starting settled at the first one (the run starts at rest under it); the run records
+    stepper's v_s_cmd], starting settled at the first one (the run starts at rest under it); the run records
     the command, so a replay of it with the same effects reproduces it.
     """
     x = x0.copy()
@@ -394,20 +394,20 @@ def _generic_loop(
         u = np.array(controller.step(meas), dtype=float)
         out_cmd[s] = getattr(controller, "last_raw", u)
         u[:2] += dist[s]
-        v_cmd = math.nan
+        v_s_cmd = math.nan
         if mode == 1:
-            v_cmd = min(max(drive_a * meas[11] + drive_b * u[2], -drive.v_max), drive.v_max)
-        acting, v_acting = u, v_cmd
+            v_s_cmd = min(max(drive_a * meas[11] + drive_b * u[2], -drive.v_max), drive.v_max)
+        acting, v_acting = u, v_s_cmd
         if stream is not None:
-            acting = stream.step(np.array([u[0], u[1], u[2] if mode == 0 else v_cmd]))
-            v_acting = acting[2] if mode == 1 else v_cmd
+            acting = stream.step(np.array([u[0], u[1], u[2] if mode == 0 else v_s_cmd]))
+            v_acting = acting[2] if mode == 1 else v_s_cmd
         f_sum = 0.0
         for i in range(n_sub):
             x, f = rk4_python(plant, (s * n_sub + i) * dt, x, acting, dt, mode, v_acting, drive)
             f_sum += f
         # the commanded input; in stepper mode f_s is the drive force that acted
         out_u[s] = (u[0], u[1], u[2] if mode == 0 and stream is not None else f_sum / n_sub)
-        out_v[s] = v_cmd
+        out_v[s] = v_s_cmd
         law = controller.law
         out_ref[s] = (law.r[2], law.r[0], law.r[1])
         if not np.all(np.isfinite(x)):
@@ -418,9 +418,9 @@ def _generic_loop(
 
 
 def rk4_python(
-    plant: Model, t: float, x: np.ndarray, u: np.ndarray, dt: float, mode: int, v_cmd: float, drive: SliderDrive
+    plant: Model, t: float, x: np.ndarray, u: np.ndarray, dt: float, mode: int, v_s_cmd: float, drive: SliderDrive
 ) -> tuple[np.ndarray, float]:
-    """One RK4 step of dt of the plant (Python path, any effects) under the acting input u (and v_cmd, stepper).
+    """One RK4 step of dt of the plant (Python path, any effects) under the acting input u (and v_s_cmd, stepper).
 
     Returns the new state and the slider force (the input f_s when force-driven, the stepper's reaction else).
     """
@@ -428,7 +428,7 @@ def rk4_python(
     def f(tt: float, xx: np.ndarray) -> tuple[np.ndarray, float]:
         if mode == 0:
             return plant.rhs(tt, xx, u), float(u[2])
-        acc = _k.stepper_acceleration(xx[11], v_cmd, drive.tau_v, drive.a_max)
+        acc = _k.stepper_acceleration(xx[11], v_s_cmd, drive.tau_v, drive.a_max)
         return plant.rhs_kinematic(tt, xx, u, acc)
 
     k1, f1 = f(t, x)

@@ -24,7 +24,7 @@ def model() -> Model:
     return Model(table1())
 
 
-# The spectral radii docs/CONTROLLERS.md quotes for the chosen readings (p_sr = -0.15 m, policy "paper";
+# The spectral radii docs/CONTROLLERS.md quotes for the chosen readings (p_s_ref = -0.15 m, policy "paper";
 # open loop at "plumb", ours at "least-tilt"), as printed by `python -m umm_engine.control.readings`.
 DOCUMENTED = {
     ("open-loop", "paper-sim"): 0.99591,
@@ -99,12 +99,12 @@ def test_bad_names_raise_value_errors_naming_the_field(model):
         make_controller("mpc-i", model, 0.0, policy="tilted")
     with pytest.raises(ValueError, match=r"policy = 'least-tilt'.*plumb"):
         make_controller("open-loop", model, 0.0, policy="least-tilt")
-    with pytest.raises(ValueError, match="p_sr"):
+    with pytest.raises(ValueError, match="p_s_ref"):
         make_controller("mpc-i", model, 0.5)
     with pytest.raises(ValueError, match=r"reading terminal = 'P=Q'"):
         Reading(terminal="P=Q")
     c = make_controller("mpc-i", model, 0.0)
-    with pytest.raises(ValueError, match="p_sr"):
+    with pytest.raises(ValueError, match="p_s_ref"):
         c.set_target(float("nan"))
     assert available() == {
         "open-loop": ["paper-sim", "paper-exp", "ours"],
@@ -125,11 +125,11 @@ def test_set_target_redesigns_and_keeps_the_integrators(model):
     assert np.all(z[[0, 2]] != 0)
     law0 = c.law
     c.set_target(-0.15)
-    assert c.p_sr == -0.15 and c.law is not law0
+    assert c.p_s_ref == -0.15 and c.law is not law0
     assert c.law.r[2] == pytest.approx(-0.15)
     assert not np.allclose(c.law.Kx, law0.Kx)
     np.testing.assert_array_equal(c.z, z)
-    assert c.equilibrium.p_sr == -0.15
+    assert c.equilibrium.p_s_ref == -0.15
     c.set_target(0.0)
     assert c.law is law0  # cached design
     c.reset()
@@ -148,7 +148,7 @@ def test_step_respects_saturation(model, name):
     assert np.any(np.abs(c.last_raw) > c.law.u_max)  # the raw command did exceed the bounds
     if name == "open-loop":
         np.testing.assert_array_equal(u[:2], 0.0)  # passive pendulums
-        assert u[2] == pytest.approx(-10.0)  # p_s = 0.2 m is far beyond p_sr = -0.15 m
+        assert u[2] == pytest.approx(-10.0)  # p_s = 0.2 m is far beyond p_s_ref = -0.15 m
     else:
         np.testing.assert_allclose(c.law.u_max, [3.0, 3.0, 10.0])
 
@@ -190,7 +190,7 @@ def test_readings_table_runs_and_marks_the_chosen_readings(model):
 def _simulate(model, ctrl, T, p_target, pulse=(3.0, 0.1, 0.5), dt=1e-3):
     """Fixed-step RK4 at dt with the controller sampled every Ts (test helper; the real simulator is simulate.py).
 
-    The slider target steps from the controller's p_sr to p_target at t = 0; a torque pulse
+    The slider target steps from the controller's p_s_ref to p_target at t = 0; a torque pulse
     (start s, width s, amplitude N m) hits pendulum 1.
     """
     Ts = ctrl.law.Ts

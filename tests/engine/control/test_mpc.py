@@ -34,7 +34,7 @@ def model() -> Model:
 
 @pytest.fixture(scope="module")
 def op(model: Model):
-    """The paper's operating point: p_sr = -0.15 m, policy 'paper' (theta_r = -30.45 deg)."""
+    """The paper's operating point: p_s_ref = -0.15 m, policy 'paper' (theta_r = -30.45 deg)."""
     eq = equilibrium.solve(model, -0.15, "paper")
     return eq, linearize(model, eq.x_r, eq.u_r)
 

@@ -60,7 +60,7 @@ def test_law_at_grid_points_is_the_design_there(model: Model, ours: dict[str, Ga
         for f in LAW_FIELDS:
             np.testing.assert_allclose(got[f], getattr(d.law, f), rtol=1e-12, atol=1e-12, err_msg=f"{name} {f} @ {p}")
         assert s.rho[i] == pytest.approx(d.spectral_radius, rel=1e-12, abs=1e-14)
-        assert s.designs[i].p_sr == p
+        assert s.designs[i].p_s_ref == p
         np.testing.assert_array_equal(s.designs[i].equilibrium.x_r, d.equilibrium.x_r)
 
 
@@ -151,7 +151,7 @@ def test_paper_presets_have_the_spectral_radius_the_controllers_module_reports(
     s = build_schedule(name, model, preset, policy=policy, points=9)
     report = analyze_controller(name, model, 0.0, preset=preset, policy=policy, travel_points=9)
     assert s.preset == get_preset(name, preset) and s.policy.value == policy
-    np.testing.assert_allclose(s.p, [row["p_sr"] for row in report["travel"]], rtol=0, atol=1e-15)
+    np.testing.assert_allclose(s.p, [row["p_s_ref"] for row in report["travel"]], rtol=0, atol=1e-15)
     np.testing.assert_allclose(s.rho, [row["spectral_radius"] for row in report["travel"]], rtol=1e-12)
     assert [bool(r < 1) for r in s.rho] == [row["stable"] for row in report["travel"]]
     assert s.max_spectral_radius == pytest.approx(report["travel_max_spectral_radius"], rel=1e-12)
@@ -161,7 +161,7 @@ def test_unstable_tuning_reports_its_unstable_points_and_modes(model: Model, ops
     tuned = apply_tuning(get_preset("mpc-i", "ours"), UNSTABLE_CHANGE)
     s = build_schedule("mpc-i", model, tuned, ops=ops9)
     assert not s.stable and s.max_spectral_radius >= 1.0
-    # Which points are unstable, judged independently by the controllers module at the same p_sr.
+    # Which points are unstable, judged independently by the controllers module at the same p_s_ref.
     expected = []
     for p in s.p:
         d = design("mpc-i", model, float(p), preset=tuned)
@@ -169,7 +169,7 @@ def test_unstable_tuning_reports_its_unstable_points_and_modes(model: Model, ops
             expected.append((float(p), d))
     assert 0 < len(expected) < len(s.p), "the tuning should be unstable somewhere, not everywhere"
     bad = s.unstable_points()
-    assert [b["p_sr"] for b in bad] == [p for p, _ in expected]
+    assert [b["p_s_ref"] for b in bad] == [p for p, _ in expected]
     for b, (_, d) in zip(bad, expected, strict=True):
         assert b["spectral_radius"] >= 1.0
         assert b["spectral_radius"] == pytest.approx(d.spectral_radius, rel=1e-12)

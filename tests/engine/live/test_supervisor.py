@@ -52,7 +52,9 @@ class Trace:
     meas: list[np.ndarray] = field(default_factory=list)
     x: list[np.ndarray] = field(default_factory=list)  #: true state at the sample
     u: list[np.ndarray] = field(default_factory=list)
-    ref: list[tuple[float, float, float]] = field(default_factory=list)  #: p_ref, v_ref, a_ref used by the step
+    ref: list[tuple[float, float, float]] = field(
+        default_factory=list
+    )  #: p_s_ref, dp_s_ref, ddp_s_ref used by the step
     z_before: list[np.ndarray] = field(default_factory=list)
 
     def array(self, name: str) -> np.ndarray:
@@ -98,7 +100,7 @@ def _run(
         u = sup.step(t, meas).copy()
         if trace is not None:
             trace.u.append(u)
-            trace.ref.append((sup.p_ref, sup.v_ref, sup.a_ref))
+            trace.ref.append((sup.p_s_ref, sup.dp_s_ref, sup.ddp_s_ref))
         plant.step(u)
         k += 1
         if until_idle and not sup.busy:
@@ -115,7 +117,7 @@ def _hand_law(
     b: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(raw, u, Kz) of the interpolated law at the reference, in numpy: u = sat(u_r + ff + Kx (x - x_r) + Kz z
-    + Ke (r - C x) + b) with x_r, r following the reference and ff = m_s a_ref + c v_ref on the slider force."""
+    + Ke (r - C x) + b) with x_r, r following the reference and ff = m_s ddp_s_ref + c dp_s_ref on the slider force."""
     p, v, a = ref
     L = s.law_at(p)
     x_r = L["x_r"].copy()
@@ -156,19 +158,19 @@ def test_three_move_job_ends_done(model: Model, schedules: dict[str, GainSchedul
     for i, (mv, rep) in enumerate(zip(JOB, reports, strict=True)):
         assert rep.status == "done" and rep.reason is None
         assert rep.final_error_mm is not None and rep.final_error_mm < 1.0, (i, rep.final_error_mm)
-        assert math.isfinite(rep.settle_time_s) and math.isfinite(rep.duration_s)
+        assert math.isfinite(rep.arrival_time_s) and math.isfinite(rep.duration_s)
         # Arrival is judged after the reference has arrived and the slider stayed in the band settle_hold_s.
-        assert rep.settle_time_s >= rep.trajectory_s + sup.settings.settle_hold_s - TS - 1e-9
-        assert rep.duration_s == pytest.approx(rep.settle_time_s + mv.dwell_s, abs=TS + 1e-9)
+        assert rep.arrival_time_s >= rep.trajectory_s + sup.settings.settle_hold_s - TS - 1e-9
+        assert rep.duration_s == pytest.approx(rep.arrival_time_s + mv.dwell_s, abs=TS + 1e-9)
         # The true slider did get there: at the sample the move was done it was within 1 mm of the target.
         k_done = round(events[3 * i + 2].t / TS)
-        assert abs(x[k_done, 10] - mv.target_ps) < 1e-3
+        assert abs(x[k_done, 10] - mv.p_s_target) < 1e-3
         # Sanity, not tuning: the slider follows the reference and overshoots less than a quarter of the move
         # (ours: up to about 16 mm for mpc-i / lqr-i, which trade slider tracking for platform vibration).
-        distance_mm = abs(mv.target_ps - (JOB[i - 1].target_ps if i else 0.0)) * 1e3
+        distance_mm = abs(mv.p_s_target - (JOB[i - 1].p_s_target if i else 0.0)) * 1e3
         assert rep.max_tracking_error_mm < 0.25 * distance_mm and rep.overshoot_mm < 0.25 * distance_mm
     # At the end the slider rests at the last target (true state), within travel throughout.
-    assert abs(plant.x[10] - JOB[-1].target_ps) < 1e-3 and abs(plant.x[11]) < 5e-3
+    assert abs(plant.x[10] - JOB[-1].p_s_target) < 1e-3 and abs(plant.x[11]) < 5e-3
     assert np.max(np.abs(x[:, 10])) <= model.params.travel
 
 
@@ -212,7 +214,7 @@ def test_feedforward_off_leaves_the_holding_force(model: Model, schedules: dict[
     for k in range(40):
         u_on = on.step(k * TS, meas).copy()
         u_off = off.step(k * TS, meas).copy()
-        ff = model.params.m_s * on.a_ref + model.params.slider_drag * on.v_ref
+        ff = model.params.m_s * on.ddp_s_ref + model.params.slider_drag * on.dp_s_ref
         # Same measurements, same z: the only difference is the feed-forward on the slider force (unsaturated).
         if abs(u_on[2]) < 10.0 and abs(u_off[2]) < 10.0:
             np.testing.assert_allclose(u_on - u_off, [0.0, 0.0, ff], rtol=0, atol=1e-12)
@@ -244,8 +246,8 @@ def test_bumpless_switch(model: Model, schedules: dict[str, GainSchedule], targe
         ua.append(a.step(t, meas).copy())
         ub.append(b.step(t, meas).copy())
         meas_.append(meas)
-        refs.append((a.p_ref, a.v_ref, a.a_ref))
-        assert (b.p_ref, b.v_ref, b.a_ref) == refs[-1]
+        refs.append((a.p_s_ref, a.dp_s_ref, a.ddp_s_ref))
+        assert (b.p_s_ref, b.dp_s_ref, b.ddp_s_ref) == refs[-1]
         plant.step(ua[-1])  # the plant follows the unswitched supervisor
     ua, ub = np.array(ua), np.array(ub)
     assert b.schedule is new
@@ -334,12 +336,12 @@ def test_hold_while_settling_stops_the_job_and_holds_the_reference(
     assert events[-1].kind == "job_cancelled" and events[-1].reason == "stopped"
     assert "move_done" not in [e.kind for e in events]
     assert not sup.busy and [r.status for r in sup.last_job.reports] == ["cancelled", "cancelled"]
-    assert sup.p_ref == pytest.approx(0.2, abs=1e-12) and sup.v_ref == 0.0 and not sup.moving
+    assert sup.p_s_ref == pytest.approx(0.2, abs=1e-12) and sup.dp_s_ref == 0.0 and not sup.moving
     assert abs(plant.x[10] - 0.2) < 5e-4 and abs(plant.x[11]) < 5e-3
     # Holding again while idle changes nothing and reports nothing.
     k = K + 400
     k = _run(sup, plant, k, 1, actions={k: lambda t: sup.hold(t)})
-    assert sup.p_ref == pytest.approx(0.2, abs=1e-12) and sup.pop_events() == []
+    assert sup.p_s_ref == pytest.approx(0.2, abs=1e-12) and sup.pop_events() == []
 
 
 def test_hold_mid_move_stops_within_the_acceleration_limit(model: Model, schedules: dict[str, GainSchedule]) -> None:
@@ -352,7 +354,7 @@ def test_hold_mid_move_stops_within_the_acceleration_limit(model: Model, schedul
     assert ref[K - 1, 1] > 0.25
     assert np.max(np.abs(ref[K:, 2])) <= sup.settings.max_accel * (1 + 1e-6)
     assert np.all(ref[K:, 1] >= -1e-12)  # it does not reverse
-    stop = sup.p_ref
+    stop = sup.p_s_ref
     assert ref[K - 1, 0] < stop < 0.2 and not sup.moving
     # The slider comes to rest at the stop point (no reversal, no slam past it).
     assert np.max(trace.array("x")[:, 10]) - stop < 5e-3
@@ -383,10 +385,10 @@ def test_a_job_started_while_stopping_respects_its_limits(model: Model, schedule
 @pytest.mark.parametrize(
     ("moves", "fragment"),
     [
-        ((Move(0.1), Move(0.3)), "moves[1].target_ps = 0.3"),
-        ((Move(-0.2951),), "moves[0].target_ps = -0.2951"),
-        ((Move(math.nan),), "moves[0].target_ps = nan"),
-        ((Move(math.inf),), "moves[0].target_ps = inf"),
+        ((Move(0.1), Move(0.3)), "moves[1].p_s_target = 0.3"),
+        ((Move(-0.2951),), "moves[0].p_s_target = -0.2951"),
+        ((Move(math.nan),), "moves[0].p_s_target = nan"),
+        ((Move(math.inf),), "moves[0].p_s_target = inf"),
         ((Move(0.1), Move(0.0), Move(0.2, dwell_s=-1.0)), "moves[2].dwell_s = -1.0"),
         ((Move(0.1, dwell_s=math.nan),), "moves[0].dwell_s = nan"),
         ((Move(0.1, dwell_s=4000.0),), "moves[0].dwell_s = 4000.0"),
@@ -402,7 +404,7 @@ def test_bad_moves_are_refused_naming_the_field(
     with pytest.raises(ValueError) as info:
         sup.start_job("bad", moves, 0.0)
     assert fragment in str(info.value), str(info.value)
-    assert not sup.busy and sup.events == [] and sup.p_ref == 0.0
+    assert not sup.busy and sup.events == [] and sup.p_s_ref == 0.0
 
 
 def test_empty_and_overlapping_jobs_are_refused(model: Model, schedules: dict[str, GainSchedule]) -> None:
@@ -427,7 +429,7 @@ def test_a_move_that_cannot_settle_fails_the_job(model: Model, schedules: dict[s
     assert failed.move_index == 0 and failed.job_id == "doomed"
     assert "not settled" in failed.reason and "0.1 m" in failed.reason
     first, second = sup.last_job.reports
-    assert first.status == "failed" and first.reason == failed.reason and first.settle_time_s is None
+    assert first.status == "failed" and first.reason == failed.reason and first.arrival_time_s is None
     assert first.final_error_mm is not None and first.final_error_mm > 1e-6
     assert second.status == "cancelled" and second.reason == "an earlier move failed"
     # It failed once the timeout after the reference's arrival had passed, not before.

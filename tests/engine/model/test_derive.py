@@ -307,7 +307,7 @@ def test_jacobians_jit_matches_py_func(model: Model) -> None:
         np.testing.assert_allclose(res[0][1], res[1][1], rtol=1e-10, atol=1e-12)
 
 
-def _rk4_textbook(x, u, mode, v_cmd, tau_v, a_max, p, k, dt, n_steps):
+def _rk4_textbook(x, u, mode, v_s_cmd, tau_v, a_max, p, k, dt, n_steps):
     """Classical RK4 written out stage by stage, calling `derivative` (the reference for `rk4`)."""
     x = x.copy()
     q_ext, K_ext = np.zeros(6), np.zeros((6, 6))
@@ -315,7 +315,7 @@ def _rk4_textbook(x, u, mode, v_cmd, tau_v, a_max, p, k, dt, n_steps):
 
     def f(xx):
         dx = np.empty(12)
-        a = kern.stepper_acceleration(xx[11], v_cmd, tau_v, a_max)
+        a = kern.stepper_acceleration(xx[11], v_s_cmd, tau_v, a_max)
         force = kern.derivative(xx, u, q_ext, K_ext, mode, a, p, k, np.empty((6, 6)), np.empty((5, 6)), np.empty(6), dx)
         return dx, force
 
@@ -370,7 +370,7 @@ def test_stepper_acceleration_jit_matches_py_func() -> None:
         assert kern.stepper_acceleration(*args) == kern.stepper_acceleration.py_func(*args)
     assert kern.stepper_acceleration(0.0, 0.3, 0.05, 2.0) == 2.0  # saturates at a_max
     assert kern.stepper_acceleration(0.3, 0.0, 0.05, 2.0) == -2.0
-    assert kern.stepper_acceleration(0.1, 0.12, 0.05, 2.0) == pytest.approx(0.4)  # (v_cmd - v)/tau
+    assert kern.stepper_acceleration(0.1, 0.12, 0.05, 2.0) == pytest.approx(0.4)  # (v_s_cmd - v)/tau
 
 
 def test_linear_coefficients_order(model: Model) -> None:

@@ -204,7 +204,7 @@ def test_appendix_a_gravity_entries(params: Params, model: Model) -> None:
 
 def test_eq16_check_values_from_model_G_and_F_K(model: Model) -> None:
     """Alpha row of G + F_K at rest, beta = p_mz = 0:
-    (143.4675 + 0.6278 cos theta) alpha - 20.8070 p_sr + 0.6278 sin theta = 0 (eq 16, printed values)."""
+    (143.4675 + 0.6278 cos theta) alpha - 20.8070 p_s_ref + 0.6278 sin theta = 0 (eq 16, printed values)."""
 
     def row(alpha: float, theta: float, p_s: float) -> float:
         return float(model.static_force(np.array([0.0, alpha, 0.0, theta, theta, p_s]))[1])

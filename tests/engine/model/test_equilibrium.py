@@ -29,36 +29,36 @@ def solutions(model: Model) -> dict:
 
 @pytest.fixture(scope="module")
 def least_tilt_limit(model: Model) -> float:
-    """|p_sr| up to which both pendulums at <= 60 deg carry the slider's moment alone (~0.026 m)."""
+    """|p_s_ref| up to which both pendulums at <= 60 deg carry the slider's moment alone (~0.026 m)."""
     P = model.params
     return math.sin(math.radians(60.0)) * (P.m_p[0] + P.m_p[1]) * abs(P.r_pc0[1]) / P.m_s
 
 
 @pytest.mark.parametrize("policy", POLICIES)
 def test_static_balance_on_grid(model: Model, solutions: dict, policy: Policy) -> None:
-    for p_sr in GRID:
-        e = solutions[(policy, float(p_sr))]
+    for p_s_ref in GRID:
+        e = solutions[(policy, float(p_s_ref))]
         q, dq = e.x_r[0::2], e.x_r[1::2]
         assert np.all(dq == 0.0)
-        assert q[5] == p_sr and q[3] == q[4]
+        assert q[5] == p_s_ref and q[3] == q[4]
         force = model.static_force(q)
-        assert np.max(np.abs(force[:3])) < 1e-9, f"{policy} p_sr={p_sr}: rows 1-3 {force[:3]}"
+        assert np.max(np.abs(force[:3])) < 1e-9, f"{policy} p_s_ref={p_s_ref}: rows 1-3 {force[:3]}"
         np.testing.assert_allclose(e.u_r, force[3:], rtol=1e-12, atol=1e-14)  # u_r = rows 4-6
         assert e.residual < 1e-9 and e.residual == pytest.approx(np.max(np.abs(force[:3])), abs=1e-15)
-        np.testing.assert_array_equal(e.r, [q[3], q[4], p_sr])
+        np.testing.assert_array_equal(e.r, [q[3], q[4], p_s_ref])
         # at rest with u = u_r, nothing moves
         dx = model.rhs(0.0, e.x_r, e.u_r)
-        assert np.max(np.abs(dx)) < 1e-9, f"{policy} p_sr={p_sr}: rhs {dx}"
+        assert np.max(np.abs(dx)) < 1e-9, f"{policy} p_s_ref={p_s_ref}: rhs {dx}"
 
 
 @pytest.mark.parametrize("policy", POLICIES)
 def test_alpha_row_matches_eq16(solutions: dict, policy: Policy) -> None:
     """Independent of the solver: the alpha row linearised (eq 16, printed numbers) predicts alpha_r;
     the exact solution differs by small-angle terms only (alpha_r <= 0.04 rad)."""
-    for p_sr in GRID:
-        e = solutions[(policy, float(p_sr))]
+    for p_s_ref in GRID:
+        e = solutions[(policy, float(p_s_ref))]
         th = e.theta_r
-        predicted = (20.8070 * p_sr - 0.6278 * math.sin(th)) / (143.4675 + 0.6278 * math.cos(th))
+        predicted = (20.8070 * p_s_ref - 0.6278 * math.sin(th)) / (143.4675 + 0.6278 * math.cos(th))
         assert e.alpha_r == pytest.approx(predicted, rel=2e-3, abs=1e-9)
 
 
@@ -88,32 +88,34 @@ def test_paper_formula_without_solution_raises(model: Model) -> None:
 
 
 def test_plumb_policy_needs_no_pendulum_torque(solutions: dict) -> None:
-    for p_sr in GRID:
-        e = solutions[(Policy.PLUMB, float(p_sr))]
+    for p_s_ref in GRID:
+        e = solutions[(Policy.PLUMB, float(p_s_ref))]
         assert np.max(np.abs(e.u_r[:2])) < 1e-12
         assert e.theta_r == pytest.approx(-e.alpha_r, abs=1e-15)  # hanging plumb: alpha + theta = 0
         assert e.dimensionally_consistent
 
 
 def test_least_tilt_tilts_no_more_than_plumb(solutions: dict, least_tilt_limit: float) -> None:
-    for p_sr in GRID:
-        lt = solutions[(Policy.LEAST_TILT, float(p_sr))]
-        pl = solutions[(Policy.PLUMB, float(p_sr))]
+    for p_s_ref in GRID:
+        lt = solutions[(Policy.LEAST_TILT, float(p_s_ref))]
+        pl = solutions[(Policy.PLUMB, float(p_s_ref))]
         assert abs(lt.alpha_r) <= abs(pl.alpha_r) + 1e-15
         assert abs(lt.theta_r) <= math.radians(60.0) + 1e-12
-        if abs(p_sr) > least_tilt_limit:
+        if abs(p_s_ref) > least_tilt_limit:
             assert abs(lt.alpha_r) < abs(pl.alpha_r)  # strictly: the pendulums help
             assert abs(lt.theta_r) == pytest.approx(math.radians(60.0), abs=1e-12)  # at their limit
 
 
 def test_least_tilt_is_level_for_small_slider_offsets(model: Model, least_tilt_limit: float) -> None:
     assert 0.02 < least_tilt_limit < 0.03
-    for p_sr in np.linspace(-0.99 * least_tilt_limit, 0.99 * least_tilt_limit, 11):
-        e = solve(model, float(p_sr), "least-tilt")
+    for p_s_ref in np.linspace(-0.99 * least_tilt_limit, 0.99 * least_tilt_limit, 11):
+        e = solve(model, float(p_s_ref), "least-tilt")
         assert abs(e.alpha_r) < 1e-12
-        # the pendulums alone balance the slider: g (2 m_p y_pc0 sin theta + m_s p_sr) = 0
+        # the pendulums alone balance the slider: g (2 m_p y_pc0 sin theta + m_s p_s_ref) = 0
         P = model.params
-        assert (P.m_p[0] + P.m_p[1]) * P.r_pc0[1] * math.sin(e.theta_r) + P.m_s * p_sr == pytest.approx(0.0, abs=1e-15)
+        assert (P.m_p[0] + P.m_p[1]) * P.r_pc0[1] * math.sin(e.theta_r) + P.m_s * p_s_ref == pytest.approx(
+            0.0, abs=1e-15
+        )
         # the holding torque is the pendulums' own weight moment
         np.testing.assert_allclose(e.u_r[:2], -P.g * P.m_p[0] * P.r_pc0[1] * math.sin(e.theta_r), rtol=1e-12)
     e = solve(model, 1.2 * least_tilt_limit, "least-tilt")
@@ -122,12 +124,12 @@ def test_least_tilt_is_level_for_small_slider_offsets(model: Model, least_tilt_l
 
 def test_least_tilt_is_least_over_the_allowed_pendulum_range(model: Model) -> None:
     """Scan theta over [-60, 60] deg, solve rows 1-3 independently (scipy), compare |alpha|."""
-    p_sr = -0.15
-    best = abs(solve(model, p_sr, "least-tilt").alpha_r)
+    p_s_ref = -0.15
+    best = abs(solve(model, p_s_ref, "least-tilt").alpha_r)
 
     def alpha_for(theta: float) -> float:
         def rows(z: np.ndarray) -> np.ndarray:
-            return model.static_force(np.array([z[0], z[1], z[2], theta, theta, p_sr]))[:3]
+            return model.static_force(np.array([z[0], z[1], z[2], theta, theta, p_s_ref]))[:3]
 
         z, _info, ok, _ = fsolve(rows, np.zeros(3), full_output=True, xtol=1e-13)
         assert ok == 1 and np.max(np.abs(rows(z))) < 1e-9
@@ -138,7 +140,7 @@ def test_least_tilt_is_least_over_the_allowed_pendulum_range(model: Model) -> No
 
 
 def test_tilt_at_slider_minus_015_is_about_one_degree(model: Model) -> None:
-    """MODEL.md: m_s g |p_sr| = 3.12 N m against at most 0.628 N m from both pendulums; the cables take the
+    """MODEL.md: m_s g |p_s_ref| = 3.12 N m against at most 0.628 N m from both pendulums; the cables take the
     rest through a platform tilt of about 1 degree (whatever the pendulum policy)."""
     P = model.params
     assert P.m_s * P.g * 0.15 == pytest.approx(3.12, abs=0.005)
@@ -166,12 +168,12 @@ def test_equilibrium_with_extra_stiffness_is_at_rest() -> None:
     assert np.max(np.abs(m.rhs(0.0, e.x_r, e.u_r))) < 1e-9
 
 
-@pytest.mark.parametrize("p_sr", [0.3, -0.3, 0.2951, math.nan, math.inf, -math.inf])
-def test_slider_reference_outside_travel_raises(model: Model, p_sr: float) -> None:
+@pytest.mark.parametrize("p_s_ref", [0.3, -0.3, 0.2951, math.nan, math.inf, -math.inf])
+def test_slider_reference_outside_travel_raises(model: Model, p_s_ref: float) -> None:
     with pytest.raises(EquilibriumError) as err:
-        solve(model, p_sr, "least-tilt")
+        solve(model, p_s_ref, "least-tilt")
     msg = str(err.value)
-    assert "p_sr" in msg and "travel" in msg and "0.295" in msg, msg
+    assert "p_s_ref" in msg and "travel" in msg and "0.295" in msg, msg
 
 
 def test_travel_limits_themselves_are_allowed(model: Model) -> None:

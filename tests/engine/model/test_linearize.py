@@ -21,8 +21,8 @@ def model() -> Model:
 
 @pytest.fixture(scope="module", params=[(-0.15, "least-tilt"), (-0.15, "paper"), (0.0, "plumb"), (0.2, "plumb")])
 def operating_point(request, model: Model):
-    p_sr, policy = request.param
-    return solve(model, p_sr, policy)
+    p_s_ref, policy = request.param
+    return solve(model, p_s_ref, policy)
 
 
 @pytest.fixture(scope="module")

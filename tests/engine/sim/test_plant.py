@@ -34,16 +34,16 @@ def model() -> Model:
 
 
 @pytest.mark.parametrize("policy", ["least-tilt", "plumb", "paper"])
-@pytest.mark.parametrize("p_sr", [-0.25, 0.0, 0.15])
+@pytest.mark.parametrize("p_s_ref", [-0.25, 0.0, 0.15])
 @pytest.mark.parametrize("mode", ["force", "stepper"])
-def test_equilibrium_with_its_holding_input_stays_at_rest(model: Model, policy: str, p_sr: float, mode: str) -> None:
-    eq = _eq.solve(model, p_sr, policy)
+def test_equilibrium_with_its_holding_input_stays_at_rest(model: Model, policy: str, p_s_ref: float, mode: str) -> None:
+    eq = _eq.solve(model, p_s_ref, policy)
     plant = SimPlant(model, eq.x_r, SimSettings(slider=SliderDrive(mode=mode)))
     for _ in range(500):  # 5 s
         f = plant.step(eq.u_r)
     assert np.max(np.abs(plant.x - eq.x_r)) < 1e-12
     assert plant.t == pytest.approx(5.0, abs=1e-9)
-    # In stepper mode (v_cmd = 0) the force the rail exerts to hold the slider is the holding force.
+    # In stepper mode (v_s_cmd = 0) the force the rail exerts to hold the slider is the holding force.
     assert f == pytest.approx(eq.u_r[2], abs=1e-10)
     np.testing.assert_array_equal(plant.measure(), plant.x)  # noise off: the sensors see the state
 
@@ -74,7 +74,7 @@ def test_plant_replays_the_compiled_closed_loop_exactly(model: Model, controller
         # The acting input split back into command and disturbance, as the live loop passes them.
         u = run.u[s].copy()
         u[:2] -= run.tau_d[s]
-        f = plant.step(u, run.tau_d[s, 0], run.tau_d[s, 1], 0.0 if mode == "force" else run.v_cmd[s])
+        f = plant.step(u, run.tau_d[s, 0], run.tau_d[s, 1], 0.0 if mode == "force" else run.v_s_cmd[s])
         assert f == pytest.approx(run.u[s, 2], abs=1e-10)
     # The last step against the kernel called directly with the same substeps.
     x = run.x[-1].copy()
@@ -84,7 +84,7 @@ def test_plant_replays_the_compiled_closed_loop_exactly(model: Model, controller
         np.zeros(6),
         model.K_ext,
         0 if mode == "force" else 1,
-        0.0 if mode == "force" else run.v_cmd[-1],
+        0.0 if mode == "force" else run.v_s_cmd[-1],
         settings.slider.tau_v,
         settings.slider.a_max,
         model.p,
@@ -165,7 +165,7 @@ def test_input_and_sensor_effects_act_sample_by_sample_as_in_the_generic_loop(mo
         np.testing.assert_allclose(plant.x, run.x[s], rtol=0, atol=1e-12, err_msg=f"sample {s}")
         u = run.u[s].copy()
         u[:2] -= run.tau_d[s]
-        f = plant.step(u, run.tau_d[s, 0], run.tau_d[s, 1], v_cmd=0.0 if mode == "force" else run.v_cmd[s])
+        f = plant.step(u, run.tau_d[s, 0], run.tau_d[s, 1], v_s_cmd=0.0 if mode == "force" else run.v_s_cmd[s])
         if mode == "stepper":  # the drive force that acted (force mode records the commanded f_s)
             assert f == pytest.approx(run.u[s, 2], abs=1e-12)
     plain = run_closed_loop(nominal, nominal, make_controller("mpc-i", nominal, 0.0), MOVES, PULSES, settings)
@@ -238,7 +238,7 @@ def test_leaving_the_travel_raises(model: Model) -> None:
     plant = SimPlant(model, eq.x_r, SimSettings(slider=SliderDrive(mode="stepper")))
     with pytest.raises(SimulationDiverged, match="travel"):
         for _ in range(1000):
-            plant.step(eq.u_r, v_cmd=-0.3)
+            plant.step(eq.u_r, v_s_cmd=-0.3)
 
 
 def test_non_finite_state_raises(model: Model) -> None:

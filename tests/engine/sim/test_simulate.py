@@ -117,7 +117,7 @@ def test_run_csv_has_the_columns_and_resimulates() -> None:
 
 def test_stepper_slider_respects_speed_limit_and_arrives() -> None:
     run = _run("paper-4.1", "mpc-i", slider=SliderDrive(mode="stepper", v_max=0.3))
-    assert np.nanmax(np.abs(run.v_cmd)) <= 0.3 + 1e-12
+    assert np.nanmax(np.abs(run.v_s_cmd)) <= 0.3 + 1e-12
     assert np.max(np.abs(run.x[:, 11])) <= 0.3 + 1e-3
     assert abs(run.x[-1, 10] + 0.15) < 1e-3
 
