@@ -19,7 +19,8 @@ import numpy as np
 from server.loop_commands import AckAlarm, CancelJob, Disturbance, JobView, SetSchedule, Stop
 from server.realtime import REALTIME_PRIORITY, LoopStats, service_priority
 from server.sample_ring import N_SIGNALS, SampleRing
-from umm_engine.live.supervisor import Event, Move, Supervisor
+from umm_engine.live.jobs import Event, Move
+from umm_engine.live.supervisor import Supervisor
 from umm_engine.model import kernels as _k
 from umm_engine.model.dynamics import INPUT_NAMES, STATE_NAMES
 from umm_engine.sim.run import EE_NAMES, REF_NAMES, SIGNALS

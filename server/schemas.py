@@ -14,7 +14,7 @@ from server.security import LEASE_TTL_DEFAULT, LEASE_TTL_MAX, LEASE_TTL_MIN
 from server.store import SIGNALS
 from umm_engine.control.presets import CONTROLLER_NAMES, PRESET_NAMES
 from umm_engine.control.tuning import MAX_HORIZON
-from umm_engine.live.supervisor import MAX_DWELL_S, MAX_SPEED, MIN_SPEED
+from umm_engine.live.jobs import MAX_DWELL_S, MAX_SPEED, MIN_SPEED
 from umm_engine.model.params import table1
 
 #: The slider travel of the rig's parameters (Table 1), m; the service checks moves against its plant again.

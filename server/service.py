@@ -29,7 +29,8 @@ from umm_engine.control.presets import get_preset
 from umm_engine.control.schedule import GainSchedule, build_schedule, headroom_shortfalls, operating_points
 from umm_engine.control.tuning import accepted_fields, apply_tuning, tuning_of
 from umm_engine.errors import FieldError
-from umm_engine.live.supervisor import Move, Supervisor, SupervisorSettings
+from umm_engine.live.jobs import Move
+from umm_engine.live.supervisor import Supervisor, SupervisorSettings
 from umm_engine.model.dynamics import Model
 from umm_engine.model.equilibrium import EquilibriumError, Policy
 from umm_engine.model.params import Params, table1

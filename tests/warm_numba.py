@@ -17,8 +17,9 @@ def warm_sim() -> None:
     """The closed loop (`simulate`), the live controller (`supervisor`) on the simulated rig, the estimator."""
     from umm_engine.control.design import make_controller
     from umm_engine.control.schedule import build_schedule, operating_points
+    from umm_engine.live.jobs import Move
     from umm_engine.live.kalman import EstimatorSettings, KalmanEstimator
-    from umm_engine.live.supervisor import Move, Supervisor
+    from umm_engine.live.supervisor import Supervisor
     from umm_engine.model import equilibrium
     from umm_engine.model.dynamics import Model
     from umm_engine.model.params import table1

@@ -76,7 +76,7 @@ _API: dict[str, tuple[str, str]] = {
     "synthesize": ("umm_engine.lab.synth", "synthesize"),
     # live (umm_engine.live)
     "Supervisor": ("umm_engine.live.supervisor", "Supervisor"),
-    "Move": ("umm_engine.live.supervisor", "Move"),
+    "Move": ("umm_engine.live.jobs", "Move"),
     "KalmanEstimator": ("umm_engine.live.kalman", "KalmanEstimator"),
 }
 

@@ -45,7 +45,8 @@ def _sim_reference() -> tuple[float, float]:
     from server.rigs.sim import SimRig
     from umm_engine.control.presets import get_preset
     from umm_engine.control.schedule import build_schedule
-    from umm_engine.live.supervisor import Move, Supervisor
+    from umm_engine.live.jobs import Move
+    from umm_engine.live.supervisor import Supervisor
     from umm_engine.model.dynamics import Model
     from umm_engine.model.params import table1
 

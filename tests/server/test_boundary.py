@@ -18,7 +18,7 @@ from server.service import Service, ServiceConfig
 from umm_engine.control.presets import get_preset
 from umm_engine.control.tuning import apply_tuning
 from umm_engine.errors import FieldError
-from umm_engine.live.supervisor import Move
+from umm_engine.live.jobs import Move
 
 
 @pytest.fixture(scope="module")

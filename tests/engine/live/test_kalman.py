@@ -18,22 +18,16 @@ import pytest
 from hardware_bridge.emulator import RigEmulator
 from umm_engine.control.presets import get_preset
 from umm_engine.control.schedule import build_schedule
-from umm_engine.live.kalman import KalmanEstimator, kinematic_slider_model, stepper_velocity
-from umm_engine.live.supervisor import Move, Supervisor
+from umm_engine.live.jobs import Move
+from umm_engine.live.kalman import KalmanEstimator, kinematic_slider_model
+from umm_engine.live.supervisor import Supervisor
 from umm_engine.model import kernels as _k
 from umm_engine.model.dynamics import Model
 from umm_engine.model.equilibrium import solve
 from umm_engine.model.params import table1
-from umm_engine.sim.simulate import SimSettings, SliderDrive, _drive_coefficients
+from umm_engine.sim.simulate import SliderDrive, stepper_velocity
 
 MODEL = Model(table1())
-
-
-def test_stepper_velocity_is_the_eq_11_conversion_the_simulator_uses():
-    a, b = _drive_coefficients(MODEL, SimSettings(slider=SliderDrive(mode="stepper")))
-    for f, v in ((3.0, 0.1), (-2.0, 0.0), (0.5, -0.05)):
-        assert stepper_velocity(f, v, MODEL, 0.01, 0.3) == pytest.approx(min(max(a * v + b * f, -0.3), 0.3))
-    assert stepper_velocity(1e3, 0.0, MODEL, 0.01, 0.3) == 0.3
 
 
 def test_the_stepper_form_of_the_linearisation_matches_the_kinematic_model():

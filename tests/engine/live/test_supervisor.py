@@ -18,7 +18,8 @@ import pytest
 from umm_engine.control.presets import CONTROLLER_NAMES, get_preset
 from umm_engine.control.schedule import GainSchedule, build_schedule, operating_points
 from umm_engine.control.tuning import apply_tuning
-from umm_engine.live.supervisor import Move, Supervisor, SupervisorSettings, reports_of
+from umm_engine.live.jobs import Move
+from umm_engine.live.supervisor import Supervisor, SupervisorSettings, reports_of
 from umm_engine.model import equilibrium as _eq
 from umm_engine.model.dynamics import C_OUT, Model
 from umm_engine.model.params import table1
