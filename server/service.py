@@ -29,7 +29,8 @@ from umm_engine.control.presets import get_preset
 from umm_engine.control.schedule import GainSchedule, build_schedule, headroom_shortfalls, operating_points
 from umm_engine.control.tuning import accepted_fields, apply_tuning, tuning_of
 from umm_engine.errors import FieldError
-from umm_engine.live.supervisor import Move, Supervisor, SupervisorSettings
+from umm_engine.live.jobs import Move
+from umm_engine.live.supervisor import Supervisor, SupervisorSettings
 from umm_engine.model.dynamics import Model
 from umm_engine.model.equilibrium import EquilibriumError, Policy
 from umm_engine.model.params import Params, table1
@@ -156,7 +157,7 @@ class Service:
             "stable": s.stable,
             "max_spectral_radius": s.max_spectral_radius,
             "spectral_radius": s.rho.tolist(),
-            "p_sr": s.p.tolist(),
+            "p_s_ref": s.p.tolist(),
         }
         move = SupervisorSettings()
         short = headroom_shortfalls(s, self.params.m_s, self.params.slider_drag, Move(0.0).max_speed, move.max_accel)
@@ -282,7 +283,7 @@ class Service:
             )
         parsed = []
         for i, m in enumerate(moves):
-            mv = Move(float(m["target_ps"]), float(m["dwell_s"]), float(m["max_speed"]))
+            mv = Move(float(m["p_s_target"]), float(m["dwell_s"]), float(m["max_speed"]))
             try:
                 mv.check(self.params.travel, f"moves[{i}]")
             except FieldError as exc:
