@@ -36,7 +36,8 @@ def main() -> None:
     from umm_engine.control.design import make_controller
     from umm_engine.model import kernels as K
     from umm_engine.sim import scenarios
-    from umm_engine.sim.simulate import SimSettings, run_closed_loop
+    from umm_engine.sim.settings import SimSettings
+    from umm_engine.sim.simulate import run_closed_loop
 
     sc = scenarios.build("paper-4.1")
     model = sc.nominal_model()

@@ -33,7 +33,8 @@ from umm_engine.model import kernels as _k
 from umm_engine.model.dynamics import Model
 from umm_engine.model.imu import EncoderModel, ImuModel
 from umm_engine.model.params import table1
-from umm_engine.sim.simulate import TRAVEL_MARGIN, SliderDrive, rk4_python
+from umm_engine.sim.settings import TRAVEL_MARGIN, SliderDrive
+from umm_engine.sim.simulate import rk4_python
 
 
 @dataclass(frozen=True)

@@ -40,7 +40,7 @@ from hardware_bridge.bridge import realtime_publisher, realtime_threads
 from hardware_bridge.zenoh_config import merged_config, open_session, session_report
 from umm_engine.live.kalman import EstimatorSettings, KalmanEstimator
 from umm_engine.model.dynamics import Model
-from umm_engine.sim.simulate import stepper_velocity
+from umm_engine.sim.settings import stepper_velocity
 
 SENT_KEPT = 256  #: own command frames remembered, to tell them from foreign ones when they loop back
 

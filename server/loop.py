@@ -24,7 +24,7 @@ from umm_engine.live.supervisor import Supervisor
 from umm_engine.model import kernels as _k
 from umm_engine.model.dynamics import INPUT_NAMES, STATE_NAMES
 from umm_engine.sim.run import EE_NAMES, REF_NAMES, SIGNALS
-from umm_engine.sim.simulate import SimulationDiverged
+from umm_engine.sim.settings import SimulationDiverged
 
 
 def _span(names: tuple[str, ...]) -> slice:

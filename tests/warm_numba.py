@@ -25,7 +25,8 @@ def warm_sim() -> None:
     from umm_engine.model.params import table1
     from umm_engine.sim import scenarios
     from umm_engine.sim.plant import SimPlant
-    from umm_engine.sim.simulate import SimSettings, SliderDrive, run_closed_loop
+    from umm_engine.sim.settings import SimSettings, SliderDrive
+    from umm_engine.sim.simulate import run_closed_loop
 
     model = Model(table1())
     x, u, q = np.zeros(12), np.zeros(3), np.zeros(6)

@@ -46,7 +46,7 @@ def _simulate_one(scenario, controller_name: str, preset: str, policy: str | Non
 def cmd_simulate(args: argparse.Namespace) -> int:
     from umm_engine.sim import scenarios
     from umm_engine.sim.metrics import compute_metrics
-    from umm_engine.sim.simulate import SimSettings, SliderDrive
+    from umm_engine.sim.settings import SimSettings, SliderDrive
 
     names = [c.strip() for c in (args.compare or args.controller).split(",") if c.strip()]
     for n in names:

@@ -10,7 +10,7 @@ import numpy as np
 
 from umm_engine.model.dynamics import Model
 from umm_engine.sim.plant import SimPlant
-from umm_engine.sim.simulate import SimSettings
+from umm_engine.sim.settings import SimSettings
 
 
 class SimRig:

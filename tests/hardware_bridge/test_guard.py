@@ -16,7 +16,7 @@ from hardware_bridge.bridge import _rest
 from hardware_bridge.emulator import RigEmulator
 from hardware_bridge.guard import Guard, GuardSettings, stopping_speed
 from umm_engine.model.params import table1
-from umm_engine.sim.simulate import SliderDrive
+from umm_engine.sim.settings import SliderDrive
 
 TRAVEL = table1().travel  # 0.295 m
 

@@ -29,7 +29,7 @@ from umm_engine.model import kernels as _k
 from umm_engine.model.dynamics import Model
 from umm_engine.model.equilibrium import Policy, solve
 from umm_engine.model.imu import ImuModel
-from umm_engine.sim.simulate import SliderDrive
+from umm_engine.sim.settings import SliderDrive
 
 #: Measurement vector of the filter: encoders, then accelerometer xyz, gyro xyz.
 MEAS_NAMES = ("theta_p1", "theta_p2", "p_s", "acc_x", "acc_y", "acc_z", "gyro_x", "gyro_y", "gyro_z")

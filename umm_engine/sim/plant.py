@@ -15,7 +15,8 @@ import numpy as np
 
 from umm_engine.model import kernels as _k
 from umm_engine.model.dynamics import Model
-from umm_engine.sim.simulate import DEFAULT_NOISE_STD, TRAVEL_MARGIN, SimSettings, SimulationDiverged, rk4_python
+from umm_engine.sim.settings import DEFAULT_NOISE_STD, TRAVEL_MARGIN, SimSettings, SimulationDiverged
+from umm_engine.sim.simulate import rk4_python
 
 
 class SimPlant:

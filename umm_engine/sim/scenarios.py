@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 from umm_engine.model.dynamics import Model
 from umm_engine.model.effects.plant import PlantEffects
 from umm_engine.model.params import Params, table1
-from umm_engine.sim.simulate import Pulse
+from umm_engine.sim.settings import Pulse
 
 
 @dataclass(frozen=True)

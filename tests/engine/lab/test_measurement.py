@@ -23,7 +23,8 @@ from umm_engine.lab.measurement import (
 from umm_engine.lab.measurement_checks import MAX_GAP, MeasurementError
 from umm_engine.sim import scenarios
 from umm_engine.sim.run import CSV_COLUMNS, EXTRA_COLUMNS
-from umm_engine.sim.simulate import SimSettings, SliderDrive, run_closed_loop
+from umm_engine.sim.settings import SimSettings, SliderDrive
+from umm_engine.sim.simulate import run_closed_loop
 
 DATA = Path("/work/shared/data")
 SHARED = [DATA / "rig-sample-nominal.csv", DATA / "rig-sample-b.csv"]

@@ -18,7 +18,8 @@ from umm_engine.model.dynamics import Model
 from umm_engine.model.params import table1
 from umm_engine.sim import scenarios
 from umm_engine.sim.plant import SimPlant
-from umm_engine.sim.simulate import SimSettings, SliderDrive, run_closed_loop
+from umm_engine.sim.settings import SimSettings, SliderDrive
+from umm_engine.sim.simulate import run_closed_loop
 
 DATA = Path("/work/shared/data")
 

@@ -25,7 +25,7 @@ from umm_engine.model import kernels as _k
 from umm_engine.model.dynamics import Model
 from umm_engine.model.equilibrium import solve
 from umm_engine.model.params import table1
-from umm_engine.sim.simulate import SliderDrive, stepper_velocity
+from umm_engine.sim.settings import SliderDrive, stepper_velocity
 
 MODEL = Model(table1())
 

@@ -24,7 +24,7 @@ from umm_engine.model import equilibrium as _eq
 from umm_engine.model.dynamics import C_OUT, Model
 from umm_engine.model.params import table1
 from umm_engine.sim.plant import SimPlant
-from umm_engine.sim.simulate import SimSettings
+from umm_engine.sim.settings import SimSettings
 
 TS = 0.01
 JOB = (Move(0.12, 0.2), Move(-0.2, 0.0), Move(0.25, 0.5, max_speed=0.2))

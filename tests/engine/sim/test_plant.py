@@ -14,15 +14,15 @@ from umm_engine.model.effects.active import ActiveEffect
 from umm_engine.model.effects.plant import PlantEffects
 from umm_engine.model.params import table1
 from umm_engine.sim.plant import SimPlant
-from umm_engine.sim.simulate import (
+from umm_engine.sim.settings import (
     DEFAULT_NOISE_STD,
     TRAVEL_MARGIN,
     Pulse,
     SimSettings,
     SimulationDiverged,
     SliderDrive,
-    run_closed_loop,
 )
+from umm_engine.sim.simulate import run_closed_loop
 
 MOVES = ((0.0, 0.0), (0.3, -0.12), (1.2, 0.08))
 PULSES = (Pulse(0.5, 0.05, 0.4, 1), Pulse(1.5, 0.03, -0.3, 2))

@@ -13,14 +13,8 @@ from umm_engine.model.effects.active import ActiveEffect
 from umm_engine.sim import scenarios
 from umm_engine.sim.metrics import compute_metrics
 from umm_engine.sim.run import CSV_COLUMNS, read_csv_columns
-from umm_engine.sim.simulate import (
-    Pulse,
-    SimSettings,
-    SimulationDiverged,
-    SliderDrive,
-    disturbance_table,
-    run_closed_loop,
-)
+from umm_engine.sim.settings import Pulse, SimSettings, SimulationDiverged, SliderDrive
+from umm_engine.sim.simulate import disturbance_table, run_closed_loop
 
 CONTROLLERS = ("open-loop", "mpc-i", "mpc-pi", "lqr-i")
 
@@ -204,7 +198,7 @@ def test_the_stepper_command_is_the_velocity_the_force_driven_slider_reaches_in_
     from scipy.integrate import solve_ivp
 
     from umm_engine.model.params import table1
-    from umm_engine.sim.simulate import stepper_velocity
+    from umm_engine.sim.settings import stepper_velocity
 
     model = Model(table1())
     m, c, Ts = model.params.m_s, model.params.slider_drag, 0.01
