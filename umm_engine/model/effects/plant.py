@@ -23,6 +23,7 @@ from __future__ import annotations
 
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 
@@ -148,7 +149,7 @@ class PlantEffects:
         return any(e.kind == "params" and e.values != e.spec.off_values() for e in self.active)
 
     # -- (c) inputs
-    @property
+    @cached_property  # the effects are frozen: built once (the simulator asks before every run)
     def inputs(self) -> InputTransform:
         """The input effects as one transform (gain, lag, delay)."""
         return InputTransform(
@@ -189,7 +190,7 @@ class PlantEffects:
             y[CHANNEL_STATE_INDEX[name]] += v
         return y
 
-    @property
+    @cached_property
     def per_sample(self) -> bool:
         """True when input or sensor effects act (applied per sample, outside the compiled closed loop)."""
         return not self.inputs.identity or bool(self.bias())
