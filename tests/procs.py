@@ -113,7 +113,7 @@ class LiveServer(_Process):
             if self.proc.poll() is not None:
                 raise RuntimeError(f"umm serve exited with {self.proc.returncode}: {self.log.read_text()[-3000:]}")
             try:
-                if httpx.get(f"{self.api}/status", timeout=1.0).status_code == 200:
+                if httpx.get(f"{self.api}/status", headers=self.headers, timeout=1.0).status_code == 200:
                     return
             except httpx.HTTPError:
                 pass
@@ -126,7 +126,7 @@ class LiveServer(_Process):
         self.start()
 
     def status(self) -> dict:
-        return httpx.get(f"{self.api}/status", timeout=5).json()
+        return httpx.get(f"{self.api}/status", headers=self.headers, timeout=5).json()  # --guard-reads too
 
     def wait_status(self, pred, timeout: float, what: str) -> dict:
         """Poll GET /status until `pred(status)`; AssertionError naming `what` and the last status after `timeout` s."""

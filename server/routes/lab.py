@@ -27,7 +27,7 @@ from server.lab_schemas import (
     TaskDetailOut,
     TaskOut,
 )
-from server.routes.deps import lab
+from server.routes.deps import lab, require_read
 from server.schemas import ErrorOut
 from server.security import require_write
 from server.tasks import TaskRecord
@@ -35,7 +35,8 @@ from server.tasks import TaskRecord
 _CSV_TYPES = ("text/csv", "text/plain", "application/csv", "application/octet-stream")
 _ERRORS: dict[int | str, dict[str, Any]] = {s: {"model": ErrorOut} for s in (400, 401, 404, 409, 422, 429)}
 
-router = APIRouter(tags=["model lab"], responses=_ERRORS)
+# reads are behind the token with --guard-reads, as every other resource (the lab's records are the rig's data)
+router = APIRouter(tags=["model lab"], responses=_ERRORS, dependencies=[Depends(require_read)])
 _write = [Depends(require_write)]
 
 
