@@ -39,7 +39,7 @@ def _span(names: tuple[str, ...]) -> slice:
 _T = SIGNALS.index("t")
 _X = _span(STATE_NAMES)
 _TAU_P1, _TAU_P2, _F_S = (SIGNALS.index(n) for n in INPUT_NAMES)
-_P_REF, _THETA_P1_REF, _THETA_P2_REF = (SIGNALS.index(n) for n in REF_NAMES)
+_P_S_REF, _THETA_P1_REF, _THETA_P2_REF = (SIGNALS.index(n) for n in REF_NAMES)
 _EE = _span(EE_NAMES)
 _TAU_D1, _TAU_D2 = SIGNALS.index("tau_d1"), SIGNALS.index("tau_d2")
 _RAW = _span(tuple(f"{n}_cmd" for n in INPUT_NAMES))
@@ -331,7 +331,7 @@ class EngineLoop:
             row[_TAU_P1] = u[0] + td1
             row[_TAU_P2] = u[1] + td2
         row[_F_S] = f_s
-        row[_P_REF] = self.sup.p_s_ref
+        row[_P_S_REF] = self.sup.p_s_ref
         row[_THETA_P1_REF] = self.sup.r[0]
         row[_THETA_P2_REF] = self.sup.r[1]
         self._q[:] = x[0::2]

@@ -24,7 +24,7 @@ User (Python) effects run on a slower Python path (`compiled=False` forces it fo
 mirrors the kernel step for step and the tests hold the two together.
 
 Here: `Replay` (the result; its error figures are `umm_engine.lab.nrmse`'s), `Replayer` (one measurement
-prepared once, replayed for many models) and `replay`. The state-estimation names are re-exported (`__all__`).
+prepared once, replayed for many models) and `replay`.
 """
 
 from __future__ import annotations
@@ -38,15 +38,12 @@ from umm_engine.lab._replay_kernels import advance_python, run_free, run_horizon
 from umm_engine.lab.catalog import CHANNEL_STATE_INDEX, LabModel, effect_forces
 from umm_engine.lab.initial_state import (
     DEGREE,
-    NOISE_FLOOR,
     OBSERVER_KAPPA,
     Q_CHANNELS,
     SAVGOL_DEGREE,
     SAVGOL_WINDOW,
     WINDOW,
-    X0_FIT_ITERATIONS,
     X0_FIT_SAMPLES,
-    X0_PRIOR_WIDTH,
     estimate_states,
     noise_levels,
     observer_gain,
@@ -57,23 +54,6 @@ from umm_engine.lab.measurement import Measurement
 from umm_engine.lab.nrmse import MeanNrmse, fit_percent, mean_nrmse, nrmse
 from umm_engine.model import kernels as _k
 from umm_engine.model.dynamics import linear_coefficients
-
-__all__ = [
-    "DEGREE",
-    "NOISE_FLOOR",
-    "N_SUB",
-    "OBSERVER_KAPPA",
-    "SAVGOL_DEGREE",
-    "SAVGOL_WINDOW",
-    "WINDOW",
-    "X0_FIT_ITERATIONS",
-    "X0_FIT_SAMPLES",
-    "X0_PRIOR_WIDTH",
-    "Replay",
-    "Replayer",
-    "estimate_states",
-    "replay",
-]
 
 #: Default RK4 substeps per sample (1 ms at 100 Hz).
 N_SUB = 10
