@@ -18,6 +18,7 @@ import numpy as np
 
 from server.loop_commands import AckAlarm, CancelJob, Disturbance, JobView, SetSchedule, Stop
 from server.realtime import REALTIME_PRIORITY, LoopStats, service_priority
+from server.rigs import Rig
 from server.sample_ring import N_SIGNALS, SampleRing
 from umm_engine.live.jobs import Event, Move
 from umm_engine.live.supervisor import Supervisor
@@ -55,7 +56,7 @@ class EngineLoop:
 
     def __init__(
         self,
-        rig,
+        rig: Rig,
         supervisor: Supervisor,
         controller_info: dict,
         Ts: float = 0.01,

@@ -112,8 +112,7 @@ class Service:
         self.designer.close()
         self.loop.stop()
         self.recorder.stop()
-        if hasattr(self.rig, "close"):
-            self.rig.close()
+        self.rig.close()  # every Rig has close() (server/rigs)
 
     # ---------------------------------------------------------------------------------- controller
     def _schedule(self, name: str, preset, policy: str | None) -> GainSchedule:

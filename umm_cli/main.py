@@ -14,9 +14,6 @@ from umm_engine.control.presets import CONTROLLER_NAMES as CONTROLLERS
 class DeprecatedAlias(argparse.Action):
     """An option kept under its old name for one release: it works, and says which name replaces it."""
 
-    def __init__(self, option_strings: list[str], dest: str, **kwargs: object) -> None:
-        super().__init__(option_strings, dest, **kwargs)
-
     def __call__(self, parser, namespace, values, option_string=None) -> None:
         if option_string and option_string != self.option_strings[0]:
             print(
