@@ -325,7 +325,10 @@ class Ledger:
                     m,
                 )
             )
-        effects = tuple(EffectRecord(e["name"], dict(e["params"]), dict(e["uncertainty"])) for e in json.loads(row[4]))
+        effects = tuple(
+            EffectRecord(e["name"], dict(e["params"]), dict(e["uncertainty"]), tuple(e.get("terms", ())))
+            for e in json.loads(row[4])
+        )
         return Version(row[0], row[1], row[2], json.loads(row[3]), effects, row[5], tuple(evs))
 
 

@@ -75,14 +75,22 @@ class DatasetKey:
 
 @dataclass(frozen=True)
 class EffectRecord:
-    """One effect of a version: catalog (or user) name, fitted parameters and their standard deviations."""
+    """One effect of a version: catalog (or user) name, fitted parameters and their standard deviations.
+
+    A discovered effect (`umm_engine.lab.terms.terms_effect`) also keeps its terms, [{"row", "expression"}] in
+    parameter order (c0, c1, ...), so the version can be rebuilt from the ledger alone.
+    """
 
     name: str
     params: dict[str, float]  #: parameter -> value, in the effect's units
     uncertainty: dict[str, float | None]  #: parameter -> standard deviation, same units (None: not estimable)
+    terms: tuple[dict[str, str], ...] = ()  #: a discovered effect's terms (empty for catalog and user effects)
 
     def as_dict(self) -> dict[str, object]:
-        return {"name": self.name, "params": dict(self.params), "uncertainty": dict(self.uncertainty)}
+        doc: dict[str, object] = {"name": self.name, "params": dict(self.params), "uncertainty": dict(self.uncertainty)}
+        if self.terms:
+            doc["terms"] = [dict(t) for t in self.terms]
+        return doc
 
 
 @dataclass(frozen=True)
@@ -224,7 +232,10 @@ def effect_records(
     params: Mapping[str, Mapping[str, float]],
     uncertainties: Mapping[str, Mapping[str, float | None]],
 ) -> list[EffectRecord]:
-    """Checked records of a version's effects (names or mappings), values from `params` / `uncertainties`."""
+    """Checked records of a version's effects (names or mappings), values from `params` / `uncertainties`.
+
+    A mapping may carry "terms" ([{"row", "expression"}], one per parameter) for a discovered effect.
+    """
     if isinstance(effects, str):
         effects = [effects]
     out: list[EffectRecord] = []
@@ -249,13 +260,31 @@ def effect_records(
             if sd is not None and sd < 0:
                 raise LedgerError(f"sd {name}.{k} = {sd!r}: a standard deviation is >= 0")
             sds[str(k)] = sd
-        out.append(EffectRecord(name, vals, sds))
+        terms = _terms(e.get("terms", ()) if isinstance(e, Mapping) else (), name, len(vals))
+        out.append(EffectRecord(name, vals, sds, terms))
     names = {r.name for r in out}
     for label, given in (("params", params), ("uncertainties", uncertainties)):
         extra = set(given) - names
         if extra:
             raise LedgerError(f"{label} for {sorted(extra)} but the version's effects are {sorted(names)}")
     return out
+
+
+def _terms(given: object, name: str, n_params: int) -> tuple[dict[str, str], ...]:
+    """A discovered effect's terms as plain {"row", "expression"} strings, one per parameter (checked shape only:
+    `umm_engine.lab.terms` parses them when the version is rebuilt)."""
+    if not given:
+        return ()
+    if not isinstance(given, Sequence) or isinstance(given, str):
+        raise LedgerError(f"effect {name!r}: terms must be a list of {{'row', 'expression'}}")
+    out = []
+    for t in given:
+        if not (isinstance(t, Mapping) and isinstance(t.get("row"), str) and isinstance(t.get("expression"), str)):
+            raise LedgerError(f"effect {name!r}: term {t!r} is not a {{'row': str, 'expression': str}}")
+        out.append({"row": t["row"], "expression": t["expression"]})
+    if len(out) != n_params:
+        raise LedgerError(f"effect {name!r}: {len(out)} terms for {n_params} parameters; give one term per parameter")
+    return tuple(out)
 
 
 def normalise_metrics(m: Metrics | object, dataset: object) -> dict[str, object]:
