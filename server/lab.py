@@ -1,4 +1,5 @@
-"""The model lab as a service: stored datasets, the model ledger, and compare / diagnose / fit as background tasks.
+"""The model lab as a service: stored datasets, the model ledger, and compare / diagnose / discover / fit as
+background tasks.
 
 Layout in the data dir: `datasets/<id>.csv` + `<id>.meta.json` (the engine's sidecar) + `<id>.record.json`
 (what the API lists; written last, atomically, so it is the commit point of an upload), `umm-ledger.sqlite`
@@ -162,25 +163,48 @@ class LabService:
         args = {**self._job_args(record, vid, effects), "candidates": candidates}
         return self._submit("diagnose", record, {"model": vid, "candidates": candidates}, lab_tasks.run_diagnose, args)
 
-    def fit(self, dataset_id: str, effects: list[str], model: str = "base") -> TaskRecord:
-        """Queue a fit of `effects` on top of a model; when done, the new version is in the ledger (as `umm fit`)."""
+    def discover(self, dataset_id: str, model: str = "base") -> TaskRecord:
+        """Queue a discovery: terms outside the catalog that explain what the model misses (as `umm discover`)."""
+        record = self.dataset(dataset_id)
+        vid, effects = self._model(model)
+        return self._submit(
+            "discover", record, {"model": vid}, lab_tasks.run_discover, self._job_args(record, vid, effects)
+        )
+
+    def fit(
+        self, dataset_id: str, effects: list[str], model: str = "base", terms: list[str] | None = None
+    ) -> TaskRecord:
+        """Queue a fit of catalog `effects` and of `terms` ('ROW: EXPRESSION', one discovered effect) on top of a
+        model; when done, the new version is in the ledger (as `umm fit --effect ... --term ...`)."""
+        from umm_engine.errors import FieldError
         from umm_engine.lab.ledger_records import DatasetKey
+        from umm_engine.lab.versions import parse_terms
 
         record = self.dataset(dataset_id)
         _check_effects(effects, "effects", record["slider_mode"])
+        terms = list(terms or [])
+        try:
+            parsed = parse_terms(terms, "terms")
+        except FieldError as exc:
+            raise ServiceError(422, exc.field, str(exc)) from None
+        if not effects and not terms:
+            raise ServiceError(422, "effects", "give what to fit: catalog effects, terms ('ROW: EXPRESSION'), or both")
         vid, active = self._model(model)
-        args = {**self._job_args(record, vid, active), "fit": list(effects)}
+        args = {
+            **self._job_args(record, vid, active),
+            "fit": list(effects),
+            "terms": [{"row": t.row, "expression": t.expression, "coefficient": t.coefficient} for t in parsed],
+        }
         key = DatasetKey(str(self.dataset_file(record["id"]).resolve()), record["sha256"])
+        what = ", ".join([*effects, *(f"{t.row}: {t.expression}" for t in parsed)])
 
         def finish(payload: object) -> bytes:
             assert isinstance(payload, dict)
             version = self._ledger.add_version(
                 vid,
-                payload["effects"],
-                payload["params"],
-                payload["uncertainty"],
-                {key: payload["after"]},
-                notes=f"service fit on dataset {record['id']} ({record['name']}): effects {', '.join(effects)}",
+                payload["records"],
+                evaluations={key: payload["after"]},
+                notes=f"service fit on dataset {record['id']} ({record['name']}): {what}",
             )
             self._ledger.evaluate(vid, key, payload["before"])
             doc = {
@@ -189,12 +213,13 @@ class LabService:
                 "dataset": record["id"],
                 **{
                     k: payload[k]
-                    for k in ("effects", "params", "uncertainty", "nrmse_before", "nrmse_after", "fit_percent")
+                    for k in ("effects", "params", "uncertainty", "terms", "nrmse_before", "nrmse_after", "fit_percent")
                 },
             }
             return json_bytes(doc)
 
-        return self._submit("fit", record, {"model": vid, "effects": list(effects)}, lab_tasks.run_fit, args, finish)
+        params = {"model": vid, "effects": list(effects), "terms": terms}
+        return self._submit("fit", record, params, lab_tasks.run_fit, args, finish)
 
     def tasks(self) -> list[TaskRecord]:
         """Every lab task, in creation order."""
@@ -263,8 +288,12 @@ class LabService:
                 path.with_suffix(".meta.json").unlink(missing_ok=True)
         return records
 
-    def _model(self, model: str) -> tuple[str, list[list]]:
-        """(version id, [[effect, params], ...]) of a ledger version; 422 naming the existing ones if none."""
+    def _model(self, model: str) -> tuple[str, list[dict]]:
+        """(version id, its effect records) of a ledger version; 422 naming the existing ones if none.
+
+        Catalog and discovered effects (rebuilt from their terms) load; a user effect's code is the user's
+        file, which the service does not run: 422.
+        """
         from umm_engine.lab.catalog import CATALOG
         from umm_engine.lab.ledger_records import LedgerError
 
@@ -277,17 +306,17 @@ class LabService:
                 f"model = {model!r}: no such version; allowed: "
                 f"{', '.join(self._ledger.ids())} ('base' is the Table 1 model)",
             ) from None
-        user = [e.name for e in version.effects if e.name not in CATALOG]
+        user = [e.name for e in version.effects if e.name not in CATALOG and not e.terms]
         if user:
             raise ServiceError(
                 422,
                 "model",
                 f"model {version.id} uses user effects {user}, which the service cannot "
-                "load (catalog effects only); use the CLI with --effects-module",
+                "load (catalog effects and discovered terms only); use the CLI with --effects-module",
             )
-        return version.id, [[e.name, dict(e.params)] for e in version.effects]
+        return version.id, [e.as_dict() for e in version.effects]
 
-    def _job_args(self, record: dict, vid: str, effects: list[list]) -> dict:
+    def _job_args(self, record: dict, vid: str, effects: list[dict]) -> dict:
         return {
             "path": str(self.dataset_file(record["id"])),
             "dataset_id": record["id"],

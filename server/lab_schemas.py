@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -68,10 +68,21 @@ class DiagnoseIn(BaseModel):
     )
 
 
+class DiscoverIn(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    model: Text = _VERSION
+
+
 class FitIn(BaseModel):
     model_config = ConfigDict(extra="forbid")
     effects: list[EffectName] = Field(
-        min_length=1, max_length=32, description="catalog effects to fit on top of the model (GET /effects)"
+        [], max_length=32, description="catalog effects to fit on top of the model (GET /effects)"
+    )
+    terms: list[Annotated[str, Field(min_length=1, max_length=240)]] = Field(
+        [],
+        max_length=16,
+        description="terms outside the catalog, 'ROW: EXPRESSION' (e.g. 'p_mz: dp_s', as a discover task "
+        "proposes them), fitted together as one discovered effect; give effects, terms or both",
     )
     model: Text = _VERSION
 
@@ -80,7 +91,7 @@ class TaskOut(BaseModel):
     """A background lab task; poll GET /tasks/{id} until status is done, failed or cancelled."""
 
     id: str
-    kind: Literal["compare", "diagnose", "fit"]
+    kind: Literal["compare", "diagnose", "discover", "fit"]
     dataset_id: str
     params: dict[str, Any] = Field(description="the request, model resolved to its version id")
     status: Literal["queued", "running", "done", "failed", "cancelled"]
@@ -97,8 +108,8 @@ class TaskDetailOut(TaskOut):
     result: dict[str, Any] | None = Field(
         None,
         description="compare: the report (as `umm compare --json`) plus `series` (measured, model, residual "
-        "per channel, <= 2000 points); diagnose: as `umm diagnose --json`; fit: as `umm fit --json` "
-        "with the new ledger version",
+        "per channel, <= 2000 points); diagnose: as `umm diagnose --json`; discover: as `umm discover --json`; "
+        "fit: as `umm fit --json` with the new ledger version",
     )
 
 

@@ -55,12 +55,13 @@ def run_validate(args: dict, progress: Progress) -> dict:
 
 
 def _measurement_and_model(args: dict, progress: Progress):
-    from umm_engine.lab.catalog import ActiveEffect, LabModel
+    from umm_engine.lab.catalog import LabModel
     from umm_engine.lab.measurement import load_measurement
+    from umm_engine.lab.versions import record_effect
 
     progress(0.0, f"loading dataset {args['dataset_id']} and model {args['model']}")
     meas = load_measurement(args["path"])
-    effects = [ActiveEffect(name, values) for name, values in args["effects"]]
+    effects = [record_effect(e) for e in args["effects"]]  # the version's records: catalog or discovered
     return meas, LabModel.for_measurement(meas, effects=effects)
 
 
@@ -119,6 +120,16 @@ def run_diagnose(args: dict, progress: Progress) -> bytes:
     return json_bytes({"dataset": args["dataset_id"], "model": args["model"], **result.as_dict()})
 
 
+def run_discover(args: dict, progress: Progress) -> bytes:
+    from umm_engine.lab.discover import discover
+
+    meas, model = _measurement_and_model(args, progress)
+    progress(0.02, "estimating the residual generalised forces")
+    result = discover(meas, model, progress=lambda text: progress(None, text))
+    progress(0.97, "writing the result")
+    return json_bytes({"dataset": args["dataset_id"], "model": args["model"], **result.as_dict()})
+
+
 def run_fit(args: dict, progress: Progress) -> dict:
     """Fit as `umm fit` does; the payload goes back to the server, which records the version in the ledger."""
     import time
@@ -126,9 +137,15 @@ def run_fit(args: dict, progress: Progress) -> dict:
     from umm_engine.lab.diagnose import measurement_report
     from umm_engine.lab.fitting import fit_effects
     from umm_engine.lab.replay import Replayer, replay
+    from umm_engine.lab.terms import Term
+    from umm_engine.lab.versions import record_dict, term_effect_for
 
     meas, model = _measurement_and_model(args, progress)
-    n_free = 1 + sum(len(e[1]) for e in args["effects"]) + len(args["fit"])
+    targets: list = list(args["fit"])
+    terms = [Term(t["row"], t["expression"], t["coefficient"]) for t in args.get("terms", [])]
+    if terms:
+        targets.append(term_effect_for(terms, [e.name for e in model.effects] + targets))
+    n_free = 1 + sum(len(e["params"]) for e in args["effects"]) + len(targets)
     state = {"n": 0, "sent": 0.0}
 
     class _Counting(Replayer):
@@ -141,16 +158,17 @@ def run_fit(args: dict, progress: Progress) -> dict:
                 progress(min(0.85, 0.05 + 0.8 * state["n"] / (40 * n_free)), f"fitting: {state['n']} replays")
             return super().run(*a, **kw)
 
-    result = fit_effects(meas, model, args["fit"], replayer=_Counting(meas), progress=lambda t: progress(0.86, t))
-    params = {e.name: dict(e.values) for e in result.model.effects}
-    unc = {name: dict(result.uncertainty.get(name, {})) for name in params}
+    result = fit_effects(meas, model, targets, replayer=_Counting(meas), progress=lambda t: progress(0.86, t))
+    records = [record_dict(e, result.uncertainty.get(e.name, {})) for e in result.model.effects]
     progress(0.9, "evaluating the fitted and the starting model")
     after = measurement_report(meas, replay(meas, result.model).outputs)
     before = measurement_report(meas, replay(meas, model).outputs)
     return {
-        "effects": [e.name for e in result.model.effects],
-        "params": params,
-        "uncertainty": unc,
+        "records": records,
+        "effects": [r["name"] for r in records],
+        "params": {r["name"]: r["params"] for r in records},
+        "uncertainty": {r["name"]: r["uncertainty"] for r in records},
+        "terms": {r["name"]: r["terms"] for r in records if "terms" in r},
         "after": after.metrics(),
         "before": before.metrics(),
         "nrmse_before": before.mean_nrmse,

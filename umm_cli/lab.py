@@ -31,22 +31,20 @@ def _ledger(args: argparse.Namespace, data: Path):
 def _model(args: argparse.Namespace, meas, data: Path, customs: tuple = ()):
     """The LabModel of --model VERSION (default: base) for this measurement, and the version id.
 
-    customs: the user effects of --effects-module, which a version's effects may name.
+    customs: the user effects of --effects-module, which a version's effects may name (discovered effects
+    are rebuilt from the terms the ledger keeps).
     """
-    from umm_engine.lab.catalog import CATALOG, ActiveEffect, LabModel
+    from umm_engine.lab.catalog import LabModel
+    from umm_engine.lab.versions import record_effect
 
     version_id = args.model or "base"
     if version_id == "base" and not args.ledger:
         return LabModel.for_measurement(meas), "base"
     version = _ledger(args, data).get(version_id)
-    known = {c.name for c in customs}
-    missing = [e.name for e in version.effects if e.name not in CATALOG and e.name not in known]
-    if missing:
-        raise ValueError(
-            f"model {version.id} uses user effect(s) {missing}: give the file defining them with "
-            f"--effects-module FILE.py" + (f" (loaded: {sorted(known)})" if known else "")
-        )
-    effects = [ActiveEffect.of(e.name, dict(e.params), customs) for e in version.effects]
+    try:
+        effects = [record_effect(e, customs) for e in version.effects]
+    except ValueError as exc:
+        raise ValueError(f"model {version.id}: {exc}") from None
     return LabModel.for_measurement(meas, effects=effects), version.id
 
 
@@ -167,9 +165,32 @@ def cmd_diagnose(args: argparse.Namespace) -> int:
     return 0
 
 
+def _fit_targets(args: argparse.Namespace, meas, model, customs: tuple) -> tuple[list, str]:
+    """What `umm fit` adds: the --effect names, plus the --term / --discovered terms as one new effect; and a note."""
+    from umm_engine.lab.versions import parse_terms, term_effect_for
+
+    targets: list = list(args.effect or [])
+    terms = parse_terms(args.term) if args.term else []
+    note = [f"--effect {e}" for e in targets] + [f"--term '{t.row}: {t.expression}'" for t in terms]
+    if args.discovered:
+        from umm_engine.lab.discover import discover
+
+        found = discover(meas, model, progress=_progress(args))
+        if not found.terms:
+            raise ValueError(f"--discovered: discovery proposes no term ({found.message})")
+        terms += list(found.terms)
+        note.append("--discovered (" + ", ".join(f"{t.row}: {t.expression}" for t in found.terms) + ")")
+    if terms:
+        targets.append(term_effect_for(terms, [e.name for e in model.effects] + targets))
+    if not targets:
+        raise ValueError("give what to fit: --effect NAME, --term 'ROW: EXPRESSION' or --discovered")
+    return targets, "umm fit " + " ".join(note)
+
+
 def cmd_fit(args: argparse.Namespace) -> int:
     from umm_engine.lab.fitting import fit_effects
     from umm_engine.lab.replay import replay
+    from umm_engine.lab.versions import record_dict
 
     data = Path(args.data)
     try:
@@ -177,22 +198,17 @@ def cmd_fit(args: argparse.Namespace) -> int:
         meas = _load(args.data)
         model, vid = _model(args, meas, data, customs)
         ledger = _ledger(args, data)
-        result = fit_effects(meas, model, args.effect, progress=_progress(args), customs=customs)
+        targets, notes = _fit_targets(args, meas, model, customs)
+        result = fit_effects(meas, model, targets, progress=_progress(args), customs=customs)
     except ValueError as exc:
         return _fail(str(exc))
     from umm_engine.lab.diagnose import measurement_report
 
-    params = {e.name: dict(e.values) for e in result.model.effects}
-    unc = {name: dict(result.uncertainty.get(name, {})) for name in params}
+    records = [record_dict(e, result.uncertainty.get(e.name, {})) for e in result.model.effects]
+    params = {r["name"]: r["params"] for r in records}
+    unc = {r["name"]: r["uncertainty"] for r in records}
     report = measurement_report(meas, replay(meas, result.model).outputs)
-    version = ledger.add_version(
-        vid,
-        [e.name for e in result.model.effects],
-        params,
-        unc,
-        {data: report},
-        notes=f"umm fit --effect {' --effect '.join(args.effect)}",
-    )
+    version = ledger.add_version(vid, records, evaluations={data: report}, notes=notes)
     before = measurement_report(meas, replay(meas, model).outputs)
     ledger.evaluate(vid, data, before)
     doc = {
@@ -201,6 +217,7 @@ def cmd_fit(args: argparse.Namespace) -> int:
         "effects": [e.name for e in result.model.effects],
         "params": params,
         "uncertainty": unc,
+        "terms": {r["name"]: r["terms"] for r in records if "terms" in r},
         "nrmse_before": before.mean_nrmse,
         "nrmse_after": report.mean_nrmse,
         "fit_percent": report.fit_percent,
@@ -210,9 +227,11 @@ def cmd_fit(args: argparse.Namespace) -> int:
         print(json.dumps(doc, indent=2))
     else:
         print(f"{version.id} (from {vid}) in {ledger.path}: NRMSE {before.mean_nrmse:.4f} -> {report.mean_nrmse:.4f}")
-        for name, values in params.items():
-            for p, v in values.items():
-                print(f"  {name}.{p} = {v:.6g} +- {unc.get(name, {}).get(p, float('nan')):.2g}")
+        for r in records:
+            terms = r.get("terms", [])
+            for i, (p, v) in enumerate(r["params"].items()):
+                what = f"  ({terms[i]['row']}: {p}*{terms[i]['expression']})" if terms else ""
+                print(f"  {r['name']}.{p} = {v:.6g} +- {unc[r['name']].get(p, float('nan')):.2g}{what}")
     return 0
 
 
@@ -248,7 +267,11 @@ def cmd_ledger(args: argparse.Namespace) -> int:
         )
         return 0
     for v in ledger.versions():
-        print(f"{v.id:6s} parent {v.parent or '-':6s} {v.created}  {', '.join(v.effect_names) or '(Table 1)'}")
+        names = [
+            e.name + (" [" + "; ".join(f"{t['row']}: {t['expression']}" for t in e.terms) + "]" if e.terms else "")
+            for e in v.effects
+        ]
+        print(f"{v.id:6s} parent {v.parent or '-':6s} {v.created}  {', '.join(names) or '(Table 1)'}")
     for h in history:
         print(f"  {h.as_dict()['version']:6s} NRMSE {h.nrmse:.4f}")
     if args.plot:
@@ -263,6 +286,13 @@ def cmd_synth(args: argparse.Namespace) -> int:
     try:
         customs = _user_effects(args)
         effects = [parse_effect(text, customs) for text in args.effect]
+        if args.term:
+            from umm_engine.lab.versions import parse_terms, term_effect_for
+
+            terms = parse_terms(args.term)
+            if any(t.coefficient == 0.0 for t in terms):
+                raise ValueError("--term: a hidden term needs its coefficient, e.g. 'p_mz: -4.0*dp_s'")
+            effects.append(term_effect_for(terms, [e.name for e in effects]))
         meas, _ = synthesize(effects, Excitation(duration=args.duration), seed=args.seed, slider_mode=args.slider)
     except ValueError as exc:
         return _fail(str(exc))
@@ -314,14 +344,26 @@ def add_parsers(sub) -> None:
     p = sub.add_parser(
         "fit",
         help="fit effects and record a new model version in the ledger",
-        description="Fit the named effects on top of --model and record the result in the ledger.",
+        description="Fit the named effects (catalog, user, or discovered terms) on top of --model and record the "
+        "result in the ledger.",
     )
     common(p)
     p.add_argument(
         "--effect",
         action="append",
-        required=True,
         help="catalog effect name, or a user effect of --effects-module (repeatable)",
+    )
+    p.add_argument(
+        "--term",
+        action="append",
+        metavar="'ROW: EXPRESSION'",
+        help="a term outside the catalog, a generalised force coefficient*EXPRESSION on the ROW equation, e.g. "
+        "'p_mz: dp_s' or 'theta_p1: abs(dtheta_p1)*dtheta_p1' (repeatable; coefficients fitted by output error)",
+    )
+    p.add_argument(
+        "--discovered",
+        action="store_true",
+        help="run `umm discover` first and fit the terms it proposes",
     )
     p.set_defaults(func=cmd_fit)
 
@@ -343,6 +385,13 @@ def add_parsers(sub) -> None:
         "hidden effects, sensor noise and encoder quantisation.",
     )
     p.add_argument("--effect", action="append", default=[], help="NAME:param=value,... (repeatable)")
+    p.add_argument(
+        "--term",
+        action="append",
+        metavar="'ROW: COEF*EXPRESSION'",
+        help="hidden physics outside the catalog, a generalised force on the ROW equation, e.g. 'p_mz: -4.0*dp_s' "
+        "(repeatable)",
+    )
     p.add_argument("--seed", type=int, default=0, help="excitation and noise seed")
     p.add_argument("--duration", type=float, default=30.0, help="seconds (default 30)")
     p.add_argument(

@@ -1,4 +1,4 @@
-"""Model-lab routes (issue 4): datasets, compare / diagnose / fit as tasks, the ledger, the effect catalog.
+"""Model-lab routes (issue 4): datasets, compare / diagnose / discover / fit as tasks, the ledger, the effect catalog.
 
 The service is `request.app.state.lab` (server.lab.LabService). Reading is open, every POST and DELETE needs the
 token (and the lease when one is held). Refusals are `{"detail": {"field": ..., "message": ...}}` with a 4xx
@@ -20,6 +20,7 @@ from server.lab_schemas import (
     CompareIn,
     DatasetOut,
     DiagnoseIn,
+    DiscoverIn,
     EffectOut,
     FitIn,
     LedgerOut,
@@ -151,10 +152,19 @@ def diagnose(
     return _accepted(request, response, lab(request).diagnose(dataset_id, body.model, body.candidates))
 
 
+@router.post("/datasets/{dataset_id}/discover", status_code=202, response_model=TaskAccepted, dependencies=_write)
+def discover(
+    request: Request, response: Response, dataset_id: str, body: Annotated[DiscoverIn | None, Body()] = None
+) -> TaskAccepted:
+    """Propose terms outside the catalog (sparse regression of the residual forces), judged on held-out data."""
+    body = body or DiscoverIn()
+    return _accepted(request, response, lab(request).discover(dataset_id, body.model))
+
+
 @router.post("/datasets/{dataset_id}/fit", status_code=202, response_model=TaskAccepted, dependencies=_write)
 def fit(request: Request, response: Response, dataset_id: str, body: FitIn) -> TaskAccepted:
-    """Fit effects on top of a model version; the result is a new ledger version (as `umm fit`)."""
-    return _accepted(request, response, lab(request).fit(dataset_id, body.effects, body.model))
+    """Fit effects and/or terms on top of a model version; the result is a new ledger version (as `umm fit`)."""
+    return _accepted(request, response, lab(request).fit(dataset_id, body.effects, body.model, body.terms))
 
 
 @router.get("/tasks", response_model=list[TaskOut])

@@ -159,3 +159,26 @@ def test_effects_module_user_effect_end_to_end(tmp_path: Path) -> None:
     broken.write_text("from umm_engine.lab.catalog import register\n")  # the removed registry API
     res = _umm("compare", str(data), "--effects-module", str(broken))
     assert res.returncode == 2 and "ImportError" in res.stderr and "Traceback" not in res.stderr, res.stderr
+
+
+def test_a_term_outside_the_catalog_is_fitted_recorded_and_replayed_from_the_ledger(tmp_path: Path) -> None:
+    """synth --term hides a cable-carrier drag; fit --term finds its coefficient; the ledger keeps the expression."""
+    data = tmp_path / "drag.csv"
+    res = _umm("synth", "--term", "p_mz: -4.0*dp_s", "--seed", "2", "--duration", "8", "--out", str(data))
+    assert res.returncode == 0, res.stderr
+    assert "dp_s" not in data.read_text() + data.with_suffix(".meta.json").read_text()
+    res = _umm("fit", str(data), "--term", "p_mz: dp_s", "--json")
+    assert res.returncode == 0, res.stderr
+    fit = json.loads(res.stdout)
+    assert fit["effects"] == ["discovered"] and fit["terms"] == {"discovered": [{"row": "p_mz", "expression": "dp_s"}]}
+    assert abs(fit["params"]["discovered"]["c0"] + 4.0) < 0.2, fit["params"]
+    assert fit["nrmse_after"] < 0.5 * fit["nrmse_before"], fit
+    res = _umm("ledger", str(data))
+    assert res.returncode == 0 and "discovered [p_mz: dp_s]" in res.stdout, res.stdout + res.stderr
+    res = _umm("compare", str(data), "--model", "v1", "--json")
+    assert res.returncode == 0, res.stderr
+    assert abs(json.loads(res.stdout)["mean_nrmse"] - fit["nrmse_after"]) < 1e-9
+    res = _umm("fit", str(data), "--term", "p_mz: open('x')")
+    assert res.returncode == 2 and "open" in res.stderr and "Traceback" not in res.stderr, res.stderr
+    res = _umm("fit", str(data))
+    assert res.returncode == 2 and "--term" in res.stderr, res.stderr
