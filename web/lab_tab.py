@@ -1,4 +1,5 @@
-"""The Lab tab: upload a measurement, see measured vs model and the residual, the diagnosis, add an effect.
+"""The Lab tab: upload a measurement, see measured vs model and the residual, the diagnosis, add an effect,
+discover terms outside the catalog and add them.
 
 One lab session is shared by every browser (what the operator does, viewers watch): the dataset, the model
 version it is compared with, the latest diagnosis, the ledger of versions. The upload button and "add effect"
@@ -75,6 +76,7 @@ class LabTab:
         self.dataset: dict | None = None
         self.model = "base"
         self.candidates: list[dict] = []
+        self.terms: list[dict] = []  #: the latest discovery's proposed terms
         self.busy = False
         self._listeners: list[Callable[[], None]] = []
         self._ops: queue.SimpleQueue = queue.SimpleQueue()
@@ -87,6 +89,7 @@ class LabTab:
         )
         self.progress = gui.add_progress_bar(0.0, visible=False, order=21)
         self.diagnosis = gui.add_markdown("", order=30)
+        self.discovery = gui.add_markdown("", order=30.5)
         with gui.add_folder("Measured vs model", order=31):
             self.charts = {}
             for c in CHANNELS:
@@ -129,6 +132,14 @@ class LabTab:
         """Queue: fit `effect` on top of the current version, then compare and diagnose with the new version."""
         self._submit(lambda: self._do_add(effect))
 
+    def discover(self) -> None:
+        """Queue: propose terms outside the catalog for the current version (the service's discover task)."""
+        self._submit(self._do_discover)
+
+    def add_terms(self) -> None:
+        """Queue: fit the discovered terms on top of the current version, then compare and diagnose again."""
+        self._submit(self._do_add_terms)
+
     def _submit(self, op: Callable[[], None]) -> None:
         with self._busy_lock:
             if self.busy:
@@ -158,8 +169,8 @@ class LabTab:
     def _do_upload(self, body: bytes, name: str, meta: dict) -> None:
         self.status.content = f"*Checking {name} ({len(body)} bytes)...*"
         record = self.lab.add_dataset(body, name, meta)
-        self.dataset, self.model, self.candidates = record, "base", []
-        self.diagnosis.content = ""
+        self.dataset, self.model, self.candidates, self.terms = record, "base", [], []
+        self.diagnosis.content = self.discovery.content = ""
         self.status.content = (
             f"Dataset **{record['id']}** ({record['name']}): {record['n_samples']} samples, "
             f"{record['duration_s']:.1f} s, slider {record['slider_mode']}."
@@ -175,6 +186,44 @@ class LabTab:
             f"Added **{effect}** ({values}): model **{self.model}**, mean NRMSE "
             f"{fit['nrmse_before']:.4f} -> {fit['nrmse_after']:.4f}."
         )
+        self._compare_and_diagnose()
+
+    def _do_discover(self) -> None:
+        assert self.dataset is not None
+        found = self._wait(self.lab.discover(self.dataset["id"], self.model), f"discovering terms ({self.model})")
+        self.terms = list(found.get("terms", []))
+        rows = ["| row | term | coefficient |", "|---|---|---|"]
+        rows += [f"| {t['row']} | {t['expression']} | {t['coefficient']:.4g} {t['units']} |" for t in self.terms]
+        after = found.get("nrmse_after")
+        self.discovery.content = "\n".join(
+            [
+                f"#### Discovery (model {self.model})",
+                f"**{found.get('message', '')}**",
+                "",
+                *(rows if self.terms else ["No term proposed."]),
+                "",
+                f"Mean NRMSE {found.get('nrmse_before', float('nan')):.4f}"
+                + (f" -> {after:.4f} with the terms." if self.terms and after is not None else "."),
+            ]
+        )
+        self.status.content = f"Discovery on model **{self.model}**: {len(self.terms)} term(s) proposed."
+        self._notify()
+
+    def _do_add_terms(self) -> None:
+        assert self.dataset is not None and self.terms
+        texts = [f"{t['row']}: {t['expression']}" for t in self.terms]
+        fit = self._wait(self.lab.fit(self.dataset["id"], [], self.model, texts), "fitting the discovered terms")
+        self.model, self.terms = fit["version"], []
+        values = "; ".join(
+            f"{t['row']}: {fit['params'][name][f'c{i}']:.4g}*{t['expression']}"
+            for name, terms in fit.get("terms", {}).items()
+            for i, t in enumerate(terms)
+        )
+        self.status.content = (
+            f"Added the discovered terms ({values}): model **{self.model}**, mean NRMSE "
+            f"{fit['nrmse_before']:.4f} -> {fit['nrmse_after']:.4f}."
+        )
+        self.discovery.content = ""
         self._compare_and_diagnose()
 
     def _compare_and_diagnose(self) -> None:
@@ -238,10 +287,22 @@ class LabTab:
                 f"{'yes' if c['significant'] else 'no'} |"
             )
         why = [f"{i}. {c['explanation']}" for i, c in enumerate(cands[:3], start=1)]
+        partial, unexplained = verdict.get("partial"), verdict.get("unexplained")
+        remains = []
+        if partial:
+            share = partial["explained_percent"]
+            remains.append(f"Best candidate **{partial['effect']}** explains only {share:.0f} % of the error.")
+        if unexplained:
+            remains.append(
+                f"Unexplained error on **{unexplained['channel']}** at {unexplained['frequency_hz']:.2f} Hz: "
+                "try *Discover terms*."
+            )
         self.diagnosis.content = "\n".join(
             [
                 f"#### Diagnosis (model {self.model})",
                 f"**{verdict['message']}**",
+                "",
+                *remains,
                 "",
                 f"Mean NRMSE {diag['baseline']['nrmse']:.4f}. Candidates, ranked by their held-out gain:",
                 "",
@@ -288,9 +349,18 @@ class LabControls:
             )
             self.effect = gui.add_dropdown("effect", ("(diagnose first)",), disabled=True)
             self.add = gui.add_button("Add effect and refit", icon=viser.Icon.PLUS, disabled=True)
+            self.discover = gui.add_button(
+                "Discover terms",
+                icon=viser.Icon.SEARCH,
+                disabled=True,
+                hint="sparse regression of the residual forces: terms outside the catalog, judged on held-out data",
+            )
+            self.add_terms = gui.add_button("Add discovered terms and refit", icon=viser.Icon.PLUS, disabled=True)
             self.note = gui.add_markdown("")
         self.upload.on_upload(lambda _: self._upload())
         self.add.on_click(lambda _: self._add())
+        self.discover.on_click(lambda _: self._run(self.shared.discover, "Discovering terms..."))
+        self.add_terms.on_click(lambda _: self._run(self.shared.add_terms, "Adding the discovered terms..."))
         shared.subscribe(self.refresh)
         self.refresh()
 
@@ -308,6 +378,8 @@ class LabControls:
             for h in (self.mode, self.load, self.upload):
                 h.disabled = not holding or self.shared.busy
             self.effect.disabled = self.add.disabled = not holding or self.shared.busy or not names
+            self.discover.disabled = not holding or self.shared.busy or self.shared.dataset is None
+            self.add_terms.disabled = not holding or self.shared.busy or not self.shared.terms
             if not self.shared.busy and self.note.content.startswith("*"):
                 self.note.content = ""  # a progress note of a finished operation (refusals, in bold, stay)
 
@@ -326,5 +398,13 @@ class LabControls:
             self.session.authorize()
             self.shared.add_effect(self.effect.value)
             self.note.content = f"*Adding {self.effect.value}...*"
+        except Locked as exc:
+            self.note.content = f"**Refused:** {exc}"
+
+    def _run(self, op: Callable[[], None], note: str) -> None:
+        try:
+            self.session.authorize()
+            op()
+            self.note.content = f"*{note}*"
         except Locked as exc:
             self.note.content = f"**Refused:** {exc}"
