@@ -249,10 +249,17 @@ def cmd_ledger(args: argparse.Namespace) -> int:
     if args.plot:
         from umm_cli.lab_plots import plot_ledger
 
+        labels = {  # a discovered effect is shown by its terms, e.g. "p_mz: dp_s"
+            e.name: "\n".join(f"{t['row']}: {t['expression']}" for t in e.terms)
+            for v in ledger.versions()
+            for e in v.effects
+            if e.terms
+        }
         plot_ledger(
             history,
             args.plot,
             title=f"model ledger {ledger.path.name}" + (f" on {Path(args.data).name}" if args.data else ""),
+            effect_labels=labels,
         )
     if args.json:
         print(

@@ -135,12 +135,20 @@ def _entry(e: object) -> dict[str, Any]:
     return d
 
 
-def plot_ledger(history: Sequence[object], path: str | Path, title: str = "", noise_floor: float | None = None) -> Path:
+def plot_ledger(
+    history: Sequence[object],
+    path: str | Path,
+    title: str = "",
+    noise_floor: float | None = None,
+    effect_labels: Mapping[str, str] | None = None,
+) -> Path:
     """The error falling version by version: mean NRMSE (thick) and each channel's (thin), log scale.
 
     history: `Ledger.history(dataset)` entries (or their `as_dict()`), in order. Each tick names the
-    version and the effects it added to its parent. noise_floor: an NRMSE to draw as a dashed line.
+    version and the effects it added to its parent (`effect_labels[name]` where given: a discovered effect's
+    terms). noise_floor: an NRMSE to draw as a dashed line.
     """
+    effect_labels = effect_labels or {}
     plt = _pyplot()
     entries = [_entry(e) for e in history]
     fig, ax = plt.subplots(figsize=(max(6.0, 1.3 * len(entries) + 3), 4.8))
@@ -176,7 +184,7 @@ def plot_ledger(history: Sequence[object], path: str | Path, title: str = "", no
     for e in entries:
         before = effects.get(e.get("parent"), []) if e.get("parent") in effects else []
         added = [n for n in e.get("effects") or [] if n not in before]
-        labels.append(e["version"] + "".join(f"\n+{n}" for n in added))
+        labels.append(e["version"] + "".join(f"\n+{effect_labels.get(n, n)}" for n in added))
     ax.set_xticks(x, labels, fontsize=8)
     if log:
         ax.set_yscale("log")
