@@ -27,7 +27,7 @@ from scipy.signal import savgol_filter
 from umm_engine.errors import FieldError
 from umm_engine.lab import diagnose as _diag
 from umm_engine.lab.catalog import LabModel
-from umm_engine.lab.fitting import channel_scales, fit_effects, residual_vector
+from umm_engine.lab.fitting import channel_scales, fit_effects
 from umm_engine.lab.measurement import Measurement
 from umm_engine.lab.nrmse import mean_nrmse, nrmse
 from umm_engine.lab.replay import Replayer
@@ -196,9 +196,13 @@ class _Judge:
         self.fit_meas = meas.slice(0, self.n_fit)
         self.fit_rep = Replayer(self.fit_meas)
         self.scales = channel_scales(self.fit_meas)
-        self.r_cur = residual_vector(self.fit_meas, self.fit_rep, self.current, self.scales, self.x0)
-        self.replays += 1
+        self.r_cur = self._residual(self.outputs)
         self.terms: list[Term] = []
+
+    def _residual(self, outputs: dict[str, np.ndarray]) -> np.ndarray:
+        """The scaled output error on the fitting samples, channels stacked (as `fitting.residual_vector`)."""
+        n, c = self.n_fit, self.meas.columns
+        return np.concatenate([(c[ch][:n] - outputs[ch][:n]) / self.scales[ch] for ch in self.meas.output_channels])
 
     def trial(self, row: str, gain: float, terms: list[Term]) -> dict[str, object]:
         """Fit the accepted terms plus `terms` as one effect; accept when the held-out error falls clearly."""
@@ -215,8 +219,8 @@ class _Judge:
             x0=self.x0,
         )
         rep = self.full.run(fit.model, x0=self.x0)
-        r1 = residual_vector(self.fit_meas, self.fit_rep, fit.model, self.scales, self.x0)
-        self.replays += fit.n_eval + 2
+        r1 = self._residual(rep.outputs)
+        self.replays += fit.n_eval + 1
         cur_hold = _diag._segment_nrmse(meas, self.outputs, self.hold)
         new_hold = _diag._segment_nrmse(meas, rep.outputs, self.hold)
         improvement = 100.0 * (1.0 - new_hold / cur_hold) if cur_hold > 0 else 0.0

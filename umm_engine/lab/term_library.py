@@ -17,6 +17,7 @@ from dataclasses import dataclass
 from itertools import combinations_with_replacement
 
 import numpy as np
+from scipy.linalg import solve_triangular
 
 from umm_engine.lab.terms import RATES, ROWS
 
@@ -76,26 +77,29 @@ def prune(columns: np.ndarray, rows: slice, rel_tol: float = 0.02) -> np.ndarray
 
     Measured on `rows` (the fitting samples), columns centred (the regression has an intercept): a column
     whose part orthogonal to the kept ones has a norm below rel_tol of its own carries no identifiable term.
+    Gram-Schmidt done on the Gram matrix (an incremental Cholesky factor), so it costs m^3, not m^2 N.
     """
     X = columns[rows]
     X = X - X.mean(axis=0)
     norms = np.linalg.norm(X, axis=0)
     scale = np.linalg.norm(columns[rows], axis=0)
-    n, m = X.shape
-    Q = np.zeros((n, min(n, m)))
+    live = norms > 1e-9 * np.maximum(scale, 1e-300)
+    Z = np.zeros_like(X)
+    Z[:, live] = X[:, live] / norms[live]
+    G = Z.T @ Z
+    m = X.shape[1]
+    L = np.zeros((m, m))
     keep: list[int] = []
     for j in range(m):
-        if norms[j] <= 1e-9 * max(scale[j], 1e-300) or norms[j] == 0.0:
+        if not live[j]:
             continue
-        c = X[:, j] / norms[j]
         k = len(keep)
-        if k:
-            c = c - Q[:, :k] @ (Q[:, :k].T @ c)
-            c = c - Q[:, :k] @ (Q[:, :k].T @ c)  # twice is enough (Kahan-Parlett)
-        r = float(np.linalg.norm(c))
-        if r < rel_tol or k >= Q.shape[1]:
+        z = solve_triangular(L[:k, :k], G[keep, j], lower=True) if k else np.zeros(0)
+        r2 = 1.0 - float(z @ z)
+        if r2 < rel_tol**2:
             continue
-        Q[:, k] = c / r
+        L[k, :k] = z
+        L[k, k] = np.sqrt(r2)
         keep.append(j)
     return np.array(keep, dtype=int)
 
