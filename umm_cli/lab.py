@@ -1,4 +1,4 @@
-"""`umm compare | diagnose | fit | ledger | synth`: the model lab on the command line."""
+"""`umm compare | diagnose | discover | fit | ledger | synth`: the model lab on the command line."""
 
 from __future__ import annotations
 
@@ -167,6 +167,33 @@ def cmd_diagnose(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_discover(args: argparse.Namespace) -> int:
+    """`umm discover`: terms outside the catalog (or a refusal naming channel and frequency); exit 0 either way."""
+    from umm_engine.lab.discover import discover
+
+    try:
+        customs = _user_effects(args)
+        meas = _load(args.data)
+        model, vid = _model(args, meas, Path(args.data), customs)
+    except ValueError as exc:
+        return _fail(str(exc))
+    result = discover(meas, model, progress=_progress(args))
+    if args.plot:
+        from umm_cli.lab_plots import plot_discovery
+
+        plot_discovery(result, args.plot, title=f"{Path(args.data).name}: discovery (model {vid})")
+    if args.json:
+        print(json.dumps({"data": args.data, "model": vid, **result.as_dict()}, indent=2))
+        return 0
+    print(f"{args.data}: model {vid}, mean NRMSE {result.nrmse_before:.4f} -> {result.nrmse_after:.4f}")
+    for t in result.terms:
+        print(f"  term  {t.row}: {t.coefficient:+.5g} * {t.expression}   [{t.units}]")
+    print(f"verdict: {result.message}")
+    if args.plot:
+        print(f"plot: {args.plot}")
+    return 0
+
+
 def cmd_fit(args: argparse.Namespace) -> int:
     from umm_engine.lab.fitting import fit_effects
     from umm_engine.lab.replay import replay
@@ -310,6 +337,16 @@ def add_parsers(sub) -> None:
     p.add_argument("--plot", help="PNG: what each candidate explains")
     p.add_argument("--workers", type=int, default=2, help="candidates fitted in parallel (default 2)")
     p.set_defaults(func=cmd_diagnose)
+
+    p = sub.add_parser(
+        "discover",
+        help="find terms outside the catalog (or say why none fits)",
+        description="Sparse regression of the residual generalised force on readable functions of state "
+        "and inputs; terms accepted only when they lower the held-out output error clearly.",
+    )
+    common(p)
+    p.add_argument("--plot", help="PNG: residual force per row with the terms' part, output error before/after")
+    p.set_defaults(func=cmd_discover)
 
     p = sub.add_parser(
         "fit",

@@ -1,4 +1,4 @@
-"""PNG figures of the model lab: model vs measurement, the ledger's falling error, the diagnosis.
+"""PNG figures of the model lab: model vs measurement, the ledger's falling error, the diagnosis, the discovery.
 
 All three draw with matplotlib's Agg backend (no display needed), create the target's directory and
 return the path written. Lengths are drawn in mm and angles in degrees (the data are in m and rad).
@@ -7,6 +7,7 @@ return the path written. Lengths are drawn in mm and angles in degrees (the data
 from __future__ import annotations
 
 import math
+import textwrap
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -237,5 +238,55 @@ def plot_diagnosis(
     ax.set_xlabel("NRMSE improvement over the baseline [%]")
     ax.grid(alpha=0.3, axis="x")
     ax.set_title(title or "Diagnosis: which effect explains the residual")
+    fig.tight_layout()
+    return _save(fig, path, plt)
+
+
+_FORCE_UNIT = {"p_mz": "N", "p_s": "N"}  #: generalised-force unit per row (angles: N m)
+
+
+def plot_discovery(result: Any, path: str | Path, title: str = "") -> Path:
+    """Per row: the residual generalised force, the accepted terms' part and what remains; per channel: the
+    output error before and after the terms (a `umm_engine.lab.discover.Discovery`)."""
+    from umm_engine.lab.terms import ROWS
+
+    plt = _pyplot()
+    series = result.series or {}
+    t = np.asarray(series.get("t", []), dtype=float)
+    before, after = series.get("error_before", {}), series.get("error_after", {})
+    channels = list(before)
+    R = series.get("R")
+    rows = [r for r in ROWS if r in channels] if R is not None else []
+    n = max(len(channels), 1)
+    fig, axes = plt.subplots(n, 2 if rows else 1, figsize=(13 if rows else 8, 1.9 * n + 0.8), squeeze=False)
+    for i, ch in enumerate(channels):
+        ax = axes[i, -1]
+        k, unit = _display(ch)
+        ax.plot(t, k * before[ch], color="0.6", lw=0.7, label="before")
+        ax.plot(t, k * after[ch], color="k", lw=0.7, label="after")
+        ax.set_ylabel(f"{ch} error [{unit}]", fontsize=8)
+        if i == 0:
+            ax.set_title("output error (measured - model)", fontsize=9)
+            ax.legend(fontsize=7, loc="upper right")
+    for i, row in enumerate(rows):
+        ax = axes[i, 0]
+        j = ROWS.index(row)
+        part = np.asarray(series["contribution"])[:, j]
+        inner = slice(10, len(t) - 10)  # the smoother's extrapolated ends
+        ax.plot(t[inner], R[inner, j], color="0.6", lw=0.7, label="residual force")
+        if np.any(part):
+            ax.plot(t[inner], part[inner], color="tab:blue", lw=0.9, label="accepted terms")
+            ax.plot(t[inner], R[inner, j] - part[inner], color="k", lw=0.6, label="left")
+        names = [f"{x.coefficient:.3g}*{x.expression}" for x in result.terms if x.row == row]
+        ax.set_ylabel(f"{row} [{_FORCE_UNIT.get(row, 'N m')}]", fontsize=8)
+        if names:
+            ax.text(0.01, 0.9, ", ".join(names), transform=ax.transAxes, fontsize=7, va="top", color="tab:blue")
+        if i == 0:
+            ax.set_title("residual generalised force M(q)(ddq - ddq_model)", fontsize=9)
+            ax.legend(fontsize=7, loc="upper right")
+    for ax in axes[-1]:
+        ax.set_xlabel("t [s]")
+    message = textwrap.fill(result.message, 170)
+    fig.suptitle(f"{title}\n{message}" if title else message, fontsize=8)
     fig.tight_layout()
     return _save(fig, path, plt)

@@ -25,6 +25,7 @@ import numpy as np
 from scipy.signal import savgol_filter
 
 from umm_engine.errors import FieldError
+from umm_engine.jsonable import jsonable
 from umm_engine.lab import diagnose as _diag
 from umm_engine.lab.catalog import LabModel
 from umm_engine.lab.fitting import channel_scales, fit_effects
@@ -32,7 +33,7 @@ from umm_engine.lab.measurement import Measurement
 from umm_engine.lab.nrmse import mean_nrmse, nrmse
 from umm_engine.lab.replay import Replayer
 from umm_engine.lab.term_library import forward_select, library, prune
-from umm_engine.lab.terms import RATES, ROWS, Term, effect_terms, terms_effect
+from umm_engine.lab.terms import RATES, ROWS, Term, effect_terms, term_forces, terms_effect
 
 EFFECT_NAME = "discovered"
 
@@ -82,20 +83,24 @@ class Discovery:
     candidates: tuple[dict[str, object], ...] = ()  #: every row tried: its terms and the evidence
     candidates_considered: int = 0  #: library columns kept after pruning, summed over rows
     replays: int = 0  #: model replays of the record (or its fitting part) used
-    forces: dict[str, object] | None = field(default=None, repr=False, compare=False)  #: for plots
+    #: for plots: t, residual force R (N, 6) and the accepted terms' part of it, output errors before and after
+    series: dict[str, object] | None = field(default=None, repr=False, compare=False)
 
     def as_dict(self) -> dict[str, object]:
-        return {
-            "terms": [t.as_dict() for t in self.terms],
-            "nrmse_before": self.nrmse_before,
-            "nrmse_after": self.nrmse_after,
-            "explained": self.explained,
-            "message": self.message,
-            "unexplained": self.unexplained,
-            "candidates": list(self.candidates),
-            "candidates_considered": self.candidates_considered,
-            "replays": self.replays,
-        }
+        """Plain JSON (`umm_engine.jsonable`: no NaN or inf, e.g. an infinite BIC gain becomes null)."""
+        return jsonable(
+            {
+                "terms": [t.as_dict() for t in self.terms],
+                "nrmse_before": self.nrmse_before,
+                "nrmse_after": self.nrmse_after,
+                "explained": self.explained,
+                "message": self.message,
+                "unexplained": self.unexplained,
+                "candidates": list(self.candidates),
+                "candidates_considered": self.candidates_considered,
+                "replays": self.replays,
+            }
+        )
 
 
 def bic_gain(r0: np.ndarray, r1: np.ndarray, k: int, n_channels: int) -> float:
@@ -282,7 +287,9 @@ def discover(
             "nothing to discover: the model explains the data to within the noise (every channel's residual "
             f"is white or within {judge.noise_ratio:g}x of the sensor-noise level); no term proposed"
         )
-        return Discovery((), before, before, True, msg, base, replays=replays)
+        err = {c: meas.columns[c] - rep0.outputs[c] for c in meas.output_channels}
+        series = {"t": meas.t, "error_before": err, "error_after": err}
+        return Discovery((), before, before, True, msg, base, replays=replays, series=series)
     say("residual generalised force from the smoothed measured states")
     judge_ = _Judge(meas, s, x0, base, rep0.outputs, full, replays)
     found, considered, forces = _candidates(meas, base, rep0.outputs, s, judge_.n_fit)
@@ -296,6 +303,9 @@ def discover(
             if left is None:
                 break  # at the noise level: nothing left to discover
     cur_terms, current = judge_.terms, judge_.current
+    forces["contribution"] = term_forces(cur_terms, forces["signals"]) if cur_terms else np.zeros_like(forces["R"])
+    forces["error_before"] = {c: meas.columns[c] - rep0.outputs[c] for c in meas.output_channels}
+    forces["error_after"] = {c: meas.columns[c] - judge_.outputs[c] for c in meas.output_channels}
     after = mean_nrmse({c: nrmse(meas.columns[c], judge_.outputs[c]) for c in meas.output_channels}).value
     if cur_terms:
         text = "; ".join(f"{t.row}: {t.coefficient:.4g}*{t.expression} [{t.as_dict()['units']}]" for t in cur_terms)

@@ -278,3 +278,14 @@ def effect_terms(effect: CustomEffect | ActiveEffect) -> tuple[Term, ...]:
         pname, _, expression = rest.partition("*")
         out.append(Term(row, expression, values[pname]))
     return tuple(out)
+
+
+def term_forces(terms: Sequence[Term], signals: Mapping[str, np.ndarray]) -> np.ndarray:
+    """The terms' generalised force (N, 6), right-hand side of eq 10, on sampled signals (name -> (N,) array)."""
+    effect = terms_effect(terms, "forces")
+    values = {f"c{i}": t.coefficient for i, t in enumerate(terms)}
+    n = len(next(iter(signals.values())))
+    X = np.column_stack([signals[n_] for pair in zip(ROWS, RATES, strict=True) for n_ in pair])
+    zeros = np.zeros(n)
+    U = np.column_stack([signals.get(k, zeros) for k in INPUTS])
+    return -np.array([effect.func(0.0, X[j], U[j], values) for j in range(n)])
