@@ -32,7 +32,7 @@ from umm_engine.lab.fitting import channel_scales, fit_effects
 from umm_engine.lab.measurement import Measurement
 from umm_engine.lab.nrmse import mean_nrmse, nrmse
 from umm_engine.lab.replay import Replayer
-from umm_engine.lab.term_library import forward_select, library, prune
+from umm_engine.lab.term_library import forward_select, library, normalise, prune
 from umm_engine.lab.terms import RATES, ROWS, Term, effect_terms, term_forces, terms_effect
 
 EFFECT_NAME = "discovered"
@@ -253,11 +253,13 @@ def _candidates(
     edge = s.savgol_window // 2  # the smoother's ends are extrapolated: leave them out of the regression
     fit_rows, hold_rows = slice(edge, n_fit), slice(n_fit, meas.n - edge)
     keep = prune(cols, fit_rows)
+    kept = cols[:, keep]
+    Z = normalise(kept[fit_rows])
     rows = [r for r in ROWS if r != "p_s" or meas.slider_mode == "force"]
     found = []
     for r in rows:
         y = R[:, ROWS.index(r)]
-        sel = forward_select(cols[:, keep], y, fit_rows, hold_rows, s.max_terms_per_row, s.min_force_gain)
+        sel = forward_select(kept, y, fit_rows, hold_rows, s.max_terms_per_row, s.min_force_gain, normalised=Z)
         if sel.columns:
             terms = [Term(r, names[keep[j]], c) for j, c in zip(sel.columns, sel.coefficients, strict=True)]
             found.append((sel.holdout_gain, r, terms))

@@ -17,7 +17,6 @@ from dataclasses import dataclass
 from itertools import combinations_with_replacement
 
 import numpy as np
-from scipy.linalg import solve_triangular
 
 from umm_engine.lab.terms import RATES, ROWS
 
@@ -77,7 +76,8 @@ def prune(columns: np.ndarray, rows: slice, rel_tol: float = 0.02) -> np.ndarray
 
     Measured on `rows` (the fitting samples), columns centred (the regression has an intercept): a column
     whose part orthogonal to the kept ones has a norm below rel_tol of its own carries no identifiable term.
-    Gram-Schmidt done on the Gram matrix (an incremental Cholesky factor), so it costs m^3, not m^2 N.
+    Gram-Schmidt done on the Gram matrix, all columns' projections updated at once per kept column (the rows of
+    L^-1 G of an incremental Cholesky factor L), so it costs m^2 per kept column, not a solve per column.
     """
     X = columns[rows]
     X = X - X.mean(axis=0)
@@ -88,18 +88,19 @@ def prune(columns: np.ndarray, rows: slice, rel_tol: float = 0.02) -> np.ndarray
     Z[:, live] = X[:, live] / norms[live]
     G = Z.T @ Z
     m = X.shape[1]
-    L = np.zeros((m, m))
+    P = np.zeros((m, m))  # row i: the i-th kept column's orthonormal direction, as projections of every column
+    explained = np.zeros(m)  # squared norm of each column's projection on the kept directions
     keep: list[int] = []
     for j in range(m):
         if not live[j]:
             continue
         k = len(keep)
-        z = solve_triangular(L[:k, :k], G[keep, j], lower=True) if k else np.zeros(0)
-        r2 = 1.0 - float(z @ z)
+        r2 = 1.0 - explained[j]
         if r2 < rel_tol**2:
             continue
-        L[k, :k] = z
-        L[k, k] = np.sqrt(r2)
+        row = (G[j] - P[:k, j] @ P[:k]) / np.sqrt(r2)
+        P[k] = row
+        explained += row**2
         keep.append(j)
     return np.array(keep, dtype=int)
 
@@ -114,6 +115,13 @@ class Selection:
     path_mse: tuple[float, ...]  #: held-out MSE after 0, 1, 2, ... columns
 
 
+def normalise(X: np.ndarray) -> np.ndarray:
+    """Columns centred and scaled to unit standard deviation (a constant column stays zero)."""
+    sd = X.std(axis=0)
+    sd[sd == 0] = 1.0
+    return (X - X.mean(axis=0)) / sd
+
+
 def _lstsq(X: np.ndarray, y: np.ndarray) -> np.ndarray:
     A = np.column_stack([np.ones(len(y)), X])
     return np.linalg.lstsq(A, y, rcond=None)[0]
@@ -124,17 +132,22 @@ def _predict(beta: np.ndarray, X: np.ndarray) -> np.ndarray:
 
 
 def forward_select(
-    columns: np.ndarray, y: np.ndarray, fit: slice, hold: slice, max_terms: int = 3, min_gain: float = 0.02
+    columns: np.ndarray,
+    y: np.ndarray,
+    fit: slice,
+    hold: slice,
+    max_terms: int = 3,
+    min_gain: float = 0.02,
+    normalised: np.ndarray | None = None,
 ) -> Selection:
     """Orthogonal matching pursuit of y on the columns (intercept always in), stopped on held-out samples.
 
     A column enters while it lowers the held-out MSE by at least `min_gain` of the intercept-only MSE; the
     candidate at each step is the column most correlated with the current fitting-segment residual.
+    normalised: `normalise(columns[fit])`, when several targets share the columns.
     """
     Xf, yf, Xh, yh = columns[fit], y[fit], columns[hold], y[hold]
-    sd = Xf.std(axis=0)
-    sd[sd == 0] = 1.0
-    Zf = (Xf - Xf.mean(axis=0)) / sd
+    Zf = normalise(Xf) if normalised is None else normalised
     chosen: list[int] = []
     beta = np.array([float(np.mean(yf))])
     mse0 = float(np.mean((yh - beta[0]) ** 2))

@@ -76,6 +76,19 @@ def test_discovers_a_term_outside_the_catalog(truth: Term) -> None:
     assert tried["accepted"] and tried["improvement_percent"] > 50.0
 
 
+def test_discovers_a_slider_law_on_a_force_driven_record() -> None:
+    """The slider row is a candidate when f_s drives it: a quadratic drag on the slider."""
+    truth = Term("p_s", "abs(dp_s)*dp_s", -20.0)
+    meas, _ = synthesize([terms_effect([truth]).activate(c0=-20.0)], EXC, seed=2, slider_mode="force")
+    found = discover(meas)
+    (term,) = found.terms
+    assert (term.row, term.variables) == ("p_s", ("dp_s",))
+    assert term.coefficient == pytest.approx(-20.0, rel=0.25)
+    assert found.nrmse_after < 0.05 * found.nrmse_before
+    # Not asserted: `explained`. Diagnose's noise rule calls even the nominal model on a clean force-driven
+    # record unexplained on p_s (NRMSE 0.0002: an encoder without noise has no noise floor to compare with).
+
+
 def _refusal(found, channel: str, hz: float) -> None:
     assert found.terms == () and not found.explained
     assert found.unexplained["channel"] == channel
