@@ -36,6 +36,7 @@ from umm_engine.lab.term_library import forward_select, library, normalise, prun
 from umm_engine.lab.terms import RATES, ROWS, Term, effect_terms, term_forces, terms_effect
 
 EFFECT_NAME = "discovered"
+MIN_SAMPLES_PER_WINDOW = 10  #: a record shorter than this many smoothing windows is refused
 
 
 @dataclass(frozen=True)
@@ -276,6 +277,14 @@ def discover(
     """Terms outside the catalog that `base` lacks, as readable generalised forces, or a refusal (module doc)."""
     s = settings or DiscoverSettings()
     judge = s.judge
+    if not isinstance(meas, Measurement):
+        raise FieldError("meas", f"meas = {type(meas).__name__}: must be a Measurement (load_measurement)")
+    if meas.n < MIN_SAMPLES_PER_WINDOW * s.savgol_window:
+        raise FieldError(
+            "meas",
+            f"meas {meas.name!r}: {meas.n} samples; discover needs at least {MIN_SAMPLES_PER_WINDOW * s.savgol_window} "
+            f"({MIN_SAMPLES_PER_WINDOW} smoothing windows of {s.savgol_window})",
+        )
     base = base or LabModel.for_measurement(meas)
     say = progress or (lambda _m: None)
     full = Replayer(meas)

@@ -76,6 +76,25 @@ def test_discovers_a_term_outside_the_catalog(truth: Term) -> None:
     assert tried["accepted"] and tried["improvement_percent"] > 50.0
 
 
+def test_discovers_two_terms_in_turn() -> None:
+    """Two rows lack a term: the strongest is accepted first, the second on top of it, then the noise floor."""
+    hidden = [terms_effect([DAMPING, STIFFNESS]).activate(c0=DAMPING.coefficient, c1=STIFFNESS.coefficient)]
+    meas, _ = synthesize(hidden, EXC, seed=7)
+    found = discover(meas)
+    assert [(t.row, t.variables) for t in found.terms] == [(x.row, x.variables) for x in (DAMPING, STIFFNESS)]
+    for t, x in zip(found.terms, (DAMPING, STIFFNESS), strict=True):
+        assert t.coefficient == pytest.approx(x.coefficient, rel=0.25)
+    assert found.explained and found.nrmse_after < 1.15 * _noise_floor(hidden, 7)
+    assert [c["accepted"] for c in found.candidates] == [True, True]
+
+
+def test_refuses_a_record_too_short() -> None:
+    meas, _ = synthesize([], Excitation(duration=1.0), seed=1)
+    with pytest.raises(FieldError) as err:
+        discover(meas)
+    assert err.value.field == "meas" and f"{meas.n} samples" in str(err.value) and "at least 210" in str(err.value)
+
+
 def test_discovers_a_slider_law_on_a_force_driven_record() -> None:
     """The slider row is a candidate when f_s drives it: a quadratic drag on the slider."""
     truth = Term("p_s", "abs(dp_s)*dp_s", -20.0)
