@@ -61,8 +61,11 @@ class DiscoverSettings:
             "max_nfev": (self.max_nfev, 2, 100),
         }
         for name, (v, lo, hi) in checks.items():
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not lo <= v <= hi:
-                raise FieldError(name, f"{name} = {v!r}: allowed [{lo}, {hi}]")
+            kind = float if name == "min_force_gain" else int
+            if isinstance(v, bool) or not isinstance(v, (int, kind)) or not lo <= v <= hi:
+                raise FieldError(name, f"{name} = {v!r}: allowed {kind.__name__} in [{lo}, {hi}]")
+        if not isinstance(self.judge, _diag.DiagnoseSettings):
+            raise FieldError("judge", f"judge = {self.judge!r}: must be a DiagnoseSettings")
         if self.savgol_window % 2 == 0 or self.savgol_degree >= self.savgol_window:
             raise FieldError(
                 "savgol_window",

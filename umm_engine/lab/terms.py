@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import ast
 import math
-import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
@@ -70,7 +69,7 @@ def _refuse(field: str, text: str, why: str) -> FieldError:
     return FieldError(field, f"{field} = {text!r}: {why}; allowed {ALLOWED}")
 
 
-def _build(node: ast.AST, field: str, text: str, top: bool) -> _Expr:
+def _build(node: ast.AST, field: str, text: str) -> _Expr:
     """The expression of a validated ast node (FieldError naming `field` on anything outside the whitelist)."""
     if isinstance(node, ast.Name):
         if node.id not in SIGNALS:
@@ -83,7 +82,7 @@ def _build(node: ast.AST, field: str, text: str, top: bool) -> _Expr:
             raise _refuse(field, text, f"unknown function {name!r}")
         if len(node.args) != 1 or node.keywords:
             raise _refuse(field, text, f"{node.func.id}() takes exactly one argument")
-        arg = _build(node.args[0], field, text, False)
+        arg = _build(node.args[0], field, text)
         fn = node.func.id
         if fn in ("sin", "cos") and any(arg.unit.get(b, 0) for b in ("N", "m", "s")):
             raise _refuse(field, text, f"{fn}() of {arg.text!r}: the argument must be an angle (rad)")
@@ -93,12 +92,13 @@ def _build(node: ast.AST, field: str, text: str, top: bool) -> _Expr:
         power = node.right
         if not (isinstance(power, ast.Constant) and type(power.value) is int and 1 <= power.value <= MAX_POWER):
             raise _refuse(field, text, f"power {ast.unparse(power)!r} is not an integer in 1..{MAX_POWER}")
-        base = _build(node.left, field, text, False)
+        base = _build(node.left, field, text)
         k = power.value
-        b_text = base.text if re.fullmatch(r"[A-Za-z_]\w*(\(.*\))?", base.text) else f"({base.text})"
+        atom = isinstance(node.left, (ast.Name, ast.Call))  # a name or a call needs no parentheses
+        b_text = base.text if atom else f"({base.text})"
         return _Expr(f"{b_text}**{k}", f"({base.code})**{k}", {u: e * k for u, e in base.unit.items()}, base.variables)
     if isinstance(node, ast.BinOp) and isinstance(node.op, ast.Mult):
-        a, b = _build(node.left, field, text, top), _build(node.right, field, text, top)
+        a, b = _build(node.left, field, text), _build(node.right, field, text)
         unit = dict(a.unit)
         for u, e in b.unit.items():
             unit[u] = unit.get(u, 0) + e
@@ -106,7 +106,7 @@ def _build(node: ast.AST, field: str, text: str, top: bool) -> _Expr:
         b_t = f"({b.text})" if b.neg else b.text
         return _Expr(f"{a_t}*{b_t}", f"{a.code}*{b.code}", unit, a.variables | b.variables)
     if isinstance(node, ast.UnaryOp) and isinstance(node.op, ast.USub):
-        inner = _build(node.operand, field, text, top)
+        inner = _build(node.operand, field, text)
         return _Expr(f"-{inner.text}", f"(-{inner.code})", inner.unit, inner.variables, neg=True)
     if isinstance(node, ast.Constant):
         raise _refuse(field, text, f"a number ({node.value!r}) may only lead the term as its coefficient")
@@ -117,12 +117,12 @@ def _parse_expression(text: object, field: str = "expression", shown: str | None
     if not isinstance(text, str) or not text.strip():
         raise FieldError(field, f"{field} = {text!r}: must be a non-empty text; allowed {ALLOWED}")
     if len(text) > MAX_LENGTH:
-        raise FieldError(field, f"{field}: {len(text)} characters, at most {MAX_LENGTH} allowed")
+        raise FieldError(field, f"{field} = {text[:40]!r}...: {len(text)} characters, at most {MAX_LENGTH} allowed")
     try:
         tree = ast.parse(text.strip(), mode="eval")
     except SyntaxError as exc:
         raise _refuse(field, shown or text, f"not an expression ({exc.msg})") from None
-    expr = _build(tree.body, field, shown or text, True)
+    expr = _build(tree.body, field, shown or text)
     if expr.neg:
         raise _refuse(field, text, "a sign belongs to the coefficient, not the expression")
     return expr

@@ -203,6 +203,8 @@ def test_forward_select_recovers_sparse_law_and_stops_on_noise() -> None:
         ({"min_force_gain": 1.5}, "min_force_gain"),
         ({"max_candidates": 99}, "max_candidates"),
         ({"max_nfev": True}, "max_nfev"),
+        ({"savgol_window": 21.0}, "savgol_window"),
+        ({"judge": 0.3}, "judge"),
     ],
 )
 def test_settings_refuse_out_of_bounds(kwargs: dict, field: str) -> None:

@@ -21,6 +21,8 @@ CANONICAL = [
     "p_mz: dp_mz**3",
     "p_s: sign(dp_s)",
     "theta_p2: sign(dtheta_p2)*p_s**2",
+    "p_mz: (sin(theta_p1)*cos(theta_p2))**2",
+    "p_mz: (p_mz**2)**2*dp_mz",
 ]
 
 
@@ -114,8 +116,9 @@ HAND = {  # expression -> its value computed by hand from the signals
     "cos(theta_p2)*tau_p2": lambda s: np.cos(s("theta_p2")) * s("tau_p2"),
     "dp_mz**3": lambda s: s("dp_mz") ** 3,
     "sign(dp_s)*f_s": lambda s: np.sign(s("dp_s")) * s("f_s"),
+    "(sin(theta_p1)*cos(theta_p2))**2": lambda s: (np.sin(s("theta_p1")) * np.cos(s("theta_p2"))) ** 2,
 }
-ROWS_OF = ["p_mz", "theta_p1", "alpha_m", "beta_m", "p_mz", "p_s"]
+ROWS_OF = ["p_mz", "theta_p1", "alpha_m", "beta_m", "p_mz", "p_s", "theta_p2"]
 
 
 def test_effect_force_is_minus_coefficient_times_expression() -> None:
