@@ -75,6 +75,8 @@ _API: dict[str, tuple[str, str]] = {
     "parse_term": ("umm_engine.lab.terms", "parse_term"),
     "terms_effect": ("umm_engine.lab.terms", "terms_effect"),
     "effect_terms": ("umm_engine.lab.terms", "effect_terms"),
+    "discover": ("umm_engine.lab.discover", "discover"),
+    "DiscoverSettings": ("umm_engine.lab.discover", "DiscoverSettings"),
     "Ledger": ("umm_engine.lab.ledger", "Ledger"),
     "Excitation": ("umm_engine.lab.excitation", "Excitation"),
     "synthesize": ("umm_engine.lab.synth", "synthesize"),
