@@ -53,6 +53,25 @@ def main() -> None:
         found = discover(meas)
         walls.append(time.perf_counter() - t0)
     replay, wall = statistics.median(replays), statistics.median(walls)
+    # One more run with Replayer.run timed: where discover's time goes (user-effect replays vs the rest).
+    spent = {"user_s": 0.0, "user_records": 0.0, "compiled_s": 0.0, "compiled_records": 0.0}
+    run = Replayer.run
+
+    def timed(self, model, *a, **k):
+        t0 = time.perf_counter()
+        try:
+            return run(self, model, *a, **k)
+        finally:
+            key = "compiled" if model.compiled else "user"
+            spent[f"{key}_s"] += time.perf_counter() - t0
+            spent[f"{key}_records"] += self.meas.n / meas.n
+
+    Replayer.run = timed
+    t0 = time.perf_counter()
+    discover(meas)
+    once = time.perf_counter() - t0
+    Replayer.run = run
+    outside = once - spent["user_s"] - spent["compiled_s"]
     figures = {
         "machine": f"{platform.node()} {platform.machine()} cpus={os.cpu_count()}",
         "python": platform.python_version(),
@@ -62,6 +81,14 @@ def main() -> None:
         "discover_30s_wall_s": wall,
         "discover_in_replays": wall / replay,  # measured in this run
         "discover_model_replays": found.replays,  # replays (of the record or its fitting part) discover ran
+        # the timed run: user-effect replays (Python path today) in records' worth, and the time outside replays
+        "timed_run_wall_s": once,
+        "timed_user_replays_records": spent["user_records"],
+        "timed_user_replays_s": spent["user_s"],
+        "timed_compiled_replays_s": spent["compiled_s"],
+        "timed_outside_replays_s": outside,
+        # projection, not a measurement: the user-effect replays at 2x a catalog replay (issue 12 item 5's target)
+        "discover_in_replays_if_user_2x": (outside + spent["compiled_s"] + 2 * replay * spent["user_records"]) / replay,
         "discover_terms": [str(t) for t in found.terms],
         "discover_explained": found.explained,
     }
