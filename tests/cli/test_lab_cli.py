@@ -182,3 +182,8 @@ def test_a_term_outside_the_catalog_is_fitted_recorded_and_replayed_from_the_led
     assert res.returncode == 2 and "open" in res.stderr and "Traceback" not in res.stderr, res.stderr
     res = _umm("fit", str(data))
     assert res.returncode == 2 and "--term" in res.stderr, res.stderr
+    res = _umm("fit", str(data), "--discovered", "--json")  # discover first, then fit what it proposes
+    assert res.returncode == 0, res.stderr
+    found = json.loads(res.stdout)
+    assert found["version"] == "v2" and found["terms"] == fit["terms"], found
+    assert abs(found["params"]["discovered"]["c0"] + 4.0) < 0.2, found["params"]

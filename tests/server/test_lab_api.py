@@ -258,3 +258,48 @@ def test_a_ledger_kept_under_its_old_name_is_taken_over_with_its_history(tmp_pat
         assert (tmp_path / LEDGER_FILENAME).exists() and not (tmp_path / "ledger.sqlite").exists()
     finally:
         lab.close()
+
+
+def test_discover_then_fit_the_terms_and_the_version_carries_them(live_server) -> None:
+    """A drag outside the catalog (-4 N s/m * dp_s on p_mz): the discover task proposes it, a fit of the proposed
+    terms records a version that keeps their expressions, and compare with that version loads it in the worker."""
+    from umm_engine.lab.excitation import Excitation
+    from umm_engine.lab.synth import sidecar, synthesize, to_csv
+    from umm_engine.lab.terms import Term, terms_effect
+
+    hidden = terms_effect([Term("p_mz", "dp_s", -4.0)], name="carrier_drag").activate(c0=-4.0)
+    meas, _ = synthesize([hidden], Excitation(duration=12.0), seed=21)
+    with _client(live_server) as c:
+        ds = _upload(c, to_csv(meas), name="drag.csv", **{k: v for k, v in sidecar(meas).items() if v is not None})
+        ds = ds.json()
+        r = c.post(f"/datasets/{ds['id']}/discover", json={"model": "base"})
+        assert r.status_code == 202 and r.json()["kind"] == "discover", r.text
+        found = _wait(c, r.json()["task_id"])
+        assert found["status"] == "done", found
+        terms = found["result"]["terms"]
+        assert [(t["row"], t["expression"]) for t in terms] == [("p_mz", "dp_s")], found["result"]["message"]
+        assert abs(terms[0]["coefficient"] + 4.0) < 1.0 and terms[0]["units"] == "N s/m"
+        assert found["result"]["nrmse_after"] < 0.5 * found["result"]["nrmse_before"]
+
+        for body, field in (
+            ({"terms": ["p_mz: __import__('os')"]}, "terms"),
+            ({"terms": ["gravity: dp_s"]}, "terms"),
+            ({"effects": [], "terms": []}, "effects"),
+        ):
+            r = c.post(f"/datasets/{ds['id']}/fit", json=body)
+            assert r.status_code == 422 and r.json()["detail"]["field"] == field, (body, r.text)
+        n_versions = len(c.get("/ledger").json()["versions"])  # the refusals recorded nothing
+
+        r = c.post(f"/datasets/{ds['id']}/fit", json={"terms": [f"{t['row']}: {t['expression']}" for t in terms]})
+        fit = _wait(c, r.json()["task_id"])
+        assert fit["status"] == "done", fit
+        res = fit["result"]
+        assert res["terms"] == {"discovered": [{"row": "p_mz", "expression": "dp_s"}]}
+        assert abs(res["params"]["discovered"]["c0"] + 4.0) < 0.4 and res["nrmse_after"] < 0.5 * res["nrmse_before"]
+        versions = c.get("/ledger").json()["versions"]
+        assert len(versions) == n_versions + 1
+        assert versions[-1]["effects"][0]["terms"] == [{"row": "p_mz", "expression": "dp_s"}]
+
+        cmp = _wait(c, c.post(f"/datasets/{ds['id']}/compare", json={"model": res["version"]}).json()["task_id"])
+        assert cmp["status"] == "done", cmp
+        assert abs(cmp["result"]["mean_nrmse"] - res["nrmse_after"]) < 1e-9
