@@ -219,11 +219,10 @@ class LabTab:
             for name, terms in fit.get("terms", {}).items()
             for i, t in enumerate(terms)
         )
-        self.status.content = (
+        self.discovery.content = (  # stays while compare and diagnose rewrite the status line
             f"Added the discovered terms ({values}): model **{self.model}**, mean NRMSE "
             f"{fit['nrmse_before']:.4f} -> {fit['nrmse_after']:.4f}."
         )
-        self.discovery.content = ""
         self._compare_and_diagnose()
 
     def _compare_and_diagnose(self) -> None:

@@ -279,3 +279,40 @@ def test_uploading_a_dataset_shows_a_diagnosis_and_add_effect_refits(
     sync_api.expect(page.get_by_text(re.compile(r"base.*->.*v1"))).to_be_visible()
     shoot(page, "console-lab-refit.png", artifacts)
     release(page)
+
+
+@pytest.fixture(scope="module")
+def hidden_drag_csv(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A 12 s synthetic record with a drag outside the catalog: -4 N s/m * dp_s on the p_mz equation."""
+    from umm_engine.lab.excitation import Excitation
+    from umm_engine.lab.synth import synthesize, to_csv
+    from umm_engine.lab.terms import Term, terms_effect
+
+    hidden = terms_effect([Term("p_mz", "dp_s", -4.0)], name="carrier_drag").activate(c0=-4.0)
+    meas, _ = synthesize([hidden], Excitation(duration=12.0), seed=21)
+    path = tmp_path_factory.mktemp("lab-drag") / "drag.csv"
+    path.write_text(to_csv(meas))
+    return path
+
+
+def test_a_term_outside_the_catalog_is_discovered_and_added_from_the_lab_tab(
+    page, console: LiveServer, artifacts: Path, hidden_drag_csv: Path
+) -> None:
+    take_control(page, console, "modeller")
+    page.get_by_role("tab", name="Lab").click()
+    page.locator("input[type=file]").set_input_files(str(hidden_drag_csv))
+    sync_api.expect(page.get_by_text(re.compile(r"Unexplained error on p_mz")).first).to_be_visible(timeout=LAB_WAIT_MS)
+    button(page, "Discover terms").click()
+    sync_api.expect(page.get_by_text(re.compile(r"Discovery \(model base\)"))).to_be_visible(timeout=LAB_WAIT_MS)
+    sync_api.expect(page.get_by_role("cell", name="dp_s", exact=True)).to_be_visible()
+    shoot(page, "console-lab-discovery.png", artifacts)
+    button(page, "Add discovered terms and refit").click()
+    sync_api.expect(
+        page.get_by_text(re.compile(r"Added the discovered terms \(p_mz: -[34]\.\d+\*dp_s\)"))
+    ).to_be_visible(timeout=LAB_WAIT_MS)
+    sync_api.expect(page.get_by_text(re.compile(r"Diagnosis \(model v\d+\)"))).to_be_visible(timeout=LAB_WAIT_MS)
+    shoot(page, "console-lab-discovered.png", artifacts)
+    ds = httpx.get(f"{console.api}/datasets").json()[-1]["id"]
+    history = httpx.get(f"{console.api}/ledger", params={"dataset": ds}).json()["history"]
+    assert history[-1]["effects"] == ["discovered"] and history[-1]["nrmse"] < 0.5 * history[0]["nrmse"], history
+    release(page)
