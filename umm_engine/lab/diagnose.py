@@ -1,20 +1,26 @@
-"""Which physical effect is missing: fit every catalog candidate, rank by what it explains, give a verdict.
+"""Which physical effect is missing: screen every catalog candidate, fit the best fully, give an honest verdict.
 
-For each candidate visible in the measurement's slider mode the effect's parameters are fitted by output
-error (`fitting.fit_effects`) on the first part of the record and judged on the held-out rest, so an
-effect that only fits noise gains nothing. A candidate is *significant* when both
-- on the held-out segment it lowers the mean NRMSE by at least `min_improvement_percent`, and
-- on the fit segment its information criterion beats the baseline: N_eff ln(SSR / SSR_0) + k ln(N_eff) <
-  -`min_bic_gain`, with N_eff the effective sample size of the autocorrelated 100 Hz residual (not N,
-  which would reward over-fitting).
-Verdict: the best significant candidate is the missing effect; with none, the model "explains the data to
-within the noise" when the baseline residual is white on every channel, else the error is "unexplained"
-and the channel with the largest non-white residual and its spectral peak are named.
+1. Screening (all candidates at once, about one replay): the output sensitivities of every candidate
+   parameter along the baseline's replay (`screening.output_sensitivities`, the model linearised about the
+   trajectory) give each candidate's Gauss-Newton estimate by bounded linear least squares on the fit
+   segment (the first 1 - `holdout_fraction` of the record), and its predicted outputs. Mode-frequency
+   scales (`fitting.SPECTRAL`) are screened from their spectral seed instead, where the beat of a wrong
+   frequency makes the cost non-convex.
+2. The `n_refine` candidates that explain most are fitted fully by output error (`screening.refine`: the
+   nonlinear replay with the sensitivities as Jacobian, one replay per iteration, initial state held).
+3. Judging (`umm_engine.lab.verdicts`): a candidate is *significant* when on the held-out segment it lowers
+   the mean NRMSE by `min_improvement_percent` and on the fit segment its information criterion beats the
+   baseline's by `min_bic_gain` (`verdicts.judge_candidate`). The best significant fitted candidate is the
+   missing effect only when, fitted, it leaves a residual at the noise level (`verdicts.residual_at_noise_level`:
+   white, or within `noise_ratio` times the sensor noise, on every channel), or when what it leaves is
+   itself explained to that level by one more catalog candidate (found after this one is fitted: diagnose
+   again). Otherwise the verdict is *partial*: what the candidate explains (`explained_percent`, the share of
+   the held-out squared error it removes) and where the rest is (`verdicts.locate_unexplained`: channel and
+   frequency). With no significant candidate: "within the noise", or unexplained on the baseline.
 """
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 
@@ -22,31 +28,58 @@ import numpy as np
 
 from umm_engine.lab.catalog import CATALOG, EffectError, LabModel
 from umm_engine.lab.compare import CompareReport, compare_signals
-from umm_engine.lab.fitting import FitResult, channel_scales, effective_n, fit_effects, residual_vector
+from umm_engine.lab.fitting import SPECTRAL, channel_scales, spectral_seed
 from umm_engine.lab.measurement import Measurement
-from umm_engine.lab.nrmse import mean_nrmse, nrmse
+from umm_engine.lab.nrmse import fit_percent, mean_nrmse, nrmse
 from umm_engine.lab.replay import Replayer
+from umm_engine.lab.screening import Sensitivities, linear_step, output_sensitivities, refine
+from umm_engine.lab.verdicts import (
+    judge_candidate,
+    locate_unexplained,
+    noise_ratio,
+    residual_at_noise_level,
+    segment_nrmse,
+)
+
+#: A screened candidate is fitted fully only if, linearised, it removes at least this share of the held-out
+#: squared error, % (on a record the model explains, none does: nothing is fitted).
+MIN_SCREENED_PERCENT = 1.0
+#: Candidates whose screened share is within this ratio of the best's are fitted together (through map_fn):
+#: the linearisation cannot tell them apart (input_delay and actuator_lag agree to first order).
+TIE = 0.9
 
 
 @dataclass(frozen=True)
 class DiagnoseSettings:
-    """How candidates are fitted and judged."""
+    """How candidates are screened, fitted and judged."""
 
     holdout_fraction: float = 0.3  #: last share of the record kept for judging, -
     min_improvement_percent: float = 5.0  #: held-out mean-NRMSE improvement needed, %
     min_bic_gain: float = 10.0  #: information-criterion gain needed on the fit segment, -
-    max_nfev: int = 12  #: least-squares evaluations per candidate (ranking; `umm fit` fits fully)
+    max_nfev: int = 15  #: output-error evaluations (replays) per fully fitted candidate
     #: A non-white residual counts as unexplained only when its RMS exceeds the noise level this many times.
     noise_ratio: float = 1.5
+    max_refine: int = 4  #: at most this many screened candidates are fitted fully by output error
+    #: When none of those explains the data, fit the other candidates too (from their typical values).
+    exhaustive: bool = True
 
     def __post_init__(self) -> None:
-        if not 0.05 <= self.holdout_fraction <= 0.6:
-            raise ValueError(f"holdout_fraction = {self.holdout_fraction!r}: allowed [0.05, 0.6]")
+        checks = {
+            "holdout_fraction": (self.holdout_fraction, 0.05, 0.6),
+            "min_improvement_percent": (self.min_improvement_percent, 0.0, 100.0),
+            "min_bic_gain": (self.min_bic_gain, 0.0, 1e6),
+            "max_nfev": (self.max_nfev, 1, 200),
+            "noise_ratio": (self.noise_ratio, 1.0, 100.0),
+            "max_refine": (self.max_refine, 1, len(CATALOG)),
+        }
+        for name, (value, lo, hi) in checks.items():
+            if not lo <= value <= hi:
+                raise ValueError(f"{name} = {value!r}: allowed [{lo}, {hi}]")
 
 
 @dataclass(frozen=True)
 class Candidate:
-    """One fitted candidate effect and the evidence for it."""
+    """One candidate effect and the evidence for it (fitted fully, or only screened: `fitted`)."""
 
     effect: str
     params: dict[str, float]
@@ -58,6 +91,8 @@ class Candidate:
     significant: bool
     explanation: str
     fit_percent: dict[str, float]
+    explained_percent: float = float("nan")  #: share of the held-out squared error removed (verdicts), %
+    fitted: bool = True  #: False: figures predicted by the linearised screening only
 
     def as_dict(self) -> dict[str, object]:
         return {
@@ -71,6 +106,8 @@ class Candidate:
             "significant": self.significant,
             "explanation": self.explanation,
             "fit_percent": self.fit_percent,
+            "explained_percent": self.explained_percent,
+            "fitted": self.fitted,
         }
 
 
@@ -79,10 +116,12 @@ class Diagnosis:
     baseline_nrmse: float
     baseline_fit_percent: dict[str, float]
     baseline_report: CompareReport
-    candidates: tuple[Candidate, ...]  #: best first
+    candidates: tuple[Candidate, ...]  #: fitted ones first, best first
     missing_effect: str | None
     unexplained: dict[str, float | str] | None
     message: str
+    partial: dict[str, object] | None = None  #: {effect, explained_percent, improvement_percent, params}
+    cost: dict[str, int] | None = None  #: replays and sensitivity passes of the whole record used
 
     def as_dict(self) -> dict[str, object]:
         return {
@@ -94,41 +133,12 @@ class Diagnosis:
             "candidates": [c.as_dict() for c in self.candidates],
             "verdict": {
                 "missing_effect": self.missing_effect,
+                "partial": self.partial,
                 "unexplained": self.unexplained,
                 "message": self.message,
             },
+            "cost": self.cost,
         }
-
-
-def _split(meas: Measurement, fraction: float) -> tuple[Measurement, slice]:
-    """The fitting part (first 1 - fraction of the record) and the held-out rows."""
-    n_fit = round(meas.n * (1.0 - fraction))
-    return meas.slice(0, n_fit), slice(n_fit, meas.n)
-
-
-def _segment_nrmse(meas: Measurement, outputs: dict[str, np.ndarray], rows: slice) -> float:
-    """The headline error (`umm_engine.lab.nrmse`) on the samples `rows`."""
-    return mean_nrmse({c: nrmse(meas.columns[c][rows], outputs[c][rows]) for c in meas.output_channels}).value
-
-
-def _bic_gain(r0: np.ndarray, r1: np.ndarray, k: int, n_channels: int) -> float:
-    n_eff = sum(effective_n(p) for p in np.split(r0, n_channels))
-    ssr0, ssr1 = float(r0 @ r0), float(r1 @ r1)
-    if ssr1 <= 0:
-        return math.inf
-    return -(n_eff * math.log(ssr1 / ssr0) + k * math.log(max(n_eff, 2.0)))
-
-
-def _explain(effect: str, fit: FitResult, improvement: float, significant: bool, base_fit: dict[str, float]) -> str:
-    spec = CATALOG[effect]
-    gains = {c: fit.fit_percent[c] - base_fit[c] for c in fit.fit_percent}
-    best = max(gains, key=gains.get)
-    values = ", ".join(f"{p} = {v:.4g} {spec.param(p).unit}" for p, v in fit.params.get(effect, {}).items())
-    verdict = "explains a significant part of the error" if significant else "does not explain the error beyond noise"
-    return (
-        f"{effect} ({values}) {verdict}: held-out error {improvement:+.1f} %, largest gain on {best} "
-        f"({base_fit[best]:.2f} % -> {fit.fit_percent[best]:.2f} % fit). Signature: {spec.signature}."
-    )
 
 
 def measurement_report(meas: Measurement, outputs: dict[str, np.ndarray]) -> CompareReport:
@@ -147,52 +157,95 @@ def measurement_report(meas: Measurement, outputs: dict[str, np.ndarray]) -> Com
 
 
 def _noise_ratio(residual: np.ndarray, Ts: float) -> float:
-    """RMS of the residual over the RMS of its white sensor-noise part.
-
-    The noise level is read off the residual's spectrum above 30 Hz, where no mode of the machine lives
-    (its fastest is the 8-10 Hz beta mode): white noise has the same density there as everywhere.
-    """
-    from scipy.signal import welch
-
-    fs = 1.0 / Ts
-    f, P = welch(residual - residual.mean(), fs=fs, nperseg=min(len(residual), 256))
-    band = f >= min(30.0, 0.6 * fs / 2)
-    noise_var = float(np.median(P[band])) * fs / 2 if np.any(band) else 0.0
-    var = float(np.var(residual))
-    return math.inf if noise_var <= 0 else math.sqrt(var / noise_var)
+    """Kept for callers of the old name: `verdicts.noise_ratio`."""
+    return noise_ratio(residual, Ts)
 
 
-def _resonance(meas: Measurement, residual: np.ndarray, psd_peak_hz: float) -> tuple[float, str]:
-    """Frequency of the unexplained dynamics: the peak of the input -> residual frequency response.
+@dataclass
+class _Context:
+    """What every candidate is judged against: the baseline's outputs and residuals."""
 
-    A residual driven by the inputs peaks in its spectrum where the input has power (a multisine line
-    near the resonance); dividing by the input's spectrum (H1 = S_ue / S_uu) and keeping frequencies where
-    the coherence shows a real input-output relation puts the peak at the mode itself.
-    """
-    from scipy.signal import coherence, csd, welch
+    meas: Measurement
+    base: LabModel
+    scales: dict[str, float]
+    fit: slice
+    hold: slice
+    outputs0: dict[str, np.ndarray]
+    r0: np.ndarray
+    hold0: dict[str, float]
+    base_fit: dict[str, float]
+    settings: DiagnoseSettings
 
-    fs = 1.0 / meas.Ts
-    nper = min(len(residual), round(10.0 * fs))
-    best = (0.0, math.nan, "")
-    for name in ("tau_p1", "tau_p2"):
-        u = meas.columns.get(name)
-        if u is None or np.std(u) == 0:
-            continue
-        f, Puu = welch(u, fs=fs, nperseg=nper)
-        _, Pue = csd(u, residual, fs=fs, nperseg=nper)
-        _, Coh = coherence(u, residual, fs=fs, nperseg=nper)
-        H = np.abs(Pue) / np.maximum(Puu, 1e-30)
-        ok = (f > 0.3) & (f < 0.45 * fs) & (Coh > 0.5) & (Puu > 1e-2 * Puu.max())
-        if not np.any(ok):
-            continue
-        i = np.flatnonzero(ok)[np.argmax(H[ok])]
-        band = (f > 0.3) & (f < 0.45 * fs)
-        score = float(np.mean(Coh[band]))  # the input that drives the residual is coherent with it broadly
-        if score > best[0]:
-            best = (score, float(f[i]), f"peak of the {name} -> residual response")
-    if best[1] == best[1]:
-        return best[1], best[2]
-    return float(psd_peak_hz), "peak of the residual spectrum"
+    def residual(self, outputs: dict[str, np.ndarray]) -> np.ndarray:
+        m, f = self.meas, self.fit
+        return np.concatenate([(m.columns[c][f] - outputs[c][f]) / self.scales[c] for c in self.scales])
+
+    def candidate(self, name: str, values: dict, unc: dict, outputs: dict, fitted: bool) -> Candidate:
+        meas, s = self.meas, self.settings
+        hold = segment_nrmse(meas, outputs, self.hold)
+        j = judge_candidate(
+            self.hold0,
+            hold,
+            self.r0,
+            self.residual(outputs),
+            len(values),
+            len(self.scales),
+            s.min_improvement_percent,
+            s.min_bic_gain,
+        )
+        whole = {c: fit_percent(meas.columns[c], outputs[c]) for c in meas.output_channels}
+        spec = CATALOG[name]
+        gains = {c: whole[c] - self.base_fit[c] for c in whole}
+        top = max(gains, key=gains.get)
+        vals = ", ".join(f"{p} = {v:.4g} {spec.param(p).unit}" for p, v in values.items())
+        how = "explains a significant part of the error" if j.significant else "does not explain the error beyond noise"
+        if not fitted:
+            how = f"(screened, linearised) {'may explain' if j.significant else 'does not explain'} part of the error"
+        text = (
+            f"{name} ({vals}) {how}: held-out error {j.improvement_percent:+.1f} % ({j.explained_percent:.1f} % of "
+            f"the squared error), largest gain on {top} ({self.base_fit[top]:.2f} % -> {whole[top]:.2f} % fit). "
+            f"Signature: {spec.signature}."
+        )
+        mean = mean_nrmse({c: nrmse(meas.columns[c], outputs[c]) for c in meas.output_channels}).value
+        hold_mean = mean_nrmse(hold).value
+        return Candidate(
+            name,
+            values,
+            unc,
+            mean,
+            hold_mean,
+            j.improvement_percent,
+            j.bic_gain,
+            j.significant,
+            text,
+            whole,
+            j.explained_percent,
+            fitted,
+        )
+
+
+def _pnames(name: str) -> list[str]:
+    return [p.name for p in CATALOG[name].params]
+
+
+def _params_of(name: str) -> list[tuple[str, str]]:
+    return [(name, p.name) for p in CATALOG[name].params]
+
+
+def _screen(ctx: _Context, name: str, sens: Sensitivities, cols: list[int], theta: np.ndarray, base_out: dict):
+    """The linearised estimate of one candidate from sensitivity columns `cols` about outputs `base_out`."""
+    specs = [CATALOG[name].param(p) for _, p in _params_of(name)]
+    lower = np.array([s.lower for s in specs])
+    upper = np.array([s.upper for s in specs])
+    typical = np.array([abs(s.scale) or 1.0 for s in specs])
+    r = ctx.residual(base_out)
+    J = sens.matrix(ctx.scales, ctx.fit, cols)
+    new = linear_step(J, r, theta, lower, upper, typical)
+    d = new - theta
+    outputs = {c: base_out[c] + sens.columns[c][:, cols] @ d for c in ctx.scales}
+    r1 = r - J @ d
+    share = 100.0 * (1.0 - float(r1 @ r1) / float(r @ r)) if float(r @ r) > 0 else 0.0
+    return new, outputs, share
 
 
 def diagnose(
@@ -203,11 +256,11 @@ def diagnose(
     progress: Callable[[str], None] | None = None,
     map_fn: Callable[[Callable, Iterable], Iterable] = map,
 ) -> Diagnosis:
-    """Fit each candidate effect on top of `base` and say which one (if any) is missing.
+    """Screen each candidate effect on top of `base`, fit the best fully and say what (if anything) is missing.
 
     candidates: catalog effect names (default: the whole catalog). User effects are not candidates (fit
-    them with `fitting.fit_effects`); `base` may carry active ones. map_fn lets a caller fit candidates in
-    parallel (the engine itself starts no threads).
+    them with `fitting.fit_effects`); `base` may carry active ones (then the replays run on the Python
+    path). map_fn lets a caller fit the refined candidates in parallel (the engine itself starts no threads).
     """
     settings = settings or DiagnoseSettings()
     base = base or LabModel.for_measurement(meas)
@@ -219,75 +272,174 @@ def diagnose(
         )
     present = {e.name for e in base.effects}
     names = [n for n in (candidates or list(CATALOG)) if n not in present and CATALOG[n].visible(meas.slider_mode)]
+    say = progress or (lambda _msg: None)
     full = Replayer(meas)
     rep0 = full.run(base)
-    fit_meas, hold = _split(meas, settings.holdout_fraction)
-    fit_rep = Replayer(fit_meas)
-    scales = channel_scales(fit_meas)
-    n_ch = len(meas.output_channels)
-    r0 = residual_vector(fit_meas, fit_rep, base, scales, rep0.x0)
-    base_hold = _segment_nrmse(meas, rep0.outputs, hold)
-    base_fit = rep0.fit_percent(meas)
+    x0 = np.asarray(rep0.x0)
+    cost = {"replays": 1, "sensitivity_passes": 0}
+    n_fit = round(meas.n * (1.0 - settings.holdout_fraction))
+    fit, hold = slice(0, n_fit), slice(n_fit, meas.n)
+    scales = channel_scales(meas.slice(0, n_fit))
+    out0 = {c: np.asarray(rep0.outputs[c]) for c in meas.output_channels}
+    ctx = _Context(meas, base, scales, fit, hold, out0, np.empty(0), segment_nrmse(meas, out0, hold), {}, settings)
+    ctx.r0 = ctx.residual(out0)
+    ctx.base_fit = rep0.fit_percent(meas)
 
-    def one(item: tuple[int, str]) -> Candidate:
-        i, name = item
-        if progress:
-            progress(f"[{i + 1}/{len(names)}] fitting {name}")
-        fit = fit_effects(
-            fit_meas, base, [name], replayer=fit_rep, max_nfev=settings.max_nfev, refit_existing=False, x0=rep0.x0
-        )
-        rep = full.run(fit.model, x0=rep0.x0)
-        hold_nrmse = _segment_nrmse(meas, rep.outputs, hold)
-        improvement = 100.0 * (1.0 - hold_nrmse / base_hold) if base_hold > 0 else 0.0
-        r1 = residual_vector(fit_meas, fit_rep, fit.model, scales, rep0.x0)
-        gain = _bic_gain(r0, r1, len(CATALOG[name].params), n_ch)
-        significant = improvement >= settings.min_improvement_percent and gain > settings.min_bic_gain
-        whole = rep.fit_percent(meas)
-        return Candidate(
+    # 1. screening
+    params = [pp for n in names for pp in _params_of(n)]
+    say(f"screening {len(names)} candidates ({len(params)} parameters) from linearised sensitivities")
+    sens = output_sensitivities(meas, base, rep0.x, params) if params else None
+    cost["sensitivity_passes"] += 1 if params else 0
+    screened: dict[str, tuple[np.ndarray, dict]] = {}
+    for name in names:
+        cols = [params.index(pp) for pp in _params_of(name)]
+        theta = np.array([base.value(name, p) for _, p in _params_of(name)])
+        if any((name, p) in SPECTRAL for _, p in _params_of(name)):
+            specs = [(name, CATALOG[name].param(p)) for _, p in _params_of(name)]
+            seed = spectral_seed(meas, None, base, theta, specs, outputs=out0)
+            if np.max(np.abs(seed - theta) / np.maximum(np.abs(theta), 1e-12)) > 2e-3:
+                seeded = base.with_effect(
+                    name, **{p: float(v) for (_, p), v in zip(_params_of(name), seed, strict=True)}
+                )
+                rep_s = full.run(seeded, x0=x0)
+                s_seed = output_sensitivities(meas, seeded, rep_s.x, _params_of(name))
+                cost["replays"] += 1
+                cost["sensitivity_passes"] += 1
+                outs = {c: np.asarray(rep_s.outputs[c]) for c in meas.output_channels}
+                screened[name] = _screen(ctx, name, s_seed, list(range(len(cols))), seed, outs)
+                continue
+        screened[name] = _screen(ctx, name, sens, cols, theta, out0)
+    found = {
+        n: ctx.candidate(n, dict(zip([p for _, p in _params_of(n)], map(float, th), strict=True)), {}, out, False)
+        for n, (th, out, _) in screened.items()
+    }
+    # Ranked by the squared error the linear step removes on the fit segment (the held-out prediction
+    # of a large effect is where linearisation errs most), fitted fully from the best.
+    order = sorted(names, key=lambda n: -screened[n][2])
+
+    # 2. full output-error fits, best screened first, until one leaves the noise level (or max_refine)
+    queue = [n for n in order if screened[n][2] >= MIN_SCREENED_PERCENT]
+    fits: dict[str, tuple] = {}
+
+    def fit_one(names: Sequence[str], start: np.ndarray) -> tuple:
+        """Fit the effects `names` together on top of `base` from `start`: (RefinedFit, outputs, NoiseLevel)."""
+        say(f"[{len(fits) + 1}] fitting {' + '.join(names)} by output error")
+        pp = [q for n in names for q in _params_of(n)]
+        start_model = base
+        for (n, p), v in zip(pp, start, strict=True):
+            start_model = start_model.with_effect(n, **{**start_model.effects_dict().get(n, {}), p: float(v)})
+        # The initial state estimated with the start model (one estimated without the effect is biased),
+        # and again for the fitted model, which is judged with it.
+        rf = refine(meas, full, base, pp, start, full.initial_state(start_model), scales, fit, settings.max_nfev)
+        rep = full.run(rf.model)
+        outputs = {c: np.asarray(rep.outputs[c]) for c in meas.output_channels}
+        cost["replays"] += rf.replays + 2
+        cost["sensitivity_passes"] += rf.sensitivity_passes
+        return rf, outputs, residual_at_noise_level(meas, outputs, settings.noise_ratio)
+
+    def record(name: str, result: tuple) -> None:
+        fits[name] = result
+        rf, outputs, _ = result
+        keep = [i for i, (n, _) in enumerate(rf.params) if n == name]
+        found[name] = ctx.candidate(
             name,
-            fit.params.get(name, {}),
-            fit.uncertainty.get(name, {}),
-            rep.nrmse(meas),
-            hold_nrmse,
-            improvement,
-            gain,
-            significant,
-            _explain(
-                name,
-                FitResult(fit.model, fit.params, fit.uncertainty, fit.nrmse_before, fit.nrmse_after, whole, fit.n_eval),
-                improvement,
-                significant,
-                base_fit,
-            ),
-            whole,
+            {rf.params[i][1]: float(rf.theta[i]) for i in keep},
+            {rf.params[i][1]: float(rf.uncertainty[i]) for i in keep},
+            outputs,
+            True,
         )
 
-    found = sorted(map_fn(one, list(enumerate(names))), key=lambda c: (not c.significant, -c.improvement_percent))
-    report = measurement_report(meas, rep0.outputs)
-    best = found[0] if found and found[0].significant else None
-    unexplained = None
-    if best is not None:
+    def done() -> bool:
+        return any(found[n].significant and f[2].at_noise for n, f in fits.items())
+
+    while queue and len(fits) < settings.max_refine and not done():
+        lead = screened[queue[0]][2]
+        batch = [n for n in queue if screened[n][2] >= TIE * lead][: settings.max_refine - len(fits)]
+        queue = [n for n in queue if n not in batch]
+        for name, result in map_fn(lambda n: (n, fit_one([n], screened[n][0])), batch):
+            record(name, result)
+    if settings.exhaustive and not done() and (fits or queue):
+        # The linearisation misjudges large effects (a stiffness that shifts a mode, a friction that makes the
+        # slider stick): before saying that no catalog effect explains the data, fit the others from their
+        # typical values, best screened first.
+        rest = [n for n in order if n not in fits]
+        for name in rest:
+            if done():
+                break
+            typical = np.array([CATALOG[name].param(p).typical for p in _pnames(name)])
+            record(name, fit_one([name], typical))
+    at_noise = {n for n, f in fits.items() if f[2].at_noise}
+    ranked = sorted(
+        found.values(),
+        key=lambda c: (not c.fitted, not c.significant, c.effect not in at_noise, -c.improvement_percent),
+    )
+    also = None
+    best = ranked[0] if ranked and ranked[0].fitted and ranked[0].significant else None
+    if best is not None and best.effect not in at_noise:
+        # The best, fitted alone, may leave the error of the model's own effects (fitted earlier without it)
+        # or of a second missing effect. It is the (first) missing effect when, fitted together with the
+        # model's effects (and one more significant candidate), the residual comes to the noise level.
+        existing = [e.name for e in base.effects if e.custom is None]
+        values = {e.name: dict(e.values) for e in base.effects}
+        values[best.effect] = best.params
+        pairs = [[]] if existing else []
+        pairs += [[c.effect] for c in ranked[1:] if c.fitted and c.significant][:2]
+        for extra in pairs:
+            for c in ranked:
+                if c.effect in extra:
+                    values[c.effect] = c.params
+            group = [best.effect, *extra, *existing]
+            start = np.array([values[n][p] for n in group for p in _pnames(n)])
+            if fit_one(group, start)[2].at_noise:
+                also = extra[0] if extra else ""
+                break
+    return _verdict(ctx, rep0, ranked, fits, also, cost)
+
+
+def _verdict(ctx: _Context, rep0, ranked: list[Candidate], fits: dict, also: str | None, cost: dict) -> Diagnosis:
+    """Step 3 of the module docstring."""
+    meas, s = ctx.meas, ctx.settings
+    report = measurement_report(meas, ctx.outputs0)
+    best = ranked[0] if ranked and ranked[0].fitted and ranked[0].significant else None
+    partial = unexplained = None
+    missing = None
+    if best is None:
+        level = residual_at_noise_level(meas, ctx.outputs0, s.noise_ratio)
+        unexplained = locate_unexplained(meas, ctx.outputs0, level)
+        if unexplained is None:
+            message = (
+                "the model explains the data to within the noise: on every channel the residual is white or "
+                f"within {s.noise_ratio:g}x of the sensor-noise level"
+            )
+        else:
+            message = (
+                f"unexplained error: no catalog effect explains it; it sits on {unexplained['channel']} at "
+                f"{unexplained['frequency_hz']:.2f} Hz ({unexplained['source']}; "
+                f"fit {unexplained['fit_percent']:.2f} %)"
+            )
+        return Diagnosis(rep0.nrmse(meas), ctx.base_fit, report, tuple(ranked), None, unexplained, message, None, cost)
+    out1, level = fits[best.effect][1], fits[best.effect][2]
+    if level.at_noise or also is not None:
+        missing = best.effect
         message = f"missing effect: {best.effect} (held-out error down {best.improvement_percent:.1f} %)"
-    elif not (
-        bad := [
-            ch
-            for ch in report.channels.values()
-            if not ch.whiteness.white
-            and _noise_ratio(meas.columns[ch.name] - rep0.outputs[ch.name], meas.Ts) > settings.noise_ratio
-        ]
-    ):
-        message = (
-            "the model explains the data to within the noise: on every channel the residual is white or "
-            f"within {settings.noise_ratio:g}x of the sensor-noise level"
-        )
+        if also:
+            message += f"; {also} explains the rest to within the noise (diagnose again with {best.effect} fitted)"
+        elif also is not None:
+            message += " (to within the noise once the model's effects are refitted with it)"
     else:
-        worst = max(bad, key=lambda ch: ch.nrmse)
-        hz, source = _resonance(meas, meas.columns[worst.name] - rep0.outputs[worst.name], worst.spectrum.peak_hz)
-        unexplained = {"channel": worst.name, "frequency_hz": hz, "nrmse": float(worst.nrmse), "source": source}
+        partial = {
+            "effect": best.effect,
+            "explained_percent": best.explained_percent,
+            "improvement_percent": best.improvement_percent,
+            "params": best.params,
+        }
+        unexplained = locate_unexplained(meas, out1, level)
         message = (
-            f"unexplained error: no catalog effect explains it; it sits on {worst.name} at "
-            f"{hz:.2f} Hz ({source}; fit {worst.fit_percent:.2f} %)"
+            f"no catalog effect explains the data: the best, {best.effect}, explains {best.explained_percent:.1f} % "
+            f"of the held-out squared error (held-out error down {best.improvement_percent:.1f} %); the rest is "
+            f"unexplained, on {unexplained['channel']} at {unexplained['frequency_hz']:.2f} Hz "
+            f"({unexplained['source']}; fit {unexplained['fit_percent']:.2f} % with {best.effect})"
         )
     return Diagnosis(
-        rep0.nrmse(meas), base_fit, report, tuple(found), best.effect if best else None, unexplained, message
+        rep0.nrmse(meas), ctx.base_fit, report, tuple(ranked), missing, unexplained, message, partial, cost
     )

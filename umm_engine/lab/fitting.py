@@ -124,15 +124,25 @@ def _modal_frequency(model: LabModel, channel: str) -> float:
     return max(found, key=lambda md: md.frequency_hz).frequency_hz if found else float("nan")
 
 
-def _spectral_seed(
-    meas: Measurement, replayer: Replayer, model: LabModel, start: np.ndarray, params: list
+def spectral_seed(
+    meas: Measurement,
+    replayer: Replayer | None,
+    model: LabModel,
+    start: np.ndarray,
+    params: list,
+    outputs: dict[str, np.ndarray] | None = None,
 ) -> np.ndarray:
-    """Seed the SPECTRAL scales from the data's and the model's resonance frequencies."""
-    seed = start.copy()
+    """Seed the SPECTRAL scales from the data's and the model's resonance frequencies.
+
+    params: (effect, ParamSpec) per entry of `start`; outputs: `model`'s replay of `meas` if already run
+    (else `replayer` runs it).
+    """
+    seed = np.array(start, dtype=float)
     todo = [j for j, (name, spec) in enumerate(params) if (name, spec.name) in SPECTRAL]
     if not todo:
         return seed
-    rep = replayer.run(model)
+    if outputs is None:
+        outputs = (replayer or Replayer(meas)).run(model).outputs
     fs = 1.0 / meas.Ts
     for j in todo:
         name, spec = params[j]
@@ -140,7 +150,7 @@ def _spectral_seed(
         f_lin = _modal_frequency(model, channel)
         if not f_lin == f_lin:
             continue
-        f_model = _peak(rep.outputs[channel], fs, 0.8 * f_lin, 1.25 * f_lin)
+        f_model = _peak(outputs[channel], fs, 0.8 * f_lin, 1.25 * f_lin)
         f_data = _peak(meas.columns[channel], fs, 0.7 * f_model, 1.4 * f_model)
         if f_model == f_model and f_data == f_data:
             current = model.value(name, spec.name)
@@ -259,7 +269,7 @@ def fit_effects(
                 [free[i][1].off if (free[i][0], free[i][1].name) in SPECTRAL else start[j] for j, i in enumerate(index)]
             )
         )
-        start = _spectral_seed(meas, replayer, at_off, at_off.vector()[index], [free[i] for i in index])
+        start = spectral_seed(meas, replayer, at_off, at_off.vector()[index], [free[i] for i in index])
         start = _scan(start, [free[i] for i in index], residual)
     if index:
         sol = least_squares(

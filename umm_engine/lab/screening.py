@@ -1,0 +1,342 @@
+"""Linearised output sensitivities dy/dtheta of effect parameters along a replayed trajectory, and screening.
+
+The sensitivity S = dx/dtheta of the replay's state obeys the sensitivity equation dS/dt = A(t) S + G(t),
+with A = df/dx of eq 12 and G = df/dtheta at fixed state, both along the replayed trajectory (the model
+linearised about the trajectory, eq 13 at every sample, not about one equilibrium). Over each sample A and G
+are taken at the sample's midpoint (the mean of its end states, the kinematic slider from its spline) and
+held, so the step is exact for that linear system: S_{k+1} = Phi S_k + Gamma G with Phi = exp(A Ts) and
+Gamma = int_0^Ts exp(A s) ds (Taylor series; |lambda| Ts < 0.7 at 100 Hz). A and G are finite differences of
+the engine's compiled derivative (`kernels.derivative`, with the effects' forces), so every kind of effect is
+covered the same way: forces through fp, parameter effects through p, input effects through the acting input
+series (B u), a kinematic p_s offset through the imposed slider, sensor offsets directly on the outputs.
+The initial state is held (as `diagnose` holds it), so S(0) = 0. One numba pass prices all columns at once
+(about one replay's cost); `linear_step` is the Gauss-Newton estimate of a candidate from its columns.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numba
+import numpy as np
+from scipy.interpolate import CubicSpline
+from scipy.optimize import lsq_linear
+
+from umm_engine.lab.catalog import CATALOG, CHANNEL_STATE_INDEX, EffectError, LabModel, effect_forces
+from umm_engine.lab.measurement import Measurement
+from umm_engine.model import kernels as _k
+from umm_engine.model.dynamics import linear_coefficients
+
+#: Relative finite-difference step of a parameter (times its typical magnitude) and of a state.
+PARAM_STEP = 1e-4
+STATE_STEP = 1e-6
+_TAYLOR_TERMS = 12
+
+
+@numba.njit(cache=True, nogil=True)
+def _f(x, u, mode, a, fp, p, k, K_ext, wm, wv, ddq, feff, qext, dx):
+    """dx/dt of the replay at state x (effects' forces subtracted, the kinematic slider's ddp_s = a)."""
+    effect_forces(x, fp, feff)
+    for i in range(6):
+        qext[i] = -feff[i]
+    _k.derivative(x, u, qext, K_ext, mode, a, p, k, wm, wv, ddq, dx)
+
+
+@numba.njit(cache=True, nogil=True)
+def _slider(spl, s, tau, x):
+    """Impose the kinematic slider of spline segment s at time tau into x; returns ddp_s."""
+    c0, c1, c2, c3 = spl[s, 0], spl[s, 1], spl[s, 2], spl[s, 3]
+    x[10] = c0 + tau * (c1 + tau * (c2 + tau * c3))
+    x[11] = c1 + tau * (2.0 * c2 + 3.0 * c3 * tau)
+    return 2.0 * c2 + 6.0 * c3 * tau
+
+
+@numba.njit(cache=True, nogil=True)
+def _forcing(x, a, s, mode, U, fp, p, k, K_ext, UP, FPP, PP, KP, DPS, delta, n_free, G, f0, f1, xp, work):
+    """G = df/dtheta (12, m) at state x by forward differences, every column's model perturbed alone."""
+    wm, wv, ddq, feff, qext = work
+    m = delta.shape[0]
+    _f(x, U[s], mode, a, fp, p, k, K_ext, wm, wv, ddq, feff, qext, f0)
+    for j in range(m):
+        for r in range(12):
+            xp[r] = x[r]
+        if mode == 1:
+            xp[10] += DPS[j] * delta[j]
+        _f(xp, UP[j, s], mode, a, FPP[j], PP[j], KP[j], K_ext, wm, wv, ddq, feff, qext, f1)
+        for r in range(12):
+            G[r, j] = (f1[r] - f0[r]) / delta[j] if r < n_free else 0.0
+
+
+@numba.njit(cache=True, nogil=True)
+def _sensitivity_pass(X, U, mode, spl, Ts, fp, p, k, K_ext, UP, FPP, PP, KP, DPS, delta, out_S):
+    """Propagate S (N, 12, m) along X (N, 12); column j's model: UP[j] (N, 3), FPP[j], PP[j], KP[j], DPS[j].
+
+    Per sample: A at the midpoint, held (Phi = exp(A Ts)); the forcing G at the start, midpoint and end (the
+    input of the sample held), convolved by Simpson's rule: S+ = Phi S + Ts/6 (Phi G0 + 4 exp(A Ts/2) Gm + G1).
+    """
+    n = X.shape[0]
+    m = delta.shape[0]
+    work = (np.empty((6, 6)), np.empty((5, 6)), np.empty(6), np.empty(6), np.empty(6))
+    wm, wv, ddq, feff, qext = work
+    f0, f1, xm, xp, xe = np.empty(12), np.empty(12), np.empty(12), np.empty(12), np.empty(12)
+    A = np.zeros((12, 12))
+    G0, Gm, G1 = np.zeros((12, m)), np.zeros((12, m)), np.zeros((12, m))
+    S = np.zeros((12, m))
+    n_free = 10 if mode == 1 else 12
+    for j in range(m):
+        if mode == 1:
+            S[10, j] = DPS[j]
+        for r in range(12):
+            out_S[0, r, j] = S[r, j]
+    for s in range(n - 1):
+        for i in range(12):
+            xe[i] = X[s, i]
+        a0 = _slider(spl, s, 0.0, xe) if mode == 1 else 0.0
+        _forcing(xe, a0, s, mode, U, fp, p, k, K_ext, UP, FPP, PP, KP, DPS, delta, n_free, G0, f0, f1, xp, work)
+        a = 0.0
+        for i in range(12):
+            xm[i] = 0.5 * (X[s, i] + X[s + 1, i])
+            xe[i] = X[s + 1, i]
+        a1 = 0.0
+        if mode == 1:
+            a = _slider(spl, s, 0.5 * Ts, xm)
+            a1 = _slider(spl, s, Ts, xe)
+        _forcing(xm, a, s, mode, U, fp, p, k, K_ext, UP, FPP, PP, KP, DPS, delta, n_free, Gm, f0, f1, xp, work)
+        A[:, :] = 0.0
+        for i in range(n_free):
+            h = STATE_STEP * (1.0 + abs(xm[i]))
+            for r in range(12):
+                xp[r] = xm[r]
+            xp[i] += h
+            _f(xp, U[s], mode, a, fp, p, k, K_ext, wm, wv, ddq, feff, qext, f1)
+            for r in range(n_free):
+                A[r, i] = (f1[r] - f0[r]) / h
+        _forcing(xe, a1, s, mode, U, fp, p, k, K_ext, UP, FPP, PP, KP, DPS, delta, n_free, G1, f0, f1, xp, work)
+        # exp(A Ts / 2) by its Taylor series, squared for exp(A Ts).
+        At = A * (0.5 * Ts)
+        term = np.eye(12)
+        Ph = np.eye(12)
+        for i in range(1, _TAYLOR_TERMS):
+            term = term @ At / i
+            Ph += term
+        Phi = Ph @ Ph
+        S = Phi @ S + (Ts / 6.0) * (Phi @ G0 + 4.0 * (Ph @ Gm) + G1)
+        if mode == 1:
+            for j in range(m):
+                S[10, j] = DPS[j]
+                S[11, j] = 0.0
+        for j in range(m):
+            for r in range(12):
+                out_S[s + 1, r, j] = S[r, j]
+    return n
+
+
+@dataclass(frozen=True, eq=False)
+class Sensitivities:
+    """dy/dtheta per output channel along one trajectory: `columns[c]` is (N, m), theta in SI units."""
+
+    params: tuple[tuple[str, str], ...]  #: (effect, parameter) of each column
+    theta: np.ndarray  #: (m,) the values they were taken at
+    columns: dict[str, np.ndarray]
+
+    def matrix(self, scales: dict[str, float], rows: slice = slice(None), cols: Sequence[int] | None = None):
+        """Stacked scaled Jacobian of the residual's model part (channels in `scales`' order), (rows x channels, m)."""
+        cols = list(range(len(self.params))) if cols is None else list(cols)
+        return np.concatenate([self.columns[c][rows][:, cols] / scales[c] for c in scales])
+
+
+def _param_model(model: LabModel, effect: str, param: str, value: float) -> LabModel:
+    """`model` with one parameter of `effect` set to `value` (the effect switched on if it is not)."""
+    active = model.effect(effect)
+    values = dict(active.values) if active is not None else {}
+    values[param] = value
+    return model.with_effect(effect, **values)
+
+
+def output_sensitivities(
+    meas: Measurement,
+    model: LabModel,
+    x: np.ndarray,
+    params: Sequence[tuple[str, str]],
+) -> Sensitivities:
+    """dy/dtheta (SI) of `meas`' output channels for catalog parameters `params` of `model` along its replay x.
+
+    x: (N, 12) the replayed state of `model` on `meas` (free run, initial state held). Each parameter is
+    perturbed by PARAM_STEP x its typical magnitude (towards the inside of its bounds); an effect that is not
+    active in `model` is linearised about its off value.
+    """
+    x = np.ascontiguousarray(x, dtype=float)
+    if x.ndim != 2 or x.shape != (meas.n, 12):
+        raise ValueError(f"x: shape {x.shape}, must be ({meas.n}, 12), the replayed state of this record")
+    c = meas.columns
+    mode = 1 if meas.slider_mode == "kinematic" else 0
+    u_meas = np.column_stack([c["tau_p1"], c["tau_p2"], c["f_s"] if mode == 0 else np.zeros(meas.n)]).astype(float)
+    spl = np.ascontiguousarray(CubicSpline(meas.t, c["p_s"]).c[::-1].T) if mode == 1 else np.zeros((1, 4))
+    spl = spl.copy()
+    if mode == 1:
+        spl[:, 0] -= model.bias().get("p_s", 0.0)
+
+    def prep(mdl: LabModel) -> tuple:
+        p_obj = mdl.params()
+        u = np.ascontiguousarray(mdl.transform_inputs(meas.t, u_meas))
+        return u, mdl.force_vector(), p_obj.vector(), linear_coefficients(p_obj)
+
+    u0, fp0, p0, k0 = prep(model)
+    m = len(params)
+    UP = np.empty((m, meas.n, 3))
+    FPP = np.empty((m, len(fp0)))
+    PP = np.empty((m, len(p0)))
+    KP = np.empty((m, len(k0)))
+    DPS = np.zeros(m)
+    delta = np.empty(m)
+    theta = np.empty(m)
+    direct: dict[int, str] = {}
+    for j, (effect, param) in enumerate(params):
+        active = model.effect(effect)
+        spec = active.spec if active is not None else CATALOG.get(effect)
+        if spec is None:
+            raise EffectError(f"output_sensitivities: effect {effect!r} is not a catalog effect")
+        ps = spec.param(param)
+        value = model.value(effect, param)
+        step = PARAM_STEP * abs(ps.scale) if ps.scale else PARAM_STEP
+        if value + step > ps.upper:
+            step = -step
+        theta[j], delta[j] = value, step
+        if effect == "sensor_bias":
+            if param in meas.output_channels:
+                direct[j] = param
+            elif param == "p_s" and mode == 1:
+                DPS[j] = -1.0  # the true slider is measured - offset
+        new = _param_model(model, effect, param, value + step)
+        UP[j], FPP[j], PP[j], KP[j] = prep(new)
+    S = np.zeros((meas.n, 12, m))
+    K_ext = np.ascontiguousarray(model.K_ext())
+    _sensitivity_pass(x, u0, mode, spl, meas.Ts, fp0, p0, k0, K_ext, UP, FPP, PP, KP, DPS, delta, S)
+    cols = {}
+    for ch in meas.output_channels:
+        Y = S[:, CHANNEL_STATE_INDEX[ch], :].copy()
+        for j, name in direct.items():
+            if name == ch:
+                Y[:, j] += 1.0
+        cols[ch] = Y
+    return Sensitivities(tuple(params), theta, cols)
+
+
+def linear_step(
+    J: np.ndarray, r: np.ndarray, theta: np.ndarray, lower: np.ndarray, upper: np.ndarray, typical: np.ndarray
+) -> np.ndarray:
+    """Gauss-Newton estimate theta + d minimising ||r - J d|| within [lower, upper] (columns scaled by typical)."""
+    Js = J * typical
+    lo = (lower - theta) / typical
+    hi = (upper - theta) / typical
+    lo, hi = np.minimum(lo, 0.0), np.maximum(hi, 0.0)
+    sol = lsq_linear(Js, r, bounds=(lo, hi), method="bvls" if Js.shape[1] <= 8 else "trf")
+    return theta + sol.x * typical
+
+
+@dataclass(frozen=True, eq=False)
+class RefinedFit:
+    """An output-error fit with the linearised sensitivities as Jacobian: the model, its replay, the cost."""
+
+    model: LabModel
+    theta: np.ndarray  #: fitted values, in the order of `params`
+    params: tuple[tuple[str, str], ...]
+    uncertainty: np.ndarray  #: standard deviations (Jacobian at the optimum, inflated N / N_eff)
+    outputs: dict[str, np.ndarray]  #: the fitted model's replay of the whole record (initial state held)
+    replays: int  #: nonlinear replays of the whole record used
+    sensitivity_passes: int  #: sensitivity passes used (each about one replay's cost)
+
+
+def refine(
+    meas: Measurement,
+    replayer,
+    model: LabModel,
+    params: Sequence[tuple[str, str]],
+    start: np.ndarray,
+    x0: np.ndarray,
+    scales: dict[str, float],
+    rows: slice,
+    max_nfev: int = 8,
+) -> RefinedFit:
+    """Fit catalog parameters `params` of `model` (from `start`) by output error on the samples `rows`.
+
+    Trust-region least squares (scipy `trf`, within the catalog's bounds) whose Jacobian is the linearised
+    output sensitivity at the current iterate (`output_sensitivities`), so an iteration costs one replay of
+    the whole record (initial state `x0` held; the held-out rest comes for free) and one sensitivity pass.
+    """
+    from scipy.optimize import least_squares
+
+    from umm_engine.lab.fitting import effective_n
+
+    if not 1 <= int(max_nfev) <= 200:
+        raise ValueError(f"max_nfev = {max_nfev!r}: allowed 1..200")
+    specs = []
+    for effect, param in params:
+        active = model.effect(effect)
+        spec = active.spec if active is not None else CATALOG.get(effect)
+        if spec is None:
+            raise EffectError(f"refine: effect {effect!r} is not a catalog effect")
+        specs.append(spec.param(param))
+    lower = np.array([s.lower for s in specs])
+    upper = np.array([s.upper for s in specs])
+    typical = np.array([abs(s.scale) or 1.0 for s in specs])
+    chans = list(scales)
+    cache: dict[bytes, tuple[LabModel, dict[str, np.ndarray], np.ndarray]] = {}
+    count = {"replays": 0, "passes": 0}
+
+    def model_at(theta: np.ndarray) -> LabModel:
+        mdl = model
+        for (effect, param), v in zip(params, theta, strict=True):
+            mdl = _param_model(mdl, effect, param, float(v))
+        return mdl
+
+    def run(theta: np.ndarray):
+        key = np.asarray(theta, dtype=float).tobytes()
+        if key not in cache:
+            mdl = model_at(theta)
+            count["replays"] += 1
+            try:
+                rep = replayer.run(mdl, x0=x0)
+                cache[key] = (mdl, {c: np.asarray(rep.outputs[c]) for c in chans}, np.asarray(rep.x))
+            except FloatingPointError:  # diverged: a cost the trust region rejects
+                cache[key] = (mdl, {c: np.full(meas.n, 1e6) for c in chans}, None)
+        return cache[key]
+
+    def residual(theta: np.ndarray) -> np.ndarray:
+        _, out, _ = run(theta)
+        r = np.concatenate([(meas.columns[c][rows] - out[c][rows]) / scales[c] for c in chans])
+        return np.nan_to_num(r, nan=1e6, posinf=1e6, neginf=-1e6)
+
+    def jac(theta: np.ndarray) -> np.ndarray:
+        mdl, _, x = run(theta)
+        if x is None:
+            return np.zeros((len(chans) * len(range(meas.n)[rows]), len(params)))
+        count["passes"] += 1
+        J = -output_sensitivities(meas, mdl, x, params).matrix(scales, rows)
+        return np.nan_to_num(J, nan=0.0, posinf=0.0, neginf=0.0)
+
+    start = np.clip(np.asarray(start, dtype=float), lower, upper)
+    sol = least_squares(
+        residual,
+        start,
+        jac=jac,
+        bounds=(lower, upper),
+        x_scale=typical,
+        method="trf",
+        max_nfev=int(max_nfev),
+        ftol=1e-6,
+        xtol=1e-6,
+    )
+    mdl, out, _ = run(sol.x)
+    r = sol.fun
+    n_ch = len(chans)
+    sigma2 = float(r @ r) / max(len(r) - len(params), 1)
+    n_eff = min(effective_n(p) for p in np.split(r, n_ch)) * n_ch
+    try:
+        with np.errstate(all="ignore"):
+            cov = np.linalg.inv(sol.jac.T @ sol.jac) * sigma2 * len(r) / max(n_eff, 1.0)
+            std = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    except np.linalg.LinAlgError:
+        std = np.full(len(params), np.nan)
+    return RefinedFit(mdl, sol.x.copy(), tuple(params), std, out, count["replays"], count["passes"])
