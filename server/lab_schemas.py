@@ -97,7 +97,8 @@ class TaskDetailOut(TaskOut):
     result: dict[str, Any] | None = Field(
         None,
         description="compare: the report (as `umm compare --json`) plus `series` (measured, model, residual "
-        "per channel, <= 2000 points); diagnose: as `umm diagnose --json`; fit: as `umm fit --json` "
+        "per channel, <= 2000 points); diagnose: as `umm diagnose --json` (verdict: missing_effect, partial, "
+        "unexplained, message; cost: replays used); fit: as `umm fit --json` "
         "with the new ledger version",
     )
 

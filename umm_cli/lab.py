@@ -158,10 +158,21 @@ def cmd_diagnose(args: argparse.Namespace) -> int:
     )
     for c in result.candidates:
         mark = "*" if c.significant else " "
-        print(f" {mark} {c.effect:26s} held-out {c.improvement_percent:+7.2f} %  {c.params}")
+        how = "fitted  " if c.fitted else "screened"
+        print(
+            f" {mark} {c.effect:26s} {how} held-out {c.improvement_percent:+7.2f} % "
+            f"(explains {c.explained_percent:5.1f} %)  {c.params}"
+        )
     print(f"verdict: {result.message}")
+    if result.partial:
+        print(f"partial: {result.partial['effect']} explains {result.partial['explained_percent']:.1f} % of the error")
+    if result.unexplained:
+        u = result.unexplained
+        print(f"unexplained: {u['channel']} at {u['frequency_hz']:.2f} Hz ({u['source']})")
     if result.candidates and result.candidates[0].significant:
         print(f"evidence: {result.candidates[0].explanation}")
+    if result.cost:
+        print(f"cost: {result.cost['replays']} replays, {result.cost['sensitivity_passes']} sensitivity passes")
     if args.plot:
         print(f"plot: {args.plot}")
     return 0

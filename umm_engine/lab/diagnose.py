@@ -34,6 +34,7 @@ from umm_engine.lab.nrmse import fit_percent, mean_nrmse, nrmse
 from umm_engine.lab.replay import Replayer
 from umm_engine.lab.screening import Sensitivities, linear_step, output_sensitivities, refine
 from umm_engine.lab.verdicts import (
+    baseline_n_eff,
     judge_candidate,
     locate_unexplained,
     noise_ratio,
@@ -175,6 +176,7 @@ class _Context:
     hold0: dict[str, float]
     base_fit: dict[str, float]
     settings: DiagnoseSettings
+    n_eff: float = 0.0  #: effective sample size of r0 (verdicts.baseline_n_eff)
 
     def residual(self, outputs: dict[str, np.ndarray]) -> np.ndarray:
         m, f = self.meas, self.fit
@@ -192,6 +194,7 @@ class _Context:
             len(self.scales),
             s.min_improvement_percent,
             s.min_bic_gain,
+            self.n_eff,
         )
         whole = {c: fit_percent(meas.columns[c], outputs[c]) for c in meas.output_channels}
         spec = CATALOG[name]
@@ -238,7 +241,7 @@ def _screen(ctx: _Context, name: str, sens: Sensitivities, cols: list[int], thet
     lower = np.array([s.lower for s in specs])
     upper = np.array([s.upper for s in specs])
     typical = np.array([abs(s.scale) or 1.0 for s in specs])
-    r = ctx.residual(base_out)
+    r = ctx.r0 if base_out is ctx.outputs0 else ctx.residual(base_out)
     J = sens.matrix(ctx.scales, ctx.fit, cols)
     new = linear_step(J, r, theta, lower, upper, typical)
     d = new - theta
@@ -283,12 +286,13 @@ def diagnose(
     out0 = {c: np.asarray(rep0.outputs[c]) for c in meas.output_channels}
     ctx = _Context(meas, base, scales, fit, hold, out0, np.empty(0), segment_nrmse(meas, out0, hold), {}, settings)
     ctx.r0 = ctx.residual(out0)
+    ctx.n_eff = baseline_n_eff(ctx.r0, len(scales))
     ctx.base_fit = rep0.fit_percent(meas)
 
     # 1. screening
     params = [pp for n in names for pp in _params_of(n)]
     say(f"screening {len(names)} candidates ({len(params)} parameters) from linearised sensitivities")
-    sens = output_sensitivities(meas, base, rep0.x, params) if params else None
+    sens = output_sensitivities(meas, base, rep0.x, params, accurate=False) if params else None
     cost["sensitivity_passes"] += 1 if params else 0
     screened: dict[str, tuple[np.ndarray, dict]] = {}
     for name in names:
@@ -302,7 +306,7 @@ def diagnose(
                     name, **{p: float(v) for (_, p), v in zip(_params_of(name), seed, strict=True)}
                 )
                 rep_s = full.run(seeded, x0=x0)
-                s_seed = output_sensitivities(meas, seeded, rep_s.x, _params_of(name))
+                s_seed = output_sensitivities(meas, seeded, rep_s.x, _params_of(name), accurate=False)
                 cost["replays"] += 1
                 cost["sensitivity_passes"] += 1
                 outs = {c: np.asarray(rep_s.outputs[c]) for c in meas.output_channels}
@@ -319,11 +323,12 @@ def diagnose(
 
     # 2. full output-error fits, best screened first, until one leaves the noise level (or max_refine)
     queue = [n for n in order if screened[n][2] >= MIN_SCREENED_PERCENT]
+    total = max(len(names), 1)
     fits: dict[str, tuple] = {}
 
     def fit_one(names: Sequence[str], start: np.ndarray) -> tuple:
         """Fit the effects `names` together on top of `base` from `start`: (RefinedFit, outputs, NoiseLevel)."""
-        say(f"[{len(fits) + 1}] fitting {' + '.join(names)} by output error")
+        say(f"[{min(len(fits) + 1, total)}/{total}] fitting {' + '.join(names)} by output error")
         pp = [q for n in names for q in _params_of(n)]
         start_model = base
         for (n, p), v in zip(pp, start, strict=True):

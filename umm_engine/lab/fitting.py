@@ -78,17 +78,17 @@ def nrmse_of(residual: np.ndarray, n_channels: int) -> float:
 
 def effective_n(residual: np.ndarray, max_lag: int = 200) -> float:
     """Effective sample size N / (1 + 2 sum rho_k) of one residual series (sum up to the first rho_k <= 0)."""
-    e = residual - residual.mean()
+    e = np.asarray(residual, dtype=float) - np.mean(residual)
     n = len(e)
-    var = float(e @ e)
+    var = float(np.einsum("i,i->", e, e))
     if var == 0.0 or n < 4:
         return float(n)
-    total = 0.0
-    for k in range(1, min(max_lag, n - 1)):
-        rho = float(e[:-k] @ e[k:]) / var
-        if rho <= 0:
-            break
-        total += rho
+    lags = min(max_lag, n - 1)
+    nfft = 1 << int(np.ceil(np.log2(2 * n)))
+    spec = np.fft.rfft(e, nfft)
+    acf = np.fft.irfft(spec * np.conj(spec), nfft)[1:lags] / var  # rho_k = sum e[:-k] e[k:] / var, k = 1..
+    stop = np.flatnonzero(acf <= 0)
+    total = float(np.sum(acf[: stop[0]] if stop.size else acf))
     return n / (1.0 + 2.0 * total)
 
 

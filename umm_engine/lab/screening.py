@@ -31,7 +31,7 @@ from umm_engine.model.dynamics import linear_coefficients
 #: Relative finite-difference step of a parameter (times its typical magnitude) and of a state.
 PARAM_STEP = 1e-4
 STATE_STEP = 1e-6
-_TAYLOR_TERMS = 12
+_TAYLOR_TERMS = 8
 
 
 @numba.njit(cache=True, nogil=True)
@@ -69,20 +69,58 @@ def _forcing(x, a, s, mode, U, fp, p, k, K_ext, UP, FPP, PP, KP, DPS, delta, n_f
 
 
 @numba.njit(cache=True, nogil=True)
-def _sensitivity_pass(X, U, mode, spl, Ts, fp, p, k, K_ext, UP, FPP, PP, KP, DPS, delta, out_S):
+def _mm(a, b, out, nf):
+    """out[:nf] = a[:nf, :nf] @ b[:nf] (no allocation; the rows and columns past nf are the imposed slider's)."""
+    m = b.shape[1]
+    for i in range(nf):
+        for j in range(m):
+            acc = 0.0
+            for q in range(nf):
+                acc += a[i, q] * b[q, j]
+            out[i, j] = acc
+
+
+@numba.njit(cache=True, nogil=True)
+def _expv(At, V, T, W, nf):
+    """V[:nf] <- exp(At) V[:nf] by the Taylor series (T, W scratch of V's shape)."""
+    m = V.shape[1]
+    for r in range(nf):
+        for j in range(m):
+            T[r, j] = V[r, j]
+    for i in range(1, _TAYLOR_TERMS):
+        _mm(At, T, W, nf)
+        for r in range(nf):
+            for j in range(m):
+                T[r, j] = W[r, j] / i
+                V[r, j] += T[r, j]
+
+
+@numba.njit(cache=True, nogil=True)
+def _sensitivity_pass(X, U, mode, spl, Ts, fp, p, k, K_ext, UP, FPP, PP, KP, DPS, delta, simpson, out_S):
     """Propagate S (N, 12, m) along X (N, 12); column j's model: UP[j] (N, 3), FPP[j], PP[j], KP[j], DPS[j].
 
-    Per sample: A at the midpoint, held (Phi = exp(A Ts)); the forcing G at the start, midpoint and end (the
-    input of the sample held), convolved by Simpson's rule: S+ = Phi S + Ts/6 (Phi G0 + 4 exp(A Ts/2) Gm + G1).
+    Per sample (the input of the sample held): the midpoint state by cubic Hermite interpolation of the end
+    states, A there, held (Phi = exp(A Ts)); the forcing G convolved by Simpson's rule,
+    S+ = Phi S + Ts/6 (Phi G0 + 4 exp(A Ts/2) Gm + G1), with G at the start, midpoint and end (`simpson`)
+    or at the midpoint alone (G0 = G1 = Gm: a third of the cost, for screening).
     """
     n = X.shape[0]
     m = delta.shape[0]
     work = (np.empty((6, 6)), np.empty((5, 6)), np.empty(6), np.empty(6), np.empty(6))
     wm, wv, ddq, feff, qext = work
-    f0, f1, xm, xp, xe = np.empty(12), np.empty(12), np.empty(12), np.empty(12), np.empty(12)
+    f0, f1, xm, xp, xs, xe = np.empty(12), np.empty(12), np.empty(12), np.empty(12), np.empty(12), np.empty(12)
+    fs, fe = np.empty(12), np.empty(12)
     A = np.zeros((12, 12))
     G0, Gm, G1 = np.zeros((12, m)), np.zeros((12, m)), np.zeros((12, m))
     S = np.zeros((12, m))
+    S2, T1, T2 = np.zeros((12, m)), np.zeros((12, m)), np.zeros((12, m))
+    At, term, term2, Ph, Phi = (
+        np.empty((12, 12)),
+        np.empty((12, 12)),
+        np.empty((12, 12)),
+        np.empty((12, 12)),
+        np.empty((12, 12)),
+    )
     n_free = 10 if mode == 1 else 12
     for j in range(m):
         if mode == 1:
@@ -91,18 +129,23 @@ def _sensitivity_pass(X, U, mode, spl, Ts, fp, p, k, K_ext, UP, FPP, PP, KP, DPS
             out_S[0, r, j] = S[r, j]
     for s in range(n - 1):
         for i in range(12):
-            xe[i] = X[s, i]
-        a0 = _slider(spl, s, 0.0, xe) if mode == 1 else 0.0
-        _forcing(xe, a0, s, mode, U, fp, p, k, K_ext, UP, FPP, PP, KP, DPS, delta, n_free, G0, f0, f1, xp, work)
-        a = 0.0
-        for i in range(12):
-            xm[i] = 0.5 * (X[s, i] + X[s + 1, i])
+            xs[i] = X[s, i]
             xe[i] = X[s + 1, i]
-        a1 = 0.0
-        if mode == 1:
-            a = _slider(spl, s, 0.5 * Ts, xm)
-            a1 = _slider(spl, s, Ts, xe)
+        a0 = _slider(spl, s, 0.0, xs) if mode == 1 else 0.0
+        a1 = _slider(spl, s, Ts, xe) if mode == 1 else 0.0
+        if simpson:
+            _forcing(xs, a0, s, mode, U, fp, p, k, K_ext, UP, FPP, PP, KP, DPS, delta, n_free, G0, fs, f1, xp, work)
+            _forcing(xe, a1, s, mode, U, fp, p, k, K_ext, UP, FPP, PP, KP, DPS, delta, n_free, G1, fe, f1, xp, work)
+        else:
+            _f(xs, U[s], mode, a0, fp, p, k, K_ext, wm, wv, ddq, feff, qext, fs)
+            _f(xe, U[s], mode, a1, fp, p, k, K_ext, wm, wv, ddq, feff, qext, fe)
+        for i in range(12):
+            xm[i] = 0.5 * (xs[i] + xe[i]) + 0.125 * Ts * (fs[i] - fe[i])
+        a = _slider(spl, s, 0.5 * Ts, xm) if mode == 1 else 0.0
         _forcing(xm, a, s, mode, U, fp, p, k, K_ext, UP, FPP, PP, KP, DPS, delta, n_free, Gm, f0, f1, xp, work)
+        if not simpson:
+            G0[:, :] = Gm
+            G1[:, :] = Gm
         A[:, :] = 0.0
         for i in range(n_free):
             h = STATE_STEP * (1.0 + abs(xm[i]))
@@ -112,16 +155,42 @@ def _sensitivity_pass(X, U, mode, spl, Ts, fp, p, k, K_ext, UP, FPP, PP, KP, DPS
             _f(xp, U[s], mode, a, fp, p, k, K_ext, wm, wv, ddq, feff, qext, f1)
             for r in range(n_free):
                 A[r, i] = (f1[r] - f0[r]) / h
-        _forcing(xe, a1, s, mode, U, fp, p, k, K_ext, UP, FPP, PP, KP, DPS, delta, n_free, G1, f0, f1, xp, work)
-        # exp(A Ts / 2) by its Taylor series, squared for exp(A Ts).
-        At = A * (0.5 * Ts)
-        term = np.eye(12)
-        Ph = np.eye(12)
-        for i in range(1, _TAYLOR_TERMS):
-            term = term @ At / i
-            Ph += term
-        Phi = Ph @ Ph
-        S = Phi @ S + (Ts / 6.0) * (Phi @ G0 + 4.0 * (Ph @ Gm) + G1)
+        # exp(A Ts / 2) by its Taylor series (|A Ts / 2| < 0.35 at 100 Hz), on the n_free integrated states (a
+        # kinematic slider's rows and columns of A are zero): formed once (many columns) or applied to them.
+        for r in range(n_free):
+            for c in range(n_free):
+                At[r, c] = A[r, c] * (0.5 * Ts)
+        if m > 3:
+            for r in range(n_free):
+                for c in range(n_free):
+                    term[r, c] = 1.0 if r == c else 0.0
+                    Ph[r, c] = term[r, c]
+            for i in range(1, _TAYLOR_TERMS):
+                _mm(term, At, term2, n_free)
+                for r in range(n_free):
+                    for c in range(n_free):
+                        term[r, c] = term2[r, c] / i
+                        Ph[r, c] += term[r, c]
+            _mm(Ph, Ph, Phi, n_free)
+            _mm(Phi, S, S2, n_free)
+            _mm(Phi, G0, T1, n_free)
+            _mm(Ph, Gm, T2, n_free)
+            for r in range(n_free):
+                for j in range(m):
+                    S[r, j] = S2[r, j] + (Ts / 6.0) * (T1[r, j] + 4.0 * T2[r, j] + G1[r, j])
+        else:
+            # S+ = Ph (Ph (S + Ts/6 G0) + 4 Ts/6 Gm) + Ts/6 G1, each Ph applied as its series to the columns.
+            for r in range(n_free):
+                for j in range(m):
+                    S2[r, j] = S[r, j] + (Ts / 6.0) * G0[r, j]
+            _expv(At, S2, T1, T2, n_free)
+            for r in range(n_free):
+                for j in range(m):
+                    S2[r, j] += 4.0 * (Ts / 6.0) * Gm[r, j]
+            _expv(At, S2, T1, T2, n_free)
+            for r in range(n_free):
+                for j in range(m):
+                    S[r, j] = S2[r, j] + (Ts / 6.0) * G1[r, j]
         if mode == 1:
             for j in range(m):
                 S[10, j] = DPS[j]
@@ -159,12 +228,14 @@ def output_sensitivities(
     model: LabModel,
     x: np.ndarray,
     params: Sequence[tuple[str, str]],
+    accurate: bool = True,
 ) -> Sensitivities:
     """dy/dtheta (SI) of `meas`' output channels for catalog parameters `params` of `model` along its replay x.
 
     x: (N, 12) the replayed state of `model` on `meas` (free run, initial state held). Each parameter is
     perturbed by PARAM_STEP x its typical magnitude (towards the inside of its bounds); an effect that is not
-    active in `model` is linearised about its off value.
+    active in `model` is linearised about its off value. accurate=False: the forcing at each sample's midpoint
+    only (about a third of the cost with many columns; a few per cent less exact), for screening.
     """
     x = np.ascontiguousarray(x, dtype=float)
     if x.ndim != 2 or x.shape != (meas.n, 12):
@@ -212,7 +283,7 @@ def output_sensitivities(
         UP[j], FPP[j], PP[j], KP[j] = prep(new)
     S = np.zeros((meas.n, 12, m))
     K_ext = np.ascontiguousarray(model.K_ext())
-    _sensitivity_pass(x, u0, mode, spl, meas.Ts, fp0, p0, k0, K_ext, UP, FPP, PP, KP, DPS, delta, S)
+    _sensitivity_pass(x, u0, mode, spl, meas.Ts, fp0, p0, k0, K_ext, UP, FPP, PP, KP, DPS, delta, accurate, S)
     cols = {}
     for ch in meas.output_channels:
         Y = S[:, CHANNEL_STATE_INDEX[ch], :].copy()
@@ -325,8 +396,8 @@ def refine(
         x_scale=typical,
         method="trf",
         max_nfev=int(max_nfev),
-        ftol=1e-6,
-        xtol=1e-6,
+        ftol=1e-3,
+        xtol=1e-4,
     )
     mdl, out, _ = run(sol.x)
     r = sol.fun

@@ -170,12 +170,20 @@ def locate_unexplained(meas: Measurement, outputs: Mapping[str, np.ndarray], lev
     }
 
 
-def bic_gain(r0: np.ndarray, r1: np.ndarray, k: int, n_channels: int) -> float:
-    """Baseline minus candidate information criterion N_eff ln(SSR) + k ln(N_eff) on stacked residuals."""
+def baseline_n_eff(r0: np.ndarray, n_channels: int) -> float:
+    """The effective sample size of a stacked baseline residual: sum over its channels of `effective_n`."""
+    return float(sum(effective_n(p) for p in np.split(r0, n_channels)))
+
+
+def bic_gain(r0: np.ndarray, r1: np.ndarray, k: int, n_channels: int, n_eff: float | None = None) -> float:
+    """Baseline minus candidate information criterion N_eff ln(SSR) + k ln(N_eff) on stacked residuals.
+
+    n_eff: `baseline_n_eff(r0, n_channels)` if already known (it is the same for every candidate).
+    """
     if r0.shape != r1.shape or r0.size % max(n_channels, 1):
         raise ValueError(f"residuals of shapes {r0.shape}, {r1.shape}: must match and split into {n_channels}")
-    n_eff = sum(effective_n(p) for p in np.split(r0, n_channels))
-    ssr0, ssr1 = float(r0 @ r0), float(r1 @ r1)
+    n_eff = baseline_n_eff(r0, n_channels) if n_eff is None else float(n_eff)
+    ssr0, ssr1 = float(np.einsum("i,i->", r0, r0)), float(np.einsum("i,i->", r1, r1))
     if ssr1 <= 0:
         return math.inf
     if ssr0 <= 0:
@@ -219,16 +227,17 @@ def judge_candidate(
     n_channels: int,
     min_improvement_percent: float = 5.0,
     min_bic_gain: float = 10.0,
+    n_eff: float | None = None,
 ) -> Judgement:
     """Significance of a candidate with k parameters (module docstring).
 
     hold_before/after: per-channel NRMSE on the held-out segment (`segment_nrmse`); r0/r1: the stacked
-    scaled residuals on the fit segment without/with it.
+    scaled residuals on the fit segment without/with it; n_eff: `baseline_n_eff(r0, n_channels)` if known.
     """
     b = mean_nrmse(dict(hold_before)).value
     a = mean_nrmse(dict(hold_after)).value
     improvement = 100.0 * (1.0 - a / b) if b > 0 else 0.0
-    gain = bic_gain(r0, r1, k, n_channels)
+    gain = bic_gain(r0, r1, k, n_channels, n_eff)
     return Judgement(
         improvement,
         explained_percent(hold_before, hold_after),

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from umm_engine.lab.catalog import ActiveEffect, LabModel
-from umm_engine.lab.diagnose import diagnose
+from umm_engine.lab.diagnose import DiagnoseSettings, diagnose
 from umm_engine.lab.excitation import Excitation
 from umm_engine.lab.fitting import fit_effects
 from umm_engine.lab.measurement import load_measurement
@@ -158,3 +158,65 @@ def test_user_effect_is_fitted_by_name_when_passed_in() -> None:
     assert fit.model.effect("joint_cubic_damping").custom is joint_cubic_damping
     with pytest.raises(EffectError, match=r"\['joint_cubic_damping'\] are not catalog effects"):
         diagnose(meas, base, candidates=["joint_cubic_damping"])
+
+
+#: The issue's case: a resonance of the platform in z that the model lacks (p_mz fit 99 -> ~95 %).
+PMZ_MODE = ExtraMode(channel="p_mz", frequency_hz=4.4, damping_ratio=0.02, gain=0.002)
+
+
+def _assert_partial_verdict(result, channel: str) -> None:
+    """No missing effect; the unexplained error named on `channel`; a partial candidate described honestly."""
+    assert result.missing_effect is None, result.message
+    assert result.unexplained is not None and result.unexplained["channel"] == channel, result.message
+    verdict = result.as_dict()["verdict"]
+    assert set(verdict) >= {"missing_effect", "partial", "unexplained", "message"}
+    if result.partial is not None:
+        best = next(c for c in result.candidates if c.effect == result.partial["effect"])
+        assert best.fitted and best.significant
+        assert 0.0 < result.partial["explained_percent"] < 100.0
+        assert result.partial["explained_percent"] == pytest.approx(best.explained_percent)
+        assert result.partial["effect"] in result.message and "unexplained" in result.message
+
+
+@pytest.mark.skipif(not (SHARED / "rig-sample-c.csv").exists(), reason="shared/data/rig-sample-c.csv absent")
+def test_shared_sample_c_term_outside_the_catalog_is_partial_and_unexplained_on_p_mz() -> None:
+    # Hidden: -4.0 * dp_s on the p_mz row (a cable-carrier drag), not a catalog effect.
+    meas = load_measurement(SHARED / "rig-sample-c.csv")
+    result = diagnose(meas)
+    _assert_partial_verdict(result, "p_mz")
+    assert result.partial is not None, result.message  # some catalog effect absorbs part of it
+
+
+def test_resonance_in_p_mz_outside_the_catalog_is_unexplained_near_its_frequency() -> None:
+    meas, _ = synthesize([], EXC, seed=21, extra_modes=[PMZ_MODE])
+    result = diagnose(meas)
+    _assert_partial_verdict(result, "p_mz")
+    assert abs(result.unexplained["frequency_hz"] - PMZ_MODE.frequency_hz) <= 0.1 * PMZ_MODE.frequency_hz
+
+
+def test_resonance_in_p_mz_is_unexplained_on_top_of_a_fitted_model() -> None:
+    # The catalog effect in the record is fitted first (`umm diagnose --model VERSION`); what remains is the mode.
+    friction = ActiveEffect("pendulum_coulomb_friction", {"torque": 0.01})
+    meas, _ = synthesize([friction], EXC, seed=22, extra_modes=[PMZ_MODE])
+    nominal = LabModel.for_measurement(meas)
+    assert diagnose(meas, nominal).missing_effect is None  # the mode keeps friction from being the whole answer
+    fitted = fit_effects(meas, nominal, ["pendulum_coulomb_friction"]).model
+    assert abs(fitted.value("pendulum_coulomb_friction", "torque") - 0.01) < 0.0025
+    result = diagnose(meas, fitted)
+    _assert_partial_verdict(result, "p_mz")
+    assert abs(result.unexplained["frequency_hz"] - PMZ_MODE.frequency_hz) <= 0.1 * PMZ_MODE.frequency_hz
+
+
+def test_a_clean_record_costs_one_replay_and_a_sensitivity_pass() -> None:
+    # Nothing to fit: the screening finds no candidate worth an output-error fit (counted, not timed).
+    meas, _ = synthesize([], EXC, seed=101)
+    result = diagnose(meas)
+    assert result.cost == {"replays": 1, "sensitivity_passes": 1}, result.cost
+    assert all(not c.fitted for c in result.candidates)
+    assert result.partial is None and result.missing_effect is None
+
+
+def test_diagnose_settings_are_bounded() -> None:
+    for field, value in (("noise_ratio", 0.5), ("max_refine", 0), ("max_nfev", 0), ("holdout_fraction", 0.9)):
+        with pytest.raises(ValueError, match=f"{field} = "):
+            DiagnoseSettings(**{field: value})
