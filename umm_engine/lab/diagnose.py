@@ -22,7 +22,8 @@
 from __future__ import annotations
 
 from collections.abc import Callable, Iterable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 
@@ -114,15 +115,22 @@ class Candidate:
 
 @dataclass(frozen=True)
 class Diagnosis:
+    """The verdict and the evidence; `baseline_report` (compare of the baseline) is computed when first asked."""
+
     baseline_nrmse: float
     baseline_fit_percent: dict[str, float]
-    baseline_report: CompareReport
+    report_fn: Callable[[], CompareReport] = field(repr=False, compare=False)
     candidates: tuple[Candidate, ...]  #: fitted ones first, best first
     missing_effect: str | None
     unexplained: dict[str, float | str] | None
     message: str
     partial: dict[str, object] | None = None  #: {effect, explained_percent, improvement_percent, params}
     cost: dict[str, int] | None = None  #: replays and sensitivity passes of the whole record used
+
+    @cached_property
+    def baseline_report(self) -> CompareReport:
+        """`measurement_report` of the baseline model's replay."""
+        return self.report_fn()
 
     def as_dict(self) -> dict[str, object]:
         return {
@@ -245,9 +253,11 @@ def _screen(ctx: _Context, name: str, sens: Sensitivities, cols: list[int], thet
     J = sens.matrix(ctx.scales, ctx.fit, cols)
     new = linear_step(J, r, theta, lower, upper, typical)
     d = new - theta
-    outputs = {c: base_out[c] + sens.columns[c][:, cols] @ d for c in ctx.scales}
-    r1 = r - J @ d
-    share = 100.0 * (1.0 - float(r1 @ r1) / float(r @ r)) if float(r @ r) > 0 else 0.0
+    # einsum, not BLAS: these products are small, and a threaded BLAS costs more in start-up than it saves
+    outputs = {c: base_out[c] + np.einsum("ij,j->i", sens.columns[c][:, cols], d) for c in ctx.scales}
+    r1 = r - np.einsum("ij,j->i", J, d)
+    ssr0 = float(np.einsum("i,i->", r, r))
+    share = 100.0 * (1.0 - float(np.einsum("i,i->", r1, r1)) / ssr0) if ssr0 > 0 else 0.0
     return new, outputs, share
 
 
@@ -404,7 +414,11 @@ def diagnose(
 def _verdict(ctx: _Context, rep0, ranked: list[Candidate], fits: dict, also: str | None, cost: dict) -> Diagnosis:
     """Step 3 of the module docstring."""
     meas, s = ctx.meas, ctx.settings
-    report = measurement_report(meas, ctx.outputs0)
+    outputs0 = ctx.outputs0
+
+    def report() -> CompareReport:
+        return measurement_report(meas, outputs0)
+
     best = ranked[0] if ranked and ranked[0].fitted and ranked[0].significant else None
     partial = unexplained = None
     missing = None

@@ -21,7 +21,6 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 from scipy.interpolate import CubicSpline
-from scipy.optimize import lsq_linear
 
 from umm_engine.lab.catalog import CATALOG, CHANNEL_STATE_INDEX, EffectError, LabModel, effect_forces
 from umm_engine.lab.measurement import Measurement
@@ -281,9 +280,17 @@ def output_sensitivities(
                 DPS[j] = -1.0  # the true slider is measured - offset
         new = _param_model(model, effect, param, value + step)
         UP[j], FPP[j], PP[j], KP[j] = prep(new)
+    # An offset on a measured channel moves that output only (the initial state is held): not propagated.
+    dyn = np.array([j for j in range(m) if j not in direct], dtype=np.int64)
     S = np.zeros((meas.n, 12, m))
-    K_ext = np.ascontiguousarray(model.K_ext())
-    _sensitivity_pass(x, u0, mode, spl, meas.Ts, fp0, p0, k0, K_ext, UP, FPP, PP, KP, DPS, delta, accurate, S)
+    if dyn.size:
+        K_ext = np.ascontiguousarray(model.K_ext())
+        Sd = np.zeros((meas.n, 12, dyn.size))
+        UPd, FPd, PPd, KPd = (np.ascontiguousarray(a[dyn]) for a in (UP, FPP, PP, KP))
+        _sensitivity_pass(
+            x, u0, mode, spl, meas.Ts, fp0, p0, k0, K_ext, UPd, FPd, PPd, KPd, DPS[dyn], delta[dyn], accurate, Sd
+        )
+        S[:, :, dyn] = Sd
     cols = {}
     for ch in meas.output_channels:
         Y = S[:, CHANNEL_STATE_INDEX[ch], :].copy()
@@ -297,13 +304,40 @@ def output_sensitivities(
 def linear_step(
     J: np.ndarray, r: np.ndarray, theta: np.ndarray, lower: np.ndarray, upper: np.ndarray, typical: np.ndarray
 ) -> np.ndarray:
-    """Gauss-Newton estimate theta + d minimising ||r - J d|| within [lower, upper] (columns scaled by typical)."""
-    Js = J * typical
-    lo = (lower - theta) / typical
-    hi = (upper - theta) / typical
-    lo, hi = np.minimum(lo, 0.0), np.maximum(hi, 0.0)
-    sol = lsq_linear(Js, r, bounds=(lo, hi), method="bvls" if Js.shape[1] <= 8 else "trf")
-    return theta + sol.x * typical
+    """Gauss-Newton estimate theta + d minimising ||r - J d|| within [lower, upper] (columns scaled by typical).
+
+    Bounded least squares by active sets on the normal equations (a candidate has 1-6 parameters): solve for
+    the free parameters, pin the one furthest outside its bound, repeat; then release a pinned parameter whose
+    gradient points inside. No BLAS call on the long dimension beyond forming J^T J once.
+    """
+    Js = np.asarray(J, dtype=float) * typical
+    lo = np.minimum((lower - theta) / typical, 0.0)
+    hi = np.maximum((upper - theta) / typical, 0.0)
+    H = np.einsum("ij,ik->jk", Js, Js)
+    g = np.einsum("ij,i->j", Js, r)
+    k = len(g)
+    x = np.zeros(k)
+    pinned = np.zeros(k, dtype=bool)
+    for _ in range(4 * k + 4):
+        free = ~pinned
+        x_try = x.copy()
+        if np.any(free):
+            Hf = H[np.ix_(free, free)] + 1e-12 * (np.trace(H) + 1e-300) * np.eye(int(free.sum()))
+            x_try[free] = np.linalg.solve(Hf, g[free] - H[np.ix_(free, pinned)] @ x[pinned])
+        over = np.maximum(x_try - hi, 0.0) + np.maximum(lo - x_try, 0.0)
+        if np.any(over > 0):
+            j = int(np.argmax(over))
+            x = x_try
+            x[j] = np.clip(x[j], lo[j], hi[j])
+            pinned[j] = True
+            continue
+        x = x_try
+        grad = g - H @ x  # descent direction of the cost for each parameter
+        release = pinned & (((x <= lo) & (grad > 0)) | ((x >= hi) & (grad < 0)))
+        if not np.any(release):
+            break
+        pinned[int(np.flatnonzero(release)[0])] = False
+    return theta + np.clip(x, lo, hi) * typical
 
 
 @dataclass(frozen=True, eq=False)
