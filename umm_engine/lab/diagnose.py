@@ -1,39 +1,48 @@
 """Which physical effect is missing: screen every catalog candidate, fit the best fully, give an honest verdict.
 
-1. Screening (all candidates at once, about one replay): the output sensitivities of every candidate
+1. Screening (all candidates at once, about two replays' time): the output sensitivities of every candidate
    parameter along the baseline's replay (`screening.output_sensitivities`, the model linearised about the
    trajectory) give each candidate's Gauss-Newton estimate by bounded linear least squares on the fit
-   segment (the first 1 - `holdout_fraction` of the record), and its predicted outputs. Mode-frequency
-   scales (`fitting.SPECTRAL`) are screened from their spectral seed instead, where the beat of a wrong
-   frequency makes the cost non-convex.
-2. The `n_refine` candidates that explain most are fitted fully by output error (`screening.refine`: the
-   nonlinear replay with the sensitivities as Jacobian, one replay per iteration, initial state held).
+   segment (the first 1 - `holdout_fraction` of the record) and the share of its squared error that step
+   removes. Mode-frequency scales (`fitting.SPECTRAL`) are screened from their spectral seed instead (one
+   more replay), where the beat of a wrong frequency makes the cost non-convex.
+2. Output-error fits, best screened first (`screening.refine`: the nonlinear replay with the sensitivities
+   as Jacobian, one replay per iteration; the initial state estimated with the start model and again for
+   the fitted one), until a fitted candidate is significant and at the noise level, at most `max_refine`;
+   candidates the linearisation cannot tell apart (`TIE`) are fitted together through `map_fn`. If none
+   is, and `exhaustive`, the other candidates are fitted from their typical values (large effects defeat
+   a linearisation): the verdict "no catalog effect explains it" is only given after every one was fitted.
 3. Judging (`umm_engine.lab.verdicts`): a candidate is *significant* when on the held-out segment it lowers
    the mean NRMSE by `min_improvement_percent` and on the fit segment its information criterion beats the
    baseline's by `min_bic_gain` (`verdicts.judge_candidate`). The best significant fitted candidate is the
-   missing effect only when, fitted, it leaves a residual at the noise level (`verdicts.residual_at_noise_level`:
-   white, or within `noise_ratio` times the sensor noise, on every channel), or when what it leaves is
-   itself explained to that level by one more catalog candidate (found after this one is fitted: diagnose
-   again). Otherwise the verdict is *partial*: what the candidate explains (`explained_percent`, the share of
-   the held-out squared error it removes) and where the rest is (`verdicts.locate_unexplained`: channel and
-   frequency). With no significant candidate: "within the noise", or unexplained on the baseline.
+   missing effect only when, fitted, it leaves a residual at the noise level
+   (`verdicts.residual_at_noise_level`: white, or within `noise_ratio` times the sensor noise, on every
+   channel), or when it does so fitted together with the model's own effects (fitted earlier without it)
+   or with one more significant candidate (two effects at once: diagnose again after fitting it).
+   Otherwise the verdict is *partial*: what the candidate explains (`explained_percent`: the share of the
+   held-out squared error it removes, `verdicts.explained_percent`) and where the rest is
+   (`verdicts.locate_unexplained`: channel and frequency). With no significant candidate: "within the
+   noise", or unexplained on the baseline. `Diagnosis.cost` counts the whole-record replays and sensitivity
+   passes used (the x0 estimates, a fraction of a replay each, are counted as one).
+The result types live in `umm_engine.lab.diagnosis` and are re-exported here.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable, Iterable, Sequence
-from dataclasses import dataclass, field
-from functools import cached_property
+from dataclasses import dataclass
 
 import numpy as np
 
 from umm_engine.lab.catalog import CATALOG, EffectError, LabModel
 from umm_engine.lab.compare import CompareReport, compare_signals
+from umm_engine.lab.diagnosis import Candidate, DiagnoseSettings, Diagnosis
 from umm_engine.lab.fitting import SPECTRAL, channel_scales, spectral_seed
 from umm_engine.lab.measurement import Measurement
 from umm_engine.lab.nrmse import fit_percent, mean_nrmse, nrmse
+from umm_engine.lab.refine import refine
 from umm_engine.lab.replay import Replayer
-from umm_engine.lab.screening import Sensitivities, linear_step, output_sensitivities, refine
+from umm_engine.lab.screening import Sensitivities, linear_step, output_sensitivities
 from umm_engine.lab.verdicts import (
     baseline_n_eff,
     judge_candidate,
@@ -43,111 +52,14 @@ from umm_engine.lab.verdicts import (
     segment_nrmse,
 )
 
+__all__ = ["Candidate", "DiagnoseSettings", "Diagnosis", "diagnose", "measurement_report"]
+
 #: A screened candidate is fitted fully only if, linearised, it removes at least this share of the held-out
 #: squared error, % (on a record the model explains, none does: nothing is fitted).
 MIN_SCREENED_PERCENT = 1.0
 #: Candidates whose screened share is within this ratio of the best's are fitted together (through map_fn):
 #: the linearisation cannot tell them apart (input_delay and actuator_lag agree to first order).
 TIE = 0.9
-
-
-@dataclass(frozen=True)
-class DiagnoseSettings:
-    """How candidates are screened, fitted and judged."""
-
-    holdout_fraction: float = 0.3  #: last share of the record kept for judging, -
-    min_improvement_percent: float = 5.0  #: held-out mean-NRMSE improvement needed, %
-    min_bic_gain: float = 10.0  #: information-criterion gain needed on the fit segment, -
-    max_nfev: int = 15  #: output-error evaluations (replays) per fully fitted candidate
-    #: A non-white residual counts as unexplained only when its RMS exceeds the noise level this many times.
-    noise_ratio: float = 1.5
-    max_refine: int = 4  #: at most this many screened candidates are fitted fully by output error
-    #: When none of those explains the data, fit the other candidates too (from their typical values).
-    exhaustive: bool = True
-
-    def __post_init__(self) -> None:
-        checks = {
-            "holdout_fraction": (self.holdout_fraction, 0.05, 0.6),
-            "min_improvement_percent": (self.min_improvement_percent, 0.0, 100.0),
-            "min_bic_gain": (self.min_bic_gain, 0.0, 1e6),
-            "max_nfev": (self.max_nfev, 1, 200),
-            "noise_ratio": (self.noise_ratio, 1.0, 100.0),
-            "max_refine": (self.max_refine, 1, len(CATALOG)),
-        }
-        for name, (value, lo, hi) in checks.items():
-            if not lo <= value <= hi:
-                raise ValueError(f"{name} = {value!r}: allowed [{lo}, {hi}]")
-
-
-@dataclass(frozen=True)
-class Candidate:
-    """One candidate effect and the evidence for it (fitted fully, or only screened: `fitted`)."""
-
-    effect: str
-    params: dict[str, float]
-    uncertainty: dict[str, float]
-    nrmse: float  #: mean NRMSE over the whole record with the effect added
-    holdout_nrmse: float  #: mean NRMSE on the held-out segment
-    improvement_percent: float  #: held-out improvement over the baseline, %
-    bic_gain: float  #: baseline minus candidate information criterion on the fit segment
-    significant: bool
-    explanation: str
-    fit_percent: dict[str, float]
-    explained_percent: float = float("nan")  #: share of the held-out squared error removed (verdicts), %
-    fitted: bool = True  #: False: figures predicted by the linearised screening only
-
-    def as_dict(self) -> dict[str, object]:
-        return {
-            "effect": self.effect,
-            "params": self.params,
-            "uncertainty": self.uncertainty,
-            "nrmse": self.nrmse,
-            "holdout_nrmse": self.holdout_nrmse,
-            "improvement_percent": self.improvement_percent,
-            "bic_gain": self.bic_gain,
-            "significant": self.significant,
-            "explanation": self.explanation,
-            "fit_percent": self.fit_percent,
-            "explained_percent": self.explained_percent,
-            "fitted": self.fitted,
-        }
-
-
-@dataclass(frozen=True)
-class Diagnosis:
-    """The verdict and the evidence; `baseline_report` (compare of the baseline) is computed when first asked."""
-
-    baseline_nrmse: float
-    baseline_fit_percent: dict[str, float]
-    report_fn: Callable[[], CompareReport] = field(repr=False, compare=False)
-    candidates: tuple[Candidate, ...]  #: fitted ones first, best first
-    missing_effect: str | None
-    unexplained: dict[str, float | str] | None
-    message: str
-    partial: dict[str, object] | None = None  #: {effect, explained_percent, improvement_percent, params}
-    cost: dict[str, int] | None = None  #: replays and sensitivity passes of the whole record used
-
-    @cached_property
-    def baseline_report(self) -> CompareReport:
-        """`measurement_report` of the baseline model's replay."""
-        return self.report_fn()
-
-    def as_dict(self) -> dict[str, object]:
-        return {
-            "baseline": {
-                "nrmse": self.baseline_nrmse,
-                "fit_percent": self.baseline_fit_percent,
-                "whiteness": {c: r.whiteness.verdict for c, r in self.baseline_report.channels.items()},
-            },
-            "candidates": [c.as_dict() for c in self.candidates],
-            "verdict": {
-                "missing_effect": self.missing_effect,
-                "partial": self.partial,
-                "unexplained": self.unexplained,
-                "message": self.message,
-            },
-            "cost": self.cost,
-        }
 
 
 def measurement_report(meas: Measurement, outputs: dict[str, np.ndarray]) -> CompareReport:
@@ -340,17 +252,12 @@ def diagnose(
         """Fit the effects `names` together on top of `base` from `start`: (RefinedFit, outputs, NoiseLevel)."""
         say(f"[{min(len(fits) + 1, total)}/{total}] fitting {' + '.join(names)} by output error")
         pp = [q for n in names for q in _params_of(n)]
-        start_model = base
-        for (n, p), v in zip(pp, start, strict=True):
-            start_model = start_model.with_effect(n, **{**start_model.effects_dict().get(n, {}), p: float(v)})
-        # The initial state estimated with the start model (one estimated without the effect is biased),
-        # and again for the fitted model, which is judged with it.
-        rf = refine(meas, full, base, pp, start, full.initial_state(start_model), scales, fit, settings.max_nfev)
-        rep = full.run(rf.model)
-        outputs = {c: np.asarray(rep.outputs[c]) for c in meas.output_channels}
-        cost["replays"] += rf.replays + 2
+        # The initial state estimated for every trial model ("fit"), as the judging replays it: one estimated
+        # with a model that lacks the effect is biased, and biases the fit (a friction by per cents).
+        rf = refine(meas, full, base, pp, start, "fit", scales, fit, settings.max_nfev)
+        cost["replays"] += rf.replays
         cost["sensitivity_passes"] += rf.sensitivity_passes
-        return rf, outputs, residual_at_noise_level(meas, outputs, settings.noise_ratio)
+        return rf, rf.outputs, residual_at_noise_level(meas, rf.outputs, settings.noise_ratio)
 
     def record(name: str, result: tuple) -> None:
         fits[name] = result

@@ -13,8 +13,9 @@ import pytest
 from umm_engine.lab.catalog import CATALOG, ActiveEffect, EffectError, LabModel
 from umm_engine.lab.excitation import Excitation
 from umm_engine.lab.fitting import channel_scales
+from umm_engine.lab.refine import refine
 from umm_engine.lab.replay import Replayer
-from umm_engine.lab.screening import linear_step, output_sensitivities, refine
+from umm_engine.lab.screening import linear_step, output_sensitivities
 from umm_engine.lab.synth import synthesize
 
 EXC = Excitation(duration=10.0)
