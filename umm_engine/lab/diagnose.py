@@ -18,7 +18,7 @@
    missing effect only when, fitted, it leaves a residual at the noise level
    (`verdicts.residual_at_noise_level`: white, or within `noise_ratio` times the sensor noise, on every
    channel), or when it does so fitted together with the model's own effects (fitted earlier without it)
-   or with one more significant candidate (two effects at once: diagnose again after fitting it).
+   or with one of the next two significant candidates (two effects at once: diagnose again after fitting it).
    Otherwise the verdict is *partial*: what the candidate explains (`explained_percent`: the share of the
    held-out squared error it removes, `verdicts.explained_percent`) and where the rest is
    (`verdicts.locate_unexplained`: channel and frequency). With no significant candidate: "within the
@@ -60,6 +60,9 @@ MIN_SCREENED_PERCENT = 1.0
 #: Candidates whose screened share is within this ratio of the best's are fitted together (through map_fn):
 #: the linearisation cannot tell them apart (input_delay and actuator_lag agree to first order).
 TIE = 0.9
+#: Evaluations per candidate in the exhaustive round (a check that it cannot reach the noise level; the
+#: candidates the screening ranks first get `max_nfev`).
+EXHAUSTIVE_NFEV = 6
 
 
 def measurement_report(meas: Measurement, outputs: dict[str, np.ndarray]) -> CompareReport:
@@ -248,13 +251,13 @@ def diagnose(
     total = max(len(names), 1)
     fits: dict[str, tuple] = {}
 
-    def fit_one(names: Sequence[str], start: np.ndarray) -> tuple:
+    def fit_one(names: Sequence[str], start: np.ndarray, max_nfev: int = settings.max_nfev) -> tuple:
         """Fit the effects `names` together on top of `base` from `start`: (RefinedFit, outputs, NoiseLevel)."""
         say(f"[{min(len(fits) + 1, total)}/{total}] fitting {' + '.join(names)} by output error")
         pp = [q for n in names for q in _params_of(n)]
         # The initial state estimated for every trial model ("fit"), as the judging replays it: one estimated
         # with a model that lacks the effect is biased, and biases the fit (a friction by per cents).
-        rf = refine(meas, full, base, pp, start, "fit", scales, fit, settings.max_nfev)
+        rf = refine(meas, full, base, pp, start, "fit", scales, fit, max_nfev)
         cost["replays"] += rf.replays
         cost["sensitivity_passes"] += rf.sensitivity_passes
         return rf, rf.outputs, residual_at_noise_level(meas, rf.outputs, settings.noise_ratio)
@@ -289,7 +292,7 @@ def diagnose(
             if done():
                 break
             typical = np.array([CATALOG[name].param(p).typical for p in _pnames(name)])
-            record(name, fit_one([name], typical))
+            record(name, fit_one([name], typical, min(settings.max_nfev, EXHAUSTIVE_NFEV)))
     at_noise = {n for n, f in fits.items() if f[2].at_noise}
     ranked = sorted(
         found.values(),
