@@ -234,8 +234,11 @@ def output_sensitivities(
 
     x: (N, 12) the replayed state of `model` on `meas` (free run, initial state held). Each parameter is
     perturbed by PARAM_STEP x its typical magnitude (towards the inside of its bounds); an effect that is not
-    active in `model` is linearised about its off value. accurate=False: the forcing at each sample's midpoint
-    only (about a third of the cost with many columns; a few per cent less exact), for screening.
+    active in `model` is linearised about its off value. User (Python) effects active in `model` shape the
+    trajectory x but are not differentiated (A leaves their forces out): the sensitivities are then
+    approximate, which costs a fit using them iterations, not its answer. accurate=False: the forcing at
+    each sample's midpoint only (about a third of the cost with many columns; a few per cent less exact),
+    for screening.
     """
     x = np.ascontiguousarray(x, dtype=float)
     if x.ndim != 2 or x.shape != (meas.n, 12):
