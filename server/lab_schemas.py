@@ -108,8 +108,9 @@ class TaskDetailOut(TaskOut):
     result: dict[str, Any] | None = Field(
         None,
         description="compare: the report (as `umm compare --json`) plus `series` (measured, model, residual "
-        "per channel, <= 2000 points); diagnose: as `umm diagnose --json`; discover: as `umm discover --json`; "
-        "fit: as `umm fit --json` with the new ledger version",
+        "per channel, <= 2000 points); diagnose: as `umm diagnose --json` (verdict: missing_effect, partial, "
+        "unexplained, message; cost: replays used); discover: as `umm discover --json`; fit: as `umm fit --json` "
+        "with the new ledger version",
     )
 
 

@@ -26,14 +26,15 @@ from scipy.signal import savgol_filter
 
 from umm_engine.errors import FieldError
 from umm_engine.jsonable import jsonable
-from umm_engine.lab import diagnose as _diag
 from umm_engine.lab.catalog import LabModel
+from umm_engine.lab.diagnosis import DiagnoseSettings
 from umm_engine.lab.fitting import channel_scales, fit_effects
 from umm_engine.lab.measurement import Measurement
 from umm_engine.lab.nrmse import mean_nrmse, nrmse
 from umm_engine.lab.replay import Replayer
 from umm_engine.lab.term_library import forward_select, library, normalise, prune
 from umm_engine.lab.terms import RATES, ROWS, Term, effect_terms, term_forces, terms_effect
+from umm_engine.lab.verdicts import bic_gain, locate_unexplained, residual_at_noise_level, segment_nrmse
 
 EFFECT_NAME = "discovered"
 MIN_SAMPLES_PER_WINDOW = 10  #: a record shorter than this many smoothing windows is refused
@@ -49,7 +50,7 @@ class DiscoverSettings:
     min_force_gain: float = 0.05  #: a term enters while it explains this share of the held-out residual force, -
     max_candidates: int = 3  #: rows tried by output error (strongest first), -
     max_nfev: int = 8  #: output-error evaluations per tried row, -
-    judge: _diag.DiagnoseSettings = field(default_factory=_diag.DiagnoseSettings)
+    judge: DiagnoseSettings = field(default_factory=DiagnoseSettings)
 
     def __post_init__(self) -> None:
         checks = {
@@ -64,7 +65,7 @@ class DiscoverSettings:
             kind = float if name == "min_force_gain" else int
             if isinstance(v, bool) or not isinstance(v, (int, kind)) or not lo <= v <= hi:
                 raise FieldError(name, f"{name} = {v!r}: allowed {kind.__name__} in [{lo}, {hi}]")
-        if not isinstance(self.judge, _diag.DiagnoseSettings):
+        if not isinstance(self.judge, DiagnoseSettings):
             raise FieldError("judge", f"judge = {self.judge!r}: must be a DiagnoseSettings")
         if self.savgol_window % 2 == 0 or self.savgol_degree >= self.savgol_window:
             raise FieldError(
@@ -107,29 +108,14 @@ class Discovery:
         )
 
 
-def bic_gain(r0: np.ndarray, r1: np.ndarray, k: int, n_channels: int) -> float:
-    """Diagnose's information-criterion gain of residual r1 (k more parameters) over r0 (public wrapper)."""
-    return _diag._bic_gain(r0, r1, k, n_channels)
-
-
 def unexplained_error(
-    meas: Measurement, outputs: dict[str, np.ndarray], settings: _diag.DiagnoseSettings | None = None
+    meas: Measurement, outputs: dict[str, np.ndarray], settings: DiagnoseSettings | None = None
 ) -> dict[str, object] | None:
-    """Diagnose's noise-level rule: None when every channel's residual is white or within noise_ratio x the
-    sensor noise; else the worst such channel and the frequency of what remains (public wrapper)."""
-    settings = settings or _diag.DiagnoseSettings()
-    report = _diag.measurement_report(meas, outputs)
-    bad = [
-        ch
-        for ch in report.channels.values()
-        if not ch.whiteness.white
-        and _diag._noise_ratio(meas.columns[ch.name] - outputs[ch.name], meas.Ts) > settings.noise_ratio
-    ]
-    if not bad:
-        return None
-    worst = max(bad, key=lambda ch: ch.nrmse)
-    hz, source = _diag._resonance(meas, meas.columns[worst.name] - outputs[worst.name], worst.spectrum.peak_hz)
-    return {"channel": worst.name, "frequency_hz": float(hz), "nrmse": float(worst.nrmse), "source": source}
+    """Diagnose's noise-level rule (`verdicts`): None when every channel's residual is at the noise level, else
+    the worst channel and the frequency of what remains."""
+    settings = settings or DiagnoseSettings()
+    level = residual_at_noise_level(meas, outputs, settings.noise_ratio)
+    return locate_unexplained(meas, outputs, level)
 
 
 def _states(q: np.ndarray, Ts: float, s: DiscoverSettings) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -230,8 +216,8 @@ class _Judge:
         rep = self.full.run(fit.model, x0=self.x0)
         r1 = self._residual(rep.outputs)
         self.replays += fit.n_eval + 1
-        cur_hold = _diag._segment_nrmse(meas, self.outputs, self.hold)
-        new_hold = _diag._segment_nrmse(meas, rep.outputs, self.hold)
+        cur_hold = mean_nrmse(segment_nrmse(meas, self.outputs, self.hold)).value
+        new_hold = mean_nrmse(segment_nrmse(meas, rep.outputs, self.hold)).value
         improvement = 100.0 * (1.0 - new_hold / cur_hold) if cur_hold > 0 else 0.0
         bic = bic_gain(self.r_cur, r1, len(terms), len(meas.output_channels))
         ok = improvement >= s.min_improvement_percent and bic > s.min_bic_gain

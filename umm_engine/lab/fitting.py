@@ -78,17 +78,17 @@ def nrmse_of(residual: np.ndarray, n_channels: int) -> float:
 
 def effective_n(residual: np.ndarray, max_lag: int = 200) -> float:
     """Effective sample size N / (1 + 2 sum rho_k) of one residual series (sum up to the first rho_k <= 0)."""
-    e = residual - residual.mean()
+    e = np.asarray(residual, dtype=float) - np.mean(residual)
     n = len(e)
-    var = float(e @ e)
+    var = float(np.einsum("i,i->", e, e))
     if var == 0.0 or n < 4:
         return float(n)
-    total = 0.0
-    for k in range(1, min(max_lag, n - 1)):
-        rho = float(e[:-k] @ e[k:]) / var
-        if rho <= 0:
-            break
-        total += rho
+    lags = min(max_lag, n - 1)
+    nfft = 1 << int(np.ceil(np.log2(2 * n)))
+    spec = np.fft.rfft(e, nfft)
+    acf = np.fft.irfft(spec * np.conj(spec), nfft)[1:lags] / var  # rho_k = sum e[:-k] e[k:] / var, k = 1..
+    stop = np.flatnonzero(acf <= 0)
+    total = float(np.sum(acf[: stop[0]] if stop.size else acf))
     return n / (1.0 + 2.0 * total)
 
 
@@ -124,15 +124,25 @@ def _modal_frequency(model: LabModel, channel: str) -> float:
     return max(found, key=lambda md: md.frequency_hz).frequency_hz if found else float("nan")
 
 
-def _spectral_seed(
-    meas: Measurement, replayer: Replayer, model: LabModel, start: np.ndarray, params: list
+def spectral_seed(
+    meas: Measurement,
+    replayer: Replayer | None,
+    model: LabModel,
+    start: np.ndarray,
+    params: list,
+    outputs: dict[str, np.ndarray] | None = None,
 ) -> np.ndarray:
-    """Seed the SPECTRAL scales from the data's and the model's resonance frequencies."""
-    seed = start.copy()
+    """Seed the SPECTRAL scales from the data's and the model's resonance frequencies.
+
+    params: (effect, ParamSpec) per entry of `start`; outputs: `model`'s replay of `meas` if already run
+    (else `replayer` runs it).
+    """
+    seed = np.array(start, dtype=float)
     todo = [j for j, (name, spec) in enumerate(params) if (name, spec.name) in SPECTRAL]
     if not todo:
         return seed
-    rep = replayer.run(model)
+    if outputs is None:
+        outputs = (replayer or Replayer(meas)).run(model).outputs
     fs = 1.0 / meas.Ts
     for j in todo:
         name, spec = params[j]
@@ -140,7 +150,7 @@ def _spectral_seed(
         f_lin = _modal_frequency(model, channel)
         if not f_lin == f_lin:
             continue
-        f_model = _peak(rep.outputs[channel], fs, 0.8 * f_lin, 1.25 * f_lin)
+        f_model = _peak(outputs[channel], fs, 0.8 * f_lin, 1.25 * f_lin)
         f_data = _peak(meas.columns[channel], fs, 0.7 * f_model, 1.4 * f_model)
         if f_model == f_model and f_data == f_data:
             current = model.value(name, spec.name)
@@ -259,7 +269,7 @@ def fit_effects(
                 [free[i][1].off if (free[i][0], free[i][1].name) in SPECTRAL else start[j] for j, i in enumerate(index)]
             )
         )
-        start = _spectral_seed(meas, replayer, at_off, at_off.vector()[index], [free[i] for i in index])
+        start = spectral_seed(meas, replayer, at_off, at_off.vector()[index], [free[i] for i in index])
         start = _scan(start, [free[i] for i in index], residual)
     if index:
         sol = least_squares(
