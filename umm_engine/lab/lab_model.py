@@ -149,8 +149,8 @@ class LabModel:
 
     @property
     def compiled(self) -> bool:
-        """True when the compiled replay covers every effect (no user effect)."""
-        return not self.custom_effects
+        """True when the compiled replay covers every effect (every user effect compiles: model.effects.compiled)."""
+        return self.effects_model.compiled_user.ok
 
     def generalized_force(self, t: float, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """Total F_eff (6,) of the force-type and user effects at (t, x, u), left-hand side of eq 10."""

@@ -20,8 +20,10 @@ Initial state (``x0="fit"``, the default: a local polynomial fit refined by outp
 runs K samples from the state estimated, causally, at sample j - K by a fixed-gain observer, or by a
 centred Savitzky-Golay fit with ``estimator="savgol"``): `umm_engine.lab.initial_state` describes both.
 
-User (Python) effects run on a slower Python path (`compiled=False` forces it for any model); it
-mirrors the kernel step for step and the tests hold the two together.
+User effects run inside the same compiled kernels when numba compiles them (one cfunc of a fixed signature
+passed as an argument: umm_engine.model.effects.compiled; the kernels are not recompiled per effect);
+otherwise, or with `compiled=False`, on a slower Python path that mirrors the kernel step for step (the
+tests hold the two together). `Replay.why` says why a replay was not compiled.
 
 Here: `Replay` (the result; its error figures are `umm_engine.lab.nrmse`'s), `Replayer` (one measurement
 prepared once, replayed for many models) and `replay`.
@@ -34,7 +36,14 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.interpolate import CubicSpline
 
-from umm_engine.lab._replay_kernels import advance_python, run_free, run_horizon, run_observer
+from umm_engine.lab._replay_kernels import (
+    free_python,
+    horizon_python,
+    observer_python,
+    run_free,
+    run_horizon,
+    run_observer,
+)
 from umm_engine.lab.catalog import CHANNEL_STATE_INDEX, LabModel, effect_forces
 from umm_engine.lab.initial_state import (
     DEGREE,
@@ -54,6 +63,7 @@ from umm_engine.lab.measurement import Measurement
 from umm_engine.lab.nrmse import MeanNrmse, fit_percent, mean_nrmse, nrmse
 from umm_engine.model import kernels as _k
 from umm_engine.model.dynamics import linear_coefficients
+from umm_engine.model.effects.compiled import NO_USER_FORCE
 
 #: Default RK4 substeps per sample (1 ms at 100 Hz).
 N_SUB = 10
@@ -75,6 +85,7 @@ class Replay:
     slider_mode: str
     compiled: bool
     model: LabModel = field(repr=False)
+    why: str = ""  #: why the Python path ran ("" when compiled)
 
     @property
     def channels(self) -> tuple[str, ...]:
@@ -164,25 +175,39 @@ class Replayer:
         spl[:, 0] -= b
         return spl
 
-    def _prepare(self, model: LabModel) -> tuple:
+    def _prepare(self, model: LabModel, compiled: bool = False) -> tuple:
+        """(u, spl, fp, p, k, K_ext, user, up): the kernels' arguments (user: the compiled user effects)."""
         p_obj = model.params()
         u = np.ascontiguousarray(model.transform_inputs(self.meas.t, self.u_meas))
-        return (u, self._spline(model), model.force_vector(), p_obj.vector(), linear_coefficients(p_obj), model.K_ext())
+        plant = model.effects_model
+        user = plant.compiled_user.func if compiled else NO_USER_FORCE
+        return (
+            u,
+            self._spline(model),
+            model.force_vector(),
+            p_obj.vector(),
+            linear_coefficients(p_obj),
+            model.K_ext(),
+            user,
+            plant.user_vector(),
+        )
 
     def _simulate(
         self, model: LabModel, compiled: bool, x0: np.ndarray, prep: tuple, n: int | None = None
     ) -> tuple[np.ndarray, np.ndarray, int]:
         """Free run of the first n samples (all by default): (x (n, 12), f_s (n,), samples done)."""
-        u, spl, fp, p, k, K_ext = prep
+        u, spl, fp, p, k, K_ext, user, up = prep
         n = u.shape[0] if n is None else int(n)
         u = u[:n]
         spl_n = spl[: max(n - 1, 1)] if self.mode == 1 else spl
         out_x = np.zeros((n, 12))
         out_f = np.full(n, np.nan)
         if compiled:
-            done = run_free(x0, u, self.mode, spl_n, fp, p, k, K_ext, self.h, self.n_sub, out_x, out_f)
+            t = self.meas.t[:n]
+            done = run_free(x0, t, u, self.mode, spl_n, fp, p, k, K_ext, self.h, self.n_sub, user, up, out_x, out_f)
         else:
-            done = self._free_python(model, x0, u, spl_n, fp, p, k, K_ext, out_x, out_f)
+            args = (self.mode, spl_n, fp, p, k, K_ext, self.h, self.n_sub)
+            done = free_python(model, x0, self.meas.t[:n], u, *args, out_x, out_f)
         return out_x, out_f, done
 
     def initial_state(self, model: LabModel, method: str = "fit", compiled: bool | None = None) -> np.ndarray:
@@ -194,7 +219,8 @@ class Replayer:
         if method != "fit":
             raise ValueError(f"initial state method = {method!r}: allowed 'fit', 'poly' or an array of 12 numbers")
         use_compiled = model.compiled if compiled is None else bool(compiled)
-        return self._refine_x0(model, x0, use_compiled, self._prepare(model))
+        self._check_compiled(model, use_compiled)
+        return self._refine_x0(model, x0, use_compiled, self._prepare(model, use_compiled))
 
     def noise_levels(self) -> np.ndarray:
         """Sensor noise std per coordinate (6,) of the measured coordinates (`state_estimation.noise_levels`)."""
@@ -229,7 +255,7 @@ class Replayer:
     def observer_gain(self, model: LabModel, prep: tuple, x_lin: np.ndarray, kappa: float | None = None) -> np.ndarray:
         """Steady-state Kalman gain L (12, n_outputs) of the model linearised at x_lin (`state_estimation`)."""
         kappa = OBSERVER_KAPPA if kappa is None else float(kappa)
-        _, _, fp, p, k, K_ext = prep
+        fp, p, k, K_ext = prep[2:6]
         chans = self.meas.output_channels
         out_idx = [CHANNEL_STATE_INDEX[c] for c in chans]
         free = [i for i in range(12) if not (self.mode == 1 and i >= 10)]
@@ -252,8 +278,9 @@ class Replayer:
     ) -> np.ndarray:
         """Causal state estimates (N, 12): the fixed-gain observer's posterior at every sample."""
         use_compiled = model.compiled if compiled is None else bool(compiled)
-        prep = prep or self._prepare(model)
-        u, spl, fp, p, k, K_ext = prep
+        self._check_compiled(model, use_compiled)
+        prep = prep or self._prepare(model, use_compiled)
+        u, spl, fp, p, k, K_ext, user, up = prep
         x_init = self._initial(model, x0, use_compiled, prep)
         x_lin = x_init.copy()
         x_lin[1::2] = 0.0
@@ -264,9 +291,12 @@ class Replayer:
         out_idx = np.array([CHANNEL_STATE_INDEX[c] for c in chans], dtype=np.int64)
         X = np.zeros((self.meas.n, 12))
         if use_compiled:
-            done = run_observer(x_init, u, Y, out_idx, L, self.mode, spl, fp, p, k, K_ext, self.h, self.n_sub, X)
+            t = self.meas.t
+            args = (self.mode, spl, fp, p, k, K_ext, self.h, self.n_sub, user, up, X)
+            done = run_observer(x_init, t, u, Y, out_idx, L, *args)
         else:
-            done = self._observer_python(model, x_init, u, Y, out_idx, L, spl, fp, p, k, K_ext, X)
+            args = (self.mode, spl, fp, p, k, K_ext, self.h, self.n_sub)
+            done = observer_python(model, x_init, self.meas.t, u, Y, out_idx, L, *args, X)
         if done < self.meas.n:
             raise FloatingPointError(f"observer diverged at t = {self.meas.t[done]:.3f} s")
         return X
@@ -296,10 +326,9 @@ class Replayer:
         meas = self.meas
         n = meas.n
         use_compiled = model.compiled if compiled is None else bool(compiled)
-        if use_compiled and not model.compiled:
-            raise ValueError("compiled=True: the model has user (Python) effects; use compiled=False or None")
-        prep = self._prepare(model)
-        u, spl, fp, p, k, K_ext = prep
+        self._check_compiled(model, use_compiled)
+        prep = self._prepare(model, use_compiled)
+        u, spl, fp, p, k, K_ext, user, up = prep
         x_init = self._initial(model, x0, use_compiled, prep)
         if horizon is None:
             out_x, out_f, done = self._simulate(model, use_compiled, x_init, prep)
@@ -320,9 +349,11 @@ class Replayer:
             out_x = np.zeros((n, 12))
             out_f = np.full(n, np.nan)
             if use_compiled:
-                run_horizon(X0, K, u, self.mode, spl, fp, p, k, K_ext, self.h, self.n_sub, out_x)
+                args = (self.mode, spl, fp, p, k, K_ext, self.h, self.n_sub, user, up, out_x)
+                run_horizon(X0, K, meas.t, u, *args)
             else:
-                self._horizon_python(model, X0, K, u, spl, fp, p, k, K_ext, out_x)
+                args = (self.mode, spl, fp, p, k, K_ext, self.h, self.n_sub)
+                horizon_python(model, X0, K, meas.t, u, *args, out_x)
             if not np.all(np.isfinite(out_x)):
                 raise FloatingPointError("replay diverged: non-finite predicted state")
         if self.mode == 0:
@@ -346,48 +377,14 @@ class Replayer:
             slider_mode=meas.slider_mode,
             compiled=use_compiled,
             model=model,
+            why="" if use_compiled else (model.effects_model.compiled_user.why or "compiled=False was asked"),
         )
 
-    def _free_python(self, model, x0, u, spl, fp, p, k, K_ext, out_x, out_f) -> int:
-        n = u.shape[0]
-        x = x0.copy()
-        t = self.meas.t
-        for s in range(n):
-            out_x[s] = x
-            if s == n - 1:
-                break
-            out_f[s] = advance_python(model, t[s], x, s, u[s], self.mode, spl, fp, p, k, K_ext, self.h, self.n_sub)
-            if not np.all(np.isfinite(x)):
-                return s + 1
-        out_f[n - 1] = out_f[n - 2] if n > 1 else 0.0
-        return n
-
-    def _observer_python(self, model, x0, u, Y, out_idx, L, spl, fp, p, k, K_ext, out_x) -> int:
-        n = u.shape[0]
-        t = self.meas.t
-        x = x0.copy()
-        for s in range(n):
-            x += L @ (Y[s] - x[out_idx])
-            out_x[s] = x
-            if s < n - 1:
-                advance_python(model, t[s], x, s, u[s], self.mode, spl, fp, p, k, K_ext, self.h, self.n_sub)
-                if not np.all(np.isfinite(x)):
-                    return s + 1
-        return n
-
-    def _horizon_python(self, model, X0, K, u, spl, fp, p, k, K_ext, out_x) -> None:
-        n = u.shape[0]
-        t = self.meas.t
-        x = X0[0].copy()
-        for j in range(min(K + 1, n)):
-            out_x[j] = x
-            if j < n - 1:
-                advance_python(model, t[j], x, j, u[j], self.mode, spl, fp, p, k, K_ext, self.h, self.n_sub)
-        for j in range(K + 1, n):
-            x = X0[j - K].copy()
-            for s in range(j - K, j):
-                advance_python(model, t[s], x, s, u[s], self.mode, spl, fp, p, k, K_ext, self.h, self.n_sub)
-            out_x[j] = x
+    @staticmethod
+    def _check_compiled(model: LabModel, compiled: bool) -> None:
+        if compiled and not model.compiled:
+            why = model.effects_model.compiled_user.why
+            raise ValueError(f"compiled=True: {why}; use compiled=False or None (the Python path)")
 
 
 def replay(
@@ -403,7 +400,8 @@ def replay(
     horizon=None: free run from x0. horizon=K: K-step-ahead prediction from causally estimated states.
     x0: "fit" (default: polynomial estimate refined by output error on the first 0.5 s), "poly" (the
     polynomial estimate alone) or 12 numbers. In kinematic mode the slider entries of x0 are replaced by
-    the imposed trajectory. compiled=None: the numba kernel unless the model has user effects.
+    the imposed trajectory. compiled=None: the numba kernel unless a user effect does not compile (then
+    the Python path; `Replay.why` says why); True: the kernel or ValueError; False: the Python path.
     """
     model = model or LabModel.for_measurement(meas)
     return Replayer(meas, n_sub=n_sub).run(model, horizon=horizon, x0=x0, compiled=compiled)

@@ -283,7 +283,7 @@ def test_user_effect_is_declared_passed_explicitly_and_checked() -> None:
     e = ActiveEffect.of("test_cubic_joint_damping", {"k": 2.0}, users)
     assert e.custom is test_cubic_joint_damping and e == test_cubic_joint_damping.activate(k=2.0)
     model = LabModel(table1(), (e, ActiveEffect("pendulum_coulomb_friction", {"torque": 0.01})))
-    assert not model.compiled
+    assert model.compiled  # numba compiles this user effect: the replay's kernels run it (model.effects.compiled)
     x = np.zeros(12)
     x[7] = 0.5
     f = model.generalized_force(0.0, x, np.zeros(3))

@@ -248,8 +248,9 @@ def test_python_path_equals_compiled_path_including_horizon(stepper_run) -> None
         np.testing.assert_allclose(a.x, b.x, rtol=0, atol=1e-13)
         if horizon is None:
             np.testing.assert_allclose(a.f_s, b.f_s, rtol=1e-11)
-    with pytest.raises(ValueError, match="compiled=True"):
-        user = CustomEffect("user_zero", lambda t, x, u, p: np.zeros(6), ())
+    # a user effect numba cannot compile (it calls dict) cannot be replayed compiled: the error says why
+    with pytest.raises(ValueError, match=r"compiled=True: user effect 'user_zero': numba cannot compile"):
+        user = CustomEffect("user_zero", lambda t, x, u, p: np.zeros(6) * len(dict(p)), ())
         replay(meas, LabModel(table1(), (user.activate(),)), compiled=True)
 
 

@@ -4,9 +4,10 @@ A user effect is a Python function ``f(t, x, u, params) -> F_eff`` (6,) in the p
 (umm_engine.model.effects: left-hand side of eq 10, as the catalog), with declared parameters. ``x`` is the
 state of eq 12 (``x[2i]`` = q_i, ``x[2i + 1]`` = dq_i, order p_mz, alpha_m, beta_m, theta_p1, theta_p2,
 p_s), ``u`` the acting input [tau_p1, tau_p2, f_s] (f_s is NaN in kinematic mode, where the drive force is
-a result), ``params`` a dict of the effect's parameter values. It runs on the replay's slower Python path
-(about 50x slower than the compiled one, a few seconds for 30 s of data), and is fitted exactly like a
-catalog effect::
+a result), ``params`` a dict of the effect's parameter values. Where numba can compile the function (numpy
+calls, ``abs``, ``**``, ``p["k"]``: umm_engine.model.effects.compiled) it runs inside the replay's compiled
+kernels; otherwise on the replay's Python path (about 50x slower; `Replay.why` says why). It is fitted exactly
+like a catalog effect::
 
     import numpy as np
     from umm_engine.lab.catalog import ActiveEffect, LabModel, ParamSpec, custom_effect
@@ -42,11 +43,16 @@ from __future__ import annotations
 
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
+from functools import cached_property
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from umm_engine.model.effects.builtin import CATALOG
 from umm_engine.model.effects.spec import SLIDER_MODES, EffectError, EffectSpec, ParamSpec
+
+if TYPE_CHECKING:
+    from umm_engine.model.effects.compiled import CompiledEffect, CompiledForce
 
 
 @dataclass(frozen=True, eq=False)
@@ -95,6 +101,25 @@ class CustomEffect:
 
     def activate(self, **values: float) -> ActiveEffect:
         return ActiveEffect(self.name, values, custom=self)
+
+    @cached_property
+    def compiled_effect(self) -> CompiledEffect:
+        """numba's compilation of `func` (or why there is none), built on first use and kept with the effect."""
+        from umm_engine.model.effects.compiled import compile_effect
+
+        return compile_effect(self)
+
+    def compiled_forces(self, effects: Sequence[CustomEffect]) -> CompiledForce:
+        """`effects` (this one first) as one compiled force (compiled.compile_forces), built once per set."""
+        from umm_engine.model.effects.compiled import compile_forces
+
+        key = tuple(effects)
+        if not key or key[0] is not self:
+            raise EffectError(f"compiled_forces of {self.name!r}: the set must start with this effect")
+        memo = self.__dict__.setdefault("_compiled_sets", {})
+        if key not in memo:
+            memo[key] = compile_forces(key)
+        return memo[key]
 
 
 @dataclass(frozen=True)

@@ -9,7 +9,9 @@ catalog or user) and an extra constant stiffness K (6x6 on q, e.g. the off-centr
 (a) force-type effects (coulomb frictions, cubic and cross stiffness, quadratic damping) compile into a
     fixed-layout vector `force_vector()` (layout `FORCE_LAYOUT`) read by the numba kernel
     `effect_forces(x, fp, out)`, evaluated at every RK4 stage state; user effects add their F_eff in Python
-    (`generalized_force`). The constant stiffness K adds K q on the left, compiled into the kernels (K_ext);
+    (`generalized_force`) or, where numba compiles them, as one cfunc the replay kernels call
+    (`compiled_user`, its parameters `user_vector()`: umm_engine.model.effects.compiled). The constant
+    stiffness K adds K q on the left, compiled into the kernels (K_ext);
 (b) `payload_mass_error` and `stiffness_scale` change the parameters (`params(base)`:
     `Params.with_load(load + delta_mass)`, which scales I_s with m_s; K_z, K_a, K_b times the scales);
 (c) `torque_gain_error`, `actuator_lag`, `input_delay` transform the sampled commands into the per-sample
@@ -24,6 +26,7 @@ from __future__ import annotations
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from functools import cached_property
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -32,6 +35,9 @@ from umm_engine.model.effects.builtin import FORCE_LAYOUT, N_FORCE, effect_force
 from umm_engine.model.effects.spec import CHANNEL_STATE_INDEX, EffectError
 from umm_engine.model.effects.transforms import InputStream, InputTransform
 from umm_engine.model.params import Params
+
+if TYPE_CHECKING:
+    from umm_engine.model.effects.compiled import CompiledForce
 
 
 def stiffness_matrix(K: object, what: str = "stiffness") -> tuple[tuple[float, ...], ...]:
@@ -110,6 +116,21 @@ class PlantEffects:
     def custom(self) -> tuple[ActiveEffect, ...]:
         """The active user effects (evaluated in Python)."""
         return tuple(e for e in self.active if e.custom is not None)
+
+    @cached_property
+    def compiled_user(self) -> CompiledForce:
+        """The active user effects as one compiled force for the replay kernels (`ok` False: `why`)."""
+        from umm_engine.model.effects.compiled import NONE_COMPILED  # numba's cfunc machinery: only when asked
+
+        customs = tuple(e.custom for e in self.custom)
+        return customs[0].compiled_forces(customs) if customs else NONE_COMPILED
+
+    def user_vector(self) -> np.ndarray:
+        """The active user effects' parameter values in the layout `compiled_user` reads (a new vector)."""
+        from umm_engine.model.effects.compiled import user_layout
+
+        active = self.custom
+        return user_layout([e.custom for e in active], [e.values for e in active])
 
     @property
     def has_forces(self) -> bool:
