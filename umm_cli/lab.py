@@ -96,7 +96,7 @@ def _load(path: str):
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
-    from umm_engine.lab.diagnose import measurement_report
+    from umm_engine.lab.compare import measurement_report  # not diagnose's: that imports scipy.optimize
     from umm_engine.lab.replay import replay
 
     try:

@@ -23,16 +23,20 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, field, replace
+from typing import TYPE_CHECKING
 
 import numpy as np
-from scipy import signal
 
 from umm_engine.jsonable import jsonable
+from umm_engine.lab.dsp import savgol_derivative
 from umm_engine.lab.failure_windows import Window, failure_windows, torque_threshold
 from umm_engine.lab.fingerprints import Amplitude, VelocitySign, amplitude, velocity_sign
 from umm_engine.lab.nrmse import mean_nrmse, nrmse
 from umm_engine.lab.spectra import Spectrum, residual_spectrum
 from umm_engine.lab.whiteness import Whiteness, whiteness
+
+if TYPE_CHECKING:
+    from umm_engine.lab.measurement import Measurement
 
 #: SI unit of each known channel, for texts and plots.
 CHANNEL_UNITS = {
@@ -290,6 +294,25 @@ def compare_signals(
 # ----------------------------------------------------------------------------------------------- helpers
 
 
+def measurement_report(meas: Measurement, outputs: dict[str, np.ndarray]) -> CompareReport:
+    """`compare_signals` of a measurement against model outputs, with the nominal model's modes (Hz) to match.
+
+    What `umm compare` prints; here so that it does not import the fitting machinery (scipy.optimize).
+    """
+    from umm_engine.lab.catalog import LabModel
+    from umm_engine.model.dynamics import Model
+    from umm_engine.model.linearize import linearize, modes
+
+    inputs = {k: meas.columns[k] for k in ("tau_p1", "tau_p2", "p_s", "f_s") if k in meas.columns}
+    try:
+        model = Model(LabModel.for_measurement(meas).params())
+        x_r = np.zeros(12)
+        hz = [m.frequency_hz for m in modes(linearize(model, x_r, np.zeros(3)), model) if m.frequency_hz > 0.2]
+    except ValueError:
+        hz = []
+    return compare_signals(meas.t, {c: meas.columns[c] for c in meas.output_channels}, outputs, inputs, modes_hz=hz)
+
+
 def _sample_period(t: np.ndarray) -> float:
     if t.ndim != 1 or t.size < 8:
         raise ValueError(f"t: need a 1-D time vector of at least 8 samples, got shape {t.shape}")
@@ -323,7 +346,7 @@ def _derivative(x: np.ndarray, dt: float, cfg: CompareSettings) -> np.ndarray:
     w = max(3, w if w % 2 else w + 1)
     if w > x.size:
         w = x.size if x.size % 2 else x.size - 1
-    return signal.savgol_filter(x, w, polyorder=min(2, w - 1), deriv=1, delta=dt, mode="interp")
+    return savgol_derivative(x, w, min(2, w - 1), dt)  # scipy.signal.savgol_filter(deriv=1, mode="interp")
 
 
 def _velocity(

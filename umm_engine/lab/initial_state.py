@@ -150,8 +150,6 @@ def refine_initial_state(
     so x0 cannot soak up a model error. The finite-difference Jacobian is computed once (x0 -> outputs is
     nearly linear over 0.5 s); step halving, at most X0_FIT_ITERATIONS steps.
     """
-    from scipy.optimize import lsq_linear
-
     width = width[free]
     step = 0.1 * width
 
@@ -171,7 +169,12 @@ def refine_initial_state(
     for _ in range(X0_FIT_ITERATIONS):
         offset = x[free] - x0[free]
         lo, hi = -width - offset, width - offset
-        dx = lsq_linear(J, -r, bounds=(np.minimum(lo, 0.0), np.maximum(hi, 0.0))).x
+        lb, ub = np.minimum(lo, 0.0), np.maximum(hi, 0.0)
+        dx = np.linalg.lstsq(J, -r, rcond=-1)[0]  # lsq_linear's own first step: its answer when inside the box
+        if not (np.all((dx >= lb) & (dx <= ub)) and np.all(lb < ub)):
+            from scipy.optimize import lsq_linear  # ~0.4 s to import: only when a bound binds
+
+            dx = lsq_linear(J, -r, bounds=(lb, ub)).x
         for _half in range(4):
             xn = x.copy()
             xn[free] += dx

@@ -9,10 +9,11 @@ public kernels:
   commands), after the model's input transforms (delay, lag, gain: `LabModel.transform_inputs`);
 - the compiled force-type catalog effects (`catalog.effect_forces`) added inside every RK4 stage;
 - the slider either **kinematic** (the rig's stepper: the measured p_s is imposed) or **force** (f_s is the
-  input of eq 10). Kinematic: a cubic spline through the measured p_s samples (scipy CubicSpline,
-  not-a-knot ends) gives p_s, dp_s and ddp_s at every stage time; the stage state takes p_s and dp_s from
-  it and `_kernels.accelerations` runs in SLIDER_KINEMATIC mode with ddp_s imposed (the slider DOF is not
-  integrated freely); the drive force that mode returns is reported as `Replay.f_s` (mean over each sample).
+  input of eq 10). Kinematic: a cubic spline through the measured p_s samples (scipy's CubicSpline,
+  not-a-knot ends, as `umm_engine.lab.dsp.cubic_spline`) gives p_s, dp_s and ddp_s at every stage time;
+  the stage state takes p_s and dp_s from it and `_kernels.accelerations` runs in SLIDER_KINEMATIC mode
+  with ddp_s imposed (the slider DOF is not integrated freely); the drive force that mode returns is
+  reported as `Replay.f_s` (mean over each sample).
   A p_s sensor bias (sensor_bias effect) is removed from the measured p_s before it is imposed.
 
 Initial state (``x0="fit"``, the default: a local polynomial fit refined by output error over the first
@@ -34,7 +35,6 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.interpolate import CubicSpline
 
 from umm_engine.lab._replay_kernels import (
     free_python,
@@ -45,6 +45,7 @@ from umm_engine.lab._replay_kernels import (
     run_observer,
 )
 from umm_engine.lab.catalog import CHANNEL_STATE_INDEX, LabModel, effect_forces
+from umm_engine.lab.dsp import cubic_spline
 from umm_engine.lab.initial_state import (
     DEGREE,
     OBSERVER_KAPPA,
@@ -128,8 +129,7 @@ class Replayer:
         )
         self.q_meas = np.column_stack([c[name] for name in Q_CHANNELS]).astype(float)
         if self.mode == 1:
-            cs = CubicSpline(meas.t, c["p_s"])
-            self.spl_raw = np.ascontiguousarray(cs.c[::-1].T)  # (N-1, 4): c0 + c1 s + c2 s^2 + c3 s^3
+            self.spl_raw = cubic_spline(meas.t, c["p_s"])  # (N-1, 4): c0 + c1 s + c2 s^2 + c3 s^3
         else:
             self.spl_raw = np.zeros((1, 4))
         self._est: dict[object, np.ndarray] = {}

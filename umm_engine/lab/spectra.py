@@ -1,10 +1,11 @@
 """Where in frequency a residual lives: its Welch spectrum and the nearest model mode.
 
-Welch PSD (scipy.signal.welch, Hann window, segments of `segment_s` (CompareSettings.welch_segment_s, 10 s),
-50 % overlap, mean removed per segment) in unit^2/Hz; the peak is the largest bin above 0 Hz, refined by a
-parabola through log PSD at the three bins around it; `peak_share` is the fraction of the residual power
-within +-2 bins of it. The nearest model mode is the closest of `modes` (positive, finite entries only; the
-free slider's 0 Hz pole is no vibration mode): distance in Hz and in % of the mode.
+Welch PSD (`umm_engine.lab.dsp.welch`, scipy.signal.welch's definition: Hann window, segments of `segment_s`
+(CompareSettings.welch_segment_s, 10 s), 50 % overlap, mean removed per segment) in unit^2/Hz; the peak is
+the largest bin above 0 Hz, refined by a parabola through log PSD at the three bins around it; `peak_share`
+is the fraction of the residual power within +-2 bins of it. The nearest model mode is the closest of
+`modes` (positive, finite entries only; the free slider's 0 Hz pole is no vibration mode): distance in Hz
+and in % of the mode.
 """
 
 from __future__ import annotations
@@ -14,7 +15,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import signal
+
+from umm_engine.lab.dsp import welch
 
 
 @dataclass(frozen=True, eq=False)
@@ -52,7 +54,7 @@ def residual_spectrum(
 ) -> Spectrum:
     """Welch PSD of residual `e` sampled at `fs` Hz, its peak and the nearest of `modes` (Hz, positive)."""
     nper = min(e.size, max(8, round(segment_s * fs)))
-    f, p = signal.welch(e, fs=fs, nperseg=nper, detrend="constant", scaling="density")
+    f, p = welch(e, fs, nper)
     df = float(f[1] - f[0])
     i = 1 + int(np.argmax(p[1:])) if p.size > 1 else 0
     peak = float(f[i])

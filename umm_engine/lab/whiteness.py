@@ -24,7 +24,8 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import stats
+
+from umm_engine.lab.dsp import binom_ppf, norm_ppf
 
 #: Two-sided 99 % normal quantile, as `resid` uses.
 Z99 = 2.58
@@ -126,12 +127,12 @@ def whiteness(e: np.ndarray, inputs: Mapping[str, np.ndarray], dt: float, max_la
     bound = Z99 / math.sqrt(n)
     rho = autocorrelation(e, big_l)
     outside = int(np.sum(np.abs(rho[1:]) > bound))
-    fw_auto = float(stats.norm.ppf(1 - 0.005 / big_l)) / math.sqrt(n)
-    allowed = int(stats.binom.ppf(0.99, big_l, 0.01))
+    fw_auto = norm_ppf(1 - 0.005 / big_l) / math.sqrt(n)
+    allowed = binom_ppf(0.99, big_l, 0.01)
     flat = bool(np.all(e == e[0]))
     white = flat or (outside <= allowed and float(np.max(np.abs(rho[1:]))) <= fw_auto)
     k_bart = min(n // 4, max(big_l, round(2.0 / dt)))
-    z_fw = float(stats.norm.ppf(1 - 0.005 / (2 * big_l + 1)))
+    z_fw = norm_ppf(1 - 0.005 / (2 * big_l + 1))
     cross: dict[str, CrossCorrelation] = {}
     for name, u in inputs.items():
         lags, r = cross_correlation(e, u, big_l)

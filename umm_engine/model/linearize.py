@@ -4,11 +4,14 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
-import control
 import numpy as np
 
 from umm_engine.model.dynamics import C_OUT, STATE_NAMES, Model
+
+if TYPE_CHECKING:
+    import control
 
 
 @dataclass(frozen=True)
@@ -25,6 +28,8 @@ class LinearModel:
 
     def ss(self) -> control.StateSpace:
         """As a python-control state-space system."""
+        import control  # lazy: python-control imports matplotlib (~0.8 s); `modes` and `umm compare` need neither
+
         return control.ss(self.A, self.B, self.C, np.zeros((self.C.shape[0], self.B.shape[1])), self.dt)
 
     def discretize(self, dt: float) -> LinearModel:
@@ -33,6 +38,8 @@ class LinearModel:
             raise ValueError("discretize: model is already discrete")
         if not dt > 0:
             raise ValueError(f"dt = {dt!r}: must be > 0")
+        import control
+
         d = control.sample_system(self.ss(), dt, method="zoh")
         return LinearModel(np.asarray(d.A), np.asarray(d.B), np.asarray(d.C), self.x_r, self.u_r, dt, self.state_names)
 
