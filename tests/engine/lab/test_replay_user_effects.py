@@ -196,3 +196,19 @@ def test_fitting_a_user_effect_runs_compiled(monkeypatch: pytest.MonkeyPatch) ->
     assert abs(user.params["user_coulomb"]["torque"] - 0.012) < 0.002
     assert user.nrmse_after == pytest.approx(catalog.nrmse_after, rel=1e-9)
     assert replay(meas, user.model, x0=x0).compiled
+
+
+def plain_damping(t, x, u, p):
+    F = np.zeros(6)
+    F[3] = p["k"] * x[7]
+    return F
+
+
+def test_a_compiled_user_effect_pickles_without_its_compiled_forms() -> None:
+    import pickle
+
+    e = CustomEffect("plain_damping", plain_damping, (ParamSpec("k", "N m s/rad", 0.0, 1.0, 0.0, 0.1),))
+    assert e.compiled_forces([e]).ok
+    back = pickle.loads(pickle.dumps(e))
+    assert "compiled_effect" not in back.__dict__ and "_compiled_sets" not in back.__dict__
+    assert back.compiled_effect.jit is not None  # rebuilt on first use

@@ -102,6 +102,10 @@ class CustomEffect:
     def activate(self, **values: float) -> ActiveEffect:
         return ActiveEffect(self.name, values, custom=self)
 
+    def __getstate__(self) -> dict:
+        """Pickled without its compiled forms (numba's objects; rebuilt on first use)."""
+        return {k: v for k, v in self.__dict__.items() if k not in ("compiled_effect", "_compiled_sets")}
+
     @cached_property
     def compiled_effect(self) -> CompiledEffect:
         """numba's compilation of `func` (or why there is none), built on first use and kept with the effect."""
