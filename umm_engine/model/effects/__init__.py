@@ -11,6 +11,7 @@ This holds for the catalog's compiled forces, user effects and the constant stif
 - `spec`: how an effect is described (`EffectSpec`, `ParamSpec`, `EffectError`, the output channels);
 - `builtin`: the catalog (`CATALOG`) and the compiled force-type kernel (`effect_forces`, `FORCE_LAYOUT`);
 - `active`: effects switched on (`ActiveEffect`) and user effects (`CustomEffect`, `custom_effect`, `EffectSet`);
+- `compiled`: user effects compiled by numba into one cfunc the replay kernels call (`compile_forces`);
 - `transforms`: the input effects (gain, lag, delay) as a series and as a stream (`InputTransform`);
 - `plant`: `PlantEffects`, the effects acting on one plant, and how each kind reaches the model.
 """
