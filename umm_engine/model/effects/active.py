@@ -6,8 +6,8 @@ state of eq 12 (``x[2i]`` = q_i, ``x[2i + 1]`` = dq_i, order p_mz, alpha_m, beta
 p_s), ``u`` the acting input [tau_p1, tau_p2, f_s] (f_s is NaN in kinematic mode, where the drive force is
 a result), ``params`` a dict of the effect's parameter values. Where numba can compile the function (numpy
 calls, ``abs``, ``**``, ``p["k"]``: umm_engine.model.effects.compiled) it runs inside the replay's compiled
-kernels; otherwise on the replay's Python path (about 50x slower; `Replay.why` says why). It is fitted exactly
-like a catalog effect::
+kernels; otherwise on the replay's Python path (about 25x slower: benchmarks/bench_replay.py; `Replay.why`
+says why). It is fitted exactly like a catalog effect::
 
     import numpy as np
     from umm_engine.lab.catalog import ActiveEffect, LabModel, ParamSpec, custom_effect
