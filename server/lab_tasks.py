@@ -84,7 +84,7 @@ def _series(meas, outputs: Mapping) -> dict:
 
 
 def run_compare(args: dict, progress: Progress) -> bytes:
-    from umm_engine.lab.diagnose import measurement_report
+    from umm_engine.lab.compare import measurement_report
     from umm_engine.lab.replay import replay
 
     meas, model = _measurement_and_model(args, progress)
@@ -134,7 +134,7 @@ def run_fit(args: dict, progress: Progress) -> dict:
     """Fit as `umm fit` does; the payload goes back to the server, which records the version in the ledger."""
     import time
 
-    from umm_engine.lab.diagnose import measurement_report
+    from umm_engine.lab.compare import measurement_report
     from umm_engine.lab.fitting import fit_effects
     from umm_engine.lab.replay import Replayer, replay
     from umm_engine.lab.terms import Term

@@ -94,7 +94,7 @@ def _load(path: str):
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
-    from umm_engine.lab.compare import measurement_report  # not diagnose's: that imports scipy.optimize
+    from umm_engine.lab.compare import measurement_report  # not via diagnose: that imports scipy.optimize
     from umm_engine.lab.replay import replay
 
     try:
@@ -240,7 +240,7 @@ def cmd_fit(args: argparse.Namespace) -> int:
         result = fit_effects(meas, model, targets, progress=_progress(args), customs=customs)
     except ValueError as exc:
         return _fail(str(exc))
-    from umm_engine.lab.diagnose import measurement_report
+    from umm_engine.lab.compare import measurement_report
 
     records = [record_dict(e, result.uncertainty.get(e.name, {})) for e in result.model.effects]
     params = {r["name"]: r["params"] for r in records}

@@ -35,7 +35,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from umm_engine.lab.catalog import CATALOG, EffectError, LabModel
-from umm_engine.lab.compare import CompareReport, compare_signals
+from umm_engine.lab.compare import CompareReport, measurement_report
 from umm_engine.lab.diagnosis import Candidate, DiagnoseSettings, Diagnosis
 from umm_engine.lab.fitting import SPECTRAL, channel_scales, spectral_seed
 from umm_engine.lab.measurement import Measurement
@@ -62,21 +62,6 @@ TIE = 0.9
 #: Evaluations per candidate in the exhaustive round (a check that it cannot reach the noise level; the
 #: candidates the screening ranks first get `max_nfev`).
 EXHAUSTIVE_NFEV = 6
-
-
-def measurement_report(meas: Measurement, outputs: dict[str, np.ndarray]) -> CompareReport:
-    """`compare_signals` of a measurement against model outputs, with the nominal model's modes (Hz) to match."""
-    from umm_engine.model.dynamics import Model
-    from umm_engine.model.linearize import linearize, modes
-
-    inputs = {k: meas.columns[k] for k in ("tau_p1", "tau_p2", "p_s", "f_s") if k in meas.columns}
-    try:
-        model = Model(LabModel.for_measurement(meas).params())
-        x_r = np.zeros(12)
-        hz = [m.frequency_hz for m in modes(linearize(model, x_r, np.zeros(3)), model) if m.frequency_hz > 0.2]
-    except ValueError:
-        hz = []
-    return compare_signals(meas.t, {c: meas.columns[c] for c in meas.output_channels}, outputs, inputs, modes_hz=hz)
 
 
 @dataclass

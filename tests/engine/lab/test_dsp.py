@@ -8,11 +8,6 @@ import pytest
 from scipy import interpolate, signal, stats
 
 from umm_engine.lab import dsp
-from umm_engine.lab.compare import measurement_report
-from umm_engine.lab.diagnose import measurement_report as diagnose_report
-from umm_engine.lab.excitation import Excitation
-from umm_engine.lab.replay import replay
-from umm_engine.lab.synth import synthesize
 
 RNG = np.random.default_rng(2026)
 
@@ -74,11 +69,3 @@ def test_bad_arguments_name_what_is_allowed() -> None:
         dsp.savgol_derivative(np.zeros(10), 4, 2, 0.01)
     with pytest.raises(ValueError, match="fs = 0"):
         dsp.welch(np.zeros(10), 0.0, 8)
-
-
-def test_compare_report_is_diagnoses() -> None:
-    """`umm compare` now takes the report from compare.py (no scipy.optimize import): the same figures."""
-    meas, _ = synthesize([], Excitation(duration=6.0), seed=2)
-    rep = replay(meas)
-    a, b = measurement_report(meas, rep.outputs).as_dict(), diagnose_report(meas, rep.outputs).as_dict()
-    assert a == b

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from umm_engine.lab.catalog import LabModel
-from umm_engine.lab.diagnose import measurement_report
+from umm_engine.lab.compare import measurement_report
 from umm_engine.lab.ledger import Ledger
 from umm_engine.lab.measurement import load_measurement, measurement_from_arrays
 from umm_engine.lab.nrmse import fit_percent, mean_nrmse, nrmse
