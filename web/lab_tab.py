@@ -193,7 +193,8 @@ class LabTab:
         found = self._wait(self.lab.discover(self.dataset["id"], self.model), f"discovering terms ({self.model})")
         self.terms = list(found.get("terms", []))
         rows = ["| row | term | coefficient |", "|---|---|---|"]
-        rows += [f"| {t['row']} | {t['expression']} | {t['coefficient']:.4g} {t['units']} |" for t in self.terms]
+        # expressions in backticks: their '*' must not turn into markdown emphasis
+        rows += [f"| {t['row']} | `{t['expression']}` | {t['coefficient']:.4g} {t['units']} |" for t in self.terms]
         after = found.get("nrmse_after")
         self.discovery.content = "\n".join(
             [
@@ -215,7 +216,7 @@ class LabTab:
         fit = self._wait(self.lab.fit(self.dataset["id"], [], self.model, texts), "fitting the discovered terms")
         self.model, self.terms = fit["version"], []
         values = "; ".join(
-            f"{t['row']}: {fit['params'][name][f'c{i}']:.4g}*{t['expression']}"
+            f"`{t['row']}: {fit['params'][name][f'c{i}']:.4g}*{t['expression']}`"
             for name, terms in fit.get("terms", {}).items()
             for i, t in enumerate(terms)
         )

@@ -225,3 +225,27 @@ def test_rig_sample_c_drag_of_the_cable_carrier() -> None:
     # the term in the model: nothing left to discover
     again = discover(meas, base=found.model)
     assert again.terms == () and again.explained and again.nrmse_after < 1.15 * floor
+
+
+@pytest.mark.parametrize(
+    "case, channel",
+    [("damping_law", "theta_p1"), ("stiffness_along_slider", "p_mz"), ("resonance", "p_mz"), ("shaker", "p_mz")],
+)
+def test_diagnose_names_no_catalog_effect_on_these_records(case: str, channel: str) -> None:
+    """The other half of each case above: diagnose must not call a catalog effect the missing one when the truth is
+    outside the catalog; it says where the error remains (and what its best candidate explains, if anything)."""
+    from umm_engine.lab.diagnose import diagnose
+
+    if case == "resonance":
+        meas, _ = synthesize([], EXC, seed=12, extra_modes=[ExtraMode(channel="p_mz", frequency_hz=4.3, gain=2e-3)])
+    elif case == "shaker":
+        meas, _ = synthesize([DISTURBANCE.activate(a=5.0)], EXC, seed=13)
+    else:
+        truth = DAMPING if case == "damping_law" else STIFFNESS
+        meas, _ = synthesize([terms_effect([truth]).activate(c0=truth.coefficient)], EXC, seed=11)
+    result = diagnose(meas)
+    assert result.missing_effect is None, result.message
+    assert result.unexplained is not None and result.unexplained["channel"] == channel, result.message
+    if result.partial is not None:
+        assert 0.0 < result.partial["explained_percent"] < 100.0, result.partial
+        assert result.partial["effect"] in result.message
