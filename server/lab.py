@@ -178,13 +178,14 @@ class LabService:
         model; when done, the new version is in the ledger (as `umm fit --effect ... --term ...`)."""
         from umm_engine.errors import FieldError
         from umm_engine.lab.ledger_records import DatasetKey
-        from umm_engine.lab.versions import parse_terms
+        from umm_engine.lab.versions import check_visible, parse_terms
 
         record = self.dataset(dataset_id)
         _check_effects(effects, "effects", record["slider_mode"])
         terms = list(terms or [])
         try:
             parsed = parse_terms(terms, "terms")
+            check_visible(parsed, record["slider_mode"], "terms")
         except FieldError as exc:
             raise ServiceError(422, exc.field, str(exc)) from None
         if not effects and not terms:

@@ -93,14 +93,23 @@ def _load(path: str):
         raise ValueError(f"{path}: cannot read the measurement file ({exc.strerror or exc})") from None
 
 
+def _inputs(args: argparse.Namespace) -> tuple:
+    """What every lab command starts from: the user effects, the measurement, its --model and the version id.
+
+    ValueError (the caller prints it) for an unreadable file, a bad --effects-module or an unknown version.
+    """
+    customs = _user_effects(args)
+    meas = _load(args.data)
+    model, vid = _model(args, meas, Path(args.data), customs)
+    return customs, meas, model, vid
+
+
 def cmd_compare(args: argparse.Namespace) -> int:
     from umm_engine.lab.compare import measurement_report  # not via diagnose: that imports scipy.optimize
     from umm_engine.lab.replay import replay
 
     try:
-        customs = _user_effects(args)
-        meas = _load(args.data)
-        model, vid = _model(args, meas, Path(args.data), customs)
+        _, meas, model, vid = _inputs(args)
         rep = replay(meas, model, horizon=args.horizon)
     except ValueError as exc:
         return _fail(str(exc))
@@ -130,9 +139,7 @@ def cmd_diagnose(args: argparse.Namespace) -> int:
     from umm_engine.lab.diagnose import diagnose
 
     try:
-        customs = _user_effects(args)
-        meas = _load(args.data)
-        model, vid = _model(args, meas, Path(args.data), customs)
+        _, meas, model, vid = _inputs(args)
     except ValueError as exc:
         return _fail(str(exc))
     with ThreadPoolExecutor(max_workers=args.workers) as pool:
@@ -181,9 +188,7 @@ def cmd_discover(args: argparse.Namespace) -> int:
     from umm_engine.lab.discover import discover
 
     try:
-        customs = _user_effects(args)
-        meas = _load(args.data)
-        model, vid = _model(args, meas, Path(args.data), customs)
+        _, meas, model, vid = _inputs(args)
     except ValueError as exc:
         return _fail(str(exc))
     result = discover(meas, model, progress=_progress(args))
@@ -203,12 +208,13 @@ def cmd_discover(args: argparse.Namespace) -> int:
     return 0
 
 
-def _fit_targets(args: argparse.Namespace, meas, model, customs: tuple) -> tuple[list, str]:
+def _fit_targets(args: argparse.Namespace, meas, model) -> tuple[list, str]:
     """What `umm fit` adds: the --effect names, plus the --term / --discovered terms as one new effect; and a note."""
-    from umm_engine.lab.versions import parse_terms, term_effect_for
+    from umm_engine.lab.versions import check_visible, parse_terms, term_effect_for
 
     targets: list = list(args.effect or [])
     terms = parse_terms(args.term) if args.term else []
+    check_visible(terms, meas.slider_mode)
     note = [f"--effect {e}" for e in targets] + [f"--term '{t.row}: {t.expression}'" for t in terms]
     if args.discovered:
         from umm_engine.lab.discover import discover
@@ -232,11 +238,9 @@ def cmd_fit(args: argparse.Namespace) -> int:
 
     data = Path(args.data)
     try:
-        customs = _user_effects(args)
-        meas = _load(args.data)
-        model, vid = _model(args, meas, data, customs)
+        customs, meas, model, vid = _inputs(args)
         ledger = _ledger(args, data)
-        targets, notes = _fit_targets(args, meas, model, customs)
+        targets, notes = _fit_targets(args, meas, model)
         result = fit_effects(meas, model, targets, progress=_progress(args), customs=customs)
     except ValueError as exc:
         return _fail(str(exc))
@@ -332,9 +336,10 @@ def cmd_synth(args: argparse.Namespace) -> int:
         customs = _user_effects(args)
         effects = [parse_effect(text, customs) for text in args.effect]
         if args.term:
-            from umm_engine.lab.versions import parse_terms, term_effect_for
+            from umm_engine.lab.versions import check_visible, parse_terms, term_effect_for
 
             terms = parse_terms(args.term)
+            check_visible(terms, args.slider)
             if any(t.coefficient == 0.0 for t in terms):
                 raise ValueError("--term: a hidden term needs its coefficient, e.g. 'p_mz: -4.0*dp_s'")
             effects.append(term_effect_for(terms, [e.name for e in effects]))

@@ -284,6 +284,7 @@ def test_discover_then_fit_the_terms_and_the_version_carries_them(live_server) -
         for body, field in (
             ({"terms": ["p_mz: __import__('os')"]}, "terms"),
             ({"terms": ["gravity: dp_s"]}, "terms"),
+            ({"terms": ["p_s: abs(dp_s)*dp_s"]}, "terms"),  # the slider is imposed in this kinematic record
             ({"effects": [], "terms": []}, "effects"),
         ):
             r = c.post(f"/datasets/{ds['id']}/fit", json=body)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from collections.abc import Iterable, Mapping, Sequence
 
+from umm_engine.errors import FieldError
 from umm_engine.lab.catalog import CATALOG, ActiveEffect, CustomEffect, EffectError, EffectSet
 from umm_engine.lab.ledger_records import EffectRecord
 from umm_engine.lab.terms import Term, effect_terms, parse_term, terms_effect
@@ -66,6 +67,22 @@ def is_discovered(effect: ActiveEffect) -> bool:
 def parse_terms(texts: Sequence[str], field: str = "term") -> list[Term]:
     """'ROW: EXPRESSION' texts (`umm fit --term`, the REST fit's `terms`) as Terms; FieldError naming the bad one."""
     return [parse_term(text, f"{field}[{i}]" if len(texts) > 1 else field) for i, text in enumerate(texts)]
+
+
+def check_visible(terms: Sequence[Term], slider_mode: str, field: str = "term") -> None:
+    """FieldError naming the term if it cannot show in a record of `slider_mode`: with the slider kinematic (its
+    motion imposed, the rig's stepper) a force on the p_s row does nothing and f_s is not an input."""
+    if slider_mode == "force":
+        return
+    for i, t in enumerate(terms):
+        if t.row == "p_s" or "f_s" in t.variables:
+            where = f"{field}[{i}]" if len(terms) > 1 else field
+            raise FieldError(
+                where,
+                f"{where} = '{t.row}: {t.expression}': a term on the p_s row or in f_s cannot show in a "
+                f"{slider_mode} record (the slider's motion is imposed); allowed there: rows "
+                "p_mz, alpha_m, beta_m, theta_p1, theta_p2 without f_s",
+            )
 
 
 def discovered_name(taken: Iterable[str]) -> str:

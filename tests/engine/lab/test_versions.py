@@ -7,11 +7,19 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from umm_engine.errors import FieldError
 from umm_engine.lab.catalog import ActiveEffect, EffectError, ParamSpec, custom_effect
 from umm_engine.lab.ledger import Ledger
 from umm_engine.lab.ledger_records import LedgerError
 from umm_engine.lab.terms import Term
-from umm_engine.lab.versions import discovered_name, parse_terms, record_dict, record_effect, term_effect_for
+from umm_engine.lab.versions import (
+    check_visible,
+    discovered_name,
+    parse_terms,
+    record_dict,
+    record_effect,
+    term_effect_for,
+)
 
 
 def _force(effect: ActiveEffect, x: np.ndarray, u: np.ndarray) -> np.ndarray:
@@ -74,3 +82,13 @@ def test_names_and_refusals() -> None:
         parse_terms(["p_mz: dp_s", "p_mz: __import__('os')"])
     effect = term_effect_for([Term("p_mz", "p_s*p_mz")], taken=["discovered"])
     assert effect.name == "discovered2" and effect.values["c0"] != 0.0  # an unknown coefficient starts off zero
+
+
+def test_a_slider_term_is_refused_where_the_slider_is_imposed() -> None:
+    slider = parse_terms(["p_mz: dp_s", "p_s: abs(dp_s)*dp_s"])
+    check_visible(slider, "force")
+    with pytest.raises(FieldError, match=r"term\[1\] = 'p_s: abs\(dp_s\)\*dp_s'.*kinematic") as err:
+        check_visible(slider, "kinematic")
+    assert err.value.field == "term[1]"
+    with pytest.raises(FieldError, match="f_s"):
+        check_visible(parse_terms(["p_mz: f_s"]), "kinematic", "terms")
