@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import sys
 import time
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -13,6 +15,20 @@ from pathlib import Path
 def _fail(message: str) -> int:
     print(f"umm: error: {message}", file=sys.stderr)
     return 2
+
+
+def _guarded(cmd: Callable[[argparse.Namespace], int]) -> Callable[[argparse.Namespace], int]:
+    """`cmd`, with a model that diverges on the data (values far outside what the rig can do, e.g. a term's
+    coefficient) reported as a clear input error (exit 2), not a traceback."""
+
+    @functools.wraps(cmd)
+    def run(args: argparse.Namespace) -> int:
+        try:
+            return cmd(args)
+        except FloatingPointError as exc:
+            return _fail(f"{exc}: the model is unstable with the given values; give smaller ones (--effect, --term)")
+
+    return run
 
 
 def _progress(args: argparse.Namespace):
@@ -379,7 +395,7 @@ def add_parsers(sub) -> None:
     common(p)
     p.add_argument("--horizon", type=int, help="K-step-ahead prediction instead of a free run")
     p.add_argument("--plot", help="PNG: measured vs model, residuals, residual spectrum")
-    p.set_defaults(func=cmd_compare)
+    p.set_defaults(func=_guarded(cmd_compare))
 
     p = sub.add_parser(
         "diagnose",
@@ -389,7 +405,7 @@ def add_parsers(sub) -> None:
     common(p)
     p.add_argument("--plot", help="PNG: what each candidate explains")
     p.add_argument("--workers", type=int, default=2, help="candidates fitted in parallel (default 2)")
-    p.set_defaults(func=cmd_diagnose)
+    p.set_defaults(func=_guarded(cmd_diagnose))
 
     p = sub.add_parser(
         "discover",
@@ -399,7 +415,7 @@ def add_parsers(sub) -> None:
     )
     common(p)
     p.add_argument("--plot", help="PNG: residual force per row with the terms' part, output error before/after")
-    p.set_defaults(func=cmd_discover)
+    p.set_defaults(func=_guarded(cmd_discover))
 
     p = sub.add_parser(
         "fit",
@@ -425,7 +441,7 @@ def add_parsers(sub) -> None:
         action="store_true",
         help="run `umm discover` first and fit the terms it proposes",
     )
-    p.set_defaults(func=cmd_fit)
+    p.set_defaults(func=_guarded(cmd_fit))
 
     p = sub.add_parser(
         "ledger",
@@ -468,4 +484,4 @@ def add_parsers(sub) -> None:
         metavar="FILE.py",
         help="Python file defining your own effects with @custom_effect (repeatable)",
     )
-    p.set_defaults(func=cmd_synth)
+    p.set_defaults(func=_guarded(cmd_synth))

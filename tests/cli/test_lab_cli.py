@@ -182,6 +182,9 @@ def test_a_term_outside_the_catalog_is_fitted_recorded_and_replayed_from_the_led
     assert res.returncode == 2 and "open" in res.stderr and "Traceback" not in res.stderr, res.stderr
     res = _umm("fit", str(data))
     assert res.returncode == 2 and "--term" in res.stderr, res.stderr
+    for cmd in (["fit", str(data)], ["synth", "--duration", "5", "--out", str(tmp_path / "x.csv")]):
+        res = _umm(*cmd, "--term", "p_mz: 1e9*dp_s")  # a drag no rig has: the replay diverges
+        assert res.returncode == 2 and "diverged" in res.stderr and "Traceback" not in res.stderr, res.stderr
     res = _umm("fit", str(data), "--discovered", "--json")  # discover first, then fit what it proposes
     assert res.returncode == 0, res.stderr
     found = json.loads(res.stdout)

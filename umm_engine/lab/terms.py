@@ -168,6 +168,12 @@ class Term:
         return _unit_of(self.row, self._expr)
 
     @property
+    def visible_in(self) -> tuple[str, ...]:
+        """Slider modes in which the term can act: a force on the p_s row or one in f_s only where f_s drives the
+        slider (with the slider kinematic its motion is imposed and f_s is not an input)."""
+        return ("force",) if self.row == "p_s" or "f_s" in self._expr.variables else ("kinematic", "force")
+
+    @property
     def code(self) -> str:
         """The expression as scalar code on x (state of eq 12) and u ([tau_p1, tau_p2, f_s])."""
         return self._expr.code
@@ -220,6 +226,8 @@ def parse_term(text: object, field: str = "term") -> Term:
     expression = "*".join(ast.unparse(f) for f in factors)
     _parse_expression(expression, field, shown=text)  # refusals name the term's field and show its text
     coefficient = sign * math.prod(numbers) if numbers or sign < 0 else 0.0
+    if not math.isfinite(coefficient):
+        raise FieldError(field, f"{field} = {text!r}: coefficient {coefficient} is not a finite number")
     return Term(row, expression, coefficient)
 
 
@@ -255,7 +263,7 @@ def terms_effect(terms: Sequence[Term], name: str = "discovered") -> CustomEffec
     func.__doc__ = source
     func.__name__ = name
     meaning = _MEANING_PREFIX + "; ".join(f"{t.row}: c{i}*{t.expression}" for i, t in enumerate(terms))
-    force_only = any(t.row == "p_s" or "f_s" in t.variables for t in terms)
+    force_only = any(t.visible_in == ("force",) for t in terms)
     return CustomEffect(
         name,
         func,

@@ -70,12 +70,9 @@ def parse_terms(texts: Sequence[str], field: str = "term") -> list[Term]:
 
 
 def check_visible(terms: Sequence[Term], slider_mode: str, field: str = "term") -> None:
-    """FieldError naming the term if it cannot show in a record of `slider_mode`: with the slider kinematic (its
-    motion imposed, the rig's stepper) a force on the p_s row does nothing and f_s is not an input."""
-    if slider_mode == "force":
-        return
+    """FieldError naming the first term that cannot act in a record of `slider_mode` (`Term.visible_in`)."""
     for i, t in enumerate(terms):
-        if t.row == "p_s" or "f_s" in t.variables:
+        if slider_mode not in t.visible_in:
             where = f"{field}[{i}]" if len(terms) > 1 else field
             raise FieldError(
                 where,

@@ -92,3 +92,9 @@ def test_a_slider_term_is_refused_where_the_slider_is_imposed() -> None:
     assert err.value.field == "term[1]"
     with pytest.raises(FieldError, match="f_s"):
         check_visible(parse_terms(["p_mz: f_s"]), "kinematic", "terms")
+
+
+def test_a_coefficient_that_is_not_finite_names_the_term() -> None:
+    with pytest.raises(FieldError, match=r"term = 'p_mz: 1e400\*dp_s': coefficient inf") as err:
+        parse_terms(["p_mz: 1e400*dp_s"])
+    assert err.value.field == "term"
