@@ -21,6 +21,7 @@ from umm_engine.control.presets import (
     CONTROLLER_NAMES,
     PRESET_NAMES,
     LQRIPreset,
+    MPCCPreset,
     MPCIPreset,
     MPCPIPreset,
     OpenLoopPreset,
@@ -59,7 +60,13 @@ def resolve_preset(name: str, preset: str | Preset) -> Preset:
         raise ValueError(f"controller = {name!r}: allowed {list(CONTROLLER_NAMES)}")
     if isinstance(preset, str):
         return get_preset(name, preset)
-    kinds = {"open-loop": OpenLoopPreset, "mpc-i": MPCIPreset, "mpc-pi": MPCPIPreset, "lqr-i": LQRIPreset}
+    kinds = {
+        "open-loop": OpenLoopPreset,
+        "mpc-i": MPCIPreset,
+        "mpc-pi": MPCPIPreset,
+        "lqr-i": LQRIPreset,
+        "mpc-c": MPCCPreset,
+    }
     if not isinstance(preset, kinds[name]):
         raise ValueError(
             f"preset = {preset!r}: controller {name!r} needs a {kinds[name].__name__} "
@@ -83,7 +90,7 @@ def resolve_policy(name: str, preset: Preset, policy: str | Policy | None) -> Po
     return chosen
 
 
-def _terminal(preset: MPCIPreset | MPCPIPreset, reading: Reading) -> str | np.ndarray:
+def _terminal(preset: MPCIPreset | MPCPIPreset | MPCCPreset, reading: Reading) -> str | np.ndarray:
     """The terminal weight: the preset's explicit diagonal P if it has one, else the reading's rule."""
     return reading.terminal if preset.P is None else np.diag(np.asarray(preset.P, dtype=float))
 
@@ -91,8 +98,11 @@ def _terminal(preset: MPCIPreset | MPCPIPreset, reading: Reading) -> str | np.nd
 def _law(
     name: str, preset: Preset, lin: LinearModel, eq: Equilibrium, reading: Reading | None
 ) -> tuple[AffineLaw, MPCDesign | None]:
-    """The AffineLaw of a preset at one operating point (lin: continuous linearisation at eq)."""
-    if isinstance(preset, MPCIPreset):
+    """The AffineLaw of a preset at one operating point (lin: continuous linearisation at eq).
+
+    mpc-c's law is the UNCONSTRAINED MPC-I of the same weights: the QP's fallback, judged by eqs 28-30.
+    """
+    if isinstance(preset, (MPCIPreset, MPCCPreset)):
         rd = reading or preset.reading
         return mpc_i_law(
             lin,

@@ -9,7 +9,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-CONTROLLER_NAMES = ("open-loop", "mpc-i", "mpc-pi", "lqr-i")
+CONTROLLER_NAMES = ("open-loop", "mpc-i", "mpc-pi", "lqr-i", "mpc-c")
 PRESET_NAMES = ("paper-sim", "paper-exp", "ours")
 #: Slider force bound where the tables give none (MPC+PI, open loop): the MPC-I's +-10 N of Tables 2-3.
 SLIDER_FORCE_BOUND = 10.0
@@ -116,7 +116,30 @@ class LQRIPreset:
     notes: str = ""
 
 
-Preset = MPCIPreset | MPCPIPreset | OpenLoopPreset | LQRIPreset
+@dataclass(frozen=True)
+class MPCCPreset:
+    """Constrained MPC with integral action (eqs 21-22 solved online as a QP, eq 24's K_fbi): as `MPCIPreset`, plus
+    the state constraints the QP enforces (pendulum angles, slider speed; the travel comes from the model)."""
+
+    name: str
+    source: str
+    Q: tuple[float, ...]  #: diagonal of the 12x12 state weight
+    R: tuple[float, float, float]  #: diagonal of the input weight (tau_p1, tau_p2, f_s)
+    K_fbi: tuple[float, float, float]  #: integral compensator gains on [theta_p1, theta_p2, p_s] errors
+    u_max: tuple[float, float, float]  #: input bounds +- on the TOTAL input: N m, N m, N
+    reading: Reading
+    policy: str
+    Np: int = 20  #: prediction horizon, steps of dT (20 x 0.02 s: the QP previews 0.4 s of the move)
+    Nc: int = 20  #: control horizon, steps (free inputs; beyond Nc the input follows the reference's)
+    dT: float = 0.02  #: prediction-model step Delta_T, s
+    Ts: float = 0.01  #: controller sample time, s
+    theta_max_deg: float = 60.0  #: |theta_p1|, |theta_p2| bound over the horizon, deg (soft)
+    v_max: float = 0.3  #: |dp_s| bound over the horizon, m/s (soft; the rig's top speed)
+    notes: str = ""
+    P: tuple[float, ...] | None = None  #: explicit terminal-weight diagonal (12); None: per `reading.terminal`
+
+
+Preset = MPCIPreset | MPCPIPreset | OpenLoopPreset | LQRIPreset | MPCCPreset
 
 _TABLE2_MPCI_Q = (100.0, 100.0, 1.0, 1.0, 1.0, 10.0, 1.0, 1.0, 1.0, 1.0, 150.0, 0.0)
 _TABLE3_Q10 = (0.01, 1.0, 0.5, 1.0, 0.5, 1.0, 1.0, 1.0, 1.0, 1.0)
@@ -218,6 +241,10 @@ _OURS_STATE_LIMITS = (
     5e-3,
     0.3,
 )
+#: mpc-c's excursions: as ours but p_mz 0.3 mm, p_s 0.5 mm and dp_s 0.05 m/s. With the move previewed, the QP
+#: tracks the slider tightly (overshoot <= 0.5 mm) and plans the move so the platform does not ring (item 3 of
+#: issue 13, measured with the stepper slider and sensor noise in tests/engine/control/test_constrained_moves.py).
+_MPCC_STATE_LIMITS = (3e-4, *_OURS_STATE_LIMITS[1:10], 5e-4, 0.05)
 #: Acceptable inputs: 1 N m per pendulum (a third of the servo bound), 10 N on the slider (its bound).
 _OURS_INPUT_LIMITS = (1.0, 1.0, 10.0)
 #: Our slider PI [K_i, K_p]: K_p = 60 N/m gives the force-driven slider (m_s 2.121 kg, drag 13.3 N s/m)
@@ -272,6 +299,19 @@ def _ours() -> dict[tuple[str, str], Preset]:
             R=R,
             u_max=bounds,
             policy="least-tilt",
+        ),
+        ("mpc-c", "ours"): MPCCPreset(
+            name="ours",
+            source="ours: Bryson weights (p_mz 0.3 mm, p_s 0.5 mm, dp_s 0.05 m/s), DARE terminal weight, "
+            "constraints solved online (QP)",
+            Q=_bryson(*_MPCC_STATE_LIMITS),
+            R=R,
+            K_fbi=(1.0, 1.0, 200.0),
+            u_max=bounds,
+            reading=OURS_READING,
+            policy="plumb",
+            notes="plumb: least-tilt holds the pendulums at their 60 deg limit beyond |p_s| ~ 3 cm, so a move across "
+            "the middle swings them 120 deg (8-10 mm overshoot measured); K_fbi in N m/(rad s), N/(m s)",
         ),
     }
 

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from umm_engine.control.constrained import qp_schedule_from
 from umm_engine.control.design import (
     Design,
     design_from,
@@ -22,7 +23,8 @@ from umm_engine.control.design import (
     resolve_preset,
     slowest_modes,
 )
-from umm_engine.control.presets import Preset
+from umm_engine.control.presets import MPCCPreset, Preset
+from umm_engine.control.qp_condense import QPSchedule
 from umm_engine.model.dynamics import Model
 from umm_engine.model.equilibrium import Equilibrium, Policy
 from umm_engine.model.linearize import LinearModel
@@ -75,6 +77,7 @@ class GainSchedule:
     u_max: np.ndarray  #: (N, 3)
     rho: np.ndarray  #: (N,) augmented closed-loop spectral radius per point (eqs 28-30)
     Ts: float
+    qp: QPSchedule | None = None  #: mpc-c: what the online QP needs per point (None for every other controller)
 
     @property
     def max_spectral_radius(self) -> float:
@@ -131,6 +134,11 @@ def build_schedule(
         ops = operating_points(model, pol, points)
     designs = tuple(design_from(name, pre, eq, lin) for eq, lin in zip(ops.equilibria, ops.linear, strict=True))
     laws = [d.law for d in designs]
+    qp = None
+    if isinstance(pre, MPCCPreset):
+        prm = model.params
+        P = [d.mpc.P for d in designs]
+        qp = qp_schedule_from(pre, ops.p, ops.equilibria, ops.linear, P, prm.travel, prm.m_s, prm.slider_drag)
 
     def stack(f: str) -> np.ndarray:
         return np.ascontiguousarray(np.stack([getattr(w, f) for w in laws]), dtype=float)
@@ -152,6 +160,7 @@ def build_schedule(
         u_max=stack("u_max"),
         rho=np.array([d.spectral_radius for d in designs]),
         Ts=float(laws[0].Ts),
+        qp=qp,
     )
 
 

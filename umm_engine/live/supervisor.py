@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
+from umm_engine.control.constrained import ConstrainedMPC
 from umm_engine.control.schedule import GainSchedule
 from umm_engine.control.trajectory import Quintic, plan_move, plan_stop
 from umm_engine.live.jobs import Event, JobState, Move, MoveReport
@@ -34,6 +35,7 @@ class SupervisorSettings:
     settle_timeout_s: float = 30.0  #: a move not arrived this long after its trajectory ends has failed, s
     bumpless_tau_s: float = 1.0  #: fade-out time constant of the input offset left by a schedule switch, s
     feedforward: bool = True  #: add m_s ddp_s_ref + c dp_s_ref to the slider force
+    qp_budget_s: float = 0.004  #: mpc-c: a QP solve slower than this is not applied (the unconstrained law is), s
 
 
 @numba.njit(cache=True, nogil=True)
@@ -134,6 +136,9 @@ class Supervisor:
         self.job: JobState | None = None
         self.last_job: JobState | None = None  #: the most recent job that ended (its reports stay readable)
         self.events: list[Event] = []
+        self._qp = self._qp_for(schedule)  #: mpc-c's online QP (None for a schedule without one)
+        self._t = 0.0
+        self._aw = np.zeros(3)  #: the saturation indicator the anti-windup sees when the QP's input applies
 
     # ------------------------------------------------------------------------------------------ commands
     def set_schedule(self, schedule: GainSchedule) -> None:
@@ -184,6 +189,8 @@ class Supervisor:
         self._traj = None
         self.z[:] = 0.0
         self.b[:] = 0.0
+        if self._qp is not None:
+            self._qp.reset()
 
     def pop_events(self) -> list[Event]:
         out, self.events = self.events, []
@@ -219,6 +226,7 @@ class Supervisor:
         if job is not None and job.traj is None and self._traj is None:
             self._begin_move(t)  # a job queued while the reference was still stopping
         ff = self._m_s * self.ddp_s_ref + self._c * self.dp_s_ref if self.settings.feedforward else 0.0
+        self._t = t
         if self._pending is not None:
             self._switch(meas, ff)
         s = self.schedule
@@ -244,7 +252,10 @@ class Supervisor:
             self.r,
             self._kz,
         )
-        _integrate(self.z, meas, self.r, self.raw, self.u, self._kz, self.anti_windup)
+        sat = self.raw
+        if self._qp is not None and self._qp_apply(meas, ff):
+            sat = self._aw
+        _integrate(self.z, meas, self.r, sat, self.u, self._kz, self.anti_windup)
         self.b *= self._fade
         if self.job is not None and self.job.traj is not None:
             self._judge(t, meas)
@@ -277,6 +288,8 @@ class Supervisor:
             r,
             kz_old,
         )
+        if self._qp is not None:
+            u_old = self._qp_u(self._qp, meas, kz_old @ self.z + self.b, ff, u_old)
         integral = kz_old @ self.z
         u_new, kz_new = np.zeros(3), np.zeros((3, 3))
         zero = np.zeros(3)
@@ -325,9 +338,57 @@ class Supervisor:
             r,
             kz_new,
         )
+        new_qp = self._qp_for(new)
+        if new_qp is not None:
+            raw = self._qp_u(new_qp, meas, kz_new @ z_new, ff, raw)
         self.z[:] = z_new
         self.b[:] = u_old - raw
         self.schedule = new
+        self._qp = new_qp
+
+    # ------------------------------------------------------------------------------------------ mpc-c's QP
+    def _qp_for(self, schedule: GainSchedule) -> ConstrainedMPC | None:
+        qp = getattr(schedule, "qp", None)
+        return None if qp is None else ConstrainedMPC(qp, feedforward=self.settings.feedforward)
+
+    @property
+    def qp(self) -> ConstrainedMPC | None:
+        """The running schedule's online QP solver (mpc-c), or None."""
+        return self._qp
+
+    @property
+    def qp_stats(self) -> dict[str, float | int] | None:
+        """The online QP's counters (solves, fallbacks, infeasible, late) and solve times, or None without one."""
+        return None if self._qp is None else self._qp.stats
+
+    def _qp_preview(self, offsets: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The reference at now + offsets: the running move's trajectory, held at rest after it ends."""
+        t = self._t + offsets
+        if self._traj is None:
+            return np.full(len(t), self.p_s_ref), np.zeros(len(t)), np.zeros(len(t))
+        p, v, a = np.array([self._traj.sample(float(tk)) for tk in t]).T
+        return np.clip(p, -self.travel, self.travel), v, a
+
+    def _qp_u(self, qp: ConstrainedMPC, meas: np.ndarray, z_term: np.ndarray, ff: float, fallback: np.ndarray):
+        """The QP's input now, or `fallback` when the solve fails (a switch's bumpless offset uses it)."""
+        res = qp.solve(meas, z_term, *self._qp_preview(qp.preview_offsets), ff)
+        return res.u if res.ok else fallback
+
+    def _qp_apply(self, meas: np.ndarray, ff: float) -> bool:
+        """Solve the QP and apply its input; a failed or late solve leaves the unconstrained law's u (counted).
+
+        Anti-windup: `_aw` marks an input the QP holds at its bound, so an integrator whose error pushes that
+        input further out is frozen as under saturation."""
+        qp = self._qp
+        res = qp.solve(meas, self._kz @ self.z + self.b, *self._qp_preview(qp.preview_offsets), ff)
+        if not res.ok or res.solve_s > self.settings.qp_budget_s:
+            qp.count_fallback(late=res.ok)
+            return False
+        lo, hi = qp.qp.u_min, qp.qp.u_max
+        tol = 1e-6 * np.maximum(1.0, hi)
+        self.u[:] = np.clip(res.u, lo, hi)
+        self._aw[:] = self.u + (self.u >= hi - tol) - (self.u <= lo + tol)
+        return True
 
     # ------------------------------------------------------------------------------------------ moves
     def _begin_move(self, t: float) -> None:
