@@ -39,7 +39,7 @@ class QPResult:
 
     u: np.ndarray
     ok: bool
-    status: str  #: optimal, soft-optimal (a state constraint relaxed), infeasible, box-empty, ...
+    status: str  #: optimal, soft-optimal, iteration-limit, non-finite (measurement or reference), ...
     solve_s: float  #: wall time of assembling and solving, s
     slack: float = 0.0  #: the state constraints' relaxation (fraction of each bound); 0 when all hold
 
@@ -96,10 +96,15 @@ def qp_schedule_from(
 class ConstrainedMPC:
     """Solves the mpc-c QP each sample, warm-started from the previous solve; `stats` counts its life."""
 
-    def __init__(self, qp: QPSchedule, feedforward: bool = True, warm: bool = True) -> None:
+    def __init__(
+        self, qp: QPSchedule, feedforward: bool = True, warm: bool = True, iter_limit: int = ITER_LIMIT
+    ) -> None:
+        if isinstance(iter_limit, bool) or not isinstance(iter_limit, int) or iter_limit < 1:
+            raise ValueError(f"iter_limit = {iter_limit!r}: must be an integer >= 1")
         self.qp = qp
         self.feedforward = bool(feedforward)
         self.warm = bool(warm)
+        self.iter_limit = iter_limit
         nv, nr = qp.nv, qp.n_rows
         self._H = np.zeros((nv, nv))
         self._f = np.zeros(nv)
@@ -193,7 +198,7 @@ class ConstrainedMPC:
             self.recorder(self._copy(box))
         if not box:
             self._lam = None
-            return self._fail("box-empty", t0)
+            return self._fail("non-finite", t0)
         kw = {"dual_start": self._lam} if (self.warm and self._lam is not None) else {}
         self._sense[:] = 0
         y, _, flag, info = daqp.solve(
@@ -203,7 +208,7 @@ class ConstrainedMPC:
             self._bu,
             self._bl,
             self._sense,
-            iter_limit=ITER_LIMIT,
+            iter_limit=self.iter_limit,
             primal_tol=PRIMAL_TOL,
             **kw,
         )

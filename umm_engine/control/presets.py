@@ -7,7 +7,7 @@ docs/CONTROLLERS.md). `python -m umm_engine.control.readings` prints the reading
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 CONTROLLER_NAMES = ("open-loop", "mpc-i", "mpc-pi", "lqr-i", "mpc-c")
 PRESET_NAMES = ("paper-sim", "paper-exp", "ours")
@@ -199,6 +199,18 @@ def _presets() -> dict[tuple[str, str], Preset]:
             reading=PAPER_READING,
             policy="paper",
             notes="Table 3 prints P = Q; slider bound 10 N is ours",
+        ),
+        ("mpc-c", "paper-sim"): MPCCPreset(
+            name="paper-sim",
+            source="Table 2, MPC with integral action, constrained (the QP the paper's PLC could not run, Sec. 3.1)",
+            Q=_TABLE2_MPCI_Q,
+            R=(0.014, 0.014, 0.0015),
+            K_fbi=(1.0, 1.0, 22.75),
+            u_max=mpc_bounds,
+            reading=replace(PAPER_READING, terminal="Q"),
+            policy="paper",
+            notes="P = Q (Table 2 prints it): the one printed terminal weight whose QP is convex (lyapunov-T's P is "
+            "indefinite); at Np = 20 it is stable over the travel (at Np = 5 it is not: rho 1.0095)",
         ),
         ("open-loop", "paper-sim"): OpenLoopPreset(
             name="paper-sim",

@@ -7,8 +7,9 @@ rest the QP's unconstrained optimum is exactly the MPC-I gain of eq 23. A per-po
 + Rbar, G = Phi' Qbar (the gradient map) and the constrained rows S Phi; `assemble` builds the rest each tick.
 
 State constraints are soft with one slack eps >= 0 shared by all of them, scaled by each bound:
-|s_i x(k)| <= b_i (1 + eps), costed rho2 eps^2 + rho1 eps (an exact penalty): the QP is never infeasible by
-construction as long as its input box is non-empty (the holding input and integral action inside the bounds).
+|s_i x(k)| <= b_i (1 + eps), costed rho2 eps^2 + rho1 eps (an exact penalty). The input box is never empty (V
+is measured from the holding input + integral action, wherever they are), so the QP is feasible by construction:
+a large enough eps meets every state row.
 """
 
 from __future__ import annotations
@@ -157,7 +158,7 @@ def assemble(
 ):  # fmt: skip
     """Fill the QP min 0.5 y'Hy + f'y, bl <= [y; Acon y] <= bu (simple bounds on y first) for this tick.
 
-    Returns False when the input box is empty (holding input + integral action outside the bounds).
+    Returns False when the data is not finite (a NaN or inf in the measurement, integral action or reference).
     base0 (3) gets the input the QP's first move is added to: u(0) = base0 + y[0:3].
     """
     nu = 3 * Nc
@@ -216,8 +217,6 @@ def assemble(
             base = uref[k, m] + z_term[m]
             lo = u_min[m] - base
             hi = u_max[m] - base
-            if lo > hi:
-                ok = False
             bl[3 * k + m] = lo
             bu[3 * k + m] = hi
         if k == 0:
@@ -238,4 +237,10 @@ def assemble(
         bu[nb + 2 * q + 1] = b + cons[q]
         bl[nb + 2 * q] = -1e20
         bl[nb + 2 * q + 1] = -1e20
+    for r in range(nu):
+        if not (np.isfinite(f[r]) and np.isfinite(bl[r]) and np.isfinite(bu[r])):
+            ok = False
+    for r in range(nb, nb + 8 * Np):
+        if not np.isfinite(bu[r]):
+            ok = False
     return ok

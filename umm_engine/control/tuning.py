@@ -12,7 +12,7 @@ import math
 from collections.abc import Mapping
 from dataclasses import replace
 
-from umm_engine.control.presets import LQRIPreset, MPCIPreset, MPCPIPreset, OpenLoopPreset, Preset
+from umm_engine.control.presets import LQRIPreset, MPCCPreset, MPCIPreset, MPCPIPreset, OpenLoopPreset, Preset
 from umm_engine.errors import FieldError
 
 #: Field -> what it is, per preset kind (the lengths follow from the kind).
@@ -26,16 +26,25 @@ FIELDS: dict[str, str] = {
     "K_pi": "slider PI [K_i, K_p] (N/(m s), N/m; >= 0)",
     "u_max": "input bounds [tau_p1, tau_p2, f_s] (N m, N m, N; > 0, at most 3 N m, 3 N m, 20 N)",
     "Qz": "integrator-weight diagonal of lqr-i (3 values >= 0)",
+    "theta_max_deg": "mpc-c: pendulum angle bound |theta_p1|, |theta_p2| over the horizon, deg (0 < value <= 90)",
+    "v_max": "mpc-c: slider speed bound |dp_s| over the horizon, m/s (0 < value <= 0.3, the rig's top speed)",
 }
 _ACCEPTS = {
     MPCIPreset: ("Q", "R", "P", "Np", "Nc", "K_fbi", "u_max"),
     MPCPIPreset: ("Q", "R", "P", "Np", "Nc", "K_fbi", "K_pi", "u_max"),
     OpenLoopPreset: ("K_pi", "u_max"),
     LQRIPreset: ("Q", "R", "Qz", "u_max"),
+    MPCCPreset: ("Q", "R", "P", "Np", "Nc", "K_fbi", "u_max", "theta_max_deg", "v_max"),
 }
 #: Hardware bounds the rig's servos and slider drive allow (MODEL.md: 3 N m pendulum servos).
 U_MAX_LIMIT = (3.0, 3.0, 20.0)
 MAX_HORIZON = 50
+#: mpc-c solves its QP inside the 10 ms tick: 3 Np variables and 8 Np rows; Np = 20 solves in 0.4 ms (p99,
+#: benchmarks/bench_qp.py), so 30 keeps the solve well inside the 4 ms budget.
+MAX_QP_HORIZON = 30
+#: Upper ends of mpc-c's constraint fields (deg, m/s).
+THETA_MAX_LIMIT = 90.0
+V_MAX_LIMIT = 0.3
 
 
 def accepted_fields(preset: Preset) -> tuple[str, ...]:
@@ -71,10 +80,17 @@ def _vector(name: str, value: object, n: int, *, positive: bool = False) -> tupl
     return tuple(out)
 
 
-def _horizon(name: str, value: object) -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= MAX_HORIZON:
-        raise FieldError(name, f"{name} = {value!r}: must be an integer in 1..{MAX_HORIZON}")
+def _horizon(name: str, value: object, limit: int = MAX_HORIZON) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= limit:
+        extra = " (mpc-c solves a QP of that horizon every tick)" if limit != MAX_HORIZON else ""
+        raise FieldError(name, f"{name} = {value!r}: must be an integer in 1..{limit}{extra}")
     return value
+
+
+def _bounded(name: str, value: object, hi: float) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not (math.isfinite(value) and 0 < value <= hi):
+        raise FieldError(name, f"{name} = {value!r}: must be a number in (0, {hi:g}] ({FIELDS[name]})")
+    return float(value)
 
 
 def apply_tuning(preset: Preset, changes: Mapping[str, object]) -> Preset:
@@ -94,7 +110,11 @@ def apply_tuning(preset: Preset, changes: Mapping[str, object]) -> Preset:
         elif f == "P":
             new[f] = None if v is None else _vector(f, v, n_state)
         elif f in ("Np", "Nc"):
-            new[f] = _horizon(f, v)
+            new[f] = _horizon(f, v, MAX_QP_HORIZON if isinstance(preset, MPCCPreset) else MAX_HORIZON)
+        elif f == "theta_max_deg":
+            new[f] = _bounded(f, v, THETA_MAX_LIMIT)
+        elif f == "v_max":
+            new[f] = _bounded(f, v, V_MAX_LIMIT)
         elif f == "K_fbi":
             new[f] = _vector(f, v, 3)
         elif f == "K_pi":

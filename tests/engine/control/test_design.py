@@ -111,6 +111,7 @@ def test_bad_names_raise_value_errors_naming_the_field(model):
         "mpc-i": ["paper-sim", "paper-exp", "ours"],
         "mpc-pi": ["paper-sim", "paper-exp", "ours"],
         "lqr-i": ["ours"],
+        "mpc-c": ["paper-sim", "ours"],
     }
 
 
@@ -181,7 +182,7 @@ def test_analyze_controller_report(model):
 def test_readings_table_runs_and_marks_the_chosen_readings(model):
     rows = readings_table(model, points=3)
     text = format_readings_table(rows)
-    assert text.count("**yes**") == 10  # 6 paper presets (2 open-loop, 2 mpc-i, 2 mpc-pi) + 4 ours
+    assert text.count("**yes**") == 12  # 7 paper presets (2 open-loop, 2 mpc-i, 2 mpc-pi, 1 mpc-c) + 5 ours
     for r in rows:
         if r["chosen"]:
             assert r["stable_here"] and r["stable_travel"], r

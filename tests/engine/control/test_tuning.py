@@ -14,6 +14,7 @@ from umm_engine.control.mpc import REDUCED_INPUTS, REDUCED_STATES, mpc_gain
 from umm_engine.control.presets import (
     CONTROLLER_NAMES,
     LQRIPreset,
+    MPCCPreset,
     MPCIPreset,
     MPCPIPreset,
     OpenLoopPreset,
@@ -25,12 +26,19 @@ from umm_engine.model.dynamics import Model
 from umm_engine.model.equilibrium import Policy
 from umm_engine.model.params import table1
 
-KINDS = {"mpc-i": MPCIPreset, "mpc-pi": MPCPIPreset, "open-loop": OpenLoopPreset, "lqr-i": LQRIPreset}
+KINDS = {
+    "mpc-i": MPCIPreset,
+    "mpc-pi": MPCPIPreset,
+    "open-loop": OpenLoopPreset,
+    "lqr-i": LQRIPreset,
+    "mpc-c": MPCCPreset,
+}
 EXPECTED_FIELDS = {
     "mpc-i": {"Q", "R", "P", "Np", "Nc", "K_fbi", "u_max"},
     "mpc-pi": {"Q", "R", "P", "Np", "Nc", "K_fbi", "K_pi", "u_max"},
     "open-loop": {"K_pi", "u_max"},
     "lqr-i": {"Q", "R", "Qz", "u_max"},
+    "mpc-c": {"Q", "R", "P", "Np", "Nc", "K_fbi", "u_max", "theta_max_deg", "v_max"},
 }
 P_SR = 0.07
 
@@ -52,6 +60,10 @@ def _new_value(name: str, field: str, pre) -> object:
         return pre.Nc - 2
     if field == "u_max":
         return [0.0, 0.0, 7.5] if name == "open-loop" else [2.0, 2.5, 15.0]
+    if field == "theta_max_deg":
+        return 45.0
+    if field == "v_max":
+        return 0.25
     raise AssertionError(field)
 
 
