@@ -8,15 +8,16 @@ reduce, once designed at an operating point, to
     z(k+1) = z(k) + e(k)                      (eq 14, summed per sample)
 
 so one `AffineLaw` describes them, one closed-loop matrix (eqs 28-30) judges their stability, and the
-simulator's compiled fast path runs any of them. `LinearController.step()` is the uniform interface.
+simulator's compiled fast path runs any of them (`law_kernels`). `LinearController.step()` is the uniform interface.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
+from umm_engine.control.law_kernels import LawWorkspace, affine_law, integrate, stack_laws
 from umm_engine.model.dynamics import C_OUT
 
 
@@ -37,6 +38,14 @@ class AffineLaw:
     u_min: np.ndarray  #: lower input bounds (3,)
     u_max: np.ndarray  #: upper input bounds (3,)
     Ts: float = 0.01  #: sampling period, s
+
+    def __post_init__(self) -> None:
+        # The kernels move the operating point with the slider reference: x_r[10] and r[2] are the same p_s_ref.
+        if not abs(float(self.x_r[10]) - float(self.r[2])) <= 1e-9:
+            raise ValueError(
+                f"x_r[10] = {float(self.x_r[10])!r} m and r[2] = {float(self.r[2])!r} m: the operating point's slider "
+                "position and the slider reference must be the same"
+            )
 
     @property
     def active_integrators(self) -> np.ndarray:
@@ -60,31 +69,46 @@ class AffineLaw:
         return float(np.max(np.abs(np.linalg.eigvals(self.closed_loop(Ad, Bd)))))
 
 
-@dataclass
 class LinearController:
-    """Runs an `AffineLaw` sample by sample: `step(x) -> u`, with conditional-integration anti-windup."""
+    """Runs an `AffineLaw` sample by sample: `step(x) -> u`, with conditional-integration anti-windup.
 
-    law: AffineLaw
-    name: str = "affine"
-    anti_windup: bool = True
-    z: np.ndarray = field(default_factory=lambda: np.zeros(3))
-    last_raw: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    The law runs as a schedule of one point through the one compiled kernel (`law_kernels.affine_law`), the same
+    the supervisor and the simulator's compiled loop run.
+    """
+
+    def __init__(self, law: AffineLaw, name: str = "affine", anti_windup: bool = True) -> None:
+        self.name = name
+        self.anti_windup = anti_windup
+        self.z = np.zeros(3)
+        self._ws = LawWorkspace()
+        self._b = np.zeros(3)
+        self.law = law
+
+    @property
+    def law(self) -> AffineLaw:
+        return self._law
+
+    @law.setter
+    def law(self, law: AffineLaw) -> None:
+        self._law = law
+        self._grid = np.array([float(law.r[2])])
+        self._stack = stack_laws([law])
+
+    @property
+    def last_raw(self) -> np.ndarray:
+        """The last unsaturated output."""
+        return self._ws.raw
 
     def reset(self) -> None:
         self.z = np.zeros(3)
 
     def step(self, measurement: np.ndarray) -> np.ndarray:
-        """Input [tau_p1, tau_p2, f_s] for the measured state (12,), held over the next Ts."""
-        law = self.law
-        x = np.asarray(measurement, dtype=float)
-        e = law.r - C_OUT @ x
-        raw = law.u_r + law.Kx @ (x - law.x_r) + law.Kz @ self.z + law.Ke @ e
-        u = np.clip(raw, law.u_min, law.u_max)
-        self.last_raw = raw
-        if self.anti_windup:
-            # Freeze an integrator whose error would drive its saturated input further out.
-            push = law.Kz.T @ np.sign(raw - u)
-            self.z = self.z + np.where(push * e > 0, 0.0, e)
-        else:
-            self.z = self.z + e
-        return u
+        """Input [tau_p1, tau_p2, f_s] for the measured state (12,), held over the next Ts (a new array)."""
+        x = np.ascontiguousarray(measurement, dtype=float)
+        ws, law = self._ws, self._law
+        affine_law(
+            x, law.r[2], law.x_r[11], 0.0, self._b, self.z, self._grid, *self._stack,
+            ws.raw, ws.u, ws.x_r, ws.r, ws.kz,
+        )  # fmt: skip
+        integrate(self.z, x, ws.r, ws.raw, ws.u, ws.kz, self.anti_windup)
+        return ws.u.copy()

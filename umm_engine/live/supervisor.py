@@ -15,9 +15,9 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-import numba
 import numpy as np
 
+from umm_engine.control.law_kernels import affine_law, integrate
 from umm_engine.control.schedule import GainSchedule
 from umm_engine.control.trajectory import Quintic, plan_move, plan_stop
 from umm_engine.live.jobs import Event, JobState, Move, MoveReport
@@ -34,69 +34,6 @@ class SupervisorSettings:
     settle_timeout_s: float = 30.0  #: a move not arrived this long after its trajectory ends has failed, s
     bumpless_tau_s: float = 1.0  #: fade-out time constant of the input offset left by a schedule switch, s
     feedforward: bool = True  #: add m_s ddp_s_ref + c dp_s_ref to the slider force
-
-
-@numba.njit(cache=True, nogil=True)
-def _law(
-    meas, p_s_ref, dp_s_ref, ff, b, z, grid, X_r, U_r, R, KX, KZ, KE, UMIN, UMAX, out_raw, out_u, out_xr, out_r, out_kz
-):
-    """u = sat(u_r + Kx (x - x_r) + Kz z + Ke (r - C x) + b), the schedule interpolated at p_s_ref.
-
-    x_r and r follow the reference (x_r[10] = p_s_ref, x_r[11] = dp_s_ref, r[2] = p_s_ref); u_r[2] gets ff.
-    Fills out_raw, out_u, out_xr (12), out_r (3) and out_kz (3x3, the interpolated Kz).
-    """
-    n = grid.shape[0]
-    if p_s_ref <= grid[0]:
-        i, w = 0, 0.0
-    elif p_s_ref >= grid[n - 1]:
-        i, w = n - 2, 1.0
-    else:
-        i = np.searchsorted(grid, p_s_ref, side="right") - 1
-        i = min(max(i, 0), n - 2)
-        w = (p_s_ref - grid[i]) / (grid[i + 1] - grid[i])
-    a = 1.0 - w
-    for m in range(12):
-        out_xr[m] = a * X_r[i, m] + w * X_r[i + 1, m]
-    out_xr[10] = p_s_ref
-    out_xr[11] = dp_s_ref
-    for m in range(3):
-        out_r[m] = a * R[i, m] + w * R[i + 1, m]
-    out_r[2] = p_s_ref
-    e0 = out_r[0] - meas[6]
-    e1 = out_r[1] - meas[8]
-    e2 = out_r[2] - meas[10]
-    for j in range(3):
-        acc = a * U_r[i, j] + w * U_r[i + 1, j] + b[j]
-        if j == 2:
-            acc += ff
-        for m in range(12):
-            acc += (a * KX[i, j, m] + w * KX[i + 1, j, m]) * (meas[m] - out_xr[m])
-        for m in range(3):
-            kz = a * KZ[i, j, m] + w * KZ[i + 1, j, m]
-            out_kz[j, m] = kz
-            acc += kz * z[m]
-        acc += (a * KE[i, j, 0] + w * KE[i + 1, j, 0]) * e0
-        acc += (a * KE[i, j, 1] + w * KE[i + 1, j, 1]) * e1
-        acc += (a * KE[i, j, 2] + w * KE[i + 1, j, 2]) * e2
-        out_raw[j] = acc
-        lo = a * UMIN[i, j] + w * UMIN[i + 1, j]
-        hi = a * UMAX[i, j] + w * UMAX[i + 1, j]
-        out_u[j] = min(max(acc, lo), hi)
-
-
-@numba.njit(cache=True, nogil=True)
-def _integrate(z, meas, r, raw, u, kz, anti_windup):
-    """z(k+1) = z(k) + e(k) (eq 14), freezing an integrator that would push a saturated input further out."""
-    for m in range(3):
-        e = r[m] - meas[6 + 2 * m]
-        if anti_windup:
-            push = 0.0
-            for j in range(3):
-                d = raw[j] - u[j]
-                push += kz[j, m] * (1.0 if d > 0 else (-1.0 if d < 0 else 0.0))
-            if push * e > 0:
-                continue
-        z[m] += e
 
 
 class Supervisor:
@@ -222,7 +159,7 @@ class Supervisor:
         if self._pending is not None:
             self._switch(meas, ff)
         s = self.schedule
-        _law(
+        affine_law(
             meas,
             self.p_s_ref,
             self.dp_s_ref,
@@ -244,7 +181,7 @@ class Supervisor:
             self.r,
             self._kz,
         )
-        _integrate(self.z, meas, self.r, self.raw, self.u, self._kz, self.anti_windup)
+        integrate(self.z, meas, self.r, self.raw, self.u, self._kz, self.anti_windup)
         self.b *= self._fade
         if self.job is not None and self.job.traj is not None:
             self._judge(t, meas)
@@ -255,7 +192,7 @@ class Supervisor:
         old, new = self.schedule, self._pending
         self._pending = None
         u_old, raw, xr, r, kz_old = np.zeros(3), np.zeros(3), np.zeros(12), np.zeros(3), np.zeros((3, 3))
-        _law(
+        affine_law(
             meas,
             self.p_s_ref,
             self.dp_s_ref,
@@ -280,7 +217,7 @@ class Supervisor:
         integral = kz_old @ self.z
         u_new, kz_new = np.zeros(3), np.zeros((3, 3))
         zero = np.zeros(3)
-        _law(
+        affine_law(
             meas,
             self.p_s_ref,
             self.dp_s_ref,
@@ -303,7 +240,7 @@ class Supervisor:
             kz_new,
         )
         z_new = np.linalg.lstsq(kz_new, integral, rcond=1e-9)[0] if np.any(kz_new) else np.zeros(3)
-        _law(
+        affine_law(
             meas,
             self.p_s_ref,
             self.dp_s_ref,

@@ -13,6 +13,7 @@ import numba
 import numpy as np
 
 from umm_engine.control.law import AffineLaw
+from umm_engine.control.law_kernels import affine_law, integrate, stack_laws
 from umm_engine.model import kernels as _k
 from umm_engine.model.dynamics import Model
 from umm_engine.sim.run import Run
@@ -46,17 +47,11 @@ def _noise(settings: SimSettings, n: int) -> np.ndarray:
     return rng.standard_normal((n, 12)) * (np.asarray(DEFAULT_NOISE_STD) * settings.noise_scale)
 
 
-def _stack(laws: list[AffineLaw]) -> tuple[np.ndarray, ...]:
-    return tuple(
-        np.ascontiguousarray(np.stack([getattr(w, f) for w in laws]), dtype=float)
-        for f in ("x_r", "u_r", "r", "Kx", "Kz", "Ke", "u_min", "u_max")
-    )
-
-
 @numba.njit(cache=True, nogil=True)
 def _fast_loop(
     x0,
-    law_index,
+    p_ref,
+    grid,
     x_r,
     u_r,
     r,
@@ -86,43 +81,27 @@ def _fast_loop(
     out_v,
     out_ref,
 ):
-    """The closed loop of `_generic_loop`, compiled; returns (samples completed, status)."""
-    n = law_index.shape[0]
+    """The closed loop of `_generic_loop`, compiled: the one affine-law kernel (`law_kernels`) over the schedule
+    of the run's targets, at the step reference p_ref (n,); returns (samples completed, status)."""
+    n = p_ref.shape[0]
     x = x0.copy()
     z = np.zeros(3)
+    b = np.zeros(3)
     q_ext = np.zeros(6)
     meas = np.empty(12)
-    e = np.empty(3)
     raw = np.empty(3)
     u = np.empty(3)
+    xr = np.empty(12)
+    rr = np.empty(3)
+    kz = np.empty((3, 3))
     for s in range(n):
-        j = law_index[s]
         for i in range(12):
             out_x[s, i] = x[i]
             meas[i] = x[i] + noise[s, i]
-        e[0] = r[j, 0] - meas[6]
-        e[1] = r[j, 1] - meas[8]
-        e[2] = r[j, 2] - meas[10]
+        affine_law(meas, p_ref[s], 0.0, 0.0, b, z, grid, x_r, u_r, r, Kx, Kz, Ke, u_min, u_max, raw, u, xr, rr, kz)
         for i in range(3):
-            acc = u_r[j, i]
-            for m in range(12):
-                acc += Kx[j, i, m] * (meas[m] - x_r[j, m])
-            for m in range(3):
-                acc += Kz[j, i, m] * z[m] + Ke[j, i, m] * e[m]
-            raw[i] = acc
-            u[i] = min(max(acc, u_min[j, i]), u_max[j, i])
-            out_cmd[s, i] = acc
-        for m in range(3):
-            freeze = False
-            if anti_windup:
-                push = 0.0
-                for i in range(3):
-                    d = raw[i] - u[i]
-                    sgn = 1.0 if d > 0 else (-1.0 if d < 0 else 0.0)
-                    push += Kz[j, i, m] * sgn
-                freeze = push * e[m] > 0
-            if not freeze:
-                z[m] += e[m]
+            out_cmd[s, i] = raw[i]
+        integrate(z, meas, rr, raw, u, kz, anti_windup)
         u[0] += dist[s, 0]
         u[1] += dist[s, 1]
         v_s_cmd = np.nan
@@ -134,9 +113,9 @@ def _fast_loop(
         out_u[s, 1] = u[1]
         out_u[s, 2] = f
         out_v[s] = v_s_cmd
-        out_ref[s, 0] = r[j, 2]
-        out_ref[s, 1] = r[j, 0]
-        out_ref[s, 2] = r[j, 1]
+        out_ref[s, 0] = rr[2]
+        out_ref[s, 1] = rr[0]
+        out_ref[s, 2] = rr[1]
         for i in range(12):
             if not np.isfinite(x[i]):
                 return s + 1, _NONFINITE
@@ -166,11 +145,16 @@ def run_closed_loop(
         raise ValueError(f"moves = {moves!r}: the first move must be at t = 0")
     t = np.arange(n) * settings.Ts
     law_index = np.zeros(n, dtype=np.int64)
+    p_ref = np.zeros(n)
     laws: list[AffineLaw] = []
     for i, (t_move, target) in enumerate(moves):
         controller.set_target(target)
         laws.append(controller.law)
         law_index[t >= t_move - 1e-9] = i
+        p_ref[t >= t_move - 1e-9] = controller.law.r[2]
+    # the schedule of the run's targets: the step reference sits on its grid points, where it is each design
+    by_target = {float(w.r[2]): w for w in laws}
+    grid = np.array(sorted(by_target))
     controller.set_target(moves[0][1])
     controller.reset()
     x0 = laws[0].x_r.copy() if x0 is None else np.asarray(x0, dtype=float).copy()
@@ -191,8 +175,9 @@ def run_closed_loop(
     if use_fast:
         done, status = _fast_loop(
             x0,
-            law_index,
-            *_stack(laws),
+            p_ref,
+            grid,
+            *stack_laws([by_target[g] for g in grid]),
             settings.anti_windup,
             dist,
             noise,
