@@ -23,28 +23,8 @@ from server.sample_ring import N_SIGNALS, SampleRing
 from umm_engine.live.jobs import Event, Move
 from umm_engine.live.supervisor import Supervisor
 from umm_engine.model import kernels as _k
-from umm_engine.model.dynamics import INPUT_NAMES, STATE_NAMES
-from umm_engine.sim.run import EE_NAMES, REF_NAMES, SIGNALS
+from umm_engine.sim.run import write_sample
 from umm_engine.sim.settings import SimulationDiverged
-
-
-def _span(names: tuple[str, ...]) -> slice:
-    """The columns of `names` in a SIGNALS row, which must be adjacent and in that order."""
-    i = SIGNALS.index(names[0])
-    if SIGNALS[i : i + len(names)] != names:
-        raise ImportError(f"the run schema no longer holds {names} side by side: {SIGNALS}")
-    return slice(i, i + len(names))
-
-
-# Where `_write_row` puts each signal: looked up by name in the schema once, at import (the tick pays nothing).
-_T = SIGNALS.index("t")
-_X = _span(STATE_NAMES)
-_TAU_P1, _TAU_P2, _F_S = (SIGNALS.index(n) for n in INPUT_NAMES)
-_P_S_REF, _THETA_P1_REF, _THETA_P2_REF = (SIGNALS.index(n) for n in REF_NAMES)
-_EE = _span(EE_NAMES)
-_TAU_D1, _TAU_D2 = SIGNALS.index("tau_d1"), SIGNALS.index("tau_d2")
-_RAW = _span(tuple(f"{n}_cmd" for n in INPUT_NAMES))
-_V_S_CMD = SIGNALS.index("v_s_cmd")
 
 
 def _no_lease_check(lease_id: str | None) -> str | None:
@@ -87,6 +67,9 @@ class EngineLoop:
         self._row = np.zeros(N_SIGNALS)
         self._q = np.zeros(6)
         self._pe = np.zeros(3)
+        self._x = np.zeros(12)  #: the state at this tick's start (before the rig steps)
+        self._u_acting = np.zeros(3)
+        self._ref = np.zeros(3)
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.want_realtime = realtime
@@ -306,6 +289,8 @@ class EngineLoop:
         td1 = td2 = 0.0
         if self._pulses:
             td1, td2 = self._disturbance()
+        # the row holds the state at t (the simulator's true one; a real rig's is the measurement), as offline runs
+        self._x[:] = self.rig.x if hasattr(self.rig, "x") else meas
         try:
             f_s = self.rig.step(u, td1, td2)
         except SimulationDiverged as exc:
@@ -320,29 +305,24 @@ class EngineLoop:
         self.k += 1
 
     def _write_row(self, t, meas, u, td1, td2, f_s) -> None:
-        """One sample in SIGNALS order: the rig's true state when it knows it (the simulator), else the
-        measurement; the input that acted (disturbance included), references, end effector, raw command."""
-        row = self._row
-        x = self.rig.x if hasattr(self.rig, "x") else meas
-        row[_T] = t
-        row[_X] = x
+        """One sample in SIGNALS order (`write_sample`, as the offline job records): the state at t, the input
+        that acted (disturbance included), references, end effector, raw command, the stepper command."""
+        x = self._x
+        ua = self._u_acting
         if self._watching:  # a read-only rig: the inputs seen on the wire, not this engine's idle controller
-            row[_TAU_P1], row[_TAU_P2], _ = self.rig.observed_input()
+            ua[0], ua[1], _ = self.rig.observed_input()
         else:
-            row[_TAU_P1] = u[0] + td1
-            row[_TAU_P2] = u[1] + td2
-        row[_F_S] = f_s
-        row[_P_S_REF] = self.sup.p_s_ref
-        row[_THETA_P1_REF] = self.sup.r[0]
-        row[_THETA_P2_REF] = self.sup.r[1]
+            ua[0] = u[0] + td1
+            ua[1] = u[1] + td2
+        ua[2] = f_s
+        self._ref[0] = self.sup.p_s_ref
+        self._ref[1] = self.sup.r[0]
+        self._ref[2] = self.sup.r[1]
         self._q[:] = x[0::2]
         _k.end_effector(self._q, self.sup.model.p, self._pe)
-        row[_EE] = self._pe
-        row[_TAU_D1] = td1
-        row[_TAU_D2] = td2
-        row[_RAW] = self.sup.raw
-        row[_V_S_CMD] = getattr(self.rig, "v_s_cmd", math.nan)  # the stepper velocity sent (a networked rig)
-        self.ring.write(row)
+        v_s_cmd = getattr(self.rig, "v_s_cmd", math.nan)  # the stepper velocity sent (a networked or stepper rig)
+        write_sample(self._row, t, x, ua, self._ref, self._pe, td1, td2, self.sup.raw, v_s_cmd)
+        self.ring.write(self._row)
 
     def _disturbance(self) -> tuple[float, float]:
         d = [0.0, 0.0]

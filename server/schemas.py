@@ -293,6 +293,7 @@ class Recovered(BaseModel):
 
 class StatusOut(BaseModel):
     backend: str
+    slider: Literal["force", "stepper"] = Field(description="how the slider is driven (the rig's is a stepper)")
     read_only: bool
     controller: ControllerInfo
     job: JobView | None = Field(description="the running job")

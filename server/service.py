@@ -64,6 +64,7 @@ class ServiceConfig:
     controller: str = "mpc-pi"
     preset: str = "ours"
     noise_scale: float = 1.0  #: simulator sensor noise, x the engine's default standard deviations
+    slider: str = "force"  #: simulator slider drive: "force" or "stepper" (`SliderDrive.mode`)
     guard_reads: bool = False  #: reads need the token too
     cors_origins: tuple[str, ...] = ()
     Ts: float = 0.01
@@ -382,6 +383,7 @@ class Service:
         )
         return {
             "backend": self.rig.name,
+            "slider": self.config.slider if self.config.backend == "sim" else "stepper",
             "read_only": self.config.read_only,
             "controller": self.loop.controller,
             "job": job,

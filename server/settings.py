@@ -41,6 +41,9 @@ class ServeSettings(BaseSettings):
     controller: Literal[CONTROLLER_NAMES] = Field("mpc-pi", description="controller at start")  # type: ignore[valid-type]
     preset: str = Field("ours", min_length=1, description="gain preset at start (one the controller has)")
     noise: float = Field(1.0, ge=0.0, allow_inf_nan=False, description="simulator sensor-noise scale (0 = off)")
+    slider: Literal["force", "stepper"] = Field(
+        "force", description="simulator slider drive: force-driven (eq 10) or the rig's velocity-mode stepper"
+    )
     guard_reads: bool = Field(False, description="reads need the token too")
     cors_origins: list[str] = Field(default_factory=list, description="browser origins allowed (CORS)")
     console_port: int = Field(8080, ge=0, le=65535, description="port of the browser console (0 = none)")
@@ -108,6 +111,7 @@ class ServeSettings(BaseSettings):
             controller=self.controller,
             preset=self.preset,
             noise_scale=self.noise,
+            slider=self.slider,
             guard_reads=self.guard_reads,
             cors_origins=tuple(self.cors_origins),
         )

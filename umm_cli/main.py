@@ -40,6 +40,24 @@ def _simulate_one(scenario, controller_name: str, preset: str, policy: str | Non
     return run_closed_loop(plant, nominal, ctrl, scenario.moves, scenario.pulses, settings)
 
 
+def _job_one(scenario, moves, controller_name: str, preset: str, policy: str | None, settings, force: bool, p0: float):
+    """A pick-and-place job offline, exactly as `umm serve` runs it (`live.offline.run_job`)."""
+    from umm_engine.control.schedule import build_schedule
+    from umm_engine.live.offline import run_job
+
+    nominal = scenario.nominal_model()
+    if controller_name == "open-loop":
+        policy = None
+    schedule = build_schedule(controller_name, nominal, preset, policy)
+    if not schedule.stable and not force:
+        bad = schedule.unstable_points(1)[0]
+        raise ValueError(
+            f"preset {schedule.preset.name!r} is unstable at p_s_ref = {bad['p_s_ref']:+.3f} m (spectral radius "
+            f"{bad['spectral_radius']:.6f} >= 1, eqs 28-30); refused, pass --force to run it anyway"
+        )
+    return run_job(scenario.plant_model(), nominal, schedule, moves, settings, p0=p0, max_duration_s=settings.duration)
+
+
 def cmd_simulate(args: argparse.Namespace) -> int:
     from umm_engine.sim import scenarios
     from umm_engine.sim.metrics import compute_metrics
@@ -49,23 +67,36 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     for n in names:
         if n not in CONTROLLERS:
             return _fail(f"--controller/--compare: {n!r} is not a controller; allowed {', '.join(CONTROLLERS)}")
+    if args.scenario is None and args.moves is None:
+        return _fail("--scenario or --moves: give a scenario (`umm scenarios`) or a job's moves")
+    moves = None
     try:
-        scenario = scenarios.build(args.scenario)
+        scenario = scenarios.build(args.scenario or "paper-4.1")
+        if args.moves is not None:
+            from umm_engine.live.offline import parse_moves
+
+            if not (math.isfinite(args.p0) and abs(args.p0) <= scenario.plant.travel):
+                raise ValueError(f"--p0 = {args.p0!r} m: must be within +-{scenario.plant.travel} m (slider travel)")
+            moves = parse_moves(args.moves, scenario.plant.travel)
         settings = SimSettings(
-            duration=args.duration or scenario.duration,
+            duration=args.duration or (600.0 if moves else scenario.duration),
             slider=SliderDrive(mode=args.slider),
             noise_scale=args.noise,
             seed=args.seed,
         )
     except ValueError as exc:
         return _fail(str(exc))
+    label = scenario.name if moves is None else f"job {args.moves} on {scenario.name}'s plant"
     out = Path(args.out)
     runs, report = {}, {}
     for i, name in enumerate(names, start=1):
         if not args.json:
-            print(f"[{i}/{len(names)}] {scenario.name}: {name} ({args.preset}) ...", file=sys.stderr, flush=True)
+            print(f"[{i}/{len(names)}] {label}: {name} ({args.preset}) ...", file=sys.stderr, flush=True)
         try:
-            run = _simulate_one(scenario, name, args.preset, args.policy, settings, args.force)
+            if moves is None:
+                run = _simulate_one(scenario, name, args.preset, args.policy, settings, args.force)
+            else:
+                run = _job_one(scenario, moves, name, args.preset, args.policy, settings, args.force, args.p0)
         except (ValueError, RuntimeError) as exc:
             return _fail(f"{name}: {exc}")
         runs[name] = run
@@ -73,17 +104,20 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(run.to_csv())
         report[name] = {"csv": str(path), **compute_metrics(run)}
+        if moves is not None:  # the job's own per-move reports, as GET /jobs/{id} gives them
+            report[name]["job"] = {"status": run.meta["job_status"], "moves": run.meta["reports"], "qp": run.meta["qp"]}
     if args.plot:
         from umm_cli.plots import plot_runs
 
-        plot_runs(runs, args.plot, f"{scenario.name}: {scenario.description} [preset {args.preset}]")
+        title = f"{scenario.name}: {scenario.description}" if moves is None else label
+        plot_runs(runs, args.plot, f"{title} [preset {args.preset}]")
     if args.json:
         doc = report[names[0]] if len(names) == 1 else report
         print(
             json.dumps(
-                {"scenario": scenario.name, "preset": args.preset, **doc}
+                {"scenario": scenario.name, "moves": args.moves, "preset": args.preset, **doc}
                 if len(names) == 1
-                else {"scenario": scenario.name, "preset": args.preset, "runs": doc},
+                else {"scenario": scenario.name, "moves": args.moves, "preset": args.preset, "runs": doc},
                 indent=2,
             )
         )
@@ -92,10 +126,26 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
         for name, doc in report.items():
             print(f"== {name}: {doc['csv']}")
-            print(metrics_summary(doc))
+            if "job" in doc:
+                print(_job_summary(doc["job"]))
+            else:
+                print(metrics_summary(doc))
         if args.plot:
             print(f"plot: {args.plot}")
     return 0
+
+
+def _job_summary(job: dict) -> str:
+    """One line per move of a job's reports: status, overshoot, settling after the reference, residual p_mz."""
+    lines = [f"job {job['status']}"]
+    for r in job["moves"]:
+        late = None if r["arrival_time_s"] is None else r["arrival_time_s"] - r["trajectory_s"]
+        lines.append(
+            f"  move {r['index']} -> {r['p_s_target']:+.3f} m: {r['status']}, overshoot {r['overshoot_mm']:.2f} mm, "
+            f"arrived {'-' if late is None else f'{late:.2f} s'} after the reference, residual p_mz "
+            f"{r['residual_p_mz_mm']:.3f} mm, peak p_mz {r['max_p_mz_mm']:.2f} mm"
+        )
+    return "\n".join(lines)
 
 
 def cmd_scenarios(args: argparse.Namespace) -> int:
@@ -185,15 +235,24 @@ def build_parser() -> argparse.ArgumentParser:
 
     sim = sub.add_parser(
         "simulate",
-        help="run a scenario in closed loop; write CSV, PNG and metrics",
-        description="Run a scenario (see `umm scenarios`) under a controller on the exact model.",
+        help="run a scenario or a pick-and-place job in closed loop; write CSV, PNG and metrics",
+        description="Run a scenario (see `umm scenarios`, the paper's step references) or, with --moves, a "
+        "pick-and-place job exactly as `umm serve` runs it (minimum-jerk moves, gain schedule, feed-forward), "
+        "under a controller on the exact model.",
     )
-    sim.add_argument("--scenario", required=True, help="scenario name, e.g. paper-4.1")
+    sim.add_argument("--scenario", help="scenario name, e.g. paper-4.1 (with --moves: the plant; default paper-4.1's)")
+    sim.add_argument(
+        "--moves",
+        metavar="TARGET:DWELL[:MAX_SPEED],...",
+        help="run a job of these moves instead of the scenario's steps: slider target m (+-0.295), dwell s, "
+        "reference speed limit m/s (0.001-0.3, default 0.3), e.g. 0.2:1.0,-0.15:0.5:0.2",
+    )
+    sim.add_argument("--p0", type=float, default=0.0, help="with --moves: slider position at the start, m (default 0)")
     sim.add_argument("--controller", default="mpc-i", help=f"one of {', '.join(CONTROLLERS)} (default mpc-i)")
     sim.add_argument("--compare", help="comma-separated controllers run on the same scenario into one figure")
     sim.add_argument("--preset", default="ours", help="gain preset: ours (default), paper-sim, paper-exp")
     sim.add_argument("--policy", help="equilibrium policy: paper, least-tilt, plumb (default: the preset's)")
-    sim.add_argument("--duration", type=float, help="seconds (default: the scenario's)")
+    sim.add_argument("--duration", type=float, help="seconds (default: the scenario's; with --moves the cap, 600)")
     sim.add_argument("--slider", default="force", choices=("force", "stepper"), help="slider drive (default force)")
     sim.add_argument("--noise", type=float, default=0.0, help="measurement noise scale (0 = off, 1 = typical)")
     sim.add_argument("--seed", type=int, default=0, help="noise seed")

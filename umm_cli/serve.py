@@ -56,6 +56,11 @@ def add_parser(sub) -> None:
     sv.add_argument("--controller", help="controller at start (default mpc-pi)")
     sv.add_argument("--preset", help="preset at start (default ours)")
     sv.add_argument("--noise", help="simulator sensor-noise scale (0 = off, default 1)")
+    sv.add_argument(
+        "--slider",
+        choices=("force", "stepper"),
+        help="simulator slider drive: force-driven (eq 10, default) or the rig's velocity-mode stepper",
+    )
     sv.add_argument("--guard-reads", action="store_true", help="reads need the token too")
     sv.add_argument(
         "--cors-origin",

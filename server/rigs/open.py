@@ -20,7 +20,7 @@ if TYPE_CHECKING:
 def open_rig(config: ServiceConfig, model: Model, x0: np.ndarray, policy: str) -> Rig:
     """The rig of `config.backend`, started at `x0` (the simulator) or connected (Zenoh, the schedule's policy)."""
     if config.backend != "zenoh":
-        return SimRig(model, x0, noise_scale=config.noise_scale)
+        return SimRig(model, x0, noise_scale=config.noise_scale, slider=config.slider)
     from hardware_bridge.engine_link import ZenohRig, ZenohRigConfig
     from hardware_bridge.zenoh_config import ZenohConfigError
 

@@ -120,6 +120,10 @@ def test_a_renamed_flag_still_works_for_one_release_and_says_its_new_name() -> N
         (["simulate", "--scenario", "nope", "--out", "x.csv"], "scenario"),
         (["simulate", "--scenario", "paper-4.1", "--duration", "-3", "--out", "x.csv"], "duration"),
         (["simulate", "--scenario", "paper-4.1", "--preset", "fastest", "--out", "x.csv"], "preset"),
+        (["simulate", "--out", "x.csv"], "--scenario or --moves"),
+        (["simulate", "--moves", "0.5:1", "--out", "x.csv"], "--moves[0].p_s_target = 0.5 m"),
+        (["simulate", "--moves", "0.1:1:0.9", "--out", "x.csv"], "--moves[0].max_speed = 0.9"),
+        (["simulate", "--moves", "0.1:1", "--p0", "1", "--out", "x.csv"], "--p0 = 1.0 m"),
     ],
 )
 def test_bad_input_is_a_clear_error(args: list[str], needle: str, tmp_path: Path) -> None:

@@ -115,3 +115,46 @@ def _monotone(q: Quintic, direction: float) -> bool:
         if v * direction < 0:
             return False
     return True
+
+
+@dataclass(frozen=True)
+class Shaped:
+    """A move through an input shaper: sum_i A_i q(t - t_i), the quintic convolved with the shaper's impulses.
+
+    With amplitudes summing to 1 it runs from q.p0 to q.p1, arriving times[-1] later than q; its speed and
+    acceleration stay within q's limits (a convex combination of delayed copies).
+    """
+
+    q: Quintic
+    times: tuple[float, ...]  #: impulse times, s (times[0] = 0)
+    amplitudes: tuple[float, ...]  #: impulse amplitudes (sum 1)
+
+    @property
+    def t0(self) -> float:
+        return self.q.t0
+
+    @property
+    def T(self) -> float:
+        return self.q.T + self.times[-1]
+
+    @property
+    def t_end(self) -> float:
+        return self.q.t_end + self.times[-1]
+
+    @property
+    def p0(self) -> float:
+        return self.q.p0
+
+    @property
+    def p1(self) -> float:
+        return self.q.p1
+
+    def sample(self, t: float) -> tuple[float, float, float]:
+        """(position m, velocity m/s, acceleration m/s^2) at time t."""
+        p = v = a = 0.0
+        for ti, ai in zip(self.times, self.amplitudes, strict=True):
+            pi, vi, acc = self.q.sample(t - ti)
+            p += ai * pi
+            v += ai * vi
+            a += ai * acc
+        return p, v, a

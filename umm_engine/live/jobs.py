@@ -6,7 +6,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from umm_engine.control.trajectory import Quintic
+from umm_engine.control.trajectory import Quintic, Shaped
 from umm_engine.errors import FieldError
 
 #: Slowest reference speed a move may ask for, m/s: the whole travel in under 10 minutes. Slower is a typo (a
@@ -92,7 +92,7 @@ class JobState:
     moves: tuple[Move, ...]
     reports: list[MoveReport]
     index: int = 0
-    traj: Quintic | None = None
+    traj: Quintic | Shaped | None = None
     settle_count: int = 0
     dwell_end: float = 0.0
     sign: float = 1.0

@@ -19,7 +19,7 @@ import numpy as np
 
 from umm_engine.control.law_kernels import affine_law, integrate
 from umm_engine.control.schedule import GainSchedule
-from umm_engine.control.trajectory import Quintic, plan_move, plan_stop
+from umm_engine.control.trajectory import Quintic, Shaped, plan_move, plan_stop
 from umm_engine.live.jobs import Event, JobState, Move, MoveReport
 from umm_engine.model.dynamics import Model
 
@@ -46,8 +46,12 @@ class Supervisor:
         p0: float,
         settings: SupervisorSettings | None = None,
         anti_windup: bool = True,
+        shaper: object | None = None,
     ) -> None:
         self.model = model
+        #: input shaping of each move's reference: a shaper (`times`, `amplitudes`) or an object whose
+        #: `at(p_s_target)` gives the one for a move to p_s_target (`control.shaping`); None: the plain quintic
+        self.shaper = shaper
         self.settings = settings or SupervisorSettings()
         self.anti_windup = anti_windup
         self.schedule = schedule
@@ -57,7 +61,7 @@ class Supervisor:
             raise ValueError(f"p0 = {p0!r} m: must be within +-{self.travel} m (slider travel)")
         self._pending: GainSchedule | None = None
         self.p_s_ref, self.dp_s_ref, self.ddp_s_ref = float(p0), 0.0, 0.0
-        self._traj: Quintic | None = None
+        self._traj: Quintic | Shaped | None = None
         self.z = np.zeros(3)
         self.b = np.zeros(3)  #: bumpless offset, fading
         self.raw = np.zeros(3)
@@ -139,6 +143,18 @@ class Supervisor:
     def moving(self) -> bool:
         """The slider reference is still following a trajectory."""
         return self._traj is not None
+
+    def preview(self, t: float, offsets: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(p_s_ref, dp_s_ref, ddp_s_ref) the supervisor will follow at t + offsets (s): the running move's
+        reference (shaped), at rest where it ends; the current reference held when no move runs."""
+        n = len(offsets)
+        p, v, a = np.full(n, self.p_s_ref), np.zeros(n), np.zeros(n)
+        traj = self._traj
+        if traj is not None:
+            for i, dt in enumerate(offsets):
+                p[i], v[i], a[i] = traj.sample(t + float(dt))
+            np.clip(p, -self.travel, self.travel, out=p)
+        return p, v, a
 
     # ------------------------------------------------------------------------------------------ the loop
     def step(self, t: float, meas: np.ndarray) -> np.ndarray:
@@ -273,6 +289,9 @@ class Supervisor:
         self._traj = plan_move(
             t, self.p_s_ref, m.p_s_target, m.max_speed, self.settings.max_accel, self.dp_s_ref, self.ddp_s_ref
         )
+        if self.shaper is not None:
+            sh = self.shaper.at(m.p_s_target) if hasattr(self.shaper, "at") else self.shaper
+            self._traj = Shaped(self._traj, tuple(sh.times), tuple(sh.amplitudes))
         job.traj = self._traj
         job.settle_count = 0
         job.sign = 1.0 if m.p_s_target >= self.p_s_ref else -1.0

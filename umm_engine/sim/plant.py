@@ -15,15 +15,27 @@ import numpy as np
 
 from umm_engine.model import kernels as _k
 from umm_engine.model.dynamics import Model
-from umm_engine.sim.settings import DEFAULT_NOISE_STD, TRAVEL_MARGIN, SimSettings, SimulationDiverged
+from umm_engine.sim.settings import (
+    DEFAULT_NOISE_STD,
+    TRAVEL_MARGIN,
+    SimSettings,
+    SimulationDiverged,
+    stepper_velocity,
+)
 from umm_engine.sim.simulate import rk4_python
 
 
 class SimPlant:
     """A steppable simulated rig (force-driven or stepper slider, as `SimSettings.slider` says)."""
 
-    def __init__(self, model: Model, x0: np.ndarray, settings: SimSettings | None = None) -> None:
+    def __init__(
+        self, model: Model, x0: np.ndarray, settings: SimSettings | None = None, drive_model: Model | None = None
+    ) -> None:
         self.model = model
+        #: the model whose slider law turns a force command into the stepper's velocity (`drive`): the
+        #: controller's (nominal) model; the plant's own by default
+        self.drive_model = drive_model or model
+        self.v_s_cmd = math.nan  #: the stepper velocity command of the last `drive` (NaN when force-driven), m/s
         self.settings = settings or SimSettings()
         self.x = np.array(x0, dtype=float)
         if self.x.shape != (12,) or not np.all(np.isfinite(self.x)):
@@ -32,7 +44,7 @@ class SimPlant:
         self.f_s = 0.0  #: slider force that acted over the last step, N
         self._u = np.zeros(3)
         self._q_ext = np.zeros(6)
-        self._meas = np.empty(12)
+        self._meas = self.x.copy()  #: the last measurement (the stepper drive reads its dp_s)
         self._noise = np.empty(12)
         self._std = np.asarray(DEFAULT_NOISE_STD) * self.settings.noise_scale
         self._rng = np.random.default_rng(self.settings.seed)
@@ -54,6 +66,19 @@ class SimPlant:
         else:
             self._meas[:] = x
         return self._meas
+
+    def drive(self, u: np.ndarray, tau_d1: float = 0.0, tau_d2: float = 0.0) -> float:
+        """Apply the controller's input [tau_p1, tau_p2, f_s] as the rig does; the slider force that acted, N.
+
+        Force-driven: f_s acts. Stepper: f_s becomes the velocity command by the one force-to-velocity law
+        (`stepper_velocity`, the drive model's) at the slider speed last measured, as the Zenoh rig does.
+        """
+        if self._mode == 1:
+            self.v_s_cmd = stepper_velocity(
+                float(u[2]), float(self._meas[11]), self.drive_model, self.settings.Ts, self.settings.slider.v_max
+            )
+            return self.step(u, tau_d1, tau_d2, self.v_s_cmd)
+        return self.step(u, tau_d1, tau_d2)
 
     def step(self, u: np.ndarray, tau_d1: float = 0.0, tau_d2: float = 0.0, v_s_cmd: float = 0.0) -> float:
         """Advance one Ts under u (+ pendulum disturbances, N m); returns the slider force that acted, N.

@@ -21,6 +21,45 @@ EXTRA_COLUMNS = ("tau_d1", "tau_d2", "tau_p1_cmd", "tau_p2_cmd", "f_s_cmd", "v_s
 SIGNALS = (*CSV_COLUMNS, *EXTRA_COLUMNS)
 
 
+def _span(names: tuple[str, ...]) -> slice:
+    """The columns of `names` in a SIGNALS row, which must be adjacent and in that order."""
+    i = SIGNALS.index(names[0])
+    if SIGNALS[i : i + len(names)] != names:
+        raise ImportError(f"the run schema no longer holds {names} side by side: {SIGNALS}")
+    return slice(i, i + len(names))
+
+
+_T, _X, _U = SIGNALS.index("t"), _span(STATE_NAMES), _span(INPUT_NAMES)
+_REF, _EE, _TAU_D = _span(REF_NAMES), _span(EE_NAMES), _span(("tau_d1", "tau_d2"))
+_CMD, _V_S_CMD = _span(tuple(f"{n}_cmd" for n in INPUT_NAMES)), SIGNALS.index("v_s_cmd")
+
+
+def write_sample(
+    row: np.ndarray,
+    t: float,
+    x: np.ndarray,
+    u: np.ndarray,
+    ref: np.ndarray,
+    p_e: np.ndarray,
+    tau_d1: float,
+    tau_d2: float,
+    u_cmd: np.ndarray,
+    v_s_cmd: float,
+) -> None:
+    """Fill one sample `row` (len(SIGNALS)) in run-CSV order: the state at t, the input that acted over
+    [t, t + Ts) (disturbances included, f_s as it acted), [p_s_ref, theta_p1_ref, theta_p2_ref], the end
+    effector, the disturbances, the unsaturated command and the stepper command. The live loop and the
+    offline job (`live.offline.run_job`) both record through this one function."""
+    row[_T] = t
+    row[_X] = x
+    row[_U] = u
+    row[_REF] = ref
+    row[_EE] = p_e
+    row[_TAU_D] = (tau_d1, tau_d2)
+    row[_CMD] = u_cmd
+    row[_V_S_CMD] = v_s_cmd
+
+
 @dataclass
 class Run:
     """Signals of one run, one row per controller sample (Ts)."""
