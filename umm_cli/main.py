@@ -40,7 +40,7 @@ def _simulate_one(scenario, controller_name: str, preset: str, policy: str | Non
     return run_closed_loop(plant, nominal, ctrl, scenario.moves, scenario.pulses, settings)
 
 
-def _job_one(scenario, moves, controller_name: str, preset: str, policy: str | None, settings, force: bool, p0: float):
+def _job_one(scenario, moves, controller_name: str, preset: str, policy, settings, force: bool, p0: float, pulses=()):
     """A pick-and-place job offline, exactly as `umm serve` runs it (`live.offline.run_job`)."""
     from umm_engine.control.schedule import build_schedule
     from umm_engine.live.offline import run_job
@@ -55,7 +55,8 @@ def _job_one(scenario, moves, controller_name: str, preset: str, policy: str | N
             f"preset {schedule.preset.name!r} is unstable at p_s_ref = {bad['p_s_ref']:+.3f} m (spectral radius "
             f"{bad['spectral_radius']:.6f} >= 1, eqs 28-30); refused, pass --force to run it anyway"
         )
-    return run_job(scenario.plant_model(), nominal, schedule, moves, settings, p0=p0, max_duration_s=settings.duration)
+    plant = scenario.plant_model()
+    return run_job(plant, nominal, schedule, moves, settings, p0=p0, pulses=pulses, max_duration_s=settings.duration)
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
@@ -78,15 +79,20 @@ def cmd_simulate(args: argparse.Namespace) -> int:
             if not (math.isfinite(args.p0) and abs(args.p0) <= scenario.plant.travel):
                 raise ValueError(f"--p0 = {args.p0!r} m: must be within +-{scenario.plant.travel} m (slider travel)")
             moves = parse_moves(args.moves, scenario.plant.travel)
+        elif scenario.job:  # a job scenario (pick-place): run as umm serve runs jobs
+            from umm_engine.live.jobs import Move
+
+            moves = tuple(Move(*m) for m in scenario.job)
         settings = SimSettings(
-            duration=args.duration or (600.0 if moves else scenario.duration),
+            duration=args.duration or (600.0 if args.moves else scenario.duration),
             slider=SliderDrive(mode=args.slider),
             noise_scale=args.noise,
             seed=args.seed,
         )
     except ValueError as exc:
         return _fail(str(exc))
-    label = scenario.name if moves is None else f"job {args.moves} on {scenario.name}'s plant"
+    label = scenario.name if args.moves is None else f"job {args.moves} on {scenario.name}'s plant"
+    pulses = scenario.pulses if args.moves is None else ()
     out = Path(args.out)
     runs, report = {}, {}
     for i, name in enumerate(names, start=1):
@@ -96,7 +102,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
             if moves is None:
                 run = _simulate_one(scenario, name, args.preset, args.policy, settings, args.force)
             else:
-                run = _job_one(scenario, moves, name, args.preset, args.policy, settings, args.force, args.p0)
+                run = _job_one(scenario, moves, name, args.preset, args.policy, settings, args.force, args.p0, pulses)
         except (ValueError, RuntimeError) as exc:
             return _fail(f"{name}: {exc}")
         runs[name] = run
@@ -109,7 +115,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     if args.plot:
         from umm_cli.plots import plot_runs
 
-        title = f"{scenario.name}: {scenario.description}" if moves is None else label
+        title = f"{scenario.name}: {scenario.description}" if args.moves is None else label
         plot_runs(runs, args.plot, f"{title} [preset {args.preset}]")
     if args.json:
         doc = report[names[0]] if len(names) == 1 else report
@@ -160,6 +166,7 @@ def cmd_scenarios(args: argparse.Namespace) -> int:
                 "description": s.description,
                 "duration": s.duration,
                 "moves": [list(m) for m in s.moves],
+                "job": [{"p_s_target": p, "dwell_s": d, "max_speed": v} for p, d, v in s.job] or None,
                 "pulses": [
                     {"t_start": p.t_start, "duration": p.duration, "torque": p.torque, "pendulum": p.pendulum}
                     for p in s.pulses

@@ -9,6 +9,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from umm_engine.sim.run import CSV_COLUMNS, read_csv_columns
@@ -236,3 +237,18 @@ def test_serve_runs_with_settings_from_the_environment_and_a_file(tmp_path: Path
         assert "access-control-allow-origin" not in r.headers
     finally:
         srv.terminate()
+
+
+def test_the_pick_place_scenario_runs_as_a_job_as_umm_serve_would(tmp_path: Path) -> None:
+    """pick-place is a job (minimum-jerk moves, dwell, the supervisor's reports), not step references."""
+    out = tmp_path / "pp.csv"
+    res = _umm("simulate", "--scenario", "pick-place", "--controller", "mpc-pi", "--out", str(out), "--json")
+    assert res.returncode == 0, res.stderr
+    doc = json.loads(res.stdout)
+    assert doc["job"]["status"] == "done"
+    targets = [m["p_s_target"] for m in doc["job"]["moves"]]
+    assert targets == [-0.15, 0.0, 0.12, 0.0, -0.08]
+    assert all(m["status"] == "done" and m["final_error_mm"] < 0.5 for m in doc["job"]["moves"])
+    # the reference ramps (minimum jerk at <= 0.3 m/s), it does not step
+    p_ref = read_csv_columns(out.read_text())["p_s_ref"]
+    assert np.max(np.abs(np.diff(p_ref))) <= 0.3 * 0.01 + 1e-9

@@ -22,6 +22,9 @@ class Scenario:
     pulses: tuple[Pulse, ...] = ()
     duration: float = 10.0  #: s
     couplings: tuple[tuple[float, ...], ...] = field(default=())  #: extra 3x3 stiffness on (p_mz, alpha, beta)
+    #: a pick-and-place job instead of step references: (p_s_target m, dwell_s, max_speed m/s) per move, run as
+    #: `umm serve` runs jobs (`live.offline.run_job`); pulse times then count from the job's start
+    job: tuple[tuple[float, float, float], ...] = ()
 
     @property
     def targets(self) -> tuple[float, ...]:
@@ -103,12 +106,14 @@ def build(name: str, base: Params | None = None) -> Scenario:
         ),
         "pick-place": lambda: Scenario(
             "pick-place",
-            "pick-and-place: 0 -> -0.15 -> 0 -> +0.12 -> 0 -> -0.08 m, 3 s dwell each",
+            "pick-and-place job as umm serve runs it: 0 -> -0.15 -> 0 -> +0.12 -> 0 -> -0.08 m at 0.3 m/s, "
+            "1.5 s dwell each, pendulum pulses at 2 s and 8 s",
             base,
             base,
-            ((0.0, 0.0), (0.5, -0.15), (3.5, 0.0), (6.5, 0.12), (9.5, 0.0), (12.5, -0.08)),
+            ((0.0, 0.0),),
             (Pulse(2.0, 0.05, 0.3, 1), Pulse(8.0, 0.05, -0.3, 2)),
-            15.5,
+            60.0,
+            job=tuple((p, 1.5, 0.3) for p in (-0.15, 0.0, 0.12, 0.0, -0.08)),
         ),
     }
     if name not in table:
