@@ -57,7 +57,8 @@ class Server:
     """`umm serve` in a subprocess, as users start it (the few lines of tests/procs.py's LiveServer); with
     `console` its browser console on a free port too (`console_url` once it answers). Shared by the benchmarks."""
 
-    def __init__(self, root: Path, console: bool = False) -> None:
+    def __init__(self, root: Path, console: bool = False, extra: tuple[str, ...] = ()) -> None:
+        self.extra = extra  #: more `umm serve` options (e.g. --controller mpc-c --slider stepper)
         self.token = secrets.token_urlsafe(16)
         self.port = _free_port()
         self.console_port = _free_port() if console else 0
@@ -86,6 +87,7 @@ class Server:
                     str(self.console_port),
                     "--data-dir",
                     str(self.data_dir),
+                    *self.extra,
                 ],
                 stdout=log,
                 stderr=subprocess.STDOUT,
@@ -449,13 +451,16 @@ def main() -> None:
     parser.add_argument("--clients", type=int, default=10, help="telemetry WebSocket clients (default 10)")
     parser.add_argument("--seed", type=int, default=1, help="seed of the job targets")
     parser.add_argument("--json", action="store_true", help="print one JSON object instead of text")
+    parser.add_argument(
+        "--serve", default="", help="more `umm serve` options, one string (e.g. '--controller mpc-c --slider stepper')"
+    )
     args = parser.parse_args()
     if not (0 < args.duration <= 600 and 1 <= args.repeat <= 20 and 0 < args.rate <= 1000 and 0 <= args.clients <= 100):
         parser.error("bounds: 0 < duration <= 600, 1 <= repeat <= 20, 0 < rate <= 1000, 0 <= clients <= 100")
 
     host = machine()  # before our own processes load the machine
     with tempfile.TemporaryDirectory(prefix="bench-service-") as tmp:
-        srv = Server(Path(tmp))
+        srv = Server(Path(tmp), extra=tuple(args.serve.split()))
         try:
             srv.start()
             _warm_up(srv)
@@ -477,6 +482,7 @@ def main() -> None:
             "telemetry_clients": args.clients,
             "telemetry_hz": TELEMETRY_HZ,
             "mix": {"GET /state": 0.89, "POST /jobs": 0.10, "POST /stop": 0.01},
+            "serve": args.serve,
         },
         "median": med,
         "targets": {"p99_ms": TARGET_P99_MS, "miss_ratio": TARGET_MISS_RATIO, **verdict(med)},
