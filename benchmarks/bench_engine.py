@@ -1,4 +1,5 @@
-"""Engine speed figures: RHS evaluation, controller step, and the 10 s paper-4.1 closed loop per controller.
+"""Engine speed figures: RHS evaluation, controller step, the 10 s paper-4.1 closed loop per controller, and the
+pick-place job offline (`live.offline.run_job`, the live tick sequence).
 
 Run: python benchmarks/bench_engine.py [--repeat N] [--json]
 Prints medians of repeated runs and the machine. Not a test: nothing here asserts.
@@ -78,6 +79,20 @@ def main() -> None:
             max(3, args.repeat // 2),
         )
         figures[f"{name}_10s_generic_wall_ms"] = wall_generic * 1e3
+    # the pick-place job offline, tick for tick as umm serve runs it (Supervisor + SimPlant, live.offline)
+    from umm_engine.control.schedule import build_schedule
+    from umm_engine.live.jobs import Move
+    from umm_engine.live.offline import run_job
+
+    job = scenarios.build("pick-place")
+    moves = tuple(Move(*m) for m in job.job)
+    for name in ("mpc-pi", "lqr-i"):
+        sched = build_schedule(name, model, "ours")
+        run = run_job(model, model, sched, moves, settings, pulses=job.pulses)
+        wall = _median_time(lambda s=sched: run_job(model, model, s, moves, settings, pulses=job.pulses), args.repeat)
+        figures[f"{name}_pick_place_job_s"] = float(run.t[-1])
+        figures[f"{name}_pick_place_job_wall_ms"] = wall * 1e3
+        figures[f"{name}_pick_place_job_tick_us"] = wall / len(run.t) * 1e6
     if args.json:
         print(json.dumps(figures, indent=2))
         return
