@@ -158,3 +158,29 @@ class Shaped:
             v += ai * vi
             a += ai * acc
         return p, v, a
+
+
+def shape_steps(
+    moves: tuple[tuple[float, float], ...], times: tuple[float, ...], amplitudes: tuple[float, ...]
+) -> tuple[tuple[float, float], ...]:
+    """Step references (time s, target m) through an input shaper: each step becomes a staircase of
+    len(times) steps of amplitudes[i] of its height at t + times[i] (staircases of close steps superpose).
+    A level within 1e-12 m of a target is that target, so a staircase ends exactly where its step did."""
+    if not moves:
+        return moves
+    events: list[tuple[float, float]] = []
+    for (t, target), (_, prev) in zip(moves[1:], moves[:-1], strict=True):
+        events.extend((t + ti, ai * (target - prev)) for ti, ai in zip(times, amplitudes, strict=True))
+    events.sort(key=lambda e: e[0])
+    targets = {float(p) for _, p in moves}
+    out = [moves[0]]
+    level = float(moves[0][1])
+    for t, delta in events:
+        level += delta
+        snap = min(targets, key=lambda p: abs(p - level))
+        level = snap if abs(snap - level) <= 1e-12 else level
+        if out[-1][0] == t:
+            out[-1] = (t, level)
+        else:
+            out.append((t, level))
+    return tuple(out)

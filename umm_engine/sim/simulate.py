@@ -14,6 +14,7 @@ import numpy as np
 
 from umm_engine.control.law import AffineLaw
 from umm_engine.control.law_kernels import affine_law, integrate, stack_laws
+from umm_engine.control.trajectory import shape_steps
 from umm_engine.model import kernels as _k
 from umm_engine.model.dynamics import Model
 from umm_engine.sim.run import Run
@@ -133,16 +134,23 @@ def run_closed_loop(
     settings: SimSettings | None = None,
     x0: np.ndarray | None = None,
     fast: bool | None = None,
+    shaper: object | None = None,
 ) -> Run:
     """Simulate `controller` (a `controllers.ScheduledController`) on `plant` through the slider `moves`.
 
     `nominal` is the model the controller believes (it sets the stepper's force-to-velocity
-    conversion). `fast=None` picks the compiled loop whenever the plant allows it.
+    conversion). `fast=None` picks the compiled loop whenever the plant allows it. `shaper` (`times`,
+    `amplitudes`, e.g. `control.shaping.zv`) turns each step into its shaped staircase (`shape_steps`).
     """
     settings = settings or SimSettings()
     n = settings.n_samples
     if not moves or moves[0][0] != 0.0:
         raise ValueError(f"moves = {moves!r}: the first move must be at t = 0")
+    steps = tuple(moves)
+    if shaper is not None:
+        moves = shape_steps(
+            tuple((float(a), float(b)) for a, b in moves), tuple(shaper.times), tuple(shaper.amplitudes)
+        )
     t = np.arange(n) * settings.Ts
     law_index = np.zeros(n, dtype=np.int64)
     p_ref = np.zeros(n)
@@ -236,8 +244,9 @@ def run_closed_loop(
         v_s_cmd=out_v,
         u_min=u_min,
         u_max=u_max,
-        moves=[(float(a), float(b)) for a, b in moves],
+        moves=[(float(a), float(b)) for a, b in steps],
         meta={
+            "shaper": None if shaper is None else getattr(shaper, "kind", "custom"),
             "Ts": settings.Ts,
             "dt": settings.dt,
             "slider": settings.slider.mode,

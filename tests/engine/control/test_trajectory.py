@@ -199,3 +199,20 @@ def test_plan_move_rejects_non_finite_states(field: str) -> None:
 def test_plan_stop_rejects_a_bad_max_accel(a_max: float) -> None:
     with pytest.raises(ValueError, match="max_accel"):
         plan_stop(0.0, 0.0, 0.2, 0.0, a_max, -TRAVEL, TRAVEL)
+
+
+def test_shaped_steps_are_staircases_ending_on_the_targets() -> None:
+    from umm_engine.control.trajectory import shape_steps
+
+    moves = ((0.0, 0.0), (0.5, -0.15), (3.0, 0.1))
+    out = shape_steps(moves, (0.0, 0.35), (0.6, 0.4))
+    assert out[0] == (0.0, 0.0)
+    assert [t for t, _ in out] == [0.0, 0.5, 0.85, 3.0, 3.35]
+    assert out[1][1] == pytest.approx(0.6 * -0.15, abs=1e-15)
+    assert out[2][1] == -0.15 and out[4][1] == 0.1  # exactly the targets
+    assert out[3][1] == pytest.approx(-0.15 + 0.6 * 0.25, abs=1e-15)
+    # steps closer than the shaper's length superpose: the sum of the staircases
+    close = shape_steps(((0.0, 0.0), (1.0, 0.1), (1.2, 0.2)), (0.0, 0.5), (0.5, 0.5))
+    want = ((0.0, 0.0), (1.0, 0.05), (1.2, 0.1), (1.5, 0.15), (1.7, 0.2))
+    assert np.allclose(np.array(close), np.array(want), rtol=0, atol=1e-15)
+    assert shape_steps(moves, (0.0,), (1.0,)) == moves
