@@ -115,3 +115,72 @@ def _monotone(q: Quintic, direction: float) -> bool:
         if v * direction < 0:
             return False
     return True
+
+
+@dataclass(frozen=True)
+class Shaped:
+    """A move through an input shaper: sum_i A_i q(t - t_i), the quintic convolved with the shaper's impulses.
+
+    With amplitudes summing to 1 it runs from q.p0 to q.p1, arriving times[-1] later than q; its speed and
+    acceleration stay within q's limits (a convex combination of delayed copies).
+    """
+
+    q: Quintic
+    times: tuple[float, ...]  #: impulse times, s (times[0] = 0)
+    amplitudes: tuple[float, ...]  #: impulse amplitudes (sum 1)
+
+    @property
+    def t0(self) -> float:
+        return self.q.t0
+
+    @property
+    def T(self) -> float:
+        return self.q.T + self.times[-1]
+
+    @property
+    def t_end(self) -> float:
+        return self.q.t_end + self.times[-1]
+
+    @property
+    def p0(self) -> float:
+        return self.q.p0
+
+    @property
+    def p1(self) -> float:
+        return self.q.p1
+
+    def sample(self, t: float) -> tuple[float, float, float]:
+        """(position m, velocity m/s, acceleration m/s^2) at time t."""
+        p = v = a = 0.0
+        for ti, ai in zip(self.times, self.amplitudes, strict=True):
+            pi, vi, acc = self.q.sample(t - ti)
+            p += ai * pi
+            v += ai * vi
+            a += ai * acc
+        return p, v, a
+
+
+def shape_steps(
+    moves: tuple[tuple[float, float], ...], times: tuple[float, ...], amplitudes: tuple[float, ...]
+) -> tuple[tuple[float, float], ...]:
+    """Step references (time s, target m) through an input shaper: each step becomes a staircase of
+    len(times) steps of amplitudes[i] of its height at t + times[i] (staircases of close steps superpose).
+    A level within 1e-12 m of a target is that target, so a staircase ends exactly where its step did."""
+    if not moves:
+        return moves
+    events: list[tuple[float, float]] = []
+    for (t, target), (_, prev) in zip(moves[1:], moves[:-1], strict=True):
+        events.extend((t + ti, ai * (target - prev)) for ti, ai in zip(times, amplitudes, strict=True))
+    events.sort(key=lambda e: e[0])
+    targets = {float(p) for _, p in moves}
+    out = [moves[0]]
+    level = float(moves[0][1])
+    for t, delta in events:
+        level += delta
+        snap = min(targets, key=lambda p: abs(p - level))
+        level = snap if abs(snap - level) <= 1e-12 else level
+        if out[-1][0] == t:
+            out[-1] = (t, level)
+        else:
+            out.append((t, level))
+    return tuple(out)
