@@ -14,43 +14,15 @@ import numpy as np
 
 from umm_engine.control.schedule import GainSchedule
 from umm_engine.live.jobs import Move
-from umm_engine.live.supervisor import Supervisor, SupervisorSettings
+from umm_engine.live.offline import run_job
+from umm_engine.live.supervisor import SupervisorSettings
 from umm_engine.model.dynamics import Model
-from umm_engine.sim.plant import SimPlant
-from umm_engine.sim.settings import SimSettings, SliderDrive, stepper_velocity
+from umm_engine.sim.settings import SimSettings, SliderDrive
 
 #: Travel points the check starts a move from, as fractions of the travel (ends, middle, in between).
 CHECK_FRACTIONS = (-0.85, -0.3, 0.3, 0.85)
 #: A constrained state may exceed its bound by this fraction before the check calls it violated (soft bounds).
 SOFT_TOLERANCE = 0.05
-
-
-def run_move(
-    schedule: GainSchedule,
-    model: Model,
-    p0: float,
-    move: Move,
-    settings: SimSettings,
-    supervisor: SupervisorSettings | None = None,
-    max_s: float = 30.0,
-) -> tuple[Supervisor, np.ndarray]:
-    """One move from rest at p0 as the live loop runs it (stepper slider: f_s -> velocity command); returns the
-    supervisor (its last_job's report, qp_stats) and the measured states (k, 12)."""
-    sup = Supervisor(schedule, model, p0, supervisor)
-    plant = SimPlant(model, schedule.law_at(p0)["x_r"], settings)
-    sup.start_job("check", (move,), 0.0)
-    stepper = settings.slider.mode == "stepper"
-    rows, k, n_max = [], 0, round(max_s / schedule.Ts)
-    while sup.busy and k < n_max:
-        meas = plant.measure()
-        rows.append(meas.copy())
-        u = sup.step(k * schedule.Ts, meas)
-        v = stepper_velocity(u[2], meas[11], model, schedule.Ts, settings.slider.v_max) if stepper else 0.0
-        plant.step(u, 0, 0, v)
-        k += 1
-    if sup.busy:
-        sup.cancel(k * schedule.Ts, f"not done within {max_s:g} s")
-    return sup, np.array(rows)
 
 
 def check_constrained(
@@ -82,26 +54,22 @@ def check_constrained(
     for frac in fractions:
         p0 = float(np.clip(frac * travel, -travel, travel))
         target = float(np.clip(p0 - math.copysign(distance, p0 if p0 else -1.0), -travel, travel))
-        sup, X = run_move(schedule, model, p0, Move(target, 0.2, max_speed), settings, sup_settings)
-        rep = sup.last_job.reports[0]
+        run = run_job(model, model, schedule, (Move(target, 0.2, max_speed),), settings, p0=p0, supervisor=sup_settings)
+        rep = run.meta["reports"][0]
         where = f"move {p0:+.3f} -> {target:+.3f} m"
-        if rep.status != "done":
-            problems.append({"kind": "move", "p_s": p0, "message": f"{where}: {rep.status} ({rep.reason})"})
-        peaks = {
-            "theta_p1": (np.max(np.abs(X[:, 6])), qp.bound[0]),
-            "theta_p2": (np.max(np.abs(X[:, 8])), qp.bound[1]),
-            "dp_s": (np.max(np.abs(X[:, 11])), qp.bound[3]),
-        }
-        for name, (peak, bound) in peaks.items():
+        if rep["status"] != "done":
+            problems.append({"kind": "move", "p_s": p0, "message": f"{where}: {rep['status']} ({rep['reason']})"})
+        deg = 180.0 / math.pi
+        for name, bound, scale, unit in (
+            ("theta_p1", qp.bound[0], deg, "deg"),
+            ("theta_p2", qp.bound[1], deg, "deg"),
+            ("dp_s", qp.bound[3], 1.0, "m/s"),
+        ):
+            peak = float(np.max(np.abs(run.signal(name))))
             if peak > (1 + SOFT_TOLERANCE) * bound:
-                problems.append(
-                    {
-                        "kind": "constraint",
-                        "p_s": p0,
-                        "message": f"{where}: |{name}| reached {peak:.4g}, bound {bound:.4g}",
-                    }
-                )
-        stats = sup.qp_stats or {}
+                msg = f"{where}: |{name}| reached {peak * scale:.4g} {unit}, bound {bound * scale:.4g} {unit}"
+                problems.append({"kind": "constraint", "p_s": p0, "message": msg})
+        stats = run.meta["qp"] or {}
         if stats.get("infeasible", 0):
             problems.append(
                 {"kind": "infeasible", "p_s": p0, "message": f"{where}: {stats['infeasible']} infeasible QP(s)"}

@@ -127,7 +127,7 @@ def test_every_ours_schedule_is_stable_over_the_travel(model: Model, ours: dict[
     assert len(s.p) == DEFAULT_POINTS
     assert s.p[0] == -model.params.travel and s.p[-1] == model.params.travel
     assert np.all(np.diff(s.p) > 0)
-    assert s.policy.value == ("plumb" if name == "open-loop" else "least-tilt")
+    assert s.policy.value == ("plumb" if name in ("open-loop", "mpc-c") else "least-tilt")
     assert np.all(s.rho < 1.0), s.rho
     assert s.stable and s.max_spectral_radius == float(np.max(s.rho)) < 1.0
     assert s.unstable_points() == []
@@ -194,8 +194,8 @@ def test_reusing_operating_points_gives_the_fresh_schedule(model: Model, ops9, n
     assert fresh.policy is reused.policy
     for f in ("p", "rho", *LAW_FIELDS):
         np.testing.assert_array_equal(getattr(fresh, f), getattr(reused, f), err_msg=f"{name} {f}")
-    if name == "open-loop":
-        assert reused.linear is not ops9.linear  # the least-tilt grid does not apply to the plumb open loop
+    if name in ("open-loop", "mpc-c"):
+        assert reused.linear is not ops9.linear  # the least-tilt grid does not apply to the plumb open loop, mpc-c
     else:
         assert reused.linear is ops9.linear
         tuned = build_schedule(

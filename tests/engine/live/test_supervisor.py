@@ -180,6 +180,8 @@ def test_step_is_the_interpolated_law_with_integral_action(
     model: Model, schedules: dict[str, GainSchedule], name: str
 ) -> None:
     s = schedules[name]
+    if s.qp is not None:  # mpc-c: here its unconstrained law (the fallback); the QP's input: test_supervisor_qp.py
+        s = replace(s, qp=None)
     sup, plant = _rig(model, s, -0.1, noise=1.0, seed=2)
     sup.start_job("j", (Move(0.15, 0.0), Move(-0.05, 0.0)), 0.0)
     trace = Trace()
