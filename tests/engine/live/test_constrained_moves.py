@@ -15,11 +15,15 @@ The QP budget is infinite here so the run does not depend on this machine's load
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
+import numpy as np
 import pytest
 
+from umm_engine.control.presets import get_preset
 from umm_engine.control.schedule import build_schedule
+from umm_engine.control.tuning import apply_tuning
 from umm_engine.live.constrained_check import check_constrained
 from umm_engine.live.jobs import Move
 from umm_engine.live.offline import run_job
@@ -97,8 +101,6 @@ def test_mpc_c_beats_mpc_pi(model, schedules) -> None:
 
 def test_check_constrained_accepts_ours_and_names_a_bad_tuning(model, schedules) -> None:
     assert check_constrained(schedules["mpc-c"], model) == []
-    from umm_engine.control.tuning import apply_tuning
-
     s = schedules["mpc-c"]
     bad = build_schedule("mpc-c", model, apply_tuning(s.preset, {"v_max": 0.02}), points=9)
     assert bad.stable  # eqs 28-30 pass: only the moves show it
@@ -109,3 +111,24 @@ def test_check_constrained_accepts_ours_and_names_a_bad_tuning(model, schedules)
     assert all(p["message"].startswith("move -0.088 -> +0.061 m") for p in problems)
     with pytest.raises(ValueError, match="has no QP"):
         check_constrained(schedules["mpc-pi"], model)
+
+
+def test_pendulum_bound_holds_in_closed_loop(model) -> None:
+    """theta_max 5 deg: the unconstrained law of the same weights swings the pendulums to 8.6 deg on this move; the
+    QP keeps them within 5 deg (+5 %: its prediction is the dT linearisation, the plant the exact model)."""
+    sched = build_schedule("mpc-c", model, apply_tuning(get_preset("mpc-c"), {"theta_max_deg": 5.0}), points=9)
+    peaks = {}
+    for name, s in (("qp", sched), ("law", dataclasses.replace(sched, qp=None))):
+        run = run_job(
+            model,
+            model,
+            s,
+            (Move(0.15, 0.5, 0.3),),
+            SimSettings(slider=SliderDrive(mode="stepper")),
+            p0=-0.2,
+            supervisor=SupervisorSettings(qp_budget_s=math.inf),
+        )
+        assert run.meta["job_status"] == "done"
+        peaks[name] = math.degrees(max(np.max(np.abs(run.signal("theta_p1"))), np.max(np.abs(run.signal("theta_p2")))))
+    assert peaks["law"] > 8.0
+    assert peaks["qp"] <= 5.0 * 1.05, peaks
