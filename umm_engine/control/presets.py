@@ -253,10 +253,11 @@ _OURS_STATE_LIMITS = (
     5e-3,
     0.3,
 )
-#: mpc-c's excursions: as ours but p_mz 0.3 mm, p_s 0.5 mm and dp_s 0.05 m/s. With the move previewed, the QP
-#: tracks the slider tightly (overshoot <= 0.5 mm) and plans the move so the platform does not ring (item 3 of
-#: issue 13, measured with the stepper slider and sensor noise in tests/engine/control/test_constrained_moves.py).
-_MPCC_STATE_LIMITS = (3e-4, *_OURS_STATE_LIMITS[1:10], 5e-4, 0.05)
+#: mpc-c's excursions: as ours but p_mz 0.25 mm, p_s 0.3 mm and dp_s 0.03 m/s. With the move previewed, the QP
+#: tracks the slider tightly and plans the move so the platform does not ring: item 3 of issue 13 (overshoot,
+#: settling, residual p_mz <= 0.5 mm; measured worst 0.23 mm, 0.29 s, 0.29 mm over 10 start points and 3 noise
+#: seeds, stepper slider; tests/engine/live/test_constrained_moves.py).
+_MPCC_STATE_LIMITS = (2.5e-4, *_OURS_STATE_LIMITS[1:10], 3e-4, 0.03)
 #: Acceptable inputs: 1 N m per pendulum (a third of the servo bound), 10 N on the slider (its bound).
 _OURS_INPUT_LIMITS = (1.0, 1.0, 10.0)
 #: Our slider PI [K_i, K_p]: K_p = 60 N/m gives the force-driven slider (m_s 2.121 kg, drag 13.3 N s/m)
@@ -314,7 +315,7 @@ def _ours() -> dict[tuple[str, str], Preset]:
         ),
         ("mpc-c", "ours"): MPCCPreset(
             name="ours",
-            source="ours: Bryson weights (p_mz 0.3 mm, p_s 0.5 mm, dp_s 0.05 m/s), DARE terminal weight, "
+            source="ours: Bryson weights (p_mz 0.25 mm, p_s 0.3 mm, dp_s 0.03 m/s), DARE terminal weight, "
             "constraints solved online (QP)",
             Q=_bryson(*_MPCC_STATE_LIMITS),
             R=R,

@@ -192,7 +192,7 @@ def test_constraints_hold_on_the_prediction(sched) -> None:
     q = sched.qp
     i = 4
     x = q.x_r[i].copy()
-    x[[6, 7, 8, 9, 11]] += (0.9, 8.0, -0.9, -8.0, 0.25)  # pendulums swinging past 60 deg, slider at speed
+    x[[6, 7, 8, 9, 11]] += (0.9, 10.0, -0.9, -10.0, 0.25)  # pendulums swinging past 60 deg, slider at speed
     law = sched.designs[i].law
     raw = law.u_r + law.Kx @ (x - law.x_r)
     assert np.any(np.abs(raw) > q.u_max), "the unconstrained law must leave the bounds here"
