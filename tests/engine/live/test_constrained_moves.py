@@ -114,7 +114,7 @@ def test_check_constrained_accepts_ours_and_names_a_bad_tuning(model, schedules)
 
 
 def test_pendulum_bound_holds_in_closed_loop(model) -> None:
-    """theta_max 5 deg: the unconstrained law of the same weights swings the pendulums to 8.6 deg on this move; the
+    """theta_max 5 deg: the unconstrained law of the same weights swings the pendulums to 9.7 deg on this move; the
     QP keeps them within 5 deg (+5 %: its prediction is the dT linearisation, the plant the exact model)."""
     sched = build_schedule("mpc-c", model, apply_tuning(get_preset("mpc-c"), {"theta_max_deg": 5.0}), points=9)
     peaks = {}
