@@ -19,7 +19,10 @@ from dataclasses import dataclass
 import daqp
 import numpy as np
 
+from umm_engine.control.presets import MPCCPreset
 from umm_engine.control.qp_condense import QPSchedule, assemble, condense
+from umm_engine.model.equilibrium import Equilibrium
+from umm_engine.model.linearize import LinearModel
 
 #: Solver statuses of daqp's exit flags that give a usable optimum (1 optimal, 2 soft-optimal).
 _OK_FLAGS = {1: "optimal", 2: "soft-optimal"}
@@ -58,10 +61,10 @@ class QPProblem:
 
 
 def qp_schedule_from(
-    preset: object,
+    preset: MPCCPreset,
     p: np.ndarray,
-    equilibria: Sequence[object],
-    linear: Sequence[object],
+    equilibria: Sequence[Equilibrium],
+    linear: Sequence[LinearModel],
     terminal: Sequence[np.ndarray],
     travel: float,
     m_s: float,
@@ -219,6 +222,29 @@ class ConstrainedMPC:
         u = self._base0 + y[:3]
         dt = self._record(t0)
         return QPResult(u=u, ok=True, status=_OK_FLAGS[flag], solve_s=dt, slack=float(y[-1]))
+
+    def apply(
+        self,
+        meas: np.ndarray,
+        z_term: np.ndarray,
+        preview: tuple[np.ndarray, np.ndarray, np.ndarray],
+        ff: float,
+        budget_s: float,
+        u_out: np.ndarray,
+        aw_out: np.ndarray,
+    ) -> bool:
+        """One tick: solve; if ok within budget_s write the input to u_out and, for the anti-windup, aw_out = u with
+        +-1 added where an input sits at its bound (the integrators see it as saturated). Else count the fallback,
+        leave both, return False: the caller applies the unconstrained law."""
+        res = self.solve(meas, z_term, *preview, ff)
+        if not res.ok or res.solve_s > budget_s:
+            self.count_fallback(late=res.ok)
+            return False
+        lo, hi = self.qp.u_min, self.qp.u_max
+        tol = 1e-6 * np.maximum(1.0, hi)
+        np.clip(res.u, lo, hi, out=u_out)
+        aw_out[:] = u_out + (u_out >= hi - tol) - (u_out <= lo + tol)
+        return True
 
     def _fail(self, status: str, t0: float) -> QPResult:
         self.infeasible += 1

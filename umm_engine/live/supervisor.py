@@ -319,26 +319,18 @@ class Supervisor:
         """The online QP's counters (solves, fallbacks, infeasible, late) and solve times, or None without one."""
         return None if self._qp is None else self._qp.stats
 
-    def _qp_u(self, qp: ConstrainedMPC, meas: np.ndarray, z_term: np.ndarray, ff: float, fallback: np.ndarray):
+    def _qp_u(
+        self, qp: ConstrainedMPC, meas: np.ndarray, z_term: np.ndarray, ff: float, fallback: np.ndarray
+    ) -> np.ndarray:
         """The QP's input now, or `fallback` when the solve fails (a switch's bumpless offset uses it)."""
         res = qp.solve(meas, z_term, *self.preview(self._t, qp.preview_offsets), ff)
         return res.u if res.ok else fallback
 
     def _qp_apply(self, meas: np.ndarray, ff: float) -> bool:
-        """Solve the QP and apply its input; a failed or late solve leaves the unconstrained law's u (counted).
-
-        Anti-windup: `_aw` marks an input the QP holds at its bound, so an integrator whose error pushes that
-        input further out is frozen as under saturation."""
+        """Apply the QP's input (`ConstrainedMPC.apply`: a failed or late solve keeps the law's u, counted)."""
         qp = self._qp
-        res = qp.solve(meas, self._kz @ self.z + self.b, *self.preview(self._t, qp.preview_offsets), ff)
-        if not res.ok or res.solve_s > self.settings.qp_budget_s:
-            qp.count_fallback(late=res.ok)
-            return False
-        lo, hi = qp.qp.u_min, qp.qp.u_max
-        tol = 1e-6 * np.maximum(1.0, hi)
-        self.u[:] = np.clip(res.u, lo, hi)
-        self._aw[:] = self.u + (self.u >= hi - tol) - (self.u <= lo + tol)
-        return True
+        preview = self.preview(self._t, qp.preview_offsets)
+        return qp.apply(meas, self._kz @ self.z + self.b, preview, ff, self.settings.qp_budget_s, self.u, self._aw)
 
     # ------------------------------------------------------------------------------------------ moves
     def _begin_move(self, t: float) -> None:
