@@ -179,6 +179,56 @@ def cmd_analyze(args: argparse.Namespace) -> int:
     return 0
 
 
+def _points(text: str) -> int:
+    """--points: an int in [2, MAX_GRID] (argparse type)."""
+    from umm_engine.model.stiffness import MAX_GRID
+
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if not 2 <= n <= MAX_GRID:
+        raise argparse.ArgumentTypeError(f"{n} points: allowed 2 .. {MAX_GRID} per axis")
+    return n
+
+
+def cmd_indices(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from umm_engine.jsonable import jsonable
+    from umm_engine.model.params import table1
+    from umm_engine.model.stiffness import performance_indices, stiffness_at, workspace_indices
+
+    params = table1()
+    xs = np.linspace(-params.l_fl / 2, params.l_fl / 2, args.points)
+    ys = np.linspace(-params.l_fh / 2, params.l_fh / 2, args.points)
+    doc = workspace_indices(params, xs, ys)
+    at = {}
+    for name, (px, py) in doc["positions"].items():
+        s = stiffness_at(params, px, py)
+        (J, kap), (Jd, kapd) = performance_indices(s.K_mest), performance_indices(s.K_md)
+        at[name] = {"p_mx": px, "p_my": py, "J_mest": J, "kappa_mest": kap, "J_md": Jd, "kappa_md": kapd}
+    doc["at_positions"] = at
+    if args.out:
+        from umm_cli.fig14 import plot_fig14
+
+        plot_fig14(doc, args.out)
+        doc["png"] = str(args.out)
+    if args.json:
+        print(json.dumps(jsonable(doc), allow_nan=False))
+        return 0
+    print(f"Appendix B indices (eq B.4) on a {args.points} x {args.points} grid over the frame; {doc['outside']}")
+    print(f"{'':8s} {'J_mest':>12s} {'kappa_mest':>12s} {'J_md':>12s} {'kappa_md':>12s}")
+    for name, r in at.items():
+        print(f"{name:8s} {r['J_mest']:12.5g} {r['kappa_mest']:12.5g} {r['J_md']:12.5g} {r['kappa_md']:12.5g}")
+    for key in ("J_mest", "kappa_mest", "J_md", "kappa_md"):
+        z = doc[key]
+        print(f"  {key:10s} over the workspace: {np.nanmin(z):.4g} .. {np.nanmax(z):.4g}")
+    if args.out:
+        print(f"plot: {args.out}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="umm", description="UMM Operator: model, simulate and control the UMM.")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -227,6 +277,18 @@ def build_parser() -> argparse.ArgumentParser:
     an.add_argument("--preset", default="ours", help="gain preset (default ours)")
     an.add_argument("--json", action="store_true", help="print as JSON")
     an.set_defaults(func=cmd_analyze)
+
+    ix = sub.add_parser(
+        "indices",
+        help="Appendix B: J and kappa of K_mest and K_md over the workspace (Fig. 14)",
+        description="The performance indices J = lambda' lambda and kappa = l_max^2 l_min^2 / (l_max^2 + l_min^2) "
+        "(eq B.4) of the stiffness K_mest (eq B.1) and of the position-induced K_md = K(p) - K(0) (eq B.3), from "
+        "the cable geometry, on a grid over the frame (Table 1); NaN/null outside the cable workspace.",
+    )
+    ix.add_argument("--out", help="PNG path for the Fig. 14-style maps")
+    ix.add_argument("--json", action="store_true", help="print the grid and the values at the paper's positions")
+    ix.add_argument("--points", type=_points, default=61, help="grid points per axis, 2..401 (default 61)")
+    ix.set_defaults(func=cmd_indices)
 
     from umm_cli.bridge import add_parser as add_bridge
     from umm_cli.certs import add_parser as add_certs

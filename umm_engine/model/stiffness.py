@@ -23,7 +23,9 @@ docs/STIFFNESS.md):
 The couplings are exposed (`CableStiffness.coupling`) and applied to a plant as the constant stiffness
 of its effects (`CableStiffness.effect()`, a `PlantEffects`): K_coupling [p_mz, alpha, beta] on the
 left-hand side of rows 1-3 of eq 10, compiled into the kernels and included in the Jacobians.
-`python -m umm_engine.model.stiffness` prints the table quoted in docs/STIFFNESS.md.
+`workspace_indices` maps the Appendix B indices J and kappa (eq B.4) of K_mest and K_md over the in-plane
+workspace (Fig. 14; `umm indices` plots it). `python -m umm_engine.model.stiffness` prints the table quoted in
+docs/STIFFNESS.md.
 """
 
 from __future__ import annotations
@@ -200,6 +202,64 @@ def performance_indices(K: np.ndarray) -> tuple[float, float]:
     lmax2, lmin2 = float(lam.max()) ** 2, float(lam.min()) ** 2
     kappa = 0.0 if lmax2 + lmin2 == 0.0 else lmax2 * lmin2 / (lmax2 + lmin2)
     return J, kappa
+
+
+def workspace_limits(params: Params) -> tuple[float, float]:
+    """(|p_mx|, |p_my|) bounds of the cable workspace, m: the platform touches the frame at (l_f - l_b) / 2."""
+    return 0.5 * (params.l_fl - params.l_bl), 0.5 * (params.l_fh - params.l_bh)
+
+
+#: Most grid points per axis of `workspace_indices`.
+MAX_GRID = 401
+
+
+def _grid_axis(name: str, values: object) -> np.ndarray:
+    """A 1-D float array of 1..MAX_GRID finite positions (m), else ParameterError naming the axis."""
+    try:
+        a = np.asarray(values, dtype=float)
+    except (TypeError, ValueError):
+        raise ParameterError(f"{name} = {values!r}: need a 1-D array of finite positions in m") from None
+    if a.ndim != 1 or not 1 <= a.size <= MAX_GRID or not np.all(np.isfinite(a)):
+        raise ParameterError(
+            f"{name}: shape {a.shape}; need a 1-D array of 1..{MAX_GRID} finite positions in m"
+            + ("" if np.all(np.isfinite(a)) else " (it holds NaN or inf)")
+        )
+    return a
+
+
+def workspace_indices(params: Params, p_mx: np.ndarray, p_my: np.ndarray) -> dict[str, object]:
+    """Appendix B over the in-plane workspace: J and kappa (eq B.4) of K_mest and K_md on the grid p_mx x p_my.
+
+    Arrays are (len(p_my), len(p_mx)) (row i: p_my[i]); positions outside the cable workspace (the platform
+    would touch or leave the frame) are NaN, as "outside" says. K_mest is eq B.1 with the position's K_z, K_a, K_b
+    (`CableStiffness.K_mest`), K_md = K(p) - K(0) (`CableStiffness.K_md`, indefinite: lambda_min is its most
+    negative eigenvalue). The paper's Fig. 14 (no numbers) says J_md << J_mest and kappa_md << kappa_mest. Ours,
+    Table 1: J_mest = 2.088e6 at the centre, 2.05e6 .. 2.55e6 for |p_mx| <= 0.5, |p_my| <= 0.25 m (rising
+    steeply near the frame's corners, where cables get short); J_md / J_mest = 3.6e-3 at POS1/POS2, < 0.1 for
+    |p_mx| <= 0.5 m, up to 2 at the corners. kappa_md / kappa_mest = 0.089 at POS1/POS2 but passes 1 at
+    |p_mx| ~ 0.35 m: kappa_mest ~ K_a^2 is small and the z-beta coupling in K_md grows with |p_mx|. So the
+    figure's claim holds around the paper's positions, not over the whole workspace.
+    """
+    xs, ys = _grid_axis("p_mx", p_mx), _grid_axis("p_my", p_my)
+    lim_x, lim_y = workspace_limits(params)
+    shape = (ys.size, xs.size)
+    out = {name: np.full(shape, np.nan) for name in ("J_mest", "kappa_mest", "J_md", "kappa_md")}
+    inside = (np.abs(ys)[:, None] < lim_y) & (np.abs(xs)[None, :] < lim_x)
+    for i, j in zip(*np.nonzero(inside), strict=True):
+        s = stiffness_at(params, float(xs[j]), float(ys[i]))
+        out["J_mest"][i, j], out["kappa_mest"][i, j] = performance_indices(s.K_mest)
+        out["J_md"][i, j], out["kappa_md"][i, j] = performance_indices(s.K_md)
+    return {
+        "p_mx": xs,
+        "p_my": ys,
+        **out,
+        "inside": inside,
+        "outside": f"NaN where the platform would touch or leave the frame: |p_mx| >= {lim_x:.4f} m "
+        f"or |p_my| >= {lim_y:.4f} m",
+        "limits": {"p_mx": lim_x, "p_my": lim_y},
+        "positions": {"centre": (0.0, 0.0), "POS1": PAPER_POSITIONS[1], "POS2": PAPER_POSITIONS[2]},
+        "units": "J in (N/m)^2 and (N m/rad)^2 mixed, kappa likewise (eq B.4 on matrices of mixed units, as the paper)",
+    }
 
 
 def stiffness_table(params: Params, positions: tuple[tuple[float, float], ...] = PAPER_POSITIONS) -> str:
