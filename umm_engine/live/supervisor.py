@@ -15,11 +15,11 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-import numba
 import numpy as np
 
+from umm_engine.control.law_kernels import affine_law, integrate
 from umm_engine.control.schedule import GainSchedule
-from umm_engine.control.trajectory import Quintic, plan_move, plan_stop
+from umm_engine.control.trajectory import Quintic, Shaped, plan_move, plan_stop
 from umm_engine.live.jobs import Event, JobState, Move, MoveReport
 from umm_engine.model.dynamics import Model
 
@@ -36,69 +36,6 @@ class SupervisorSettings:
     feedforward: bool = True  #: add m_s ddp_s_ref + c dp_s_ref to the slider force
 
 
-@numba.njit(cache=True, nogil=True)
-def _law(
-    meas, p_s_ref, dp_s_ref, ff, b, z, grid, X_r, U_r, R, KX, KZ, KE, UMIN, UMAX, out_raw, out_u, out_xr, out_r, out_kz
-):
-    """u = sat(u_r + Kx (x - x_r) + Kz z + Ke (r - C x) + b), the schedule interpolated at p_s_ref.
-
-    x_r and r follow the reference (x_r[10] = p_s_ref, x_r[11] = dp_s_ref, r[2] = p_s_ref); u_r[2] gets ff.
-    Fills out_raw, out_u, out_xr (12), out_r (3) and out_kz (3x3, the interpolated Kz).
-    """
-    n = grid.shape[0]
-    if p_s_ref <= grid[0]:
-        i, w = 0, 0.0
-    elif p_s_ref >= grid[n - 1]:
-        i, w = n - 2, 1.0
-    else:
-        i = np.searchsorted(grid, p_s_ref, side="right") - 1
-        i = min(max(i, 0), n - 2)
-        w = (p_s_ref - grid[i]) / (grid[i + 1] - grid[i])
-    a = 1.0 - w
-    for m in range(12):
-        out_xr[m] = a * X_r[i, m] + w * X_r[i + 1, m]
-    out_xr[10] = p_s_ref
-    out_xr[11] = dp_s_ref
-    for m in range(3):
-        out_r[m] = a * R[i, m] + w * R[i + 1, m]
-    out_r[2] = p_s_ref
-    e0 = out_r[0] - meas[6]
-    e1 = out_r[1] - meas[8]
-    e2 = out_r[2] - meas[10]
-    for j in range(3):
-        acc = a * U_r[i, j] + w * U_r[i + 1, j] + b[j]
-        if j == 2:
-            acc += ff
-        for m in range(12):
-            acc += (a * KX[i, j, m] + w * KX[i + 1, j, m]) * (meas[m] - out_xr[m])
-        for m in range(3):
-            kz = a * KZ[i, j, m] + w * KZ[i + 1, j, m]
-            out_kz[j, m] = kz
-            acc += kz * z[m]
-        acc += (a * KE[i, j, 0] + w * KE[i + 1, j, 0]) * e0
-        acc += (a * KE[i, j, 1] + w * KE[i + 1, j, 1]) * e1
-        acc += (a * KE[i, j, 2] + w * KE[i + 1, j, 2]) * e2
-        out_raw[j] = acc
-        lo = a * UMIN[i, j] + w * UMIN[i + 1, j]
-        hi = a * UMAX[i, j] + w * UMAX[i + 1, j]
-        out_u[j] = min(max(acc, lo), hi)
-
-
-@numba.njit(cache=True, nogil=True)
-def _integrate(z, meas, r, raw, u, kz, anti_windup):
-    """z(k+1) = z(k) + e(k) (eq 14), freezing an integrator that would push a saturated input further out."""
-    for m in range(3):
-        e = r[m] - meas[6 + 2 * m]
-        if anti_windup:
-            push = 0.0
-            for j in range(3):
-                d = raw[j] - u[j]
-                push += kz[j, m] * (1.0 if d > 0 else (-1.0 if d < 0 else 0.0))
-            if push * e > 0:
-                continue
-        z[m] += e
-
-
 class Supervisor:
     """Runs jobs of moves through a gain-scheduled controller; `step(t, x) -> u` once per Ts."""
 
@@ -109,8 +46,12 @@ class Supervisor:
         p0: float,
         settings: SupervisorSettings | None = None,
         anti_windup: bool = True,
+        shaper: object | None = None,
     ) -> None:
         self.model = model
+        #: input shaping of each move's reference: a shaper (`times`, `amplitudes`) or an object whose
+        #: `at(p_s_target)` gives the one for a move to p_s_target (`control.shaping`); None: the plain quintic
+        self.shaper = shaper
         self.settings = settings or SupervisorSettings()
         self.anti_windup = anti_windup
         self.schedule = schedule
@@ -120,7 +61,7 @@ class Supervisor:
             raise ValueError(f"p0 = {p0!r} m: must be within +-{self.travel} m (slider travel)")
         self._pending: GainSchedule | None = None
         self.p_s_ref, self.dp_s_ref, self.ddp_s_ref = float(p0), 0.0, 0.0
-        self._traj: Quintic | None = None
+        self._traj: Quintic | Shaped | None = None
         self.z = np.zeros(3)
         self.b = np.zeros(3)  #: bumpless offset, fading
         self.raw = np.zeros(3)
@@ -203,6 +144,18 @@ class Supervisor:
         """The slider reference is still following a trajectory."""
         return self._traj is not None
 
+    def preview(self, t: float, offsets: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(p_s_ref, dp_s_ref, ddp_s_ref) the supervisor will follow at t + offsets (s): the running move's
+        reference (shaped), at rest where it ends; the current reference held when no move runs."""
+        n = len(offsets)
+        p, v, a = np.full(n, self.p_s_ref), np.zeros(n), np.zeros(n)
+        traj = self._traj
+        if traj is not None:
+            for i, dt in enumerate(offsets):
+                p[i], v[i], a[i] = traj.sample(t + float(dt))
+            np.clip(p, -self.travel, self.travel, out=p)
+        return p, v, a
+
     # ------------------------------------------------------------------------------------------ the loop
     def step(self, t: float, meas: np.ndarray) -> np.ndarray:
         """The input [tau_p1, tau_p2, f_s] for measured state `meas` (12,) at loop time t (s), held over Ts.
@@ -222,7 +175,7 @@ class Supervisor:
         if self._pending is not None:
             self._switch(meas, ff)
         s = self.schedule
-        _law(
+        affine_law(
             meas,
             self.p_s_ref,
             self.dp_s_ref,
@@ -244,7 +197,7 @@ class Supervisor:
             self.r,
             self._kz,
         )
-        _integrate(self.z, meas, self.r, self.raw, self.u, self._kz, self.anti_windup)
+        integrate(self.z, meas, self.r, self.raw, self.u, self._kz, self.anti_windup)
         self.b *= self._fade
         if self.job is not None and self.job.traj is not None:
             self._judge(t, meas)
@@ -255,7 +208,7 @@ class Supervisor:
         old, new = self.schedule, self._pending
         self._pending = None
         u_old, raw, xr, r, kz_old = np.zeros(3), np.zeros(3), np.zeros(12), np.zeros(3), np.zeros((3, 3))
-        _law(
+        affine_law(
             meas,
             self.p_s_ref,
             self.dp_s_ref,
@@ -280,7 +233,7 @@ class Supervisor:
         integral = kz_old @ self.z
         u_new, kz_new = np.zeros(3), np.zeros((3, 3))
         zero = np.zeros(3)
-        _law(
+        affine_law(
             meas,
             self.p_s_ref,
             self.dp_s_ref,
@@ -303,7 +256,7 @@ class Supervisor:
             kz_new,
         )
         z_new = np.linalg.lstsq(kz_new, integral, rcond=1e-9)[0] if np.any(kz_new) else np.zeros(3)
-        _law(
+        affine_law(
             meas,
             self.p_s_ref,
             self.dp_s_ref,
@@ -336,6 +289,9 @@ class Supervisor:
         self._traj = plan_move(
             t, self.p_s_ref, m.p_s_target, m.max_speed, self.settings.max_accel, self.dp_s_ref, self.ddp_s_ref
         )
+        if self.shaper is not None:
+            sh = self.shaper.at(m.p_s_target) if hasattr(self.shaper, "at") else self.shaper
+            self._traj = Shaped(self._traj, tuple(sh.times), tuple(sh.amplitudes))
         job.traj = self._traj
         job.settle_count = 0
         job.sign = 1.0 if m.p_s_target >= self.p_s_ref else -1.0
