@@ -284,3 +284,37 @@ def shaper_at(model: Model, p_s: float, kind: str, policy: str | Policy = "plumb
     """The `kind` shaper (zv, zvd) for the dominant out-of-plane mode at slider position p_s (m)."""
     kind = _check_kind(kind)
     return make_shaper(kind, *dominant_mode(model, p_s, policy, slider=slider))
+
+
+@dataclass(frozen=True, eq=False)
+class ShaperSchedule:
+    """The `kind` shaper for each move's target over the travel: `at(p_s)` (the hook `Supervisor(shaper=...)` calls).
+
+    The dominant mode is solved at `points` slider positions (numpy data, picklable with a GainSchedule) and its
+    frequency and damping interpolated linearly in p_s (Table 1: they vary by 0.1 % over the travel).
+    """
+
+    kind: str
+    p_s: np.ndarray  #: grid of slider positions, m (increasing)
+    frequency_hz: np.ndarray  #: dominant mode's natural frequency at each, Hz
+    zeta: np.ndarray  #: and its damping ratio
+    slider: str = "force"
+
+    def at(self, p_s: float) -> Shaper:
+        """The shaper for a move to slider position p_s (m), clamped to the grid."""
+        if isinstance(p_s, bool) or not isinstance(p_s, (int, float)) or not math.isfinite(p_s):
+            raise ValueError(f"p_s = {p_s!r} m: must be a finite number")
+        f = float(np.interp(p_s, self.p_s, self.frequency_hz))
+        return make_shaper(self.kind, f, float(np.interp(p_s, self.p_s, self.zeta)))
+
+
+def shaper_schedule(
+    model: Model, kind: str, policy: str | Policy = "plumb", *, slider: str = "force", points: int = 13
+) -> ShaperSchedule:
+    """A `ShaperSchedule` of `kind`: the dominant out-of-plane mode at `points` (2..101) positions over the travel."""
+    kind = _check_kind(kind)
+    if isinstance(points, bool) or not isinstance(points, int) or not 2 <= points <= 101:
+        raise ValueError(f"points = {points!r}: allowed an integer in 2..101")
+    grid = np.linspace(-model.params.travel, model.params.travel, points)
+    modes = np.array([dominant_mode(model, float(p), policy, slider=slider) for p in grid])
+    return ShaperSchedule(kind, grid, modes[:, 0].copy(), modes[:, 1].copy(), slider)

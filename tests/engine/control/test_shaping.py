@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import pickle
 
 import numpy as np
 import pytest
@@ -10,6 +11,7 @@ from scipy import signal
 from scipy.optimize import brentq
 
 from umm_engine.control.design import make_controller
+from umm_engine.control.schedule import build_schedule
 from umm_engine.control.shaping import (
     LIGHT_DAMPING,
     SHAPERS,
@@ -20,12 +22,15 @@ from umm_engine.control.shaping import (
     robustness,
     shaped_sample,
     shaper_at,
+    shaper_schedule,
     slider_modes,
     slider_system,
     zv,
     zvd,
 )
-from umm_engine.control.trajectory import plan_move
+from umm_engine.control.trajectory import Shaped, plan_move
+from umm_engine.live.jobs import Move
+from umm_engine.live.offline import run_job
 from umm_engine.model.dynamics import Model
 from umm_engine.model.equilibrium import solve
 from umm_engine.model.linearize import linearize, modes
@@ -159,6 +164,8 @@ def test_insensitivity_widths_zv_narrow_zvd_wide(zeta: float) -> None:
         (lambda: dominant_mode(MODEL, math.nan), "p_s"),
         (lambda: dominant_mode(MODEL, 0.0, "upright"), "policy"),
         (lambda: dominant_mode(MODEL, 0.0, slider="belt"), "slider"),
+        (lambda: shaper_schedule(MODEL, "zv", points=1), "points"),
+        (lambda: shaper_schedule(MODEL, "zv2"), "kind"),
     ],
 )
 def test_bad_inputs_name_the_field(call, field: str) -> None:
@@ -188,6 +195,45 @@ def test_shaped_sample_is_a_smooth_convex_blend_of_the_move() -> None:
         v_ref = np.array([traj.sample(float(x))[1] for x in t])
         assert np.max(np.abs(v)) < np.max(np.abs(v_ref))  # a convex blend of delayed copies is never faster
         assert np.all((p >= -0.1 - 1e-15) & (p <= 0.2 + 1e-15))
+
+
+def test_shaped_sample_is_the_supervisors_shaped_move() -> None:
+    traj = plan_move(0.3, 0.05, -0.2, 0.25, 2.0)
+    s = zvd(1.43, 0.06)
+    moving = Shaped(traj, s.times, s.amplitudes)  # what Supervisor(shaper=...) follows
+    for t in np.linspace(0.0, moving.t_end + 0.2, 97):
+        assert shaped_sample(traj, s, float(t)) == pytest.approx(moving.sample(float(t)), abs=1e-15)
+
+
+def test_shaper_schedule_interpolates_the_dominant_mode_over_the_travel() -> None:
+    sched = shaper_schedule(MODEL, "zv", slider="stepper")
+    assert pickle.loads(pickle.dumps(sched)).at(0.1) == sched.at(0.1)
+    for p in (-0.295, -0.13, 0.0, 0.21, 0.295):
+        f, zeta = dominant_mode(MODEL, p, slider="stepper")
+        got = sched.at(p)
+        assert (
+            got.kind == "zv"
+            and got.frequency_hz == pytest.approx(f, rel=1e-4)
+            and got.zeta == pytest.approx(zeta, rel=1e-3)
+        )
+        assert residual_vibration(got, f, zeta) < 1e-3  # the interpolation costs nothing measurable
+
+
+@pytest.mark.parametrize("slider", ["force", "stepper"])
+def test_shaped_job_dwells_with_much_less_p_mz(slider: str) -> None:
+    # The job as umm serve runs it (Supervisor + SimPlant), open loop, 0.15 m and 0.35 m moves with 3 s dwells.
+    schedule = build_schedule("open-loop", MODEL, "ours")
+    moves = (Move(-0.15, 3.0), Move(0.2, 3.0))
+    settings = SimSettings(slider=SliderDrive(mode=slider))
+    residual = {}
+    for kind in (None, "zv", "zvd"):
+        shaper = None if kind is None else shaper_schedule(MODEL, kind, slider=slider)
+        run = run_job(MODEL, MODEL, schedule, moves, settings, shaper=shaper)
+        assert run.meta["job_status"] == "done"
+        residual[kind] = [r["residual_p_mz_mm"] for r in run.meta["reports"]]
+    for kind in ("zv", "zvd"):
+        for shaped, plain in zip(residual[kind], residual[None], strict=True):
+            assert shaped < plain / 10, residual
 
 
 def _fd_kinematic(model: Model, p_s: float) -> np.ndarray:
