@@ -15,7 +15,7 @@ acceleration; the slider row of eq 10 drops out). "Excites most" is the modal re
 (s - lambda_i) the transfer from the slider input (stepper: its acceleration; force: f_s) to p_mz, a fast unit
 slider step leaves 2 |r_i lambda_i| of p_mz in mode i (per m of step; force: times m_s, the doublet that moves a
 free slider by 1 m). Table 1, plumb: the p_mz mode, 1.434 Hz zeta 0.060 (force) or 1.394 Hz zeta 0.031 (stepper),
-almost independent of p_s, is excited ~10x more than the alpha_m mode (4-6 Hz); beta_m not at all (x_s0 = 0).
+almost independent of p_s, is excited 3-10x more than the alpha_m mode (3-6 Hz); beta_m not at all (x_s0 = 0).
 """
 
 from __future__ import annotations
