@@ -164,6 +164,37 @@ def robustness(shaper: Shaper, ratios: np.ndarray) -> np.ndarray:
     return np.array([residual_vibration(shaper, float(v) * shaper.frequency_hz) for v in r])
 
 
+def insensitivity(shaper: Shaper, level: float = 0.05) -> tuple[float, float]:
+    """(lo, hi): the actual/design frequency ratios either side of 1 where V first reaches `level` (0 < level < 0.5).
+
+    hi - lo is the classic insensitivity width (undamped: ZV 0.064, ZVD 0.287 at 5 %): V is walked out from its
+    zero at ratio 1 in steps of 1/64 (lo down to 0.01, hi up to 3) and the crossing bisected. ValueError if V
+    stays below `level` over that range (a heavily damped design).
+    """
+    if isinstance(level, bool) or not isinstance(level, (int, float)) or not 0.0 < level < 0.5:
+        raise ValueError(f"level = {level!r}: allowed 0 < level < 0.5")
+    f0 = shaper.frequency_hz
+    grid_lo = 1.0 - np.arange(1, 64) / 64.0 * 0.99  # 1 -> 0.01
+    grid_hi = 1.0 + np.arange(1, 129) / 64.0  # 1 -> 3
+
+    def v(r: float) -> float:
+        return residual_vibration(shaper, min(max(r * f0, MIN_FREQUENCY_HZ), MAX_FREQUENCY_HZ))
+
+    def edge(grid: np.ndarray) -> float:
+        near = 1.0
+        for r in grid:
+            if v(float(r)) >= level:
+                a, b = near, float(r)
+                for _ in range(60):
+                    mid = 0.5 * (a + b)
+                    a, b = (mid, b) if v(mid) < level else (a, mid)
+                return 0.5 * (a + b)
+            near = float(r)
+        raise ValueError(f"level = {level!r}: V stays below it for ratios {grid[0]:.3g} .. {grid[-1]:.3g}")
+
+    return edge(grid_lo), edge(grid_hi)
+
+
 def shaped_sample(traj: Quintic, shaper: Shaper, t: float) -> tuple[float, float, float]:
     """(position m, velocity m/s, acceleration m/s^2) of the shaped reference sum_i A_i traj(t - t_i) at time t."""
     if isinstance(t, bool) or not isinstance(t, (int, float)) or not math.isfinite(t):

@@ -17,6 +17,7 @@ from umm_engine.control.shaping import (
     SHAPERS,
     Shaper,
     dominant_mode,
+    insensitivity,
     make_shaper,
     residual_vibration,
     robustness,
@@ -114,7 +115,7 @@ def test_residual_vibration_matches_a_simulated_oscillator(kind: str, zeta: floa
 
 
 def _width_5pct(s: Shaper) -> tuple[float, float]:
-    """The frequency ratios either side of 1 where V reaches 5 %."""
+    """The frequency ratios either side of 1 where V reaches 5 % (scipy's brentq on the flanks)."""
     v = lambda r: residual_vibration(s, r * s.frequency_hz) - 0.05  # noqa: E731
     return brentq(v, 0.5, 1.0), brentq(v, 1.0, 1.6)
 
@@ -125,6 +126,7 @@ def test_insensitivity_widths_zv_narrow_zvd_wide(zeta: float) -> None:
     for kind in SHAPERS:
         s = make_shaper(kind, 1.4, zeta)
         lo, hi = _width_5pct(s)
+        assert insensitivity(s) == pytest.approx((lo, hi), abs=1e-12)
         # the simulated oscillator agrees that V = 5 % there
         assert _oscillator_V(s, lo * 1.4, zeta) == pytest.approx(0.05, abs=5e-4)
         assert _oscillator_V(s, hi * 1.4, zeta) == pytest.approx(0.05, abs=5e-4)
@@ -158,6 +160,8 @@ def test_insensitivity_widths_zv_narrow_zvd_wide(zeta: float) -> None:
         (lambda: residual_vibration(zv(1.0), 1.0, zeta=1.5), "zeta"),
         (lambda: robustness(zv(1.0), np.array([1.0, -1.0])), "ratios"),
         (lambda: robustness(zv(1.0), np.array([])), "ratios"),
+        (lambda: insensitivity(zv(1.0), 0.7), "level"),
+        (lambda: insensitivity(zvd(1.0, 0.95), 0.45), "level"),
         (lambda: shaped_sample(plan_move(0.0, 0.0, 0.1, 0.3, 2.0), zv(1.0), math.nan), "t"),
         (lambda: shaper_at(MODEL, 0.0, "zz"), "kind"),
         (lambda: dominant_mode(MODEL, 0.4), "p_s"),
