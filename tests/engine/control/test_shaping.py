@@ -374,3 +374,23 @@ def test_zv_shaped_quintic_move_through_the_open_loop() -> None:
         rms[label] = float(np.sqrt(np.mean((y - y.mean()) ** 2)))
     assert rms["zv"] < rms["none"] / 5, rms
     assert rms["zvd"] < rms["none"] / 5, rms
+
+
+@pytest.mark.parametrize("k_scale", [0.8, 1.2])
+def test_frequency_error_in_the_loop_follows_the_robustness_curve(k_scale: float) -> None:
+    # The shaper is designed on the nominal model; the plant's K_z is 20 % off (its p_mz mode ~10 % off).
+    P = table1()
+    plant = Model(P.replace(K_z=P.K_z * k_scale))
+    f_true, zeta_true = dominant_mode(plant, -0.15)
+    assert abs(f_true / dominant_mode(MODEL, -0.15)[0] - 1) > 0.08
+    rms = {}
+    for kind in (None, "zv", "zvd"):
+        s = shaper_at(MODEL, -0.15, kind) if kind else None
+        ctrl = make_controller("open-loop", MODEL, 0.0)
+        run = run_closed_loop(plant, MODEL, ctrl, _step_moves(0.0, -0.15, 0.5, s), (), SimSettings(duration=8.0))
+        rms[kind] = _late_p_mz_rms(run, 3.0)
+    zv_s = shaper_at(MODEL, -0.15, "zv")
+    # same-time ratio to the unshaped response: V exp(zeta omega t_N) (see residual_vibration)
+    predicted = residual_vibration(zv_s, f_true, zeta_true) * math.exp(zeta_true * 2 * math.pi * f_true * zv_s.duration)
+    assert rms["zv"] / rms[None] == pytest.approx(predicted, rel=0.3), (rms, predicted)
+    assert rms["zvd"] < rms["zv"] / 2, rms  # ZVD is the robust one
