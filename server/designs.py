@@ -15,6 +15,7 @@ from server.worker import WorkerError, WorkerProcess
 from umm_engine.control.mpc import MPCDesignError
 from umm_engine.control.presets import Preset
 from umm_engine.control.schedule import GainSchedule, OperatingPoints, build_schedule, operating_points
+from umm_engine.control.shaping import ShaperSchedule, shaper_schedule
 from umm_engine.model.dynamics import Model
 from umm_engine.model.equilibrium import EquilibriumError, Policy
 from umm_engine.model.params import Params
@@ -39,6 +40,15 @@ def _build(args: dict, progress: Callable[[float | None, str], None]) -> GainSch
         return build_schedule(args["name"], model, args["preset"], policy, ops=ops[policy])
     except (EquilibriumError, MPCDesignError) as exc:
         raise ValueError(str(exc)) from None
+
+
+def _shaper(args: dict, progress: Callable[[float | None, str], None]) -> ShaperSchedule:
+    """Worker side: the `kind` shaper over the travel (the dominant out-of-plane mode at 13 slider positions)."""
+    params: Params = args["params"]
+    if params not in _cache:
+        _cache.clear()
+        _cache[params] = (Model(params), {})
+    return shaper_schedule(_cache[params][0], args["kind"], slider=args["slider"])
 
 
 def _warm(args: dict, progress: Callable[[float | None, str], None]) -> bool:
@@ -67,6 +77,13 @@ class Designer:
                 raise ValueError(str(exc)) from None
             raise RuntimeError(f"the design worker failed: {exc}") from None
         except TimeoutError as exc:
+            raise RuntimeError(f"the design worker failed: {exc}") from None
+
+    def shaper(self, kind: str, slider: str) -> ShaperSchedule:
+        """The ZV/ZVD shaper schedule of the model (~0.3 s of eigenvalue work, kept off the loop's process)."""
+        try:
+            return self._worker.call(_shaper, {"kind": kind, "slider": slider, "params": self.params}, DESIGN_TIMEOUT_S)
+        except (WorkerError, TimeoutError) as exc:
             raise RuntimeError(f"the design worker failed: {exc}") from None
 
     def close(self) -> None:

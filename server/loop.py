@@ -386,6 +386,7 @@ class EngineLoop:
             return
         if isinstance(cmd, SetSchedule):
             self.sup.set_schedule(cmd.schedule)
+            self.sup.shaper = cmd.shaper  # a running move keeps its reference; the next ones are shaped
             self.controller = dict(cmd.info)
         elif isinstance(cmd, CancelJob):
             if self.current_job == cmd.job_id and self.sup.busy:

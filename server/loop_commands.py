@@ -10,6 +10,7 @@ import threading
 from dataclasses import dataclass, field
 
 from umm_engine.control.schedule import GainSchedule
+from umm_engine.control.shaping import ShaperSchedule
 
 
 # Commands into the loop. `lease_id` is the control lease the request came with: the loop checks it again when
@@ -20,6 +21,7 @@ class SetSchedule:
     schedule: GainSchedule
     info: dict  #: what /controller reports once applied
     lease_id: str | None = None
+    shaper: ShaperSchedule | None = None  #: input shaping of the moves from the next one on (None: none)
     done: threading.Event = field(default_factory=threading.Event)
     error: list[str] = field(default_factory=list)
 

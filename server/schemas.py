@@ -67,6 +67,9 @@ class ControllerIn(BaseModel):
     name: ControllerName = Field(description="controller")
     preset: PresetName = Field("ours", description="gain preset")
     policy: PolicyName | None = Field(None, description="equilibrium policy (default: the preset's)")
+    shaper: Literal["zv", "zvd"] | None = Field(
+        None, description="input-shape the moves' slider reference (ZV/ZVD from the dominant out-of-plane mode)"
+    )
 
 
 Vector = list[float]
@@ -159,6 +162,7 @@ class ControllerInfo(BaseModel):
     grid_points: int = Field(description="slider positions the schedule is designed at")
     source: str = Field(description="where the preset's values come from")
     bounds: Bounds
+    shaper: str | None = Field(None, description="input shaping of the moves: zv, zvd or null")
 
 
 class ControllerOut(ControllerInfo):

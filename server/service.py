@@ -27,6 +27,7 @@ from server.store import Store
 from umm_engine.control.mpc import MPCDesignError
 from umm_engine.control.presets import get_preset
 from umm_engine.control.schedule import GainSchedule, build_schedule, headroom_shortfalls, operating_points
+from umm_engine.control.shaping import ShaperSchedule, shaper_schedule
 from umm_engine.control.tuning import accepted_fields, apply_tuning, tuning_of
 from umm_engine.errors import FieldError
 from umm_engine.live.jobs import Move
@@ -65,6 +66,7 @@ class ServiceConfig:
     preset: str = "ours"
     noise_scale: float = 1.0  #: simulator sensor noise, x the engine's default standard deviations
     slider: str = "force"  #: simulator slider drive: "force" or "stepper" (`SliderDrive.mode`)
+    shaper: str | None = None  #: input shaping of the moves at start: "zv", "zvd" or None
     guard_reads: bool = False  #: reads need the token too
     cors_origins: tuple[str, ...] = ()
     Ts: float = 0.01
@@ -89,7 +91,11 @@ class Service:
         self.schedule = schedule
         x0 = schedule.law_at(HOME_P_S)["x_r"]
         self.rig = open_rig(config, self.model, x0, schedule.policy.value)
-        self.supervisor = Supervisor(schedule, self.model, HOME_P_S)
+        #: the input shaper of the moves (None: plain minimum-jerk references); its kind is self.shaper_kind
+        self.shaper: ShaperSchedule | None = None
+        if config.shaper is not None:
+            self.shaper = shaper_schedule(self.model, config.shaper, slider=self.slider_drive)
+        self.supervisor = Supervisor(schedule, self.model, HOME_P_S, shaper=self.shaper)
         self.loop = EngineLoop(self.rig, self.supervisor, self._info(schedule), Ts=config.Ts)
         self.recorder = Recorder(self.loop, self.store, self.params)
         self.designer = Designer(self.params)
@@ -116,6 +122,23 @@ class Service:
         self.rig.close()  # every Rig has close() (server/rigs)
 
     # ---------------------------------------------------------------------------------- controller
+    @property
+    def slider_drive(self) -> str:
+        """How the rig's slider is driven: the embedded simulator's setting; the real rig's is a stepper."""
+        return self.config.slider if self.config.backend == "sim" else "stepper"
+
+    def _shaper_for(self, kind: str | None) -> ShaperSchedule | None:
+        """The shaper schedule of `kind` (built once in the design worker, then derived for the other kind)."""
+        if kind is None:
+            return None
+        s = self.shaper
+        if s is None:
+            try:
+                return self.designer.shaper(kind, self.slider_drive)
+            except RuntimeError as exc:
+                raise ServiceError(503, "shaper", f"{exc}; the running controller is unchanged") from None
+        return s if s.kind == kind else ShaperSchedule(kind, s.p_s, s.frequency_hz, s.zeta, s.slider)
+
     def _schedule(self, name: str, preset, policy: str | None) -> GainSchedule:
         """The start-up schedule, built here (the loop is not running yet)."""
         try:
@@ -147,6 +170,7 @@ class Service:
             "grid_points": len(s.p),
             "source": s.preset.source,
             "bounds": {"u_min": s.u_min[0].tolist(), "u_max": s.u_max[0].tolist()},
+            "shaper": None if self.shaper is None else self.shaper.kind,
         }
 
     def controller(self) -> dict[str, object]:
@@ -197,9 +221,12 @@ class Service:
             raise ServiceError(409, LEASE_HEADER if lease else field, f"{what} refused when applied: {cmd.error[0]}")
         return cmd
 
-    def _apply(self, s: GainSchedule, lease_id: str | None) -> None:
-        self._in_loop(SetSchedule(s, self._info(s), lease_id), "the controller change")
-        self.schedule = s
+    def _apply(self, s: GainSchedule, lease_id: str | None, shaper: ShaperSchedule | str | None = "keep") -> None:
+        """Switch the loop to schedule s (and the shaper; "keep": the running one) once the loop has taken it."""
+        sh = self.shaper if isinstance(shaper, str) else shaper
+        info = {**self._info(s), "shaper": None if sh is None else sh.kind}
+        self._in_loop(SetSchedule(s, info, lease_id, sh), "the controller change")
+        self.schedule, self.shaper = s, sh
 
     @contextmanager
     def _designing(self) -> Iterator[None]:
@@ -227,7 +254,7 @@ class Service:
             )
 
     def set_controller(
-        self, name: str, preset: str, policy: str | None, lease_id: str | None = None
+        self, name: str, preset: str, policy: str | None, lease_id: str | None = None, shaper: str | None = None
     ) -> dict[str, object]:
         self._commanding("name")
         try:
@@ -237,7 +264,7 @@ class Service:
         with self._designing(), self._lock:
             s = self._design(name, pre, policy)
             self._judge(s)
-            self._apply(s, lease_id)
+            self._apply(s, lease_id, self._shaper_for(shaper))
         return self.controller()
 
     def tuning(self) -> dict[str, object]:
@@ -383,7 +410,7 @@ class Service:
         )
         return {
             "backend": self.rig.name,
-            "slider": self.config.slider if self.config.backend == "sim" else "stepper",
+            "slider": self.slider_drive,
             "read_only": self.config.read_only,
             "controller": self.loop.controller,
             "job": job,

@@ -44,6 +44,7 @@ class ServeSettings(BaseSettings):
     slider: Literal["force", "stepper"] = Field(
         "force", description="simulator slider drive: force-driven (eq 10) or the rig's velocity-mode stepper"
     )
+    shaper: Literal["zv", "zvd"] | None = Field(None, description="input-shape the moves at start (ZV or ZVD)")
     guard_reads: bool = Field(False, description="reads need the token too")
     cors_origins: list[str] = Field(default_factory=list, description="browser origins allowed (CORS)")
     console_port: int = Field(8080, ge=0, le=65535, description="port of the browser console (0 = none)")
@@ -112,6 +113,7 @@ class ServeSettings(BaseSettings):
             preset=self.preset,
             noise_scale=self.noise,
             slider=self.slider,
+            shaper=self.shaper,
             guard_reads=self.guard_reads,
             cors_origins=tuple(self.cors_origins),
         )

@@ -28,7 +28,7 @@ def _fail(message: str) -> int:
     return 2
 
 
-def _simulate_one(scenario, controller_name: str, preset: str, policy: str | None, settings, force: bool):
+def _simulate_one(scenario, controller_name: str, preset: str, policy: str | None, settings, force: bool, shaper=None):
     from umm_engine.control.design import make_controller
     from umm_engine.sim.simulate import run_closed_loop
 
@@ -37,10 +37,13 @@ def _simulate_one(scenario, controller_name: str, preset: str, policy: str | Non
     if controller_name == "open-loop":
         policy = None  # passive pendulums: only the plumb equilibrium exists
     ctrl = make_controller(controller_name, nominal, scenario.moves[0][1], preset=preset, policy=policy, force=force)
-    return run_closed_loop(plant, nominal, ctrl, scenario.moves, scenario.pulses, settings)
+    step_shaper = None if shaper is None else shaper.at(scenario.moves[-1][1])  # the mode at the last target
+    return run_closed_loop(plant, nominal, ctrl, scenario.moves, scenario.pulses, settings, shaper=step_shaper)
 
 
-def _job_one(scenario, moves, controller_name: str, preset: str, policy, settings, force: bool, p0: float, pulses=()):
+def _job_one(
+    scenario, moves, controller_name: str, preset: str, policy, settings, force: bool, p0: float, pulses=(), shaper=None
+):
     """A pick-and-place job offline, exactly as `umm serve` runs it (`live.offline.run_job`)."""
     from umm_engine.control.schedule import build_schedule
     from umm_engine.live.offline import run_job
@@ -56,7 +59,9 @@ def _job_one(scenario, moves, controller_name: str, preset: str, policy, setting
             f"{bad['spectral_radius']:.6f} >= 1, eqs 28-30); refused, pass --force to run it anyway"
         )
     plant = scenario.plant_model()
-    return run_job(plant, nominal, schedule, moves, settings, p0=p0, pulses=pulses, max_duration_s=settings.duration)
+    return run_job(
+        plant, nominal, schedule, moves, settings, p0=p0, pulses=pulses, shaper=shaper, max_duration_s=settings.duration
+    )
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
@@ -91,7 +96,14 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         )
     except ValueError as exc:
         return _fail(str(exc))
+    shaper = None
+    if args.shaper is not None:  # designed from the controller's model: its dominant out-of-plane mode over the travel
+        from umm_engine.control.shaping import shaper_schedule
+
+        shaper = shaper_schedule(scenario.nominal_model(), args.shaper, slider=args.slider)
     label = scenario.name if args.moves is None else f"job {args.moves} on {scenario.name}'s plant"
+    if shaper is not None:
+        label += f" (+{args.shaper})"
     pulses = scenario.pulses if args.moves is None else ()
     out = Path(args.out)
     runs, report = {}, {}
@@ -100,9 +112,11 @@ def cmd_simulate(args: argparse.Namespace) -> int:
             print(f"[{i}/{len(names)}] {label}: {name} ({args.preset}) ...", file=sys.stderr, flush=True)
         try:
             if moves is None:
-                run = _simulate_one(scenario, name, args.preset, args.policy, settings, args.force)
+                run = _simulate_one(scenario, name, args.preset, args.policy, settings, args.force, shaper)
             else:
-                run = _job_one(scenario, moves, name, args.preset, args.policy, settings, args.force, args.p0, pulses)
+                run = _job_one(
+                    scenario, moves, name, args.preset, args.policy, settings, args.force, args.p0, pulses, shaper
+                )
         except (ValueError, RuntimeError) as exc:
             return _fail(f"{name}: {exc}")
         runs[name] = run
@@ -111,7 +125,12 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         path.write_text(run.to_csv())
         report[name] = {"csv": str(path), **compute_metrics(run)}
         if moves is not None:  # the job's own per-move reports, as GET /jobs/{id} gives them
-            report[name]["job"] = {"status": run.meta["job_status"], "moves": run.meta["reports"], "qp": run.meta["qp"]}
+            report[name]["job"] = {
+                "spec": args.moves,
+                "status": run.meta["job_status"],
+                "moves": run.meta["reports"],
+                "qp": run.meta["qp"],
+            }
     if args.plot:
         from umm_cli.plots import plot_runs
 
@@ -121,9 +140,9 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         doc = report[names[0]] if len(names) == 1 else report
         print(
             json.dumps(
-                {"scenario": scenario.name, "moves": args.moves, "preset": args.preset, **doc}
+                {"scenario": scenario.name, "preset": args.preset, "shaper": args.shaper, **doc}
                 if len(names) == 1
-                else {"scenario": scenario.name, "moves": args.moves, "preset": args.preset, "runs": doc},
+                else {"scenario": scenario.name, "preset": args.preset, "shaper": args.shaper, "runs": doc},
                 indent=2,
             )
         )
@@ -303,6 +322,12 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="TARGET:DWELL[:MAX_SPEED],...",
         help="run a job of these moves instead of the scenario's steps: slider target m (+-0.295), dwell s, "
         "reference speed limit m/s (0.001-0.3, default 0.3), e.g. 0.2:1.0,-0.15:0.5:0.2",
+    )
+    sim.add_argument(
+        "--shaper",
+        choices=("zv", "zvd"),
+        help="input-shape the slider reference (ZV or ZVD, from the model's dominant out-of-plane mode); any "
+        "controller",
     )
     sim.add_argument("--p0", type=float, default=0.0, help="with --moves: slider position at the start, m (default 0)")
     sim.add_argument("--controller", default="mpc-i", help=f"one of {', '.join(CONTROLLERS)} (default mpc-i)")

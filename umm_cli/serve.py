@@ -61,6 +61,11 @@ def add_parser(sub) -> None:
         choices=("force", "stepper"),
         help="simulator slider drive: force-driven (eq 10, default) or the rig's velocity-mode stepper",
     )
+    sv.add_argument(
+        "--shaper",
+        choices=("zv", "zvd"),
+        help="input-shape the moves' slider reference at start (ZV/ZVD from the model's dominant out-of-plane mode)",
+    )
     sv.add_argument("--guard-reads", action="store_true", help="reads need the token too")
     sv.add_argument(
         "--cors-origin",

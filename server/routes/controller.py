@@ -29,7 +29,7 @@ async def get_controller(request: Request) -> dict:
 )
 async def put_controller(request: Request, body: ControllerIn) -> dict:
     return await run_in_threadpool(
-        service(request).set_controller, body.name, body.preset, body.policy, lease_id(request)
+        service(request).set_controller, body.name, body.preset, body.policy, lease_id(request), body.shaper
     )
 
 

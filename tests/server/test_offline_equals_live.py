@@ -33,12 +33,17 @@ def _wait_job(srv: LiveServer, jid: str, timeout: float) -> dict:
     raise AssertionError(f"job {jid} not ended within {timeout} s")
 
 
-@pytest.mark.parametrize("slider", ["stepper", "force"])
-def test_a_live_job_equals_umm_simulate_moves(tmp_path, slider: str) -> None:
-    srv = LiveServer(tmp_path / "data", "--noise", "0", "--slider", slider, "--controller", "mpc-pi")
+@pytest.mark.parametrize(
+    ("slider", "controller", "shaper"),
+    [("stepper", "mpc-pi", None), ("force", "mpc-pi", None), ("stepper", "open-loop", "zvd")],
+)
+def test_a_live_job_equals_umm_simulate_moves(tmp_path, slider: str, controller: str, shaper: str | None) -> None:
+    shaping = () if shaper is None else ("--shaper", shaper)
+    srv = LiveServer(tmp_path / "data", "--noise", "0", "--slider", slider, "--controller", controller, *shaping)
     srv.start()
     try:
         assert srv.status()["slider"] == slider
+        assert httpx.get(f"{srv.api}/controller").json()["shaper"] == shaper
         body = {"moves": [{"p_s_target": p, "dwell_s": d, "max_speed": v} for p, d, v in MOVES], "name": "twin"}
         r = httpx.post(f"{srv.api}/jobs", json=body, headers=srv.headers)
         assert r.status_code == 201, r.text
@@ -55,7 +60,7 @@ def test_a_live_job_equals_umm_simulate_moves(tmp_path, slider: str) -> None:
     cp = subprocess.run(
         [
             *umm_cmd(),
-            *("simulate", "--moves", SPEC, "--controller", "mpc-pi", "--preset", "ours"),
+            *("simulate", "--moves", SPEC, "--controller", controller, "--preset", "ours", *shaping),
             *("--slider", slider, "--noise", "0", "--out", str(out), "--json"),
         ],
         capture_output=True,

@@ -70,6 +70,22 @@ def test_pick_and_place_job_reaches_each_target_and_is_recorded(shared_server) -
     assert abs(httpx.get(f"{srv.api}/state").json()["p_s"] - targets[-1]) < 1e-3
 
 
+def test_the_moves_can_be_input_shaped_and_the_shaper_kept_over_a_retune(shared_server) -> None:
+    srv = shared_server
+    put = lambda body: httpx.put(f"{srv.api}/controller", json=body, headers=srv.headers, timeout=DESIGN_WAIT_S)  # noqa: E731
+    r = put({"name": "mpc-pi", "preset": "ours", "shaper": "zvd"})
+    assert r.status_code == 200, r.text
+    assert r.json()["shaper"] == "zvd" and httpx.get(f"{srv.api}/controller").json()["shaper"] == "zvd"
+    r = httpx.patch(f"{srv.api}/tuning", json={"K_pi": [0.0, 30.0]}, headers=srv.headers, timeout=DESIGN_WAIT_S)
+    assert r.status_code == 200, r.text
+    assert httpx.get(f"{srv.api}/controller").json()["shaper"] == "zvd"  # a retune keeps the shaper
+    bad = put({"name": "mpc-pi", "preset": "ours", "shaper": "zz"})
+    assert bad.status_code == 422 and bad.json()["detail"]["field"] == "shaper", bad.text
+    assert httpx.get(f"{srv.api}/controller").json()["shaper"] == "zvd"  # a refusal changes nothing
+    r = put({"name": "mpc-pi", "preset": "ours"})
+    assert r.status_code == 200 and r.json()["shaper"] is None
+
+
 def test_bad_jobs_are_refused_with_the_field_named_and_nothing_queued(shared_server) -> None:
     srv = shared_server
     before = len(httpx.get(f"{srv.api}/jobs").json())

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from umm_engine.control.trajectory import Quintic
+from umm_engine.control.trajectory import Quintic, Shaped
 from umm_engine.model.dynamics import STATE_NAMES, Model
 from umm_engine.model.equilibrium import Policy
 from umm_engine.model.equilibrium import solve as solve_equilibrium
@@ -199,13 +199,7 @@ def shaped_sample(traj: Quintic, shaper: Shaper, t: float) -> tuple[float, float
     """(position m, velocity m/s, acceleration m/s^2) of the shaped reference sum_i A_i traj(t - t_i) at time t."""
     if isinstance(t, bool) or not isinstance(t, (int, float)) or not math.isfinite(t):
         raise ValueError(f"t = {t!r} s: must be a finite number")
-    p = v = a = 0.0
-    for ti, ai in zip(shaper.times, shaper.amplitudes, strict=True):
-        pi, vi, acc = traj.sample(t - ti)
-        p += ai * pi
-        v += ai * vi
-        a += ai * acc
-    return p, v, a
+    return Shaped(traj, shaper.times, shaper.amplitudes).sample(t)  # the supervisor's own shaped move
 
 
 @dataclass(frozen=True)
