@@ -122,6 +122,15 @@ class ConstrainedMPC:
         self.solves = self.fallbacks = self.infeasible = self.late = 0
         #: called with a copy of every tick's QP (benchmarks replay them on other solvers); None: not recorded
         self.recorder: Callable[[QPProblem], None] | None = None
+        self._warm_up()
+
+    def _warm_up(self) -> None:
+        """One uncounted solve at rest at the first grid point: the compiled assembly and the solver load here,
+        not in the first tick (measured: the first solve of a process took 13-25 ms, so it was late)."""
+        q = self.qp
+        rest = np.full(q.Np + 1, float(q.p[0])), np.zeros(q.Np + 1), np.zeros(q.Np + 1)
+        if self._assemble(q.x_r[0], np.zeros(3), *rest, 0.0):
+            daqp.solve(self._H, self._f, self._A, self._bu, self._bl, self._sense, primal_tol=PRIMAL_TOL)
 
     @property
     def preview_offsets(self) -> np.ndarray:
