@@ -4,7 +4,7 @@ Why a process: a schedule is 49 designs (Riccati solutions, QP condensing, eigen
 LAPACK calls that hold the GIL for milliseconds at a time; built in the server's process while the loop runs
 it made the loop miss 3-6 % of its ticks during a retune. The worker keeps the model and the operating points
 of each policy between calls, so a retune costs only the designs; the schedule comes back pickled (~0.25 MB,
-~1.5 ms to load) and is judged in the server.
+~1.5 ms to load; an mpc-c schedule with its condensed QPs ~9 MB, ~2.4 ms) and is judged in the server.
 """
 
 from __future__ import annotations
@@ -16,6 +16,7 @@ from umm_engine.control.mpc import MPCDesignError
 from umm_engine.control.presets import Preset
 from umm_engine.control.schedule import GainSchedule, OperatingPoints, build_schedule, operating_points
 from umm_engine.control.shaping import ShaperSchedule, shaper_schedule
+from umm_engine.live.constrained_check import check_constrained
 from umm_engine.model.dynamics import Model
 from umm_engine.model.equilibrium import EquilibriumError, Policy
 from umm_engine.model.params import Params
@@ -26,8 +27,10 @@ DESIGN_TIMEOUT_S = 60.0
 _cache: dict[Params, tuple[Model, dict[Policy, OperatingPoints]]] = {}  # the worker process's own
 
 
-def _build(args: dict, progress: Callable[[float | None, str], None]) -> GainSchedule:
-    """Worker side: the schedule of `args` (name, preset, policy, params). Ill-posed designs raise ValueError."""
+def _build(args: dict, progress: Callable[[float | None, str], None]) -> tuple[GainSchedule, list[dict]]:
+    """Worker side: the schedule of `args` (name, preset, policy, params) and, for a constrained one (mpc-c), the
+    problems its closed-loop check finds (`check_constrained`: a move at four travel points, ~2-3 s).
+    Ill-posed designs raise ValueError."""
     params: Params = args["params"]
     if params not in _cache:
         _cache.clear()
@@ -37,9 +40,11 @@ def _build(args: dict, progress: Callable[[float | None, str], None]) -> GainSch
     try:
         if policy not in ops:
             ops[policy] = operating_points(model, policy)
-        return build_schedule(args["name"], model, args["preset"], policy, ops=ops[policy])
+        schedule = build_schedule(args["name"], model, args["preset"], policy, ops=ops[policy])
     except (EquilibriumError, MPCDesignError) as exc:
         raise ValueError(str(exc)) from None
+    problems = [] if schedule.qp is None or not schedule.stable else check_constrained(schedule, model)
+    return schedule, problems
 
 
 def _shaper(args: dict, progress: Callable[[float | None, str], None]) -> ShaperSchedule:
@@ -68,8 +73,9 @@ class Designer:
         """Start the worker and build one schedule there (imports, numba cache, operating points)."""
         self._worker.call(_warm, self._args(name, preset, policy), DESIGN_TIMEOUT_S)
 
-    def build(self, name: str, preset: Preset, policy: str) -> GainSchedule:
-        """The schedule; ValueError when ill-posed, RuntimeError when the worker failed."""
+    def build(self, name: str, preset: Preset, policy: str) -> tuple[GainSchedule, list[dict]]:
+        """The schedule and its constrained check's problems (mpc-c; else []); ValueError when ill-posed,
+        RuntimeError when the worker failed."""
         try:
             return self._worker.call(_build, self._args(name, preset, policy), DESIGN_TIMEOUT_S)
         except WorkerError as exc:

@@ -385,7 +385,7 @@ class EngineLoop:
             cmd.error.append(refusal)
             return
         if isinstance(cmd, SetSchedule):
-            self.sup.set_schedule(cmd.schedule)
+            self.sup.set_schedule(cmd.schedule, cmd.qp)
             self.sup.shaper = cmd.shaper  # a running move keeps its reference; the next ones are shaped
             self.controller = dict(cmd.info)
         elif isinstance(cmd, CancelJob):

@@ -9,6 +9,7 @@ from __future__ import annotations
 import threading
 from dataclasses import dataclass, field
 
+from umm_engine.control.constrained import ConstrainedMPC
 from umm_engine.control.schedule import GainSchedule
 from umm_engine.control.shaping import ShaperSchedule
 
@@ -22,6 +23,7 @@ class SetSchedule:
     info: dict  #: what /controller reports once applied
     lease_id: str | None = None
     shaper: ShaperSchedule | None = None  #: input shaping of the moves from the next one on (None: none)
+    qp: ConstrainedMPC | None = None  #: the schedule's online QP solver, built outside the loop (mpc-c)
     done: threading.Event = field(default_factory=threading.Event)
     error: list[str] = field(default_factory=list)
 

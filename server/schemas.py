@@ -88,6 +88,8 @@ class TuningIn(BaseModel):
     K_pi: Vector | None = Field(None, description="slider PI [K_i N/(m s), K_p N/m], >= 0")
     u_max: Vector | None = Field(None, description="input bounds [N m, N m, N], > 0")
     Qz: Vector | None = Field(None, description="lqr-i integrator-weight diagonal (3), >= 0")
+    theta_max_deg: float | None = Field(None, description="mpc-c: pendulum angle bound, deg (0-90]")
+    v_max: float | None = Field(None, description="mpc-c: slider speed bound, m/s (0-0.3]")
 
 
 class DisturbanceIn(BaseModel):
@@ -127,6 +129,9 @@ class ErrorDetail(BaseModel):
     max_spectral_radius: float | None = Field(None, description="409 tuning: the largest spectral radius")
     saturation: list[dict[str, Any]] | None = Field(
         None, description="409 u_max: where the bounds cannot hold the rig {input, p_s_ref, need, bounds, message}"
+    )
+    constrained: list[dict[str, Any]] | None = Field(
+        None, description="409 tuning (mpc-c): the closed-loop check's problems {kind, ..., message}"
     )
     alarm: str | None = Field(None, description="409/503 alarm: the alarm that keeps jobs out")
     last_failure: str | None = Field(None, description="503 loop: the loop's last failure")
@@ -169,8 +174,9 @@ class ControllerOut(ControllerInfo):
     tunable: list[str] = Field(description="fields PATCH /tuning accepts for this controller")
 
 
-#: The running controller's tunable values: field -> vector, horizon, or null (P: the preset's rule).
-TuningValues = dict[str, list[float] | int | None]
+#: The running controller's tunable values: field -> vector, horizon, bound (mpc-c's theta_max_deg, v_max), or null
+#: (P: the preset's rule).
+TuningValues = dict[str, list[float] | int | float | None]
 
 
 class TuningOut(BaseModel):
@@ -186,6 +192,7 @@ class StabilityCheck(BaseModel):
     max_spectral_radius: Number
     spectral_radius: list[Number] = Field(description="closed-loop spectral radius at each grid point")
     p_s_ref: list[float] = Field(description="the grid's slider positions, m")
+    constrained_check: str | None = Field(None, description="mpc-c: the closed-loop check's verdict")
 
 
 class TuneOut(BaseModel):
@@ -295,6 +302,19 @@ class Recovered(BaseModel):
     runs: int = Field(description="runs marked interrupted at start-up")
 
 
+class QPStatus(BaseModel):
+    """mpc-c's online QP since the running schedule was applied: a failed or late solve applied the unconstrained
+    law for that tick (a fallback)."""
+
+    solves: int
+    fallbacks: int = Field(description="ticks that applied the unconstrained law (failed or late solves)")
+    infeasible: int = Field(description="solves that failed (iteration limit, non-finite data)")
+    late: int = Field(description="solves slower than the budget (SupervisorSettings.qp_budget_s)")
+    p50_ms: float = Field(description="solve time, ms, over the latest 10,000 solves")
+    p99_ms: float
+    max_ms: float = Field(description="slowest solve since applied, ms")
+
+
 class StatusOut(BaseModel):
     backend: str
     slider: Literal["force", "stepper"] = Field(description="how the slider is driven (the rig's is a stepper)")
@@ -312,6 +332,7 @@ class StatusOut(BaseModel):
     uptime_s: float
     bridge: dict[str, Any] | None = Field(description="zenoh: the bridge's health; null on the simulator")
     recovered_after_restart: Recovered
+    qp: QPStatus | None = Field(description="mpc-c: the online QP's counters and solve times; null otherwise")
 
 
 #: GET /state: the latest sample, keyed by the run CSV's signal names (null: not a finite number).

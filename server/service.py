@@ -30,8 +30,9 @@ from umm_engine.control.schedule import GainSchedule, build_schedule, headroom_s
 from umm_engine.control.shaping import ShaperSchedule, shaper_schedule
 from umm_engine.control.tuning import accepted_fields, apply_tuning, tuning_of
 from umm_engine.errors import FieldError
+from umm_engine.live.constrained_check import check_constrained
 from umm_engine.live.jobs import Move
-from umm_engine.live.supervisor import Supervisor, SupervisorSettings
+from umm_engine.live.supervisor import Supervisor, SupervisorSettings, solver_for
 from umm_engine.model.dynamics import Model
 from umm_engine.model.equilibrium import EquilibriumError, Policy
 from umm_engine.model.params import Params, table1
@@ -87,6 +88,10 @@ class Service:
         if not schedule.stable:
             raise ServiceError(
                 422, "controller", f"{config.controller}/{config.preset} is not stable across the travel"
+            )
+        if schedule.qp is not None and (problems := check_constrained(schedule, self.model)):
+            raise ServiceError(
+                422, "controller", f"{config.controller}/{config.preset}: {problems[0]['message']} (closed-loop check)"
             )
         self.schedule = schedule
         x0 = schedule.law_at(HOME_P_S)["x_r"]
@@ -147,8 +152,9 @@ class Service:
         except (EquilibriumError, MPCDesignError, ValueError) as exc:
             raise ServiceError(409, "tuning", f"ill-posed: {exc}") from None
 
-    def _design(self, name: str, preset, policy: str | None) -> GainSchedule:
-        """A change's schedule, built in the design worker while the loop runs."""
+    def _design(self, name: str, preset, policy: str | None) -> tuple[GainSchedule, list[dict]]:
+        """A change's schedule (and its constrained check's problems), built in the design worker while the loop
+        runs."""
         try:
             pol = Policy(policy or preset.policy)
         except ValueError as exc:
@@ -176,7 +182,9 @@ class Service:
     def controller(self) -> dict[str, object]:
         return {**self._info(self.schedule), "tunable": list(accepted_fields(self.schedule.preset))}
 
-    def _judge(self, s: GainSchedule) -> dict[str, object]:
+    def _judge(self, s: GainSchedule, problems: list[dict] | None = None) -> dict[str, object]:
+        """The stability gate (409 naming why): input headroom, spectral radius at every grid point (eqs 28-30)
+        and, for a constrained law (mpc-c), the closed-loop moves of `check_constrained`."""
         report = {
             "stable": s.stable,
             "max_spectral_radius": s.max_spectral_radius,
@@ -206,6 +214,17 @@ class Service:
                 unstable=bad,
                 max_spectral_radius=s.max_spectral_radius,
             )
+        if problems:
+            raise ServiceError(
+                409,
+                "tuning",
+                f"refused: the constrained law fails its closed-loop check ({len(problems)} problems: "
+                + "; ".join(str(p["message"]) for p in problems[:3])
+                + "); the running controller is unchanged",
+                constrained=problems,
+            )
+        if s.qp is not None:
+            report["constrained_check"] = "passed: a move at each of four travel points settled within its bounds"
         return report
 
     def _in_loop(self, cmd, what: str, field: str = "loop"):
@@ -225,7 +244,8 @@ class Service:
         """Switch the loop to schedule s (and the shaper; "keep": the running one) once the loop has taken it."""
         sh = self.shaper if isinstance(shaper, str) else shaper
         info = {**self._info(s), "shaper": None if sh is None else sh.kind}
-        self._in_loop(SetSchedule(s, info, lease_id, sh), "the controller change")
+        qp = solver_for(s)  # built here, not in a tick (mpc-c; None otherwise)
+        self._in_loop(SetSchedule(s, info, lease_id, sh, qp), "the controller change")
         self.schedule, self.shaper = s, sh
 
     @contextmanager
@@ -262,8 +282,8 @@ class Service:
         except ValueError as exc:
             raise ServiceError(422, "preset", str(exc)) from None
         with self._designing(), self._lock:
-            s = self._design(name, pre, policy)
-            self._judge(s)
+            s, problems = self._design(name, pre, policy)
+            self._judge(s, problems)
             self._apply(s, lease_id, self._shaper_for(shaper))
         return self.controller()
 
@@ -290,8 +310,8 @@ class Service:
                 pre = apply_tuning(current.preset, changes)
             except FieldError as exc:
                 raise ServiceError(422, exc.field, str(exc)) from None
-            s = self._design(current.name, pre, current.policy.value)
-            report = self._judge(s)
+            s, problems = self._design(current.name, pre, current.policy.value)
+            report = self._judge(s, problems)
             if not dry_run:
                 self._apply(s, lease_id)
         return {"applied": not dry_run, "check": report, "values": tuning_of(pre)}
@@ -431,6 +451,7 @@ class Service:
             "uptime_s": time.time() - self.started_at,
             "bridge": self.rig.bridge_status() if hasattr(self.rig, "bridge_status") else None,
             "recovered_after_restart": self.recovered,
+            "qp": self.supervisor.qp_stats,
         }
 
     def run(self, rid: str) -> dict:

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from umm_engine.control.constrained import ConstrainedMPC, qp_schedule_from
 from umm_engine.control.law import AffineLaw, LinearController, UnstableGainError
 from umm_engine.control.lqr import lqr_i_law
 from umm_engine.control.mpc import MPCDesign, mpc_i_law, mpc_pi_law
@@ -202,8 +203,29 @@ class ScheduledController:
         self.reading = reading
         self.force = bool(force)
         self._cache: dict[float, Design] = {}
+        self._solvers: dict[float, ConstrainedMPC] = {}
         self._design = self._design_at(p_s_ref)
         self._runner = LinearController(self._design.law, name=name, anti_windup=anti_windup)
+        self._qp = self._solver_at(self._design)
+
+    @property
+    def constrained(self) -> bool:
+        """mpc-c: each sample solves the QP (the simulator's Python path runs it)."""
+        return isinstance(self.preset, MPCCPreset)
+
+    def _solver_at(self, d: Design) -> ConstrainedMPC | None:
+        """mpc-c's online QP at the design's operating point (a one-point QP schedule, cached per target)."""
+        if not self.constrained:
+            return None
+        qp = self._solvers.get(d.p_s_ref)
+        if qp is None:
+            eq, prm = d.equilibrium, self.model.params
+            lin = linearize(self.model, eq.x_r, eq.u_r)
+            sched = qp_schedule_from(
+                self.preset, np.array([d.p_s_ref]), [eq], [lin], [d.mpc.P], prm.travel, prm.m_s, prm.slider_drag
+            )
+            qp = self._solvers[d.p_s_ref] = ConstrainedMPC(sched)
+        return qp
 
     def _design_at(self, p_s_ref: float) -> Design:
         if isinstance(p_s_ref, bool) or not isinstance(p_s_ref, (int, float)) or not math.isfinite(p_s_ref):
@@ -262,6 +284,8 @@ class ScheduledController:
 
     def step(self, measurement: np.ndarray) -> np.ndarray:
         """Input [tau_p1, tau_p2, f_s] for the measured state (12,), held over the next Ts."""
+        if self._qp is not None:
+            return self._runner.step_constrained(measurement, self._qp)
         return self._runner.step(measurement)
 
     def set_target(self, p_s_ref: float) -> None:
@@ -269,6 +293,7 @@ class ScheduledController:
         d = self._design_at(p_s_ref)
         self._design = d
         self._runner.law = d.law
+        self._qp = self._solver_at(d)
 
 
 def make_controller(

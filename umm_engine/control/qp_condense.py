@@ -22,6 +22,7 @@ import numba
 import numpy as np
 import scipy.linalg
 
+from umm_engine.control.law_kernels import locate
 from umm_engine.control.mpc import prediction_matrices
 from umm_engine.model.equilibrium import Equilibrium
 from umm_engine.model.linearize import LinearModel
@@ -140,18 +141,6 @@ def condense(
 
 
 @numba.njit(cache=True, nogil=True)
-def _locate(grid, p):
-    n = grid.shape[0]
-    if p <= grid[0]:
-        return 0, 0.0
-    if p >= grid[n - 1]:
-        return n - 2, 1.0
-    i = np.searchsorted(grid, p, side="right") - 1
-    i = min(max(i, 0), n - 2)
-    return i, (p - grid[i]) / (grid[i + 1] - grid[i])
-
-
-@numba.njit(cache=True, nogil=True)
 def assemble(
     meas, z_term, p_ref, dp_ref, ddp_ref, ff, feedforward, grid, X_R, U_R, AA, BB, HH, GG, SS, interp,
     u_min, u_max, bound, m_s, c, Np, Nc, H, f, Acon, bu, bl, base0,
@@ -162,15 +151,12 @@ def assemble(
     base0 (3) gets the input the QP's first move is added to: u(0) = base0 + y[0:3].
     """
     nu = 3 * Nc
-    i, w = _locate(grid, p_ref[0])
-    if not interp:
+    i, j, w = locate(grid, p_ref[0])
+    if not interp:  # the nearest grid point
         if w >= 0.5:
-            i, w = i + 1, 0.0
-        else:
-            w = 0.0
+            i = j
+        w = 0.0
         j = i
-    else:
-        j = min(i + 1, grid.shape[0] - 1)
     a = 1.0 - w
     xbar = a * X_R[i] + w * X_R[j]
     ubar = a * U_R[i] + w * U_R[j]
@@ -185,8 +171,8 @@ def assemble(
     uref = np.zeros((Np, 3))
     ok = True
     for k in range(Np):
-        ik, wk = _locate(grid, p_ref[k])
-        uref[k] = (1.0 - wk) * U_R[ik] + wk * U_R[ik + 1]
+        ik, jk, wk = locate(grid, p_ref[k])
+        uref[k] = (1.0 - wk) * U_R[ik] + wk * U_R[jk]
         if k == 0:
             uref[k, 2] += ff
         elif feedforward:
@@ -196,8 +182,8 @@ def assemble(
         # free response under the reference's inputs: dx(k+1) = A dx(k) + B (u_ref(k) - ubar)
         du = uref[k] - ubar
         dx = A @ dx + B @ du
-        ik, wk = _locate(grid, p_ref[k + 1])
-        xr = (1.0 - wk) * X_R[ik] + wk * X_R[ik + 1]
+        ik, jk, wk = locate(grid, p_ref[k + 1])
+        xr = (1.0 - wk) * X_R[ik] + wk * X_R[jk]
         xr[10] = p_ref[k + 1]
         xr[11] = dp_ref[k + 1]
         for m in range(12):

@@ -67,6 +67,7 @@ class Supervisor:
         if not (math.isfinite(p0) and abs(p0) <= self.travel):
             raise ValueError(f"p0 = {p0!r} m: must be within +-{self.travel} m (slider travel)")
         self._pending: GainSchedule | None = None
+        self._pending_qp: ConstrainedMPC | None = None
         self.p_s_ref, self.dp_s_ref, self.ddp_s_ref = float(p0), 0.0, 0.0
         self._traj: Quintic | Shaped | None = None
         self.z = np.zeros(3)
@@ -87,11 +88,15 @@ class Supervisor:
         self._aw = np.zeros(3)  #: the saturation indicator the anti-windup sees when the QP's input applies
 
     # ------------------------------------------------------------------------------------------ commands
-    def set_schedule(self, schedule: GainSchedule) -> None:
-        """Switch to another schedule at the next step, bumplessly."""
+    def set_schedule(self, schedule: GainSchedule, qp: ConstrainedMPC | None = None) -> None:
+        """Switch to another schedule at the next step, bumplessly. `qp`: its online QP solver built beforehand
+        (`solver_for`; the live loop passes one so no tick pays the construction), else built at the switch."""
         if abs(schedule.Ts - self.Ts) > 1e-12:
             raise ValueError(f"schedule Ts = {schedule.Ts} s: the loop runs at Ts = {self.Ts} s")
+        if qp is not None and qp.qp is not getattr(schedule, "qp", None):
+            raise ValueError("qp: pass the solver of this schedule's own QP (solver_for(schedule)), or None")
         self._pending = schedule
+        self._pending_qp = qp
 
     def start_job(self, job_id: str, moves: tuple[Move, ...], t: float) -> None:
         """Start a job now (the caller queues jobs; one runs at a time)."""
@@ -296,7 +301,8 @@ class Supervisor:
             r,
             kz_new,
         )
-        new_qp = self._qp_for(new)
+        new_qp = self._pending_qp if self._pending_qp is not None else self._qp_for(new)
+        self._pending_qp = None
         if new_qp is not None:
             raw = self._qp_u(new_qp, meas, kz_new @ z_new, ff, raw)
         self.z[:] = z_new
@@ -306,8 +312,7 @@ class Supervisor:
 
     # ------------------------------------------------------------------------------------------ mpc-c's QP
     def _qp_for(self, schedule: GainSchedule) -> ConstrainedMPC | None:
-        qp = getattr(schedule, "qp", None)
-        return None if qp is None else ConstrainedMPC(qp, feedforward=self.settings.feedforward)
+        return solver_for(schedule, self.settings)
 
     @property
     def qp(self) -> ConstrainedMPC | None:
@@ -399,6 +404,14 @@ class Supervisor:
                     self.job, self.last_job = None, job
                 else:
                     self._begin_move(t)
+
+
+def solver_for(schedule: GainSchedule, settings: SupervisorSettings | None = None) -> ConstrainedMPC | None:
+    """The online QP solver of a schedule with one (mpc-c), built and warmed up (~ms; the first in a process
+    loads DAQP and the compiled assembly), or None."""
+    qp = getattr(schedule, "qp", None)
+    feedforward = (settings or SupervisorSettings()).feedforward
+    return None if qp is None else ConstrainedMPC(qp, feedforward=feedforward)
 
 
 def reports_of(sup: Supervisor) -> list[dict[str, object]] | None:

@@ -170,10 +170,13 @@ def run_closed_loop(
     noise = _noise(settings, n)
     drive_a, drive_b = stepper_coefficients(nominal, settings.Ts)
     mode = 0 if settings.slider.mode == "force" else 1
-    coverable = plant.compiled and not plant.effects.per_sample  # the compiled loop has no input/sensor effects
+    # the compiled loop has no input/sensor effects and no QP (mpc-c solves it each sample on the Python path)
+    constrained = bool(getattr(controller, "constrained", False))
+    coverable = plant.compiled and not plant.effects.per_sample and not constrained
     use_fast = coverable if fast is None else fast
     if use_fast and not coverable:
-        raise ValueError("fast=True: the plant has effects outside the compiled kernels")
+        why = "the controller solves a QP each sample" if constrained else "the plant has effects outside the kernels"
+        raise ValueError(f"fast=True: {why}")
     out_x = np.zeros((n, 12))
     out_u = np.zeros((n, 3))
     out_cmd = np.zeros((n, 3))

@@ -206,3 +206,32 @@ def test_the_stepper_command_is_the_velocity_the_force_driven_slider_reaches_in_
         sol = solve_ivp(lambda t, v, f=f_s: [(f - c * v[0]) / m], (0.0, Ts), [v0], rtol=1e-12, atol=1e-14)
         assert stepper_velocity(f_s, v0, model, Ts, 10.0) == pytest.approx(sol.y[0, -1], abs=1e-10)
     assert stepper_velocity(1e6, 0.0, model, Ts, 0.3) == 0.3 and stepper_velocity(-1e6, 0.0, model, Ts, 0.3) == -0.3
+
+
+def test_mpc_c_solves_its_qp_on_the_papers_step_and_holds_a_binding_pendulum_bound() -> None:
+    """The step scenarios run mpc-c's QP each sample (the Python path): a 10 deg pendulum bound that binds (with
+    the preset's 60 deg the pendulums swing far past it) holds within its soft tolerance."""
+    import math
+
+    from umm_engine.control.presets import get_preset
+    from umm_engine.control.tuning import apply_tuning
+    from umm_engine.sim import scenarios
+
+    sc = scenarios.build("paper-4.1")
+    model = sc.nominal_model()
+    tight = apply_tuning(get_preset("mpc-c", "ours"), {"theta_max_deg": 10.0})
+    settings = SimSettings(duration=4.0)
+    ctrl = make_controller("mpc-c", model, 0.0, preset=tight)
+    assert ctrl.constrained
+    with pytest.raises(ValueError, match="QP"):
+        run_closed_loop(model, model, ctrl, sc.moves, (), settings, fast=True)
+    run = run_closed_loop(model, model, ctrl, sc.moves, (), settings)
+    assert run.meta["compiled"] is False
+    theta = np.degrees(np.abs(run.x[:, [6, 8]])).max()
+    assert theta <= 10.0 * 1.05, theta
+    assert np.all(run.u <= run.u_max + 1e-9) and np.all(run.u >= run.u_min - 1e-9)
+    # with the preset's 60 deg bound the pendulums swing further: the 10 deg bound was binding
+    loose = make_controller("mpc-c", model, 0.0, preset=get_preset("mpc-c", "ours"))
+    theta_loose = np.degrees(np.abs(run_closed_loop(model, model, loose, sc.moves, (), settings).x[:, [6, 8]])).max()
+    assert theta_loose > 1.5 * theta, (theta_loose, theta)
+    assert math.isfinite(theta_loose)
