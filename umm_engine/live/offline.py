@@ -9,6 +9,7 @@ So `umm simulate --moves` predicts a live job: tests hold the two run CSVs equal
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import numpy as np
@@ -65,6 +66,8 @@ def run_job(
     the stepper's force-to-velocity law). pulses: pendulum torque pulses, times from the job's start. The run
     ends with the job (done, failed or cancelled) or at max_duration_s. run.meta holds "reports" (per move,
     `MoveReport.as_dict()`), "job_status", "events" and "qp" (the supervisor's QP counters, None without QP).
+    Offline a QP solve is never late by default (supervisor=None: `qp_budget_s` = inf), so a run is reproducible;
+    lateness is the live machine's (`/status` counts it); pass `SupervisorSettings(qp_budget_s=...)` to model it.
     """
     if not (0.0 <= tail_s <= 60.0):
         raise ValueError(f"tail_s = {tail_s!r} s: must be in [0, 60]")
@@ -73,6 +76,7 @@ def run_job(
     if abs(schedule.Ts - settings.Ts) > 1e-12:
         raise ValueError(f"settings.Ts = {settings.Ts} s: the schedule runs at Ts = {schedule.Ts} s")
     Ts = settings.Ts
+    supervisor = supervisor or SupervisorSettings(qp_budget_s=math.inf)
     sup = Supervisor(schedule, nominal, p0, supervisor, anti_windup=settings.anti_windup, shaper=shaper)
     rig = SimPlant(plant, schedule.law_at(p0)["x_r"], settings, drive_model=nominal)
     n_max = round(max_duration_s / Ts)
