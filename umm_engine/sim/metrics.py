@@ -42,10 +42,12 @@ excluded. Whole run: the same at the last sample and over all samples.
 Control effort (per input). The actuator input is run.u minus the pendulum disturbance run.tau_d (the
 saturated controller output; for a stepper-driven slider f_s is the drive's reaction force). u is held
 over [t_k, t_k+1) (zero-order hold), so int u^2 dt = sum u_k^2 (t_k+1 - t_k) exactly (last interval Ts);
-RMS = sqrt(int u^2 dt / T_run), T_run = N Ts. Units N^2 m^2 s (torques), N^2 s (force); RMS N m, N.
+RMS = sqrt(int u^2 dt / T_run), T_run = N Ts; peak = max |u_k|. Units N^2 m^2 s (torques), N^2 s (force);
+RMS and peak N m, N.
 
 Saturation (per input). Time with u_cmd < u_min or u_cmd > u_max (strictly beyond), each sample
-counting its hold interval, s. NaN commands (an unused channel) never count.
+counting its hold interval, s. NaN commands (an unused channel) never count. `saturation_share`: that time
+over T_run per input, and "any": the share of T_run with at least one input beyond its bound.
 """
 
 from __future__ import annotations
@@ -280,13 +282,22 @@ def compute_metrics(
     u_act[:, :2] -= np.asarray(run.tau_d, dtype=float)
     effort = {}
     saturation = {}
+    share: dict[str, float] = {}
     u_cmd = np.asarray(run.u_cmd, dtype=float)
+    any_beyond = np.zeros(len(t), dtype=bool)
     for i, name in enumerate(INPUT_NAMES):
         integral = float(np.sum(u_act[:, i] ** 2 * dt))
-        effort[name] = {"integral_u2": integral, "rms": math.sqrt(integral / total) if total > 0 else 0.0}
+        effort[name] = {
+            "integral_u2": integral,
+            "rms": math.sqrt(integral / total) if total > 0 else 0.0,
+            "peak": float(np.max(np.abs(u_act[:, i]))),
+        }
         with np.errstate(invalid="ignore"):
             beyond = (u_cmd[:, i] < run.u_min[i]) | (u_cmd[:, i] > run.u_max[i])
         saturation[name] = float(np.sum(dt[beyond]))
+        share[name] = saturation[name] / total if total > 0 else 0.0
+        any_beyond |= beyond
+    share["any"] = float(np.sum(dt[any_beyond])) / total if total > 0 else 0.0
 
     p_e = np.asarray(run.p_e, dtype=float)
     target_end = offset + np.array([0.0, 0.0, run.ref[-1, 0]])
@@ -303,6 +314,7 @@ def compute_metrics(
         "iae": iae,
         "effort": effort,
         "saturation_time": saturation,
+        "saturation_share": share,
         "end_effector": {
             "target_source": source,
             "offset": offset.tolist(),

@@ -1,0 +1,212 @@
+"""`umm scorecard`: every controller row on every scenario and robustness variant, as a table, a heat map and the
+runs. The cases run in a pool of worker processes (`--jobs`); the engine (umm_engine.evaluate) stays free of them.
+
+Writes DIR/scorecard.md, DIR/scorecard.json, DIR/heatmap.png and DIR/runs/<case key>.csv; progress on stderr.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from multiprocessing import get_context
+from pathlib import Path
+
+#: The small grid of --quick (the test runs it): two rows, one step scenario and one job, two variants.
+QUICK_CONTROLLERS = ("open-loop/ours", "mpc-pi/ours")
+QUICK_SCENARIOS = ("paper-4.1", "pick-0.15")
+QUICK_VARIANTS = ("nominal", "stiffness+20")
+#: Above this many rows the heat map shows each (controller, scenario) by its worst variant.
+HEATMAP_MAX_ROWS = 120
+
+_worker: dict[str, object] = {}  #: per worker process: the output directory and its schedules by row key
+
+
+def _init_worker(out_dir: str) -> None:
+    _worker.clear()
+    _worker["out"] = Path(out_dir)
+    _worker["schedules"] = {}
+
+
+def _run_one(case):
+    """Run a case in this worker (schedules cached per row), write its run CSV; (result, csv path or None)."""
+    from dataclasses import replace
+
+    from umm_engine.evaluate.score import error_result, run_case, schedule_for
+
+    t0 = time.perf_counter()
+    cache: dict = _worker.setdefault("schedules", {})
+    try:
+        sched = cache.get(case.row.key)
+        if sched is None:
+            sched = cache[case.row.key] = schedule_for(case)
+        result, run = run_case(case, sched)
+    except Exception as exc:  # a bug in one case must not sink the grid: reported as status "error"
+        result, run = error_result(case, f"{type(exc).__name__}: {exc}"), None
+    path = None
+    if run is not None:
+        out: Path = _worker["out"]
+        path = f"runs/{case.key}.csv"
+        (out / path).write_text(run.to_csv())
+    return replace(result, elapsed_s=time.perf_counter() - t0), path
+
+
+def _names(text: str | None) -> tuple[str, ...] | None:
+    if text is None:
+        return None
+    return tuple(n.strip() for n in text.split(",") if n.strip())
+
+
+def _fail(message: str) -> int:
+    print(f"umm: error: {message}", file=sys.stderr)
+    return 2
+
+
+def _command_line(args: argparse.Namespace) -> str:
+    """The command as given (options in a fixed order), for the report's header."""
+    parts = ["umm scorecard"]
+    for flag in ("controllers", "scenarios", "variants"):
+        if getattr(args, flag):
+            parts.append(f"--{flag} {getattr(args, flag)}")
+    if args.quick:
+        parts.append("--quick")
+    if args.jobs is not None:
+        parts.append(f"--jobs {args.jobs}")
+    parts.append(f"--out {args.out}")
+    return " ".join(parts)
+
+
+def plot_heatmap(doc: dict, path: Path) -> Path:
+    """Cases x figures, colour = pass/fail margin (green passes, red fails, grey: no threshold); PNG."""
+    import math
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    from umm_engine.evaluate.report import margins
+
+    keys, names, grid = margins(doc)
+    title = "scorecard: green passes, red fails (deeper = more margin (limit - value) / limit), grey: no threshold"
+    if len(keys) > HEATMAP_MAX_ROWS:  # one row per (controller, preset, scenario): the worst variant
+        groups: dict[str, list[list[float]]] = {}
+        for r, g in zip(doc["rows"], grid, strict=True):
+            groups.setdefault(f"{r['controller']}/{r['preset']} {r['scenario']}", []).append(g)
+        keys = list(groups)
+        grid = [
+            [min((v for v in col if not math.isnan(v)), default=math.nan) for col in zip(*gs, strict=True)]
+            for gs in groups.values()
+        ]
+        title += " (worst variant)"
+    data = np.ma.masked_invalid(np.array(grid, dtype=float).reshape(len(keys), len(names)))
+    fig, ax = plt.subplots(figsize=(2.0 + 0.55 * len(names), 1.6 + 0.19 * len(keys)))
+    cmap = matplotlib.colormaps["RdYlGn"].copy()
+    cmap.set_bad("#d0d0d0")
+    im = ax.imshow(data, cmap=cmap, vmin=-1.0, vmax=1.0, aspect="auto", interpolation="nearest")
+    ax.set_xticks(range(len(names)), names, rotation=60, ha="right", fontsize=8)
+    ax.set_yticks(range(len(keys)), keys, fontsize=7)
+    if len(keys) <= HEATMAP_MAX_ROWS and len(keys) == len(doc["rows"]):  # the figures' values in their cells
+        for i, r in enumerate(doc["rows"]):
+            for j, n in enumerate(names):
+                v = r["figures"][n]
+                if v is not None:
+                    ax.text(j, i, f"{v:.3g}", ha="center", va="center", fontsize=6)
+    ax.set_title(title, fontsize=9)
+    fig.colorbar(im, ax=ax, fraction=0.03, pad=0.02, label="fail  <  0  <  pass")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def cmd_scorecard(args: argparse.Namespace) -> int:
+    from umm_engine.evaluate.cases import build_grid, scenario_specs, select_rows
+    from umm_engine.evaluate.report import scorecard_doc, to_markdown
+
+    controllers = _names(args.controllers) or (QUICK_CONTROLLERS if args.quick else None)
+    scen = _names(args.scenarios) or (QUICK_SCENARIOS if args.quick else None)
+    variants = _names(args.variants) or (QUICK_VARIANTS if args.quick else None)
+    jobs = args.jobs if args.jobs is not None else (os.cpu_count() or 1)
+    if jobs < 1 or jobs > 256:
+        return _fail(f"--jobs = {jobs}: must be in [1, 256]")
+    try:
+        rows = None if controllers is None else select_rows(controllers)
+        cases = build_grid(rows, scen, variants)
+    except ValueError as exc:
+        flag = {"controller": "--controllers", "scenario": "--scenarios", "variant": "--variants"}
+        name = str(exc).split(" ", 1)[0]
+        return _fail(f"{flag.get(name, '')}: {exc}".lstrip(": "))
+    if not cases:
+        return _fail("the selection has no cases (shaped rows and mpc-c run only on the pick-and-place jobs)")
+    out = Path(args.out)
+    (out / "runs").mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    results, files = [None] * len(cases), {}
+
+    def done(i: int, res, path) -> None:
+        results[i] = res
+        if path:
+            files[res.key] = path
+        n = sum(r is not None for r in results)
+        verdict = "pass" if res.passed else "FAIL"
+        print(
+            f"[{n}/{len(cases)}] {res.key}: {res.status} {verdict} ({res.elapsed_s:.1f} s)", file=sys.stderr, flush=True
+        )
+
+    if jobs == 1:
+        _init_worker(str(out))
+        for i, case in enumerate(cases):
+            done(i, *_run_one(case))
+    else:
+        with ProcessPoolExecutor(
+            jobs, mp_context=get_context("spawn"), initializer=_init_worker, initargs=(str(out),)
+        ) as pool:
+            futures = {pool.submit(_run_one, c): i for i, c in enumerate(cases)}
+            for fut in as_completed(futures):
+                done(futures[fut], *fut.result())
+    elapsed = time.perf_counter() - t0
+    command = _command_line(args)
+    doc = scorecard_doc(results, scenario_specs(), run_files=files, elapsed_s=elapsed, workers=jobs, command=command)
+    (out / "scorecard.json").write_text(json.dumps(doc, indent=1, allow_nan=False))
+    (out / "scorecard.md").write_text(to_markdown(doc))
+    plot_heatmap(doc, out / "heatmap.png")
+    s = doc["summary"]
+    print(
+        f"{s['cases']} cases in {elapsed:.1f} s ({jobs} workers): {s['passed']} pass; {out}/scorecard.md",
+        file=sys.stderr,
+    )
+    if args.json:
+        print(json.dumps(doc, indent=1, allow_nan=False))
+    return 1 if s["by_status"].get("error") else 0
+
+
+def add_parser(sub) -> None:
+    """Register `umm scorecard`."""
+    from umm_engine.evaluate.variants import VARIANTS
+
+    sc = sub.add_parser(
+        "scorecard",
+        help="every controller on every scenario and robustness variant: table, heat map, runs",
+        description="Run the scorecard grid (controller rows x scenarios x variants) and write DIR/scorecard.md, "
+        "DIR/scorecard.json, DIR/heatmap.png and DIR/runs/*.csv. Rows: a controller name (every preset) or "
+        "name/preset, e.g. mpc-pi or mpc-i/paper-sim; scenarios: paper-4.1, paper-4.3-*, pick-0.15, pick-0.35; "
+        f"variants: {', '.join(VARIANTS)}.",
+    )
+    sc.add_argument("--controllers", help="comma-separated rows (default: every available row)")
+    sc.add_argument("--scenarios", help="comma-separated scenarios (default: all)")
+    sc.add_argument("--variants", help="comma-separated robustness variants (default: all)")
+    sc.add_argument("--out", required=True, help="output directory")
+    sc.add_argument("--json", action="store_true", help="print the table as JSON on stdout")
+    sc.add_argument("--jobs", type=int, help="worker processes (default: the CPU count)")
+    sc.add_argument(
+        "--quick",
+        action="store_true",
+        help=f"a small grid: {', '.join(QUICK_CONTROLLERS)} on "
+        f"{', '.join(QUICK_SCENARIOS)}, variants {', '.join(QUICK_VARIANTS)}",
+    )
+    sc.set_defaults(func=cmd_scorecard)

@@ -1,0 +1,161 @@
+"""The scorecard as one table: a JSON document (schema `SCHEMA`) and its Markdown rendering.
+
+Columns are the figures of `score.FIGURES` (the engine's quantity names with their units); the thresholds the
+rows are judged by are written into both forms, so a reader can check every pass and fail.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+from umm_engine.evaluate.cases import ScenarioSpec
+from umm_engine.evaluate.score import FIGURES, STATUSES, THRESHOLDS, CaseResult
+from umm_engine.evaluate.variants import VARIANTS
+from umm_engine.jsonable import jsonable
+
+SCHEMA = "umm-scorecard/1"
+#: Keys of every row of the JSON table, in order.
+ROW_KEYS = (
+    "key",
+    "controller",
+    "preset",
+    "scenario",
+    "kind",
+    "variant",
+    "status",
+    "message",
+    "pass",
+    "figures",
+    "checks",
+    "run_csv",
+    "elapsed_s",
+)
+
+
+def result_row(r: CaseResult, run_csv: str | None = None) -> dict[str, object]:
+    """One JSON row of the table."""
+    return {
+        "key": r.key,
+        "controller": r.controller,
+        "preset": r.preset,
+        "scenario": r.scenario,
+        "kind": r.kind,
+        "variant": r.variant,
+        "status": r.status,
+        "message": r.message,
+        "pass": r.passed,
+        "figures": {f.name: r.figures.get(f.name) for f in FIGURES},
+        "checks": r.checks,
+        "run_csv": run_csv,
+        "elapsed_s": r.elapsed_s,
+    }
+
+
+def scorecard_doc(
+    results: Sequence[CaseResult],
+    scenarios: Sequence[ScenarioSpec],
+    *,
+    run_files: dict[str, str] | None = None,
+    elapsed_s: float | None = None,
+    workers: int | None = None,
+    command: str | None = None,
+) -> dict[str, object]:
+    """The whole scorecard as a JSON-ready dict (schema `SCHEMA`)."""
+    files = run_files or {}
+    rows = [result_row(r, files.get(r.key)) for r in results]
+    used = {r.variant for r in results}
+    return jsonable(
+        {
+            "schema": SCHEMA,
+            "command": command,
+            "elapsed_s": elapsed_s,
+            "workers": workers,
+            "columns": [{"name": f.name, "unit": f.unit, "description": f.description} for f in FIGURES],
+            "thresholds": [
+                {"figure": t.figure, "op": t.op, "limit": t.limit, "kinds": list(t.kinds), "why": t.why}
+                for t in THRESHOLDS
+            ],
+            "scenarios": [
+                {"name": s.name, "kind": s.kind, "description": s.description}
+                for s in scenarios
+                if s.name in {r.scenario for r in results}
+            ],
+            "variants": [{"name": v.name, "description": v.description} for v in VARIANTS.values() if v.name in used],
+            "summary": {
+                "cases": len(rows),
+                "passed": sum(1 for r in rows if r["pass"]),
+                "by_status": {s: sum(1 for r in rows if r["status"] == s) for s in STATUSES},
+            },
+            "rows": rows,
+        }
+    )
+
+
+def _cell(name: str, value: float | None, check: dict | None) -> str:
+    """A figure as table text: rho_max to 5 decimals, others to 2 (3 significant when small); fails in bold."""
+    if value is None:
+        text = "-"
+    elif name == "rho_max":
+        text = f"{value:.5f}"
+    elif value == 0.0:
+        text = "0"
+    else:
+        text = f"{value:.3g}" if abs(value) < 0.01 or abs(value) >= 1000 else f"{value:.2f}"
+    return f"**{text}**" if check is not None and not check["pass"] else text
+
+
+def to_markdown(doc: dict[str, object]) -> str:
+    """The scorecard as Markdown: header, thresholds, variants, then one table (failing figures in bold)."""
+    cols = doc["columns"]
+    s = doc["summary"]
+    lines = ["# UMM scorecard", ""]
+    if doc.get("command"):
+        lines.append(f"Made by `{doc['command']}`.")
+    if doc.get("elapsed_s") is not None:
+        lines.append(
+            f"{s['cases']} cases in {doc['elapsed_s']:.1f} s wall time with {doc.get('workers')} worker processes; "
+            f"{s['passed']} pass every threshold. Status counts: "
+            + ", ".join(f"{k} {v}" for k, v in s["by_status"].items() if v)
+            + "."
+        )
+    lines += ["", "## Thresholds", "", "| figure | pass if | on | why |", "|---|---|---|---|"]
+    lines += [
+        f"| {t['figure']} | {t['op']} {t['limit']:g} | {', '.join(t['kinds'])} | {t['why']} |"
+        for t in doc["thresholds"]
+    ]
+    lines += ["", "## Scenarios and variants", ""]
+    lines += [f"- `{sc['name']}` ({sc['kind']}): {sc['description']}" for sc in doc["scenarios"]]
+    lines += [f"- variant `{v['name']}`: {v['description']}" for v in doc["variants"]]
+    lines += ["", "## Columns", ""]
+    lines += [f"- `{c['name']}` [{c['unit']}]: {c['description']}" for c in cols]
+    head = ["controller", "preset", "scenario", "variant", "status", "pass", *[c["name"] for c in cols]]
+    lines += ["", "## Table", "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in doc["rows"]:
+        cells = [r["controller"], r["preset"], r["scenario"], r["variant"], r["status"], "yes" if r["pass"] else "no"]
+        cells += [_cell(c["name"], r["figures"][c["name"]], r["checks"].get(c["name"])) for c in cols]
+        lines.append("| " + " | ".join(cells) + " |")
+    notes = [r for r in doc["rows"] if r["message"]]
+    if notes:
+        lines += ["", "## Messages", ""]
+        lines += [f"- `{r['key']}` ({r['status']}): {r['message']}" for r in notes]
+    return "\n".join(lines) + "\n"
+
+
+def margins(doc: dict[str, object]) -> tuple[list[str], list[str], list[list[float]]]:
+    """(row keys, figure names, signed score per row and figure) for a heat map: a pass scores 0.25 + 0.75 m,
+    a fail -(0.25 + 0.75 |m|) with m the check's margin (so a narrow pass and a narrow fail differ in colour);
+    NaN where the figure has no threshold."""
+    names = [c["name"] for c in doc["columns"]]
+    keys, grid = [], []
+    for r in doc["rows"]:
+        keys.append(r["key"])
+        row = []
+        for n in names:
+            c = r["checks"].get(n)
+            if c is None:
+                row.append(math.nan)
+            else:
+                row.append((0.25 + 0.75 * abs(float(c["margin"]))) * (1.0 if c["pass"] else -1.0))
+        grid.append(row)
+    return keys, names, grid
