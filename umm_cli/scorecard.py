@@ -89,7 +89,7 @@ def plot_heatmap(doc: dict, path: Path) -> Path:
     import matplotlib.pyplot as plt
     import numpy as np
 
-    from umm_engine.evaluate.report import margins
+    from umm_engine.evaluate.report import format_figure, margins
 
     keys, names, grid = margins(doc)
     title = "scorecard: green passes, red fails (deeper = more margin (limit - value) / limit), grey: no threshold"
@@ -115,7 +115,7 @@ def plot_heatmap(doc: dict, path: Path) -> Path:
             for j, n in enumerate(names):
                 v = r["figures"][n]
                 if v is not None:
-                    ax.text(j, i, f"{v:.3g}", ha="center", va="center", fontsize=6)
+                    ax.text(j, i, format_figure(n, v), ha="center", va="center", fontsize=6)
     ax.set_title(title, fontsize=9)
     fig.colorbar(im, ax=ax, fraction=0.03, pad=0.02, label="fail  <  0  <  pass")
     fig.tight_layout()

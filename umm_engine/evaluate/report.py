@@ -92,16 +92,19 @@ def scorecard_doc(
     )
 
 
-def _cell(name: str, value: float | None, check: dict | None) -> str:
-    """A figure as table text: rho_max to 5 decimals, others to 2 (3 significant when small); fails in bold."""
+def format_figure(name: str, value: float | None) -> str:
+    """A figure as text: rho_max to 5 decimals, others to 2 (3 significant when small or large); "-" undefined."""
     if value is None:
-        text = "-"
-    elif name == "rho_max":
-        text = f"{value:.5f}"
-    elif value == 0.0:
-        text = "0"
-    else:
-        text = f"{value:.3g}" if abs(value) < 0.01 or abs(value) >= 1000 else f"{value:.2f}"
+        return "-"
+    if name == "rho_max":
+        return f"{value:.5f}"
+    if value == 0.0:
+        return "0"
+    return f"{value:.3g}" if abs(value) < 0.01 or abs(value) >= 1000 else f"{value:.2f}"
+
+
+def _cell(name: str, value: float | None, check: dict | None) -> str:
+    text = format_figure(name, value)
     return f"**{text}**" if check is not None and not check["pass"] else text
 
 
@@ -124,7 +127,17 @@ def to_markdown(doc: dict[str, object]) -> str:
         f"| {t['figure']} | {t['op']} {t['limit']:g} | {', '.join(t['kinds'])} | {t['why']} |"
         for t in doc["thresholds"]
     ]
-    lines += ["", "## Scenarios and variants", ""]
+    judged = {t["figure"] for t in doc["thresholds"]}
+    lines += [
+        "",
+        "Reported, not judged: " + ", ".join(f"`{c['name']}`" for c in cols if c["name"] not in judged) + ". At rest "
+        "`p_e_error_mm` is mostly the platform's static tilt under the slider's moment (the equilibrium policy's).",
+        "A job that does not finish (a move not settled 30 s after its reference arrived) has status `failed`; a "
+        "run whose slider leaves the travel `diverged`; a gain set refused by eqs 28-30 `unstable`.",
+        "",
+        "## Scenarios and variants",
+        "",
+    ]
     lines += [f"- `{sc['name']}` ({sc['kind']}): {sc['description']}" for sc in doc["scenarios"]]
     lines += [f"- variant `{v['name']}`: {v['description']}" for v in doc["variants"]]
     lines += ["", "## Columns", ""]
