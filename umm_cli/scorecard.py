@@ -92,30 +92,29 @@ def plot_heatmap(doc: dict, path: Path) -> Path:
     from umm_engine.evaluate.report import format_figure, margins
 
     keys, names, grid = margins(doc)
+    labels: list[list[str]] = [[format_figure(n, r["figures"][n]) for n in names] for r in doc["rows"]]
     title = "scorecard: green passes, red fails (deeper = more margin (limit - value) / limit), grey: no threshold"
-    if len(keys) > HEATMAP_MAX_ROWS:  # one row per (controller, preset, scenario): the worst variant
+    if len(keys) > HEATMAP_MAX_ROWS:  # one row per (controller, preset, scenario): the share of its variants passing
         groups: dict[str, list[list[float]]] = {}
         for r, g in zip(doc["rows"], grid, strict=True):
             groups.setdefault(f"{r['controller']}/{r['preset']} {r['scenario']}", []).append(g)
-        keys = list(groups)
-        grid = [
-            [min((v for v in col if not math.isnan(v)), default=math.nan) for col in zip(*gs, strict=True)]
-            for gs in groups.values()
-        ]
-        title += " (worst variant)"
+        keys, grid, labels = list(groups), [], []
+        for gs in groups.values():
+            cols = [[v for v in col if not math.isnan(v)] for col in zip(*gs, strict=True)]
+            grid.append([2.0 * sum(v > 0 for v in c) / len(c) - 1.0 if c else math.nan for c in cols])
+            labels.append([f"{sum(v > 0 for v in c)}/{len(c)}" if c else "" for c in cols])
+        title = "scorecard: share of the variants passing each figure (green all, red none), grey: no threshold"
     data = np.ma.masked_invalid(np.array(grid, dtype=float).reshape(len(keys), len(names)))
-    fig, ax = plt.subplots(figsize=(2.0 + 0.55 * len(names), 1.6 + 0.19 * len(keys)))
+    fig, ax = plt.subplots(figsize=(2.5 + 0.6 * len(names), 1.8 + 0.19 * len(keys)))
     cmap = matplotlib.colormaps["RdYlGn"].copy()
     cmap.set_bad("#d0d0d0")
     im = ax.imshow(data, cmap=cmap, vmin=-1.0, vmax=1.0, aspect="auto", interpolation="nearest")
     ax.set_xticks(range(len(names)), names, rotation=60, ha="right", fontsize=8)
     ax.set_yticks(range(len(keys)), keys, fontsize=7)
-    if len(keys) <= HEATMAP_MAX_ROWS and len(keys) == len(doc["rows"]):  # the figures' values in their cells
-        for i, r in enumerate(doc["rows"]):
-            for j, n in enumerate(names):
-                v = r["figures"][n]
-                if v is not None:
-                    ax.text(j, i, format_figure(n, v), ha="center", va="center", fontsize=6)
+    for i, row in enumerate(labels):
+        for j, text in enumerate(row):
+            if text and text != "-":
+                ax.text(j, i, text, ha="center", va="center", fontsize=6)
     ax.set_title(title, fontsize=9)
     fig.colorbar(im, ax=ax, fraction=0.03, pad=0.02, label="fail  <  0  <  pass")
     fig.tight_layout()
