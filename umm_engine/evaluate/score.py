@@ -234,7 +234,8 @@ def _base_settings(spec: ScenarioSpec, duration: float) -> SimSettings:
 
 
 def run_step_case(case: Case, schedule: GainSchedule) -> tuple[CaseResult, Run | None]:
-    """A paper scenario with step references under the case's variant, through run_closed_loop."""
+    """A paper scenario with step references under the case's variant, through run_closed_loop; the controller is
+    designed at the scenario's targets with the schedule's preset (refused by eqs 28-30: status "unstable")."""
     scn = _scenarios.build(case.scenario.name)
     plant = case.variant.plant_model(scn.plant, scn.couplings)
     nominal = scn.nominal_model()
@@ -244,7 +245,7 @@ def run_step_case(case: Case, schedule: GainSchedule) -> tuple[CaseResult, Run |
     from umm_engine.sim.simulate import run_closed_loop
 
     try:
-        ctrl = make_controller(case.row.controller, nominal, scn.moves[0][1], preset=case.row.preset)
+        ctrl = make_controller(case.row.controller, nominal, scn.moves[0][1], preset=schedule.preset)
         run = run_closed_loop(plant, nominal, ctrl, scn.moves, scn.pulses, settings)
     except UnstableGainError as exc:
         return _result(case, "unstable", str(exc), empty), None

@@ -43,3 +43,23 @@ def test_input_delay_variant_changes_the_job(runs) -> None:
     n = min(len(run0.t), len(run1.t))
     assert np.max(np.abs(run0.x[:n, 10] - run1.x[:n, 10])) > 1e-3
     assert r1.figures["p_s_overshoot_mm"] > r0.figures["p_s_overshoot_mm"]
+
+
+def test_an_unstable_gain_set_is_a_row_marked_unstable_not_a_crash() -> None:
+    """Table 2's MPC-I with the terminal weight P = Q as printed: unstable on the exact model (docs/CONTROLLERS.md)."""
+    import dataclasses
+
+    from umm_engine.control.presets import get_preset
+    from umm_engine.control.schedule import build_schedule
+    from umm_engine.evaluate.score import nominal_model
+
+    pre = get_preset("mpc-i", "paper-sim")
+    pre = dataclasses.replace(pre, reading=dataclasses.replace(pre.reading, terminal="Q"))
+    sched = build_schedule("mpc-i", nominal_model(), pre, points=9)
+    assert sched.rho.min() > 1.0
+    for case in build_grid(select_rows(("mpc-i/paper-sim",)), ("paper-4.1", "pick-0.15"), ("nominal",)):
+        res, run = run_case(case, sched)
+        assert res.status == "unstable" and run is None, case.key
+        assert "spectral radius" in res.message
+        assert res.figures["rho_max"] == pytest.approx(sched.rho.max())
+        assert res.checks["rho_max"]["pass"] is False and not res.passed
