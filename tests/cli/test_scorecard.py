@@ -45,7 +45,8 @@ def test_quick_scorecard_writes_table_heatmap_and_runs(tmp_path: Path) -> None:
         (["--scenarios", "paper-9"], "--scenarios: scenario = 'paper-9'"),
         (["--variants", "wind"], "--variants: variant = 'wind'"),
         (["--jobs", "0"], "--jobs = 0"),
-        (["--controllers", "open-loop+zv", "--scenarios", "paper-4.1"], "allowed"),
+        (["--controllers", "mpc-i/nope"], "--controllers: controller = 'mpc-i/nope'"),
+        (["--jobs", "x"], "--jobs: invalid int value"),
     ],
 )
 def test_bad_options_exit_2_naming_the_option(tmp_path: Path, args: list[str], message: str) -> None:

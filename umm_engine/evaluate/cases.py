@@ -39,8 +39,9 @@ class ControllerRow:
         return f"{self.name}/{self.preset}"
 
 
-#: Every row the scorecard knows; one line each. Shaped rows and mpc-c run only as jobs: a shaper acts on the
-#: move reference of a job, and mpc-c's QP runs in the supervisor (run_closed_loop would run its fallback law).
+#: Every row the scorecard knows; one line each. mpc-c runs only as jobs: its QP runs in the supervisor
+#: (run_closed_loop would run its unconstrained fallback law). A shaped row shapes the steps (run_closed_loop) or
+#: the job's moves (the supervisor) with a shaper designed on the nominal model's dominant mode.
 REGISTRY: tuple[ControllerRow, ...] = (
     ControllerRow("open-loop", "paper-sim"),
     ControllerRow("open-loop", "paper-exp"),
@@ -54,9 +55,9 @@ REGISTRY: tuple[ControllerRow, ...] = (
     ControllerRow("lqr-i", "ours"),
     ControllerRow("mpc-c", "ours", kinds=("job",)),
     ControllerRow("mpc-c", "paper-sim", kinds=("job",)),
-    ControllerRow("open-loop", "ours", "zv", kinds=("job",)),
-    ControllerRow("open-loop", "ours", "zvd", kinds=("job",)),
-    ControllerRow("mpc-pi", "ours", "zvd", kinds=("job",)),
+    ControllerRow("open-loop", "ours", "zv"),
+    ControllerRow("open-loop", "ours", "zvd"),
+    ControllerRow("mpc-pi", "ours", "zvd"),
 )
 
 

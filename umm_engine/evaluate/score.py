@@ -229,6 +229,16 @@ def error_result(case: Case, message: str) -> CaseResult:
     return _result(case, "error", message, {n: None for n in FIGURE_NAMES})
 
 
+def shaper_for(case: Case, nominal: Model, p_s: float) -> object | None:
+    """The row's shaper (None for an unshaped row), designed on the nominal model's dominant out-of-plane mode at
+    slider position p_s (m): the step's target, or the middle of a job's travel."""
+    if case.row.shaper is None:
+        return None
+    from umm_engine.control.shaping import shaper_at
+
+    return shaper_at(nominal, p_s, case.row.shaper)
+
+
 def _base_settings(spec: ScenarioSpec, duration: float) -> SimSettings:
     return SimSettings(duration=duration, slider=SliderDrive(mode=spec.slider), noise_scale=spec.noise_scale, seed=0)
 
@@ -244,9 +254,10 @@ def run_step_case(case: Case, schedule: GainSchedule) -> tuple[CaseResult, Run |
     empty = {n: None for n in FIGURE_NAMES} | {"rho_max": rho}
     from umm_engine.sim.simulate import run_closed_loop
 
+    shaper = shaper_for(case, nominal, scn.moves[-1][1])
     try:
         ctrl = make_controller(case.row.controller, nominal, scn.moves[0][1], preset=schedule.preset)
-        run = run_closed_loop(plant, nominal, ctrl, scn.moves, scn.pulses, settings)
+        run = run_closed_loop(plant, nominal, ctrl, scn.moves, scn.pulses, settings, shaper=shaper)
     except UnstableGainError as exc:
         return _result(case, "unstable", str(exc), empty), None
     except SimulationDiverged as exc:
@@ -275,11 +286,7 @@ def run_job_case(case: Case, schedule: GainSchedule) -> tuple[CaseResult, Run | 
             f"spectral radius {bad['spectral_radius']:.6f} >= 1 at p_s_ref = {bad['p_s_ref']:+.3f} m (eqs 28-30)",
             empty,
         ), None
-    shaper = None
-    if case.row.shaper is not None:
-        from umm_engine.control.shaping import shaper_at
-
-        shaper = shaper_at(nominal, 0.0, case.row.shaper)
+    shaper = shaper_for(case, nominal, 0.5 * (spec.p0 + spec.moves[0].p_s_target))
     moves = tuple(Move(m.p_s_target, m.dwell_s, m.max_speed) for m in spec.moves)
     sup = SupervisorSettings()
     try:
