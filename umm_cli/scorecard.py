@@ -55,9 +55,10 @@ def _run_one(case):
 
 
 def _names(text: str | None) -> tuple[str, ...] | None:
+    """Comma-separated names, each once in the order given; None when the option was not given."""
     if text is None:
         return None
-    return tuple(n.strip() for n in text.split(",") if n.strip())
+    return tuple(dict.fromkeys(n.strip() for n in text.split(",") if n.strip()))
 
 
 def _fail(message: str) -> int:
@@ -127,9 +128,14 @@ def cmd_scorecard(args: argparse.Namespace) -> int:
     from umm_engine.evaluate.cases import build_grid, scenario_specs, select_rows
     from umm_engine.evaluate.report import scorecard_doc, to_markdown
 
-    controllers = _names(args.controllers) or (QUICK_CONTROLLERS if args.quick else None)
-    scen = _names(args.scenarios) or (QUICK_SCENARIOS if args.quick else None)
-    variants = _names(args.variants) or (QUICK_VARIANTS if args.quick else None)
+    given = {"--controllers": _names(args.controllers), "--scenarios": _names(args.scenarios)}
+    given["--variants"] = _names(args.variants)
+    for flag, names in given.items():
+        if names is not None and not names:
+            return _fail(f"{flag}: no names given; give comma-separated names or leave the option out")
+    controllers = given["--controllers"] or (QUICK_CONTROLLERS if args.quick else None)
+    scen = given["--scenarios"] or (QUICK_SCENARIOS if args.quick else None)
+    variants = given["--variants"] or (QUICK_VARIANTS if args.quick else None)
     jobs = args.jobs if args.jobs is not None else (os.cpu_count() or 1)
     if jobs < 1 or jobs > 256:
         return _fail(f"--jobs = {jobs}: must be in [1, 256]")
@@ -170,7 +176,15 @@ def cmd_scorecard(args: argparse.Namespace) -> int:
                 done(futures[fut], *fut.result())
     elapsed = time.perf_counter() - t0
     command = _command_line(args)
-    doc = scorecard_doc(results, scenario_specs(), run_files=files, elapsed_s=elapsed, workers=jobs, command=command)
+    doc = scorecard_doc(
+        results,
+        scenario_specs(),
+        run_files=files,
+        elapsed_s=elapsed,
+        workers=jobs,
+        cpus=os.cpu_count(),
+        command=command,
+    )
     (out / "scorecard.json").write_text(json.dumps(doc, indent=1, allow_nan=False))
     (out / "scorecard.md").write_text(to_markdown(doc))
     plot_heatmap(doc, out / "heatmap.png")
@@ -194,7 +208,8 @@ def add_parser(sub) -> None:
         description="Run the scorecard grid (controller rows x scenarios x variants) and write DIR/scorecard.md, "
         "DIR/scorecard.json, DIR/heatmap.png and DIR/runs/*.csv. Rows: a controller name (every preset) or "
         "name/preset, e.g. mpc-pi or mpc-i/paper-sim; scenarios: paper-4.1, paper-4.3-*, pick-0.15, pick-0.35; "
-        f"variants: {', '.join(VARIANTS)}.",
+        f"variants: {', '.join(VARIANTS)}. Exit status 0, 2 for a bad option, 1 if a case raised an error (its "
+        "row has status error).",
     )
     sc.add_argument("--controllers", help="comma-separated rows (default: every available row)")
     sc.add_argument("--scenarios", help="comma-separated scenarios (default: all)")

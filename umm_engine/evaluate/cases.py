@@ -158,7 +158,7 @@ def build_grid(
     variant_names: tuple[str, ...] | None = None,
 ) -> tuple[Case, ...]:
     """The cases of rows x scenarios x variants that apply, in that order (defaults: everything available)."""
-    rows = available_rows() if rows is None else rows
+    rows = available_rows() if rows is None else tuple(dict.fromkeys(rows))
     specs = {s.name: s for s in scenario_specs()}
     names = tuple(specs) if scenario_names is None else scenario_names
     for n in names:
@@ -166,7 +166,8 @@ def build_grid(
             raise ValueError(f"scenario = {n!r}: allowed {list(specs)}")
     if not jobs_available():
         names = tuple(n for n in names if specs[n].kind != "job")
-    chosen = tuple(variant(v) for v in (tuple(VARIANTS) if variant_names is None else variant_names))
+    names = tuple(dict.fromkeys(names))  # each once, in the order given
+    chosen = tuple(variant(v) for v in dict.fromkeys(tuple(VARIANTS) if variant_names is None else variant_names))
     return tuple(Case(r, specs[n], v) for r in rows for n in names for v in chosen if applies(r, specs[n], v))
 
 

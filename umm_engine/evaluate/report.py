@@ -59,6 +59,7 @@ def scorecard_doc(
     run_files: dict[str, str] | None = None,
     elapsed_s: float | None = None,
     workers: int | None = None,
+    cpus: int | None = None,
     command: str | None = None,
 ) -> dict[str, object]:
     """The whole scorecard as a JSON-ready dict (schema `SCHEMA`)."""
@@ -71,6 +72,7 @@ def scorecard_doc(
             "command": command,
             "elapsed_s": elapsed_s,
             "workers": workers,
+            "cpus": cpus,
             "columns": [{"name": f.name, "unit": f.unit, "description": f.description} for f in FIGURES],
             "thresholds": [
                 {"figure": t.figure, "op": t.op, "limit": t.limit, "kinds": list(t.kinds), "why": t.why}
@@ -117,7 +119,8 @@ def to_markdown(doc: dict[str, object]) -> str:
         lines.append(f"Made by `{doc['command']}`.")
     if doc.get("elapsed_s") is not None:
         lines.append(
-            f"{s['cases']} cases in {doc['elapsed_s']:.1f} s wall time with {doc.get('workers')} worker processes; "
+            f"{s['cases']} cases in {doc['elapsed_s']:.1f} s wall time with {doc.get('workers')} worker processes "
+            f"on {doc.get('cpus')} CPUs; "
             f"{s['passed']} pass every threshold. Status counts: "
             + ", ".join(f"{k} {v}" for k, v in s["by_status"].items() if v)
             + "."

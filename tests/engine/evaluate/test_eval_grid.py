@@ -40,7 +40,9 @@ def test_unknown_names_are_refused_naming_what_is_allowed() -> None:
     with pytest.raises(ValueError, match=r"variant = 'wind'.*stiffness\+20"):
         variant("wind")
     assert {r.key for r in select_rows(("mpc-i",))} == {"mpc-i/paper-sim", "mpc-i/paper-exp", "mpc-i/ours"}
-    assert [r.key for r in select_rows(("mpc-i/ours",))] == ["mpc-i/ours"]
+    assert [r.key for r in select_rows(("mpc-i/ours", "mpc-i/ours"))] == ["mpc-i/ours"]
+    twice = build_grid(select_rows(("lqr-i",)), ("paper-4.1", "paper-4.1"), ("nominal", "nominal"))
+    assert [c.key for c in twice] == ["lqr-i_ours__paper-4.1__nominal"]  # each case once
 
 
 def _heave_hz(model) -> float:
