@@ -124,6 +124,27 @@ def plot_heatmap(doc: dict, path: Path) -> Path:
     return path
 
 
+def appendix_b(out: Path, points: int = 61) -> str | None:
+    """Appendix B: J and kappa (eq B.4) of K_mest and K_md over the in-plane workspace, plotted like the paper's
+    Fig. 14 into out/fig14.png (the grid of `umm indices`); None when the engine has no workspace_indices yet."""
+    import importlib.util
+
+    import numpy as np
+
+    from umm_engine.model import stiffness
+
+    if not hasattr(stiffness, "workspace_indices") or importlib.util.find_spec("umm_cli.fig14") is None:
+        return None
+    from umm_cli.fig14 import plot_fig14
+    from umm_engine.model.params import table1
+
+    params = table1()
+    xs = np.linspace(-params.l_fl / 2, params.l_fl / 2, points)
+    ys = np.linspace(-params.l_fh / 2, params.l_fh / 2, points)
+    plot_fig14(stiffness.workspace_indices(params, xs, ys), out / "fig14.png")
+    return "fig14.png"
+
+
 def cmd_scorecard(args: argparse.Namespace) -> int:
     from umm_engine.evaluate.cases import build_grid, scenario_specs, select_rows
     from umm_engine.evaluate.report import scorecard_doc, to_markdown
@@ -175,6 +196,10 @@ def cmd_scorecard(args: argparse.Namespace) -> int:
             for fut in as_completed(futures):
                 done(futures[fut], *fut.result())
     elapsed = time.perf_counter() - t0
+    outputs = {"heat map": "heatmap.png", "runs": "runs/"}
+    fig14 = appendix_b(out)
+    if fig14:
+        outputs["Appendix B (J, kappa of K_mest and K_md, eq B.4; cf. Fig. 14)"] = fig14
     command = _command_line(args)
     doc = scorecard_doc(
         results,
@@ -184,6 +209,7 @@ def cmd_scorecard(args: argparse.Namespace) -> int:
         workers=jobs,
         cpus=os.cpu_count(),
         command=command,
+        outputs=outputs,
     )
     (out / "scorecard.json").write_text(json.dumps(doc, indent=1, allow_nan=False))
     (out / "scorecard.md").write_text(to_markdown(doc))

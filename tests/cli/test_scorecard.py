@@ -30,6 +30,10 @@ def test_quick_scorecard_writes_table_heatmap_and_runs(tmp_path: Path) -> None:
     md = (tmp_path / "scorecard.md").read_text()
     assert "## Thresholds" in md and f"{n} cases in" in md
     assert (tmp_path / "heatmap.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    from umm_engine.model import stiffness
+
+    # Appendix B's Fig. 14-style plot, once the engine has workspace_indices
+    assert (tmp_path / "fig14.png").exists() == hasattr(stiffness, "workspace_indices")
     for r in doc["rows"]:
         assert r["status"] in ("ok", "failed", "unstable", "diverged")
         if r["run_csv"] is not None:

@@ -61,8 +61,10 @@ def scorecard_doc(
     workers: int | None = None,
     cpus: int | None = None,
     command: str | None = None,
+    outputs: dict[str, str] | None = None,
 ) -> dict[str, object]:
-    """The whole scorecard as a JSON-ready dict (schema `SCHEMA`)."""
+    """The whole scorecard as a JSON-ready dict (schema `SCHEMA`); outputs: the other files written beside it
+    (what -> relative path, e.g. the heat map and the Appendix B plot)."""
     files = run_files or {}
     rows = [result_row(r, files.get(r.key)) for r in results]
     used = {r.variant for r in results}
@@ -73,6 +75,7 @@ def scorecard_doc(
             "elapsed_s": elapsed_s,
             "workers": workers,
             "cpus": cpus,
+            "outputs": dict(outputs or {}),
             "columns": [{"name": f.name, "unit": f.unit, "description": f.description} for f in FIGURES],
             "thresholds": [
                 {"figure": t.figure, "op": t.op, "limit": t.limit, "kinds": list(t.kinds), "why": t.why}
@@ -125,6 +128,8 @@ def to_markdown(doc: dict[str, object]) -> str:
             + ", ".join(f"{k} {v}" for k, v in s["by_status"].items() if v)
             + "."
         )
+    if doc.get("outputs"):
+        lines.append("Beside this table: " + ", ".join(f"{k} `{v}`" for k, v in doc["outputs"].items()) + ".")
     lines += ["", "## Thresholds", "", "| figure | pass if | on | why |", "|---|---|---|---|"]
     lines += [
         f"| {t['figure']} | {t['op']} {t['limit']:g} | {', '.join(t['kinds'])} | {t['why']} |"

@@ -230,13 +230,17 @@ def error_result(case: Case, message: str) -> CaseResult:
 
 
 def shaper_for(case: Case, nominal: Model, p_s: float) -> object | None:
-    """The row's shaper (None for an unshaped row), designed on the nominal model's dominant out-of-plane mode at
-    slider position p_s (m): the step's target, or the middle of a job's travel."""
+    """The row's shaper (None for an unshaped row) on the nominal model's dominant out-of-plane mode for the
+    scenario's slider drive: for a step scenario at its target p_s (m); for a job one per move target (a
+    `ShaperSchedule` over the travel, as the supervisor takes it)."""
     if case.row.shaper is None:
         return None
-    from umm_engine.control.shaping import shaper_at
+    from umm_engine.control.shaping import shaper_at, shaper_schedule
 
-    return shaper_at(nominal, p_s, case.row.shaper)
+    slider = case.scenario.slider
+    if case.scenario.kind == "job":
+        return shaper_schedule(nominal, case.row.shaper, slider=slider)
+    return shaper_at(nominal, p_s, case.row.shaper, slider=slider)
 
 
 def _base_settings(spec: ScenarioSpec, duration: float) -> SimSettings:
@@ -286,7 +290,7 @@ def run_job_case(case: Case, schedule: GainSchedule) -> tuple[CaseResult, Run | 
             f"spectral radius {bad['spectral_radius']:.6f} >= 1 at p_s_ref = {bad['p_s_ref']:+.3f} m (eqs 28-30)",
             empty,
         ), None
-    shaper = shaper_for(case, nominal, 0.5 * (spec.p0 + spec.moves[0].p_s_target))
+    shaper = shaper_for(case, nominal, spec.p0)
     moves = tuple(Move(m.p_s_target, m.dwell_s, m.max_speed) for m in spec.moves)
     sup = SupervisorSettings()
     try:
