@@ -113,6 +113,13 @@ def _cell(name: str, value: float | None, check: dict | None) -> str:
     return f"**{text}**" if check is not None and not check["pass"] else text
 
 
+def _by_row(rows: list[dict]) -> dict[tuple[str, str], list[dict]]:
+    out: dict[tuple[str, str], list[dict]] = {}
+    for r in rows:
+        out.setdefault((r["controller"], r["preset"]), []).append(r)
+    return out
+
+
 def to_markdown(doc: dict[str, object]) -> str:
     """The scorecard as Markdown: header, thresholds, variants, then one table (failing figures in bold)."""
     cols = doc["columns"]
@@ -150,6 +157,17 @@ def to_markdown(doc: dict[str, object]) -> str:
     lines += [f"- variant `{v['name']}`: {v['description']}" for v in doc["variants"]]
     lines += ["", "## Columns", ""]
     lines += [f"- `{c['name']}` [{c['unit']}]: {c['description']}" for c in cols]
+    lines += ["", "## Summary: cases passing every threshold, per controller row", ""]
+    lines += ["| controller | preset | step scenarios | jobs | jobs, nominal plant |", "|---|---|---|---|---|"]
+    for (ctrl, preset), rs in _by_row(doc["rows"]).items():
+
+        def count(sel: list[dict]) -> str:
+            return f"{sum(r['pass'] for r in sel)}/{len(sel)}" if sel else "-"
+
+        step = [r for r in rs if r["kind"] == "step"]
+        job = [r for r in rs if r["kind"] == "job"]
+        nominal = [r for r in job if r["variant"] == "nominal"]
+        lines.append(f"| {ctrl} | {preset} | {count(step)} | {count(job)} | {count(nominal)} |")
     head = ["controller", "preset", "scenario", "variant", "status", "pass", *[c["name"] for c in cols]]
     lines += ["", "## Table", "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in doc["rows"]:

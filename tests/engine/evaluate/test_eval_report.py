@@ -48,8 +48,10 @@ def test_markdown_has_the_thresholds_and_one_line_per_row(doc: dict) -> None:
     md = to_markdown(doc)
     for t in THRESHOLDS:
         assert f"| {t.figure} | {t.op} {t.limit:g} |" in md
-    table = [line for line in md.splitlines() if line.startswith("| open-loop |")]
+    table = [line for line in md.splitlines() if line.startswith("| open-loop | ours | paper-4")]
     assert len(table) == 5
+    passed = sum(r["pass"] for r in doc["rows"])
+    assert f"| open-loop | ours | {passed}/5 | - | - |" in md  # the summary per controller row
     assert "RuntimeError: a bug" in md
     assert "5 cases in 1.5 s" in md
 
