@@ -58,6 +58,7 @@ FIGURES: tuple[Figure, ...] = (
     Figure("f_s_peak_N", "N", "peak |f_s|"),
     Figure("saturation_pct", "%", "share of the run with an input command beyond its bound"),
     Figure("rho_max", "-", "worst augmented closed-loop spectral radius over the travel (eqs 28-30)"),
+    Figure("qp_fallback_pct", "%", "mpc-c: share of the ticks whose QP was infeasible or late (unconstrained law)"),
 )
 FIGURE_NAMES = tuple(f.name for f in FIGURES)
 
@@ -205,6 +206,9 @@ def job_figures(run: Run, settle_hold_s: float, rho_max: float) -> dict[str, flo
             after.append(None if a is None or tr is None else max(0.0, float(a) - float(tr) - settle_hold_s))
         fig["p_s_settled_after_ref_s"] = _max(after)
         fig["p_mz_residual_mm"] = max(float(r["residual_p_mz_mm"]) for r in reports)
+    qp = run.meta.get("qp")
+    if isinstance(qp, dict) and qp.get("solves"):
+        fig["qp_fallback_pct"] = 100.0 * float(qp["fallbacks"]) / float(qp["solves"])
     fig.update(_common_figures(m_all, rho_max))
     return fig
 

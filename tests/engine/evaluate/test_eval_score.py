@@ -124,3 +124,13 @@ def test_thresholds_fail_when_they_should() -> None:
     assert not res.passed
     assert CaseResult("k", "mpc-i", "ours", "paper-4.1", "step", "nominal", "ok", None, figures, good).passed
     assert not CaseResult("k", "mpc-i", "ours", "paper-4.1", "step", "nominal", "unstable", "x", figures, good).passed
+
+
+def test_qp_fallback_share_from_the_supervisors_counters() -> None:
+    run = _synthetic()
+    run.meta["reports"] = [
+        {"overshoot_mm": 0.0, "arrival_time_s": 2.0, "trajectory_s": 1.5, "residual_p_mz_mm": 0.1, "reason": None}
+    ]
+    assert job_figures(run, 0.3, 0.9)["qp_fallback_pct"] is None  # no QP: no figure
+    run.meta["qp"] = {"solves": 400, "fallbacks": 6, "infeasible": 2, "late": 4}
+    assert job_figures(run, 0.3, 0.9)["qp_fallback_pct"] == pytest.approx(1.5)
