@@ -168,7 +168,10 @@ def cmd_scorecard(args: argparse.Namespace) -> int:
         name = str(exc).split(" ", 1)[0]
         return _fail(f"{flag.get(name, '')}: {exc}".lstrip(": "))
     if not cases:
-        return _fail("the selection has no cases (shaped rows and mpc-c run only on the pick-and-place jobs)")
+        return _fail(
+            "the selection has no cases (mpc-c runs only on the pick-and-place jobs; a variant that cannot "
+            "change a scenario, e.g. slider-friction under the stepper, is left out)"
+        )
     out = Path(args.out)
     (out / "runs").mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
@@ -184,13 +187,14 @@ def cmd_scorecard(args: argparse.Namespace) -> int:
             f"[{n}/{len(cases)}] {res.key}: {res.status} {verdict} ({res.elapsed_s:.1f} s)", file=sys.stderr, flush=True
         )
 
-    if jobs == 1:
+    workers = min(jobs, len(cases))  # no idle processes for a small grid
+    if workers == 1:
         _init_worker(str(out))
         for i, case in enumerate(cases):
             done(i, *_run_one(case))
     else:
         with ProcessPoolExecutor(
-            jobs, mp_context=get_context("spawn"), initializer=_init_worker, initargs=(str(out),)
+            workers, mp_context=get_context("spawn"), initializer=_init_worker, initargs=(str(out),)
         ) as pool:
             futures = {pool.submit(_run_one, c): i for i, c in enumerate(cases)}
             for fut in as_completed(futures):
@@ -206,7 +210,7 @@ def cmd_scorecard(args: argparse.Namespace) -> int:
         scenario_specs(),
         run_files=files,
         elapsed_s=elapsed,
-        workers=jobs,
+        workers=workers,
         cpus=os.cpu_count(),
         command=command,
         outputs=outputs,
@@ -216,7 +220,7 @@ def cmd_scorecard(args: argparse.Namespace) -> int:
     plot_heatmap(doc, out / "heatmap.png")
     s = doc["summary"]
     print(
-        f"{s['cases']} cases in {elapsed:.1f} s ({jobs} workers): {s['passed']} pass; {out}/scorecard.md",
+        f"{s['cases']} cases in {elapsed:.1f} s ({workers} workers): {s['passed']} pass; {out}/scorecard.md",
         file=sys.stderr,
     )
     if args.json:
