@@ -52,6 +52,7 @@ def test_quick_scorecard_writes_table_heatmap_and_runs(tmp_path: Path) -> None:
         (["--controllers", "mpc-i/nope"], "--controllers: controller = 'mpc-i/nope'"),
         (["--jobs", "x"], "--jobs: invalid int value"),
         (["--variants", ","], "--variants: no names given"),
+        (["--scenarios", "pick-0.15", "--variants", "slider-friction"], "the selection has no cases"),
     ],
 )
 def test_bad_options_exit_2_naming_the_option(tmp_path: Path, args: list[str], message: str) -> None:
