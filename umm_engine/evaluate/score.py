@@ -239,12 +239,10 @@ def shaper_for(case: Case, nominal: Model, p_s: float) -> object | None:
     `ShaperSchedule` over the travel, as the supervisor takes it)."""
     if case.row.shaper is None:
         return None
-    from umm_engine.control.shaping import shaper_at, shaper_schedule
+    from umm_engine.control.shaping import shaper_schedule
 
-    slider = case.scenario.slider
-    if case.scenario.kind == "job":
-        return shaper_schedule(nominal, case.row.shaper, slider=slider)
-    return shaper_at(nominal, p_s, case.row.shaper, slider=slider)
+    schedule = shaper_schedule(nominal, case.row.shaper, slider=case.scenario.slider)  # as `umm simulate --shaper`
+    return schedule if case.scenario.kind == "job" else schedule.at(p_s)
 
 
 def _base_settings(spec: ScenarioSpec, duration: float) -> SimSettings:
