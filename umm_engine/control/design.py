@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from umm_engine.control.constrained import ConstrainedMPC, qp_schedule_from
 from umm_engine.control.law import AffineLaw, LinearController, UnstableGainError
 from umm_engine.control.lqr import lqr_i_law
 from umm_engine.control.mpc import MPCDesign, mpc_i_law, mpc_pi_law
@@ -21,6 +22,7 @@ from umm_engine.control.presets import (
     CONTROLLER_NAMES,
     PRESET_NAMES,
     LQRIPreset,
+    MPCCPreset,
     MPCIPreset,
     MPCPIPreset,
     OpenLoopPreset,
@@ -59,7 +61,13 @@ def resolve_preset(name: str, preset: str | Preset) -> Preset:
         raise ValueError(f"controller = {name!r}: allowed {list(CONTROLLER_NAMES)}")
     if isinstance(preset, str):
         return get_preset(name, preset)
-    kinds = {"open-loop": OpenLoopPreset, "mpc-i": MPCIPreset, "mpc-pi": MPCPIPreset, "lqr-i": LQRIPreset}
+    kinds = {
+        "open-loop": OpenLoopPreset,
+        "mpc-i": MPCIPreset,
+        "mpc-pi": MPCPIPreset,
+        "lqr-i": LQRIPreset,
+        "mpc-c": MPCCPreset,
+    }
     if not isinstance(preset, kinds[name]):
         raise ValueError(
             f"preset = {preset!r}: controller {name!r} needs a {kinds[name].__name__} "
@@ -83,7 +91,7 @@ def resolve_policy(name: str, preset: Preset, policy: str | Policy | None) -> Po
     return chosen
 
 
-def _terminal(preset: MPCIPreset | MPCPIPreset, reading: Reading) -> str | np.ndarray:
+def _terminal(preset: MPCIPreset | MPCPIPreset | MPCCPreset, reading: Reading) -> str | np.ndarray:
     """The terminal weight: the preset's explicit diagonal P if it has one, else the reading's rule."""
     return reading.terminal if preset.P is None else np.diag(np.asarray(preset.P, dtype=float))
 
@@ -91,8 +99,11 @@ def _terminal(preset: MPCIPreset | MPCPIPreset, reading: Reading) -> str | np.nd
 def _law(
     name: str, preset: Preset, lin: LinearModel, eq: Equilibrium, reading: Reading | None
 ) -> tuple[AffineLaw, MPCDesign | None]:
-    """The AffineLaw of a preset at one operating point (lin: continuous linearisation at eq)."""
-    if isinstance(preset, MPCIPreset):
+    """The AffineLaw of a preset at one operating point (lin: continuous linearisation at eq).
+
+    mpc-c's law is the UNCONSTRAINED MPC-I of the same weights: the QP's fallback, judged by eqs 28-30.
+    """
+    if isinstance(preset, (MPCIPreset, MPCCPreset)):
         rd = reading or preset.reading
         return mpc_i_law(
             lin,
@@ -192,8 +203,29 @@ class ScheduledController:
         self.reading = reading
         self.force = bool(force)
         self._cache: dict[float, Design] = {}
+        self._solvers: dict[float, ConstrainedMPC] = {}
         self._design = self._design_at(p_s_ref)
         self._runner = LinearController(self._design.law, name=name, anti_windup=anti_windup)
+        self._qp = self._solver_at(self._design)
+
+    @property
+    def constrained(self) -> bool:
+        """mpc-c: each sample solves the QP (the simulator's Python path runs it)."""
+        return isinstance(self.preset, MPCCPreset)
+
+    def _solver_at(self, d: Design) -> ConstrainedMPC | None:
+        """mpc-c's online QP at the design's operating point (a one-point QP schedule, cached per target)."""
+        if not self.constrained:
+            return None
+        qp = self._solvers.get(d.p_s_ref)
+        if qp is None:
+            eq, prm = d.equilibrium, self.model.params
+            lin = linearize(self.model, eq.x_r, eq.u_r)
+            sched = qp_schedule_from(
+                self.preset, np.array([d.p_s_ref]), [eq], [lin], [d.mpc.P], prm.travel, prm.m_s, prm.slider_drag
+            )
+            qp = self._solvers[d.p_s_ref] = ConstrainedMPC(sched)
+        return qp
 
     def _design_at(self, p_s_ref: float) -> Design:
         if isinstance(p_s_ref, bool) or not isinstance(p_s_ref, (int, float)) or not math.isfinite(p_s_ref):
@@ -252,6 +284,8 @@ class ScheduledController:
 
     def step(self, measurement: np.ndarray) -> np.ndarray:
         """Input [tau_p1, tau_p2, f_s] for the measured state (12,), held over the next Ts."""
+        if self._qp is not None:
+            return self._runner.step_constrained(measurement, self._qp)
         return self._runner.step(measurement)
 
     def set_target(self, p_s_ref: float) -> None:
@@ -259,6 +293,7 @@ class ScheduledController:
         d = self._design_at(p_s_ref)
         self._design = d
         self._runner.law = d.law
+        self._qp = self._solver_at(d)
 
 
 def make_controller(

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from umm_engine.control.constrained import ConstrainedMPC
 from umm_engine.control.law_kernels import affine_law, integrate
 from umm_engine.control.schedule import GainSchedule
 from umm_engine.control.trajectory import Quintic, Shaped, plan_move, plan_stop
@@ -34,6 +35,12 @@ class SupervisorSettings:
     settle_timeout_s: float = 30.0  #: a move not arrived this long after its trajectory ends has failed, s
     bumpless_tau_s: float = 1.0  #: fade-out time constant of the input offset left by a schedule switch, s
     feedforward: bool = True  #: add m_s ddp_s_ref + c dp_s_ref to the slider force
+    qp_budget_s: float = 0.004  #: mpc-c: a QP solve slower than this is not applied (the unconstrained law is), s
+
+    def __post_init__(self) -> None:
+        b = self.qp_budget_s
+        if isinstance(b, bool) or not isinstance(b, (int, float)) or math.isnan(b) or b < 0:
+            raise ValueError(f"qp_budget_s = {b!r} s: must be a number >= 0 (inf: never late)")
 
 
 class Supervisor:
@@ -60,6 +67,7 @@ class Supervisor:
         if not (math.isfinite(p0) and abs(p0) <= self.travel):
             raise ValueError(f"p0 = {p0!r} m: must be within +-{self.travel} m (slider travel)")
         self._pending: GainSchedule | None = None
+        self._pending_qp: ConstrainedMPC | None = None
         self.p_s_ref, self.dp_s_ref, self.ddp_s_ref = float(p0), 0.0, 0.0
         self._traj: Quintic | Shaped | None = None
         self.z = np.zeros(3)
@@ -75,13 +83,20 @@ class Supervisor:
         self.job: JobState | None = None
         self.last_job: JobState | None = None  #: the most recent job that ended (its reports stay readable)
         self.events: list[Event] = []
+        self._qp = self._qp_for(schedule)  #: mpc-c's online QP (None for a schedule without one)
+        self._t = 0.0
+        self._aw = np.zeros(3)  #: the saturation indicator the anti-windup sees when the QP's input applies
 
     # ------------------------------------------------------------------------------------------ commands
-    def set_schedule(self, schedule: GainSchedule) -> None:
-        """Switch to another schedule at the next step, bumplessly."""
+    def set_schedule(self, schedule: GainSchedule, qp: ConstrainedMPC | None = None) -> None:
+        """Switch to another schedule at the next step, bumplessly. `qp`: its online QP solver built beforehand
+        (`solver_for`; the live loop passes one so no tick pays the construction), else built at the switch."""
         if abs(schedule.Ts - self.Ts) > 1e-12:
             raise ValueError(f"schedule Ts = {schedule.Ts} s: the loop runs at Ts = {self.Ts} s")
+        if qp is not None and qp.qp is not getattr(schedule, "qp", None):
+            raise ValueError("qp: pass the solver of this schedule's own QP (solver_for(schedule)), or None")
         self._pending = schedule
+        self._pending_qp = qp
 
     def start_job(self, job_id: str, moves: tuple[Move, ...], t: float) -> None:
         """Start a job now (the caller queues jobs; one runs at a time)."""
@@ -125,6 +140,8 @@ class Supervisor:
         self._traj = None
         self.z[:] = 0.0
         self.b[:] = 0.0
+        if self._qp is not None:
+            self._qp.reset()
 
     def pop_events(self) -> list[Event]:
         out, self.events = self.events, []
@@ -172,6 +189,7 @@ class Supervisor:
         if job is not None and job.traj is None and self._traj is None:
             self._begin_move(t)  # a job queued while the reference was still stopping
         ff = self._m_s * self.ddp_s_ref + self._c * self.dp_s_ref if self.settings.feedforward else 0.0
+        self._t = t
         if self._pending is not None:
             self._switch(meas, ff)
         s = self.schedule
@@ -197,7 +215,10 @@ class Supervisor:
             self.r,
             self._kz,
         )
-        integrate(self.z, meas, self.r, self.raw, self.u, self._kz, self.anti_windup)
+        sat = self.raw
+        if self._qp is not None and self._qp_apply(meas, ff):
+            sat = self._aw
+        integrate(self.z, meas, self.r, sat, self.u, self._kz, self.anti_windup)
         self.b *= self._fade
         if self.job is not None and self.job.traj is not None:
             self._judge(t, meas)
@@ -230,6 +251,8 @@ class Supervisor:
             r,
             kz_old,
         )
+        if self._qp is not None:
+            u_old = self._qp_u(self._qp, meas, kz_old @ self.z + self.b, ff, u_old)
         integral = kz_old @ self.z
         u_new, kz_new = np.zeros(3), np.zeros((3, 3))
         zero = np.zeros(3)
@@ -278,9 +301,41 @@ class Supervisor:
             r,
             kz_new,
         )
+        new_qp = self._pending_qp if self._pending_qp is not None else self._qp_for(new)
+        self._pending_qp = None
+        if new_qp is not None:
+            raw = self._qp_u(new_qp, meas, kz_new @ z_new, ff, raw)
         self.z[:] = z_new
         self.b[:] = u_old - raw
         self.schedule = new
+        self._qp = new_qp
+
+    # ------------------------------------------------------------------------------------------ mpc-c's QP
+    def _qp_for(self, schedule: GainSchedule) -> ConstrainedMPC | None:
+        return solver_for(schedule, self.settings)
+
+    @property
+    def qp(self) -> ConstrainedMPC | None:
+        """The running schedule's online QP solver (mpc-c), or None."""
+        return self._qp
+
+    @property
+    def qp_stats(self) -> dict[str, float | int] | None:
+        """The online QP's counters (solves, fallbacks, infeasible, late) and solve times, or None without one."""
+        return None if self._qp is None else self._qp.stats
+
+    def _qp_u(
+        self, qp: ConstrainedMPC, meas: np.ndarray, z_term: np.ndarray, ff: float, fallback: np.ndarray
+    ) -> np.ndarray:
+        """The QP's input now, or `fallback` when the solve fails (a switch's bumpless offset uses it)."""
+        res = qp.solve(meas, z_term, *self.preview(self._t, qp.preview_offsets), ff)
+        return res.u if res.ok else fallback
+
+    def _qp_apply(self, meas: np.ndarray, ff: float) -> bool:
+        """Apply the QP's input (`ConstrainedMPC.apply`: a failed or late solve keeps the law's u, counted)."""
+        qp = self._qp
+        preview = self.preview(self._t, qp.preview_offsets)
+        return qp.apply(meas, self._kz @ self.z + self.b, preview, ff, self.settings.qp_budget_s, self.u, self._aw)
 
     # ------------------------------------------------------------------------------------------ moves
     def _begin_move(self, t: float) -> None:
@@ -349,6 +404,14 @@ class Supervisor:
                     self.job, self.last_job = None, job
                 else:
                     self._begin_move(t)
+
+
+def solver_for(schedule: GainSchedule, settings: SupervisorSettings | None = None) -> ConstrainedMPC | None:
+    """The online QP solver of a schedule with one (mpc-c), built and warmed up (~ms; the first in a process
+    loads DAQP and the compiled assembly), or None."""
+    qp = getattr(schedule, "qp", None)
+    feedforward = (settings or SupervisorSettings()).feedforward
+    return None if qp is None else ConstrainedMPC(qp, feedforward=feedforward)
 
 
 def reports_of(sup: Supervisor) -> list[dict[str, object]] | None:
