@@ -169,8 +169,8 @@ def cmd_scorecard(args: argparse.Namespace) -> int:
         return _fail(f"{flag.get(name, '')}: {exc}".lstrip(": "))
     if not cases:
         return _fail(
-            "the selection has no cases (mpc-c runs only on the pick-and-place jobs; a variant that cannot "
-            "change a scenario, e.g. slider-friction under the stepper, is left out)"
+            "the selection has no cases (a variant that cannot change a scenario, e.g. slider-friction "
+            "under the stepper or noise on a noisy job, is left out)"
         )
     out = Path(args.out)
     (out / "runs").mkdir(parents=True, exist_ok=True)

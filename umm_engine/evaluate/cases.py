@@ -39,9 +39,9 @@ class ControllerRow:
         return f"{self.name}/{self.preset}"
 
 
-#: Every row the scorecard knows; one line each. mpc-c runs only as jobs: its QP runs in the supervisor
-#: (run_closed_loop would run its unconstrained fallback law). A shaped row shapes the steps (run_closed_loop) or
-#: the job's moves (the supervisor) with a shaper designed on the nominal model's dominant mode.
+#: Every row the scorecard knows; one line each. mpc-c solves its QP each sample on the steps (run_closed_loop) and
+#: in the supervisor on jobs. A shaped row shapes the steps (run_closed_loop) or the job's moves (the supervisor)
+#: with a shaper designed on the nominal model's dominant mode.
 REGISTRY: tuple[ControllerRow, ...] = (
     ControllerRow("open-loop", "paper-sim"),
     ControllerRow("open-loop", "paper-exp"),
@@ -53,8 +53,8 @@ REGISTRY: tuple[ControllerRow, ...] = (
     ControllerRow("mpc-pi", "paper-exp"),
     ControllerRow("mpc-pi", "ours"),
     ControllerRow("lqr-i", "ours"),
-    ControllerRow("mpc-c", "ours", kinds=("job",)),
-    ControllerRow("mpc-c", "paper-sim", kinds=("job",)),
+    ControllerRow("mpc-c", "ours"),
+    ControllerRow("mpc-c", "paper-sim"),
     ControllerRow("open-loop", "ours", "zv"),
     ControllerRow("open-loop", "ours", "zvd"),
     ControllerRow("mpc-pi", "ours", "zvd"),

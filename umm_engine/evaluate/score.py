@@ -58,7 +58,11 @@ FIGURES: tuple[Figure, ...] = (
     Figure("f_s_peak_N", "N", "peak |f_s|"),
     Figure("saturation_pct", "%", "share of the run with an input command beyond its bound"),
     Figure("rho_max", "-", "worst augmented closed-loop spectral radius over the travel (eqs 28-30)"),
-    Figure("qp_fallback_pct", "%", "mpc-c: share of the ticks whose QP was infeasible or late (unconstrained law)"),
+    Figure(
+        "qp_fallback_pct",
+        "%",
+        "mpc-c jobs: share of ticks whose QP was infeasible or late (wall-clock: varies with load)",
+    ),
 )
 FIGURE_NAMES = tuple(f.name for f in FIGURES)
 
