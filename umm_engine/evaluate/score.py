@@ -61,7 +61,7 @@ FIGURES: tuple[Figure, ...] = (
     Figure(
         "qp_fallback_pct",
         "%",
-        "mpc-c jobs: share of ticks whose QP was infeasible or late (wall-clock: varies with load)",
+        "mpc-c jobs: share of ticks whose QP failed (offline run_job never counts a solve late)",
     ),
 )
 FIGURE_NAMES = tuple(f.name for f in FIGURES)
