@@ -45,7 +45,11 @@ class Figure:
 FIGURES: tuple[Figure, ...] = (
     Figure("p_s_settling_s", "s", "slider settling time (2 % band, held 0.1 s) of the largest move, from its start"),
     Figure("p_s_overshoot_mm", "mm", "slider overshoot past the target of the largest move (job: of any move)"),
-    Figure("p_s_settled_after_ref_s", "s", "job: time after the reference arrives until within 0.5 mm for 0.3 s"),
+    Figure(
+        "p_s_settled_after_ref_s",
+        "s",
+        "job: from the reference's arrival until 0.5 mm has been held for 0.3 s (arrival_time_s - trajectory_s)",
+    ),
     Figure("p_mz_peak_mm", "mm", "largest |p_mz - its rest value| of a move (pulses included)"),
     Figure("p_mz_rms_mm", "mm", "largest RMS of p_mz - its rest value over a move"),
     Figure("p_mz_residual_mm", "mm", "job: largest |p_mz - p_mz_r| during the dwells"),
@@ -190,7 +194,7 @@ def step_figures(run: Run, pulses_start: float | None, rho_max: float) -> dict[s
     return fig
 
 
-def job_figures(run: Run, settle_hold_s: float, rho_max: float) -> dict[str, float | None]:
+def job_figures(run: Run, rho_max: float) -> dict[str, float | None]:
     """Figures of a live job's run: compute_metrics on the run, the item-3 figures from its move reports."""
     reports = list(run.meta.get("reports") or [])
     m_all = compute_metrics(run, band=STEP_SETTLING_BAND)
@@ -207,7 +211,8 @@ def job_figures(run: Run, settle_hold_s: float, rho_max: float) -> dict[str, flo
         after = []
         for r in reports:
             a, tr = r.get("arrival_time_s"), r.get("trajectory_s")
-            after.append(None if a is None or tr is None else max(0.0, float(a) - float(tr) - settle_hold_s))
+            # the supervisor's arrival: 0.5 mm held for 0.3 s (the hold included), as the README and tests count it
+            after.append(None if a is None or tr is None else max(0.0, float(a) - float(tr)))
         fig["p_s_settled_after_ref_s"] = _max(after)
         fig["p_mz_residual_mm"] = max(float(r["residual_p_mz_mm"]) for r in reports)
     qp = run.meta.get("qp")
@@ -280,7 +285,6 @@ def run_job_case(case: Case, schedule: GainSchedule) -> tuple[CaseResult, Run | 
     """A pick-and-place job under the case's variant, exactly as `umm serve` runs it (live.offline.run_job)."""
     from umm_engine.live.jobs import Move
     from umm_engine.live.offline import run_job
-    from umm_engine.live.supervisor import SupervisorSettings
 
     spec = case.scenario
     nominal = nominal_model()
@@ -298,8 +302,7 @@ def run_job_case(case: Case, schedule: GainSchedule) -> tuple[CaseResult, Run | 
         ), None
     shaper = shaper_for(case, nominal, spec.p0)
     moves = tuple(Move(m.p_s_target, m.dwell_s, m.max_speed) for m in spec.moves)
-    sup = SupervisorSettings()
-    try:
+    try:  # the supervisor's defaults offline: a QP solve is never late (a reproducible grid), failures still count
         run = run_job(
             plant,
             nominal,
@@ -308,14 +311,13 @@ def run_job_case(case: Case, schedule: GainSchedule) -> tuple[CaseResult, Run | 
             settings,
             p0=spec.p0,
             shaper=shaper,
-            supervisor=sup,
             max_duration_s=JOB_MAX_DURATION_S,
         )
     except SimulationDiverged as exc:
         return _result(case, "diverged", str(exc), empty), None
     status = "ok" if run.meta.get("job_status") == "done" else "failed"
     reasons = [r.get("reason") for r in run.meta.get("reports") or [] if r.get("reason")]
-    return _result(case, status, reasons[0] if reasons else None, job_figures(run, sup.settle_hold_s, rho)), run
+    return _result(case, status, reasons[0] if reasons else None, job_figures(run, rho)), run
 
 
 def run_case(case: Case, schedule: GainSchedule | None = None) -> tuple[CaseResult, Run | None]:

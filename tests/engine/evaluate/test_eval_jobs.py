@@ -26,8 +26,8 @@ def test_job_figures_agree_with_the_run_and_its_reports(runs) -> None:
     fig = res.figures
     assert fig["p_s_overshoot_mm"] == pytest.approx(max(r["overshoot_mm"] for r in reports))
     assert fig["p_mz_residual_mm"] == pytest.approx(max(r["residual_p_mz_mm"] for r in reports))
-    # arrival is counted at the end of the 0.3 s hold, after the trajectory: settled-after-ref is what is left
-    after = [r["arrival_time_s"] - r["trajectory_s"] - 0.3 for r in reports]
+    # arrival is counted at the end of the 0.3 s hold: settled-after-ref is arrival minus the trajectory's end
+    after = [r["arrival_time_s"] - r["trajectory_s"] for r in reports]
     assert fig["p_s_settled_after_ref_s"] == pytest.approx(max(0.0, *after), abs=1e-9)
     # the effort figures are the run's own inputs
     assert fig["f_s_peak_N"] == pytest.approx(np.max(np.abs(run.u[:, 2])))

@@ -94,16 +94,16 @@ def test_job_figures_take_the_item3_figures_from_the_move_reports() -> None:
         {"overshoot_mm": -0.1, "arrival_time_s": 2.0, "trajectory_s": 1.5, "residual_p_mz_mm": 0.7, "reason": None},
     ]
     run.meta["reports"] = reports
-    fig = job_figures(run, settle_hold_s=0.3, rho_max=0.9)
+    fig = job_figures(run, rho_max=0.9)
     assert fig["p_s_overshoot_mm"] == 0.2
-    assert fig["p_s_settled_after_ref_s"] == pytest.approx(2.4 - 1.5 - 0.3)
+    assert fig["p_s_settled_after_ref_s"] == pytest.approx(2.4 - 1.5)
     assert fig["p_mz_residual_mm"] == 0.7
     checks = judge("job", fig)
     assert checks["p_mz_residual_mm"]["pass"] is False  # 0.7 mm > 0.5 mm
     assert checks["p_s_overshoot_mm"]["pass"] is True
     # a move that never arrived leaves the figure undefined, and undefined fails
     reports[1]["arrival_time_s"] = None
-    fig = job_figures(run, settle_hold_s=0.3, rho_max=0.9)
+    fig = job_figures(run, rho_max=0.9)
     assert fig["p_s_settled_after_ref_s"] is None
     assert judge("job", fig)["p_s_settled_after_ref_s"]["pass"] is False
 
@@ -131,6 +131,6 @@ def test_qp_fallback_share_from_the_supervisors_counters() -> None:
     run.meta["reports"] = [
         {"overshoot_mm": 0.0, "arrival_time_s": 2.0, "trajectory_s": 1.5, "residual_p_mz_mm": 0.1, "reason": None}
     ]
-    assert job_figures(run, 0.3, 0.9)["qp_fallback_pct"] is None  # no QP: no figure
+    assert job_figures(run, 0.9)["qp_fallback_pct"] is None  # no QP: no figure
     run.meta["qp"] = {"solves": 400, "fallbacks": 6, "infeasible": 2, "late": 4}
-    assert job_figures(run, 0.3, 0.9)["qp_fallback_pct"] == pytest.approx(1.5)
+    assert job_figures(run, 0.9)["qp_fallback_pct"] == pytest.approx(1.5)
