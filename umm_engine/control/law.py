@@ -105,27 +105,27 @@ class LinearController:
 
     def step(self, measurement: np.ndarray) -> np.ndarray:
         """Input [tau_p1, tau_p2, f_s] for the measured state (12,), held over the next Ts (a new array)."""
+        x, ws = self._law_at(measurement)
+        integrate(self.z, x, ws.r, ws.raw, ws.u, ws.kz, self.anti_windup)
+        return ws.u.copy()
+
+    def _law_at(self, measurement: np.ndarray) -> tuple[np.ndarray, LawWorkspace]:
+        """The law's raw and saturated input for a measurement, in the workspace (the one kernel)."""
         x = np.ascontiguousarray(measurement, dtype=float)
         ws, law = self._ws, self._law
         affine_law(
             x, law.r[2], law.x_r[11], 0.0, self._b, self.z, self._grid, *self._stack,
             ws.raw, ws.u, ws.x_r, ws.r, ws.kz,
         )  # fmt: skip
-        integrate(self.z, x, ws.r, ws.raw, ws.u, ws.kz, self.anti_windup)
-        return ws.u.copy()
+        return x, ws
 
     def step_constrained(self, measurement: np.ndarray, qp) -> np.ndarray:
         """`step` with mpc-c's QP input (`ConstrainedMPC.apply`, the reference held over the horizon, never late)
         where it solves, the unconstrained law's where it fails; the integrators see the QP's bounds as
         saturation, as in the supervisor."""
-        x = np.ascontiguousarray(measurement, dtype=float)
-        ws, law = self._ws, self._law
-        affine_law(
-            x, law.r[2], law.x_r[11], 0.0, self._b, self.z, self._grid, *self._stack,
-            ws.raw, ws.u, ws.x_r, ws.r, ws.kz,
-        )  # fmt: skip
+        x, ws = self._law_at(measurement)
         n = len(qp.preview_offsets)
-        preview = (np.full(n, float(law.r[2])), np.zeros(n), np.zeros(n))
+        preview = (np.full(n, float(self._law.r[2])), np.zeros(n), np.zeros(n))
         aw = np.empty(3)
         sat = aw if qp.apply(x, ws.kz @ self.z, preview, 0.0, math.inf, ws.u, aw) else ws.raw
         integrate(self.z, x, ws.r, sat, ws.u, ws.kz, self.anti_windup)
