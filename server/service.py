@@ -96,7 +96,7 @@ class Service:
         self.schedule = schedule
         x0 = schedule.law_at(HOME_P_S)["x_r"]
         self.rig = open_rig(config, self.model, x0, schedule.policy.value)
-        #: the input shaper of the moves (None: plain minimum-jerk references); its kind is self.shaper_kind
+        #: the input shaper of the moves (None: plain minimum-jerk references)
         self.shaper: ShaperSchedule | None = None
         if config.shaper is not None:
             self.shaper = shaper_schedule(self.model, config.shaper, slider=self.slider_drive)
