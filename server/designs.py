@@ -43,7 +43,8 @@ def _build(args: dict, progress: Callable[[float | None, str], None]) -> tuple[G
         schedule = build_schedule(args["name"], model, args["preset"], policy, ops=ops[policy])
     except (EquilibriumError, MPCDesignError) as exc:
         raise ValueError(str(exc)) from None
-    problems = [] if schedule.qp is None or not schedule.stable else check_constrained(schedule, model)
+    checked = schedule.qp is not None and schedule.stable
+    problems = check_constrained(schedule, model, slider=args.get("slider", "stepper")) if checked else []
     return schedule, problems
 
 
@@ -65,8 +66,9 @@ def _warm(args: dict, progress: Callable[[float | None, str], None]) -> bool:
 class Designer:
     """Builds schedules in one worker process; `start()` warms it up, `build()` blocks the calling thread only."""
 
-    def __init__(self, params: Params) -> None:
+    def __init__(self, params: Params, slider: str = "stepper") -> None:
         self.params = params
+        self.slider = slider  #: the rig's slider drive, for a constrained law's closed-loop check
         self._worker = WorkerProcess("umm-design", nice=0)
 
     def start(self, name: str, preset: Preset, policy: str) -> None:
@@ -96,4 +98,4 @@ class Designer:
         self._worker.stop(polite=True)
 
     def _args(self, name: str, preset: Preset, policy: str) -> dict:
-        return {"name": name, "preset": preset, "policy": policy, "params": self.params}
+        return {"name": name, "preset": preset, "policy": policy, "params": self.params, "slider": self.slider}

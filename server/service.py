@@ -89,7 +89,7 @@ class Service:
             raise ServiceError(
                 422, "controller", f"{config.controller}/{config.preset} is not stable across the travel"
             )
-        if schedule.qp is not None and (problems := check_constrained(schedule, self.model)):
+        if schedule.qp is not None and (problems := check_constrained(schedule, self.model, slider=self.slider_drive)):
             raise ServiceError(
                 422, "controller", f"{config.controller}/{config.preset}: {problems[0]['message']} (closed-loop check)"
             )
@@ -103,7 +103,7 @@ class Service:
         self.supervisor = Supervisor(schedule, self.model, HOME_P_S, shaper=self.shaper)
         self.loop = EngineLoop(self.rig, self.supervisor, self._info(schedule), Ts=config.Ts)
         self.recorder = Recorder(self.loop, self.store, self.params)
-        self.designer = Designer(self.params)
+        self.designer = Designer(self.params, self.slider_drive)
         self.started_at = time.time()
 
     def start(self) -> None:

@@ -28,14 +28,15 @@ def test_a_schedule_built_in_the_worker_is_the_one_built_here(designer) -> None:
     pre = get_preset("mpc-pi", "ours")
     model = Model(table1())
     here = build_schedule("mpc-pi", model, pre, pre.policy, ops=operating_points(model, pre.policy))
-    there = designer.build("mpc-pi", pre, pre.policy)
+    there, problems = designer.build("mpc-pi", pre, pre.policy)
+    assert problems == []  # no constrained check for an unconstrained law
     assert there.name == "mpc-pi" and there.preset == pre
     np.testing.assert_allclose(there.p, here.p)
     np.testing.assert_allclose(there.Kx, here.Kx, rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(there.rho, here.rho, rtol=1e-12)
     # a retune reuses the worker's operating points and returns the new design
     slower = apply_tuning(pre, {"R": [10.0 * r for r in tuning_of(pre)["R"]]})
-    retuned = designer.build("mpc-pi", slower, pre.policy)
+    retuned, _ = designer.build("mpc-pi", slower, pre.policy)
     assert not np.allclose(retuned.Kx, here.Kx)
 
 
@@ -43,4 +44,4 @@ def test_an_ill_posed_design_is_a_value_error_and_the_worker_lives_on(designer) 
     pre = get_preset("mpc-pi", "ours")
     with pytest.raises(ValueError):
         designer.build("mpc-pi", pre, "no-such-policy")
-    assert designer.build("mpc-pi", pre, pre.policy).stable
+    assert designer.build("mpc-pi", pre, pre.policy)[0].stable

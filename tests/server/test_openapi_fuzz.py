@@ -152,12 +152,18 @@ def test_every_answer_is_documented_and_never_a_5xx(
 
 
 def test_server_still_serves(shared_server) -> None:
-    """After the fuzzing the loop still runs, no lease is left and a valid job is still accepted."""
+    """After the fuzzing the loop still runs, no lease is left and a valid job is still accepted (once an alarm the
+    fuzzing raised is acknowledged)."""
     api, headers = shared_server.api, shared_server.headers
     r = httpx.get(f"{api}/status", timeout=10.0)
     assert r.status_code == 200, r.text
     assert r.json()["loop"]["running"] is True
     assert httpx.get(f"{api}/lease", timeout=10.0).json()["lease"] is None
     assert httpx.post(f"{api}/stop", headers=headers, timeout=10.0).status_code == 200
+    # the fuzzer's disturbances may have thrown the simulated slider off its rail (3 N m for up to 5 s): the loop
+    # then reset the simulator and latched an alarm, as designed; once acknowledged, jobs run again
+    if httpx.get(f"{api}/status", timeout=10.0).json()["alarm_unacknowledged"] is not None:
+        ack = httpx.post(f"{api}/alarm/ack", headers=headers, timeout=10.0)
+        assert ack.status_code == 200, ack.text
     r = httpx.post(f"{api}/jobs", json={"moves": [{"p_s_target": 0.05}]}, headers=headers, timeout=10.0)
     assert r.status_code == 201, r.text
