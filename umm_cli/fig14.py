@@ -12,6 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
+from umm_cli.plots import save_figure
+
 _PANELS = (
     ("J_mest", "(a) J_mest = lambda' lambda of K_mest"),
     ("J_md", "(a) J_md of K_md(p_mx, p_my)"),
@@ -62,8 +64,4 @@ def plot_fig14(indices: dict[str, object], path: str | Path) -> Path:
         fontsize=10,
     )
     fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, plt)

@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from umm_cli.plots import save_figure
 from umm_engine.lab.compare import CHANNEL_UNITS, CompareReport
 
 _DISPLAY = {"m": (1e3, "mm"), "rad": (180.0 / math.pi, "deg"), "m/s": (1e3, "mm/s")}
@@ -32,14 +33,6 @@ def _display(channel: str) -> tuple[float, str]:
     """Scale from SI to the drawn unit, and that unit's name."""
     unit = CHANNEL_UNITS.get(channel, "")
     return _DISPLAY.get(unit, (1.0, unit))
-
-
-def _save(fig: Any, path: str | Path, plt: Any) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
 
 
 def plot_compare(
@@ -126,7 +119,7 @@ def plot_compare(
     head = f"mean NRMSE {report.mean_nrmse:.4f} (fit {report.mean_fit_percent:.1f} %)"
     fig.suptitle(f"{title}   {head}" if title else f"Model vs measurement: {head}")
     fig.tight_layout()
-    return _save(fig, path, plt)
+    return save_figure(fig, path, plt)
 
 
 def _entry(e: object) -> dict[str, Any]:
@@ -157,7 +150,7 @@ def plot_ledger(
         ax.text(0.5, 0.5, "no evaluations in the ledger yet", ha="center", va="center", transform=ax.transAxes)
         ax.set_axis_off()
         fig.suptitle(title or "Model ledger")
-        return _save(fig, path, plt)
+        return save_figure(fig, path, plt)
     x = np.arange(len(entries))
     channels: list[str] = []
     for e in entries:
@@ -195,7 +188,7 @@ def plot_ledger(
     ax.legend(loc="best", fontsize=8)
     ax.set_title(title or "Model ledger: error version by version")
     fig.tight_layout()
-    return _save(fig, path, plt)
+    return save_figure(fig, path, plt)
 
 
 def plot_diagnosis(
@@ -215,7 +208,7 @@ def plot_diagnosis(
         ax.text(0.5, 0.5, "no candidates", ha="center", va="center", transform=ax.transAxes)
         ax.set_axis_off()
         fig.suptitle(title or "Diagnosis")
-        return _save(fig, path, plt)
+        return save_figure(fig, path, plt)
     imp = [float(c.get("improvement_percent") or 0.0) for c in rows]
     y = np.arange(len(rows))[::-1]  # best at the top
     colors = ["C2" if c.get("significant") else "0.65" for c in rows]
@@ -247,7 +240,7 @@ def plot_diagnosis(
     ax.grid(alpha=0.3, axis="x")
     ax.set_title(title or "Diagnosis: which effect explains the residual")
     fig.tight_layout()
-    return _save(fig, path, plt)
+    return save_figure(fig, path, plt)
 
 
 _FORCE_UNIT = {"p_mz": "N", "p_s": "N"}  #: generalised-force unit per row (angles: N m)
@@ -297,4 +290,4 @@ def plot_discovery(result: Any, path: str | Path, title: str = "") -> Path:
     message = textwrap.fill(result.message, 170)
     fig.suptitle(f"{title}\n{message}" if title else message, fontsize=8)
     fig.tight_layout()
-    return _save(fig, path, plt)
+    return save_figure(fig, path, plt)

@@ -43,6 +43,11 @@ def plot_runs(runs: dict[str, Run], path: str | Path, title: str = "") -> Path:
     axes[0, 0].legend(loc="best", fontsize=8)
     fig.suptitle(title + "   (dashed: references)")
     fig.tight_layout()
+    return save_figure(fig, path, plt)
+
+
+def save_figure(fig, path: str | Path, plt) -> Path:
+    """Write `fig` as a PNG at `path` (folders made), close it; the one way every `umm` figure is saved."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)

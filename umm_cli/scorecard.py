@@ -15,6 +15,8 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from multiprocessing import get_context
 from pathlib import Path
 
+from umm_cli.plots import save_figure
+
 #: The small grid of --quick (the test runs it): two rows, one step scenario and one job, two variants.
 QUICK_CONTROLLERS = ("open-loop/ours", "mpc-pi/ours")
 QUICK_SCENARIOS = ("paper-4.1", "pick-0.15")
@@ -119,9 +121,7 @@ def plot_heatmap(doc: dict, path: Path) -> Path:
     ax.set_title(title, fontsize=9)
     fig.colorbar(im, ax=ax, fraction=0.03, pad=0.02, label="fail  <  0  <  pass")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, plt)
 
 
 def appendix_b(out: Path, points: int = 61) -> str | None:
