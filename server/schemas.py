@@ -316,6 +316,7 @@ class QPStatus(BaseModel):
 
 
 class StatusOut(BaseModel):
+    robot: str = Field(description='the robot this engine drives: its Zenoh robot id, or "sim"')
     backend: str
     slider: Literal["force", "stepper"] = Field(description="how the slider is driven (the rig's is a stepper)")
     read_only: bool

@@ -128,6 +128,11 @@ class Service:
 
     # ---------------------------------------------------------------------------------- controller
     @property
+    def robot(self) -> str:
+        """The robot this service drives: its Zenoh robot id, or "sim" for the embedded simulator."""
+        return self.config.robot or "sim"
+
+    @property
     def slider_drive(self) -> str:
         """How the rig's slider is driven: the embedded simulator's setting; the real rig's is a stepper."""
         return self.config.slider if self.config.backend == "sim" else "stepper"
@@ -429,6 +434,7 @@ class Service:
             else {"id": view.job_id, "move_index": view.move_index, "moves": view.moves, "phase": view.phase}
         )
         return {
+            "robot": self.robot,
             "backend": self.rig.name,
             "slider": self.slider_drive,
             "read_only": self.config.read_only,
