@@ -32,6 +32,12 @@ CREATE TABLE IF NOT EXISTS runs (
 """
 
 
+def robot_data_dir(data_dir: Path, robot: str | None) -> Path:
+    """Where a robot's store lives: DATA_DIR for a one-robot service (None), DATA_DIR/robots/<robot> in a fleet
+    (the lab's datasets and ledger stay at DATA_DIR, shared by the fleet)."""
+    return Path(data_dir) if robot is None else Path(data_dir) / "robots" / robot
+
+
 class Store:
     """Jobs and runs in one SQLite file; one connection per thread (safe from any thread)."""
 
