@@ -386,12 +386,14 @@ def build_parser() -> argparse.ArgumentParser:
     from umm_cli.lab import add_parsers
     from umm_cli.scorecard import add_parser as add_scorecard
     from umm_cli.serve import add_parser as add_serve
+    from umm_cli.sweep import add_parser as add_sweep
 
     add_parsers(sub)
     add_serve(sub)
     add_bridge(sub)
     add_certs(sub)
     add_scorecard(sub)
+    add_sweep(sub)
     return parser
 
 

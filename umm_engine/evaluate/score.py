@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from umm_engine.control.design import make_controller
+from umm_engine.control.design import ScheduledController, make_controller
 from umm_engine.control.law import UnstableGainError
 from umm_engine.control.schedule import GainSchedule, build_schedule
 from umm_engine.evaluate.cases import Case, ScenarioSpec
@@ -254,24 +254,39 @@ def shaper_for(case: Case, nominal: Model, p_s: float) -> object | None:
     return schedule if case.scenario.kind == "job" else schedule.at(p_s)
 
 
-def _base_settings(spec: ScenarioSpec, duration: float) -> SimSettings:
-    return SimSettings(duration=duration, slider=SliderDrive(mode=spec.slider), noise_scale=spec.noise_scale, seed=0)
+def base_settings(spec: ScenarioSpec, duration: float) -> SimSettings:
+    """The scenario's own run settings (its slider drive and noise, seed JOB_SEED) before any variant."""
+    return SimSettings(
+        duration=duration, slider=SliderDrive(mode=spec.slider), noise_scale=spec.noise_scale, seed=JOB_SEED
+    )
 
 
-def run_step_case(case: Case, schedule: GainSchedule) -> tuple[CaseResult, Run | None]:
+def run_step_case(
+    case: Case,
+    schedule: GainSchedule,
+    *,
+    plant: Model | None = None,
+    settings: SimSettings | None = None,
+    controller: ScheduledController | None = None,
+) -> tuple[CaseResult, Run | None]:
     """A paper scenario with step references under the case's variant, through run_closed_loop; the controller is
-    designed at the scenario's targets with the schedule's preset (refused by eqs 28-30: status "unstable")."""
+    designed at the scenario's targets with the schedule's preset (refused by eqs 28-30: status "unstable").
+    A sweep passes its own true `plant` and `settings`, and a `controller` designed on the scenario's nominal model
+    with the schedule's preset (reused across runs: run_closed_loop resets it)."""
     scn = _scenarios.build(case.scenario.name)
-    plant = case.variant.plant_model(scn.plant, scn.couplings)
+    plant = case.variant.plant_model(scn.plant, scn.couplings) if plant is None else plant
     nominal = scn.nominal_model()
-    settings = case.variant.settings(_base_settings(case.scenario, scn.duration))
+    if settings is None:
+        settings = case.variant.settings(base_settings(case.scenario, scn.duration))
     rho = float(schedule.rho.max())
     empty = {n: None for n in FIGURE_NAMES} | {"rho_max": rho}
     from umm_engine.sim.simulate import run_closed_loop
 
     shaper = shaper_for(case, nominal, scn.moves[-1][1])
     try:
-        ctrl = make_controller(case.row.controller, nominal, scn.moves[0][1], preset=schedule.preset)
+        ctrl = controller
+        if ctrl is None:
+            ctrl = make_controller(case.row.controller, nominal, scn.moves[0][1], preset=schedule.preset)
         run = run_closed_loop(plant, nominal, ctrl, scn.moves, scn.pulses, settings, shaper=shaper)
     except UnstableGainError as exc:
         return _result(case, "unstable", str(exc), empty), None
@@ -281,15 +296,19 @@ def run_step_case(case: Case, schedule: GainSchedule) -> tuple[CaseResult, Run |
     return _result(case, "ok", None, step_figures(run, first_pulse, rho)), run
 
 
-def run_job_case(case: Case, schedule: GainSchedule) -> tuple[CaseResult, Run | None]:
-    """A pick-and-place job under the case's variant, exactly as `umm serve` runs it (live.offline.run_job)."""
+def run_job_case(
+    case: Case, schedule: GainSchedule, *, plant: Model | None = None, settings: SimSettings | None = None
+) -> tuple[CaseResult, Run | None]:
+    """A pick-and-place job under the case's variant, exactly as `umm serve` runs it (live.offline.run_job); a sweep
+    passes its own true `plant` and `settings`."""
     from umm_engine.live.jobs import Move
     from umm_engine.live.offline import run_job
 
     spec = case.scenario
     nominal = nominal_model()
-    plant = case.variant.plant_model(nominal.params)
-    settings = case.variant.settings(_base_settings(spec, JOB_MAX_DURATION_S))
+    plant = case.variant.plant_model(nominal.params) if plant is None else plant
+    if settings is None:
+        settings = case.variant.settings(base_settings(spec, JOB_MAX_DURATION_S))
     rho = float(schedule.rho.max())
     empty = {n: None for n in FIGURE_NAMES} | {"rho_max": rho}
     if not schedule.stable:

@@ -59,7 +59,8 @@ class Variant:
         return base if self.noise_scale is None else dataclasses.replace(base, noise_scale=self.noise_scale)
 
 
-def _stiffness(scale: float) -> ActiveEffect:
+def stiffness_effect(scale: float) -> ActiveEffect:
+    """The catalog's `stiffness_scale` with one scale on K_z, K_a and K_b."""
     return ActiveEffect("stiffness_scale", {"scale_z": scale, "scale_alpha": scale, "scale_beta": scale})
 
 
@@ -72,12 +73,12 @@ VARIANTS: MappingProxyType[str, Variant] = MappingProxyType(
             Variant(
                 "stiffness+20",
                 "cable stiffnesses K_z, K_a, K_b +20 %",
-                (_stiffness(1 + STIFFNESS_DELTA),),
+                (stiffness_effect(1 + STIFFNESS_DELTA),),
             ),
             Variant(
                 "stiffness-20",
                 "cable stiffnesses K_z, K_a, K_b -20 %",
-                (_stiffness(1 - STIFFNESS_DELTA),),
+                (stiffness_effect(1 - STIFFNESS_DELTA),),
             ),
             Variant(
                 "load+0.7kg",

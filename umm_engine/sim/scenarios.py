@@ -47,7 +47,9 @@ POS1 = (-0.1, 0.05)
 POS2 = (-0.1, -0.05)
 
 
-def _at_position(base: Params, position: tuple[float, float]) -> tuple[Params, tuple[tuple[float, ...], ...]]:
+def at_position(base: Params, position: tuple[float, float]) -> tuple[Params, tuple[tuple[float, ...], ...]]:
+    """`base` (centre stiffness) at in-plane position (p_mx, p_my) m: its K_z, K_a, K_b from the cable geometry and
+    the couplings as an extra constant 3x3 stiffness on (p_mz, alpha_m, beta_m) (Sec. 4.3, Appendix B)."""
     from umm_engine.model.stiffness import params_at, stiffness_at
 
     plant = params_at(base, *position)
@@ -60,7 +62,7 @@ def _robustness(
     plant = base if load is None else base.with_load(load)
     couplings: tuple[tuple[float, ...], ...] = ()
     if position is not None:
-        plant, couplings = _at_position(plant, position)
+        plant, couplings = at_position(plant, position)
     return Scenario(name, description, plant, base, PAPER_MOVE, PAPER_PULSES, 10.0, couplings)
 
 
