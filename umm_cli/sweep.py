@@ -165,7 +165,8 @@ def summarize(rows: Sequence[dict]) -> dict[str, dict[str, int]]:
 
 
 def plot_sweep(rows: Sequence[dict], path: Path, title: str) -> Path:
-    """Box plots of each metric per controller (stable runs) and the share of diverged and failed runs; PNG."""
+    """Box plots of each metric per controller, one colour per scenario (stable runs), and the share of diverged
+    (solid) and failed (hatched) runs; PNG."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -173,30 +174,48 @@ def plot_sweep(rows: Sequence[dict], path: Path, title: str) -> Path:
     import numpy as np
 
     labels = list(dict.fromkeys(_label(r) for r in rows))
+    scenarios = list(dict.fromkeys(r["scenario"] for r in rows))
+    width = 0.8 / len(scenarios)
+    offsets = [(j - (len(scenarios) - 1) / 2) * width for j in range(len(scenarios))]
     metrics = [m for m in PLOT_METRICS if any(r.get(m) is not None and r["status"] == "stable" for r in rows)]
     n = len(metrics) + 1
     cols = min(4, n)
-    fig, axes = plt.subplots(math.ceil(n / cols), cols, figsize=(4.2 * cols, 3.6 * math.ceil(n / cols)), squeeze=False)
+    nrows = math.ceil(n / cols)
+    fig, axes = plt.subplots(nrows, cols, figsize=(4.4 * cols, 3.8 * nrows), squeeze=False)
+    x = np.arange(len(labels))
     for ax, m in zip(axes.flat, metrics, strict=False):
-        data = [
-            [r[m] for r in rows if _label(r) == c and r["status"] == "stable" and r.get(m) is not None] for c in labels
-        ]
-        ax.boxplot([d or [np.nan] for d in data], showfliers=True)
-        ax.set_xticks(range(1, len(labels) + 1), labels, rotation=35, ha="right", fontsize=7)
+        for j, scn in enumerate(scenarios):
+            data = [
+                [
+                    r[m]
+                    for r in rows
+                    if (_label(r), r["scenario"], r["status"]) == (c, scn, "stable") and r[m] is not None
+                ]
+                for c in labels
+            ]
+            keep = [i for i, d in enumerate(data) if d]
+            if keep:
+                box = ax.boxplot(
+                    [data[i] for i in keep], positions=x[keep] + offsets[j], widths=0.9 * width, patch_artist=True
+                )
+                for patch in box["boxes"]:
+                    patch.set(facecolor=f"C{j}", alpha=0.5)
+        ax.set_xticks(x, labels, rotation=35, ha="right", fontsize=7)
         ax.set_title(m, fontsize=9)
         ax.grid(alpha=0.3)
     ax = axes.flat[len(metrics)]
-    summary = summarize(rows)
-    x = np.arange(len(labels))
-    div = np.array([100.0 * summary[c]["diverged"] / summary[c]["runs"] for c in labels])
-    fail = np.array([100.0 * summary[c]["failed"] / summary[c]["runs"] for c in labels])
-    ax.bar(x, div, color="C3", label="diverged")
-    ax.bar(x, fail, bottom=div, color="C7", label="failed")
+    for j, scn in enumerate(scenarios):
+        mine = [r for r in rows if r["scenario"] == scn]
+        runs = np.array([max(1, sum(_label(r) == c for r in mine)) for c in labels])
+        div = np.array([sum(_label(r) == c and r["status"] == "diverged" for r in mine) for c in labels]) / runs
+        fail = np.array([sum(_label(r) == c and r["status"] == "failed" for r in mine) for c in labels]) / runs
+        ax.bar(x + offsets[j], 100 * div, width, color=f"C{j}", label=scn)
+        ax.bar(x + offsets[j], 100 * fail, width, bottom=100 * div, color=f"C{j}", alpha=0.4, hatch="//")
     ax.set_xticks(x, labels, rotation=35, ha="right", fontsize=7)
     ax.set_ylim(0, 100)
     ax.set_ylabel("% of runs")
-    ax.set_title("not stable", fontsize=9)
-    ax.legend(fontsize=7)
+    ax.set_title("not stable: diverged (solid), failed (hatched)", fontsize=9)
+    ax.legend(fontsize=7, title="scenario", title_fontsize=7)
     for extra in list(axes.flat)[n:]:
         extra.set_visible(False)
     fig.suptitle(title, fontsize=10)
