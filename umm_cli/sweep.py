@@ -228,24 +228,62 @@ def _fail(message: str) -> int:
     return 2
 
 
-def load_spec(path: Path):
-    """The SweepSpec of a TOML file; ValueError naming the file and the field."""
-    from umm_engine.evaluate.sweep import SweepSpec
-
+def load_doc(path: Path) -> dict:
+    """The spec file as a TOML document; ValueError naming the file."""
     try:
-        doc = tomllib.loads(path.read_text())
+        return tomllib.loads(path.read_text())
     except OSError as exc:
         raise ValueError(f"{path}: cannot read ({exc.strerror})") from None
     except tomllib.TOMLDecodeError as exc:
         raise ValueError(f"{path}: not TOML ({exc})") from None
+
+
+def cmd_diagnose_sweep(args: argparse.Namespace, doc: dict, spec_path: Path) -> int:
+    """A `[diagnose]` spec: diagnose every dataset on the cluster, one Parquet row per dataset."""
+    from umm_cli.sweep_diagnose import resolve, run_diagnose
+    from umm_engine.evaluate.diagnose_sweep import COLUMNS, DiagnoseSpec
+
+    t0 = time.perf_counter()
     try:
-        return SweepSpec.from_dict(doc)
+        extra = sorted(set(doc) - {"diagnose"})
+        if extra:
+            raise ValueError(f"{extra[0]}: a [diagnose] spec has no other keys (run sweeps are separate specs)")
+        spec = DiagnoseSpec.from_dict(doc["diagnose"])
+        paths = resolve(spec.datasets, spec_path.parent)
     except ValueError as exc:
-        raise ValueError(f"{path}: {exc}") from None
+        return _fail(f"{spec_path}: {exc}")
+    with open_client(args.scheduler, args.workers or os.cpu_count() or 1) as client:
+        threads = worker_threads(client)
+        got = run_diagnose(client, paths, spec.candidates, progress=not args.json)
+    rows = [got[p] for p in paths]
+    meta = {"schema": SCHEMA, "kind": "diagnose", "spec": str(spec_path), "candidates": spec.candidates}
+    write_parquet(rows, COLUMNS, Path(args.out), meta)
+    wall = time.perf_counter() - t0
+    found: dict[str, int] = {}
+    for r in rows:
+        name = r.get("missing_effect") or ("failed" if r["status"] == "failed" else "none")
+        found[name] = found.get(name, 0) + 1
+    summary = {
+        "schema": "umm-sweep-summary/1",
+        "kind": "diagnose",
+        "rows": len(rows),
+        "by_status": {s: sum(r["status"] == s for r in rows) for s in ("ok", "failed")},
+        "missing_effects": found,
+        "workers": threads,
+        "wall_s": wall,
+        "out": args.out,
+    }
+    if args.json:
+        print(json.dumps(summary, indent=1))
+        return 0
+    print(f"{len(rows)} datasets diagnosed in {wall:.1f} s on {threads} workers -> {args.out}")
+    for r in rows:
+        print(f"  {r['dataset']}: {r['status']}, missing {r.get('missing_effect')}; {r.get('verdict') or r['message']}")
+    return 0
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
-    from umm_engine.evaluate.sweep import columns, sample_cases
+    from umm_engine.evaluate.sweep import SweepSpec, columns, sample_cases
 
     t0 = time.perf_counter()
     if args.workers is not None and not 1 <= args.workers <= MAX_WORKERS:
@@ -255,9 +293,12 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     if args.scheduler is not None and not _ADDRESS.match(args.scheduler):
         return _fail(f"--scheduler = {args.scheduler!r}: allowed a Dask address such as tcp://HOST:8786")
     try:
-        spec = load_spec(Path(args.spec))
+        doc = load_doc(Path(args.spec))
+        if "diagnose" in doc:
+            return cmd_diagnose_sweep(args, doc, Path(args.spec))
+        spec = SweepSpec.from_dict(doc)
     except ValueError as exc:
-        return _fail(str(exc))
+        return _fail(str(exc) if str(exc).startswith(str(args.spec)) else f"{args.spec}: {exc}")
     cases = sample_cases(spec)
     out = Path(args.out)
     workers = args.workers or os.cpu_count() or 1
@@ -315,11 +356,13 @@ def add_parser(sub) -> None:
     """Register `umm sweep`."""
     sw = sub.add_parser(
         "sweep",
-        help="controllers x scenarios x sampled plants on a Dask cluster: Parquet results and a summary plot",
+        help="controllers x scenarios x sampled plants (or diagnose over datasets) on a Dask cluster: Parquet",
         description="Run a sweep spec (TOML: controllers, scenarios, parameter distributions, samples, seed; see "
         "examples/sweep.toml) as chunks of compiled closed-loop runs on a Dask cluster: an embedded LocalCluster "
         "(--workers) or an existing scheduler (--scheduler). Writes one Parquet row per run (inputs, metrics, "
-        "status stable/diverged/failed). Exit status 0 (failed runs are rows), 2 for a bad spec or option.",
+        'status stable/diverged/failed). A spec with only `[diagnose] datasets = ["runs/*.csv"]` (and optional '
+        "candidates) runs the model lab's diagnose over every dataset instead: one row per dataset. Exit status 0 "
+        "(failed runs are rows), 2 for a bad spec or option.",
     )
     sw.add_argument("spec", help="the sweep spec, TOML")
     where = sw.add_mutually_exclusive_group()

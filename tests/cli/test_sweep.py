@@ -161,3 +161,44 @@ def test_a_bad_spec_exits_2_naming_the_file_and_the_field(tmp_path: Path, capsys
     broken = _spec(tmp_path, "samples = [")
     assert main(["sweep", str(broken), "--out", str(tmp_path / "o.parquet")]) == 2
     assert "not TOML" in capsys.readouterr().err
+
+
+def test_a_diagnose_spec_diagnoses_every_dataset_on_the_cluster(cluster, tmp_path: Path, capsys) -> None:
+    """Part 4's Dask half: a clean record, one with 30 ms of input delay, and a file that is no record."""
+    from umm_cli.main import main
+    from umm_engine.lab.excitation import Excitation
+    from umm_engine.lab.measurement import sidecar_path
+    from umm_engine.lab.synth import sidecar, synthesize, to_csv
+
+    data = tmp_path / "data"
+    data.mkdir()
+    for name, effects in (("clean", []), ("late", [("input_delay", {"delay": 0.03})])):
+        meas, _ = synthesize(effects, Excitation(duration=10.0), seed=2)
+        (data / f"{name}.csv").write_text(to_csv(meas))
+        sidecar_path(data / f"{name}.csv").write_text(json.dumps(sidecar(meas)))
+    (data / "junk.csv").write_text("not,a\nrecord,at all\n")
+    spec = _spec(
+        tmp_path,
+        '[diagnose]\ndatasets = ["data/*.csv", "data/late.csv"]\n'
+        'candidates = ["input_delay", "stiffness_scale", "torque_gain_error"]\n',
+    )
+    lc, _ = cluster
+    out = tmp_path / "diag.parquet"
+    assert main(["sweep", str(spec), "--scheduler", lc.scheduler_address, "--out", str(out), "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    rows = {Path(r["dataset"]).name: r for r in pq.read_table(out).to_pylist()}
+    assert sorted(rows) == ["clean.csv", "junk.csv", "late.csv"] and summary["rows"] == 3  # late.csv once
+    assert rows["late.csv"]["status"] == "ok" and rows["late.csv"]["missing_effect"] == "input_delay"
+    assert json.loads(rows["late.csv"]["best_params"])["delay"] == pytest.approx(0.03, abs=0.005)
+    assert rows["clean.csv"]["status"] == "ok" and rows["clean.csv"]["missing_effect"] is None
+    assert rows["clean.csv"]["baseline_nrmse"] < rows["late.csv"]["baseline_nrmse"]
+    assert rows["junk.csv"]["status"] == "failed" and rows["junk.csv"]["message"]
+    assert summary["missing_effects"] == {"input_delay": 1, "none": 1, "failed": 1}
+
+
+def test_a_diagnose_pattern_that_matches_nothing_exits_2_naming_it(tmp_path: Path, capsys) -> None:
+    from umm_cli.main import main
+
+    spec = _spec(tmp_path, '[diagnose]\ndatasets = ["nothing/*.csv"]\n')
+    assert main(["sweep", str(spec), "--out", str(tmp_path / "o.parquet")]) == 2
+    assert "diagnose.datasets[0] = 'nothing/*.csv': matches no file" in capsys.readouterr().err

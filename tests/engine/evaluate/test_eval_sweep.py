@@ -242,3 +242,45 @@ def test_failures_are_rows_with_a_status_and_a_message() -> None:
     assert rows[1]["status"] == "failed" and rows[1]["score_status"] == "error" and "p_my" in rows[1]["message"]
     assert {r["status"] for r in rows} <= set(STATUSES)
     assert set(QUANTITIES) <= set(rows[1])
+
+
+@pytest.mark.parametrize(
+    ("doc", "field"),
+    [
+        ([], "diagnose"),
+        ({"datasets": []}, "diagnose.datasets"),
+        ({"datasets": [""]}, "diagnose.datasets[0]"),
+        ({"datasets": ["a.csv"], "candidates": ["nope"]}, "diagnose.candidates[0]"),
+        ({"datasets": ["a.csv"], "extra": 1}, "diagnose.extra"),
+    ],
+)
+def test_diagnose_spec_refusals_name_the_field(doc: object, field: str) -> None:
+    from umm_engine.evaluate.diagnose_sweep import DiagnoseSpec
+
+    with pytest.raises(FieldError) as err:
+        DiagnoseSpec.from_dict(doc)
+    assert err.value.field == field and field in str(err.value)
+
+
+def test_a_diagnose_row_is_the_lab_diagnose_of_the_file(tmp_path) -> None:
+    import json
+
+    from umm_engine.evaluate.diagnose_sweep import COLUMNS, diagnose_row
+    from umm_engine.lab.diagnose import diagnose
+    from umm_engine.lab.excitation import Excitation
+    from umm_engine.lab.measurement import load_measurement, sidecar_path
+    from umm_engine.lab.synth import sidecar, synthesize, to_csv
+
+    meas, _ = synthesize([("input_delay", {"delay": 0.03})], Excitation(duration=10.0), seed=3)
+    path = tmp_path / "late.csv"
+    path.write_text(to_csv(meas))
+    sidecar_path(path).write_text(json.dumps(sidecar(meas)))
+    cands = ["input_delay", "stiffness_scale"]
+    row = diagnose_row(str(path), cands)
+    direct = diagnose(load_measurement(str(path)), candidates=cands)
+    assert set(row) == {n for n, _ in COLUMNS} and row["status"] == "ok"
+    assert row["missing_effect"] == direct.missing_effect == "input_delay"
+    assert row["baseline_nrmse"] == pytest.approx(direct.baseline_nrmse, rel=1e-12)
+    assert json.loads(row["best_params"]) == pytest.approx(direct.candidates[0].params, rel=1e-12)
+    missing = diagnose_row(str(tmp_path / "none.csv"))
+    assert missing["status"] == "failed" and "none.csv" in missing["message"]
