@@ -17,8 +17,10 @@ import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
+from umm_engine.control.design import ScheduledController, make_controller
 from umm_engine.control.law import UnstableGainError
 from umm_engine.control.presets import CONTROLLER_NAMES, available
+from umm_engine.control.schedule import GainSchedule
 from umm_engine.errors import FieldError
 from umm_engine.evaluate.cases import SHAPER_KINDS, Case, ControllerRow, ScenarioSpec, scenario_specs
 from umm_engine.evaluate.distributions import Bounds, Distribution, parse_distribution, stream
@@ -36,6 +38,7 @@ from umm_engine.model.effects.active import ActiveEffect
 from umm_engine.model.effects.builtin import CATALOG
 from umm_engine.model.params import table1
 from umm_engine.sim import scenarios as _scenarios
+from umm_engine.sim.settings import SimSettings
 
 STATUSES = ("stable", "diverged", "failed")
 #: The scorecard's outcome -> the sweep's status (refused gain sets and unfinished jobs fail; so does a bug).
@@ -236,7 +239,7 @@ def _scenario(name: str, cache: dict) -> _scenarios.Scenario:
     return cache[key]
 
 
-def case_inputs(case: SweepCase, cache: dict | None = None) -> tuple[Case, Model, object, dict[str, object]]:
+def case_inputs(case: SweepCase, cache: dict | None = None) -> tuple[Case, Model, SimSettings, dict[str, object]]:
     """(the scorecard case, the true plant, the run settings, every input as it acts) of a sweep case: the
     scenario's plant moved to the drawn load and position, then the catalog effects of `Variant.plant_model`."""
     v = dict(case.values)
@@ -281,7 +284,7 @@ def case_inputs(case: SweepCase, cache: dict | None = None) -> tuple[Case, Model
     return Case(case.row, scn_spec, variant), variant.plant_model(params, couplings), settings, inputs
 
 
-def _designs(case: Case, designs: dict) -> tuple[object, object | None]:
+def _designs(case: Case, designs: dict) -> tuple[GainSchedule, ScheduledController | None]:
     """The row's gain schedule on the nominal model and (steps) its controller, cached in `designs` by
     (controller, preset, nominal parameters): a design takes ~0.5 s, a run a few ms."""
     nominal = _scenario(case.scenario.name, designs).nominal if case.scenario.kind == "step" else _T1
@@ -290,8 +293,6 @@ def _designs(case: Case, designs: dict) -> tuple[object, object | None]:
         designs[key] = schedule_for(case, Model(nominal))
     schedule, ctrl = designs[key], None
     if case.scenario.kind == "step":
-        from umm_engine.control.design import make_controller
-
         target = _scenario(case.scenario.name, designs).moves[0][1]
         ckey = (*key, "controller", target)
         if ckey not in designs:
