@@ -15,17 +15,19 @@ from collections.abc import Callable
 from contextlib import asynccontextmanager
 from typing import Protocol
 
-from fastapi import FastAPI, Request
+from fastapi import Depends, FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import HTMLResponse, JSONResponse
 from pydantic_core import PydanticSerializationError, to_json
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from server.errors import ServiceError
+from server.fleet import Fleet
 from server.lab import LabService
-from server.routes import controller, jobs, lab, lease, runs, status, telemetry
-from server.security import Security, load_token
-from server.service import Service, ServiceConfig
+from server.routes import controller, jobs, lab, lease, robots, runs, status, telemetry
+from server.routes.deps import ROBOT_PREFIX, robot_path
+from server.security import load_token
+from server.service import ServiceConfig
 
 API_PREFIX = "/api/v1"
 
@@ -81,9 +83,11 @@ class Console(Protocol):
     def stop(self) -> None: ...
 
 
-#: Builds and starts a console on the live service: (service, security, lab) -> Console. The front door
-#: (umm_cli/serve.py) passes web's; the service never imports the console (data flows one way).
-ConsoleFactory = Callable[[Service, Security, LabService], Console]
+#: Builds and starts a console on the live service: (fleet, lab) -> Console. The front door (umm_cli/serve.py)
+#: passes web's; the service never imports the console (data flows one way).
+ConsoleFactory = Callable[[Fleet, LabService], Console]
+#: The routers of one robot: mounted at /api/v1 (the one-robot paths) and at /api/v1/robots/{robot}.
+PER_ROBOT = (status, jobs, controller, runs, lease, telemetry)
 
 
 def create_app(config: ServiceConfig, token: str | None = None, console: ConsoleFactory | None = None) -> FastAPI:
@@ -99,23 +103,22 @@ def create_app(config: ServiceConfig, token: str | None = None, console: Console
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
-        service = Service(config)
-        service.loop.authorize = app.state.security.refusal  # the lease checked again when a change is applied
+        fleet = Fleet(config, token)
         lab = LabService(config.data_dir)
-        app.state.service, app.state.lab = service, lab
+        app.state.fleet, app.state.lab = fleet, lab
         hosted = None
-        if console is not None:  # built before the loop starts: importing viser and building the scene hold the GIL
-            hosted = console(service, app.state.security, lab)
-            app.state.console_url = hosted.url
-        gc.collect()  # what start-up built lives on: keep it out of later full collections (100 ms pauses)
-        gc.freeze()
-        service.start()
         try:
+            if console is not None:  # built before the loops start: importing viser and building the scene hold the GIL
+                hosted = console(fleet, lab)
+                app.state.console_url = hosted.url
+            gc.collect()  # what start-up built lives on: keep it out of later full collections (100 ms pauses)
+            gc.freeze()
+            fleet.start()
             yield
         finally:
             if hosted is not None:
                 hosted.stop()
-            service.close()
+            fleet.close()
             lab.close()
 
     app = FastAPI(
@@ -127,7 +130,6 @@ def create_app(config: ServiceConfig, token: str | None = None, console: Console
         "model lab. State changes need `Authorization: Bearer <token>` (and `X-UMM-Lease` "
         "while a control lease is held).",
     )
-    app.state.security = Security(token)
     app.state.config = config
     if config.cors_origins:
         from fastapi.middleware.cors import CORSMiddleware
@@ -149,8 +151,10 @@ def create_app(config: ServiceConfig, token: str | None = None, console: Console
         detail = exc.detail if isinstance(exc.detail, dict) else {"field": None, "message": str(exc.detail)}
         return SafeJSONResponse({"detail": detail}, status_code=exc.status_code, headers=exc.headers)
 
-    for module in (status, jobs, controller, runs, lease, telemetry, lab):
+    for module in (*PER_ROBOT, robots, lab):
         app.include_router(module.router, prefix=API_PREFIX)
+    for module in PER_ROBOT:
+        app.include_router(module.router, prefix=API_PREFIX + ROBOT_PREFIX, dependencies=[Depends(robot_path)])
 
     @app.get("/", response_class=HTMLResponse, include_in_schema=False)
     async def front(request: Request) -> str:

@@ -297,6 +297,30 @@ class LeaseHolder(BaseModel):
     expires_at: float = Field(description="unix time, s")
 
 
+class RobotJob(BaseModel):
+    id: str
+    move_index: int
+    phase: str
+
+
+class RobotOut(BaseModel):
+    """One robot of the service at a glance (GET /api/v1/robots)."""
+
+    robot: str = Field(description='the robot id (its Zenoh key chunk umm/<robot>/...), or "sim"')
+    backend: str
+    read_only: bool
+    controller: str | None
+    job: RobotJob | None = Field(description="the running job")
+    queued_jobs: int
+    alarm: str | None
+    alarm_unacknowledged: str | None
+    running: bool = Field(description="the robot's engine loop runs")
+    t: float = Field(description="the robot's loop time, s")
+    ticks: int
+    deadline_misses: int
+    lease: LeaseHolder | None
+
+
 class Recovered(BaseModel):
     jobs: int = Field(description="jobs marked failed at start-up (left running by a crash)")
     runs: int = Field(description="runs marked interrupted at start-up")

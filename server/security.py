@@ -182,15 +182,18 @@ class Security:
 
 
 async def require_write(request: Request) -> None:
-    """FastAPI dependency of every state-changing route: token, then lease."""
-    sec: Security = request.app.state.security
-    sec.require_token(request)
-    sec.require_lease(request)
+    """FastAPI dependency of every state-changing route: the token, then the lease of the path's robot (or of the
+    only robot). A fleet's shared routes (the lab) need the token only: a lease gates one robot's motion."""
+    fleet = request.app.state.fleet  # server.fleet.Fleet
+    fleet.token.require_token(request)
+    robot = request.path_params.get("robot")
+    if robot is not None or fleet.single is not None:
+        fleet.member(robot).security.require_lease(request)
 
 
 async def require_token(request: Request) -> None:
     """FastAPI dependency of the lease routes themselves: the token only."""
-    request.app.state.security.require_token(request)
+    request.app.state.fleet.token.require_token(request)
 
 
 def new_secret() -> str:

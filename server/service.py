@@ -57,6 +57,8 @@ class ServiceConfig:
     port: int = 8000
     backend: str = "sim"  #: "sim" (embedded simulator) or "zenoh" (the bridge, issue 6)
     robot: str | None = None  #: zenoh: the robot id (umm/<robot>/...)
+    robots: tuple[str, ...] = ()  #: a fleet: one engine loop per robot id (server/fleet.py); () = one robot
+    id_prefix: str = ""  #: before job and run ids ("r1-": a fleet's member, so ids are unique across the fleet)
     connect: tuple[str, ...] = ()  #: zenoh: endpoints to connect to, e.g. tcp/127.0.0.1:7447
     listen: tuple[str, ...] = ()  #: zenoh: endpoints to listen on
     read_only: bool = False  #: zenoh: watch a robot another engine drives (estimate, record, never command)
@@ -76,11 +78,12 @@ class ServiceConfig:
 class Service:
     """Owns the loop, the recorder, the store and the controller configuration."""
 
-    def __init__(self, config: ServiceConfig, params: Params | None = None) -> None:
+    def __init__(self, config: ServiceConfig, params: Params | None = None, designer: Designer | None = None) -> None:
+        """`designer`: a design worker shared with other robots of a fleet (closed by its owner, not here)."""
         self.config = config
         self.params = params or table1()
         self.model = Model(self.params)
-        self.store = Store(config.data_dir)
+        self.store = Store(config.data_dir, config.id_prefix)
         self.recovered = self.store.recover()
         self._lock = threading.Lock()  # one controller change at a time
         self._pending = threading.BoundedSemaphore(MAX_PENDING_DESIGNS)  # changes waiting or designing
@@ -103,12 +106,18 @@ class Service:
         self.supervisor = Supervisor(schedule, self.model, HOME_P_S, shaper=self.shaper)
         self.loop = EngineLoop(self.rig, self.supervisor, self._info(schedule), Ts=config.Ts)
         self.recorder = Recorder(self.loop, self.store, self.params)
-        self.designer = Designer(self.params, self.slider_drive)
+        self._own_designer = designer is None
+        self.designer = designer or Designer(self.params, self.slider_drive)
         self.started_at = time.time()
 
     def start(self) -> None:
         self.recorder.start()
         self.loop.start()
+        if self._own_designer:  # a fleet's shared worker is warmed once, by the fleet
+            self.warm_designer()
+
+    def warm_designer(self) -> None:
+        """Start the design worker in the background on the running controller (the first change is then fast)."""
         s = self.schedule
         threading.Thread(
             target=self._warm_designer, args=(s.name, s.preset, s.policy.value), daemon=True, name="umm-design-warmup"
@@ -121,7 +130,8 @@ class Service:
             pass
 
     def close(self) -> None:
-        self.designer.close()
+        if self._own_designer:
+            self.designer.close()
         self.loop.stop()
         self.recorder.stop()
         self.rig.close()  # every Rig has close() (server/rigs)

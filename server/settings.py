@@ -13,7 +13,7 @@ import tomllib
 from pathlib import Path
 from typing import Annotated, Literal
 
-from pydantic import Field, ValidationError, model_validator
+from pydantic import Field, ValidationError, field_validator, model_validator
 from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict, TomlConfigSettingsSource
 
 from server.service import ServiceConfig
@@ -33,6 +33,9 @@ class ServeSettings(BaseSettings):
     port: Port = Field(8000, description="TCP port of the API")
     backend: Literal["sim", "zenoh"] = Field("sim", description="rig: the embedded simulator or a bridge over Zenoh")
     robot: str | None = Field(None, min_length=1, description="zenoh: the robot id the bridge serves")
+    robots: list[str] = Field(
+        default_factory=list, description="a fleet: one engine loop per robot id (comma-separated on the command line)"
+    )
     connect: list[str] = Field(default_factory=list, description="zenoh: endpoints to connect to")
     listen: list[str] = Field(default_factory=list, description="zenoh: endpoints to listen on")
     zenoh_config: Path | None = Field(None, description="zenoh: Zenoh JSON5 config file (default $ZENOH_CONFIG)")
@@ -72,11 +75,40 @@ class ServeSettings(BaseSettings):
             raise ValueError(f"settings_file = {str(named)!r}: not TOML ({exc})") from None
         return init_settings, env_settings, file
 
+    @field_validator("robots", mode="before")
+    @classmethod
+    def _robot_list(cls, v: object) -> object:
+        """'r1,r2' (the flag) -> ['r1', 'r2']; a list (UMM_ROBOTS='["r1","r2"]', TOML) passes as it is."""
+        if isinstance(v, str):
+            return [] if not v.strip() else [r.strip() for r in v.split(",")]
+        return v
+
+    @field_validator("robots")
+    @classmethod
+    def _robot_ids(cls, v: list[str]) -> list[str]:
+        from hardware_bridge.protocol import check_robot_id
+        from server.fleet import MAX_ROBOTS
+
+        for r in v:
+            check_robot_id(r)
+        if len(set(v)) != len(v):
+            raise ValueError(f"{','.join(v)}: a robot is named twice")
+        if len(v) > MAX_ROBOTS:
+            raise ValueError(f"{len(v)} robots: one service drives at most {MAX_ROBOTS}")
+        return v
+
     @model_validator(mode="after")
     def _consistent(self) -> ServeSettings:
         """The rules between settings, each naming the setting at fault."""
-        if self.backend == "zenoh" and not self.robot:
-            raise ValueError("robot: backend 'zenoh' needs a robot id (--robot ID)")
+        if self.robot and self.robots:
+            raise ValueError("robots: give --robot ID (one robot) or --robots R1,R2,... (a fleet), not both")
+        if self.backend == "zenoh" and not (self.robot or self.robots):
+            raise ValueError("robot: backend 'zenoh' needs a robot id (--robot ID, or --robots R1,R2,... for a fleet)")
+        if len(self.robots) > 1 and self.listen:
+            raise ValueError(
+                "listen: a fleet's engines each open a Zenoh session and connect (--connect: a `umm router`, or the "
+                "bridges); only one could listen on an endpoint"
+            )
         if self.read_only and self.backend != "zenoh":
             raise ValueError("read_only: read-only watches a robot over Zenoh: needs backend 'zenoh'")
         if self.zenoh_config is not None and self.backend != "zenoh":
@@ -103,6 +135,7 @@ class ServeSettings(BaseSettings):
             port=self.port,
             backend=self.backend,
             robot=self.robot,
+            robots=tuple(self.robots),
             connect=tuple(self.connect),
             listen=tuple(self.listen),
             read_only=self.read_only,

@@ -41,8 +41,10 @@ def robot_data_dir(data_dir: Path, robot: str | None) -> Path:
 class Store:
     """Jobs and runs in one SQLite file; one connection per thread (safe from any thread)."""
 
-    def __init__(self, data_dir: Path) -> None:
+    def __init__(self, data_dir: Path, id_prefix: str = "") -> None:
+        """`id_prefix`: before every job and run id ("r1-" in a fleet: ids unique across the fleet's robots)."""
         self.data_dir = Path(data_dir)
+        self.id_prefix = id_prefix
         self.runs_dir = self.data_dir / "runs"
         self.runs_dir.mkdir(parents=True, exist_ok=True)
         self.path = self.data_dir / "umm.sqlite"
@@ -97,7 +99,7 @@ class Store:
     def new_job(self, name: str | None, moves: list[dict], controller: dict) -> dict:
         with self._lock, self._db() as con:
             seq = self._next_seq(con, "jobs")
-            jid = f"job-{seq:05d}"
+            jid = f"{self.id_prefix}job-{seq:05d}"
             con.execute(
                 "INSERT INTO jobs (id, seq, status, name, moves, reports, created_at, controller) "
                 "VALUES (?, ?, 'queued', ?, ?, '[]', ?, ?)",
@@ -131,7 +133,7 @@ class Store:
     def new_run(self, job_id: str, controller: dict, moves: list[dict], bounds: dict) -> str:
         with self._lock, self._db() as con:
             seq = self._next_seq(con, "runs")
-            rid = f"run-{seq:05d}"
+            rid = f"{self.id_prefix}run-{seq:05d}"
             with self.run_path(rid).open("w") as f:
                 f.write(",".join(SIGNALS) + "\n")
                 f.flush()

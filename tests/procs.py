@@ -113,7 +113,8 @@ class LiveServer(_Process):
             if self.proc.poll() is not None:
                 raise RuntimeError(f"umm serve exited with {self.proc.returncode}: {self.log.read_text()[-3000:]}")
             try:
-                if httpx.get(f"{self.api}/status", headers=self.headers, timeout=1.0).status_code == 200:
+                # /robots: a fleet of several answers /status with 409 (name a robot)
+                if httpx.get(f"{self.api}/robots", headers=self.headers, timeout=1.0).status_code == 200:
                     return
             except httpx.HTTPError:
                 pass

@@ -34,6 +34,13 @@ def add_parser(sub) -> None:
     sv.add_argument("--backend", metavar="{sim,zenoh}", help="rig: sim (default) or zenoh")
     sv.add_argument("--robot", help="zenoh: the robot id the bridge serves (umm bridge --robot ID)")
     sv.add_argument(
+        "--robots",
+        metavar="R1,R2,...",
+        help="a fleet: one engine loop per robot id, each with its own controller, lease, jobs, runs and alarm "
+        "(API /api/v1/robots/{robot}/...; data DATA_DIR/robots/{robot}); with --backend zenoh each robot's bridge "
+        "is reached through --connect (a `umm router`, or the bridges); with the simulator, one simulated rig each",
+    )
+    sv.add_argument(
         "--connect",
         action="append",
         help="zenoh: endpoint to connect to (repeatable; "
@@ -105,10 +112,10 @@ def cmd_serve(args: argparse.Namespace) -> int:
 def _console(host: str, port: int):
     """The console factory the service hosts (web/ depends on server/, never the reverse: the front door joins them)."""
 
-    def start(service, security, lab):
+    def start(fleet, lab):
         from web.console import Console
 
-        console = Console(service, security, lab, host=host, port=port)
+        console = Console(fleet, lab, host=host, port=port)
         console.start()
         if console.url != f"http://{host}:{port}/":
             print(

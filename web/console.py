@@ -24,6 +24,7 @@ import time
 import numpy as np
 import viser
 
+from server.fleet import Fleet, Member
 from server.lab import LabService
 from server.realtime import service_priority
 from server.security import Security
@@ -64,17 +65,19 @@ class Console:
 
     def __init__(
         self,
-        service: Service,
-        security: Security,
+        fleet: Fleet,
         lab: LabService,
         host: str = "127.0.0.1",
         port: int = 8080,
         pose_hz: float = POSE_HZ,
     ) -> None:
-        self.svc, self.sec, self.lab_service = service, security, lab
+        self.fleet, self.lab_service = fleet, lab
+        #: the robot shown (and operated) by every browser; a fleet's selector switches it
+        self.member: Member = next(iter(fleet.members.values()))
+        self._switch: str | None = None  #: a robot chosen in the selector, switched to by the console thread
         self.host, self.requested_port = host, port
         self.period = 1.0 / pose_hz
-        self.geometry = RigGeometry.from_params(service.params)
+        self.geometry = RigGeometry.from_params(fleet.params)
         self.server: viser.ViserServer | None = None
         self._browsers: dict[int, _Browser] = {}
         self._lock = threading.Lock()
@@ -83,6 +86,14 @@ class Console:
         self.frames = 0  #: scene frames sent
         self.frame_ms_max = 0.0  #: the longest console frame, ms (diagnostics)
         self.scheduling = "normal"  #: what the OS granted the console thread
+
+    @property
+    def svc(self) -> Service:
+        return self.member.service
+
+    @property
+    def sec(self) -> Security:
+        return self.member.security
 
     @property
     def url(self) -> str:
@@ -134,6 +145,17 @@ class Console:
         plots.dock_left()
         plots.set_width(440)
         s.gui.main_panel.dock_right()
+        self.robot_select = self.fleet_table = None
+        if len(self.fleet.members) > 1:
+            self.robot_select = s.gui.add_dropdown(
+                "robot",
+                tuple(self.fleet.robots),
+                initial_value=self.member.robot,
+                order=0,
+                hint="the robot every viewer sees and operates; switching releases the control lease",
+            )
+            self.robot_select.on_update(lambda _: self._choose(self.robot_select.value))
+            self.fleet_table = s.gui.add_markdown("", order=0.5)
         self.status = s.gui.add_markdown("*starting...*", order=1)
         self.exaggeration = s.gui.add_slider(
             "exaggeration",
@@ -174,6 +196,19 @@ class Console:
             b.lab.refresh()
         self._status()
 
+    def _choose(self, robot: str) -> None:
+        """The selector's callback: the console thread switches between frames (never mid-frame)."""
+        if robot in self.fleet.members and robot != self.member.robot:
+            self._switch = robot
+
+    def _switch_robot(self, robot: str) -> None:
+        """Show and operate `robot`: every browser's lease on the previous one is released."""
+        self.member = self.fleet.members[robot]
+        for b in self._snapshot():
+            b.operate.rebind(self.svc, self.sec)
+            b.lab.refresh()
+        self._status()
+
     def _snapshot(self) -> list[_Browser]:
         with self._lock:
             return list(self._browsers.values())
@@ -181,7 +216,6 @@ class Console:
     # ------------------------------------------------------------------------------------------ the thread
     def _run(self) -> None:
         self.scheduling = service_priority()
-        ring = self.svc.loop.ring
         next_t = time.perf_counter()
         last_seq = -1
         frame = 0
@@ -192,6 +226,11 @@ class Console:
             next_t = max(next_t + self.period, time.perf_counter() - self.period)  # no burst after a stall
             t0 = time.perf_counter()
             try:
+                if self._switch is not None:
+                    robot, self._switch = self._switch, None
+                    self._switch_robot(robot)
+                    last_seq = -1
+                ring = self.svc.loop.ring
                 got = ring.latest()
                 if got is not None and got[0] != last_seq:
                     last_seq = got[0]
@@ -230,6 +269,10 @@ class Console:
         for b in browsers:
             b.operate.sync_tuning(tuning)
         stats = self._status()
+        if self.fleet_table is not None:
+            text = _fleet_lines(self.fleet.overview(), self.member.robot)
+            if self.fleet_table.content != text:
+                self.fleet_table.content = text
         self.plots.update_health(
             self.svc.loop.t, float(stats["deadline_misses"]), float(stats["wake_late_us"]["p99"] or 0.0)
         )
@@ -251,6 +294,7 @@ class Console:
         rho = c.get("max_spectral_radius")
         rho_text = f", max rho {rho:.4f}" if isinstance(rho, float) and math.isfinite(rho) else ""
         lines = [
+            *([f"**Robot:** {st['robot']}"] if len(self.fleet.members) > 1 else []),
             f"**Control lease:** {holder}",
             *_backend_lines(st),
             f"**Controller:** {c.get('name')} / {c.get('preset')}{rho_text}",
@@ -263,6 +307,20 @@ class Console:
         if self.status.content != text:
             self.status.content = text
         return loop
+
+
+def _fleet_lines(robots: list[dict], shown: str) -> str:
+    """The fleet overview: a line per robot (job, alarm, loop misses), the shown one marked."""
+    rows = ["| robot | job | alarm | misses |", "|---|---|---|---|"]
+    for r in robots:
+        job = r["job"]
+        job_text = f"{job['id'][:8]} move {job['move_index'] + 1} ({job['phase']})" if job else "idle"
+        if r["queued_jobs"]:
+            job_text += f" +{r['queued_jobs']}"
+        name = f"**{r['robot']}**" if r["robot"] == shown else r["robot"]
+        alarm = (r["alarm"] or "")[:40] or "-"
+        rows.append(f"| {name} | {job_text} | {alarm} | {r['deadline_misses']}/{r['ticks']} |")
+    return "\n".join(rows)
 
 
 def _backend_lines(st: dict) -> list[str]:

@@ -63,6 +63,13 @@ class OperatorSession:
             except ServiceError:
                 pass
 
+    def rebind(self, security: Security) -> None:
+        """Follow another robot's lease (the console switched robots): this browser's lease on the old one is
+        released, so nobody holds a robot they no longer see."""
+        self.release()
+        with self._lock:
+            self._sec = security
+
     def _holds(self, lease: Lease | None) -> bool:
         now = self._sec.current()
         return lease is not None and now is not None and now.lease_id == lease.lease_id

@@ -107,13 +107,7 @@ class OperatePanel:
                 self.take = gui.add_button("Take control", icon=viser.Icon.LOCK_OPEN)
                 self.release = gui.add_button("Release control", icon=viser.Icon.LOCK, disabled=True)
                 self.lock_note = gui.add_markdown("*Locked: viewing only. Enter the token and take control.*")
-                self.watch_only = bool(getattr(service.config, "read_only", False))
-                if self.watch_only:  # umm serve --read-only: another engine drives the robot
-                    self.take.disabled = True
-                    self.lock_note.content = (
-                        f"**Watching only:** this engine follows robot "
-                        f"*{service.config.robot}*, driven by another engine; no control here."
-                    )
+                self._watch(service)
             with gui.add_folder("Pick and place", order=11):
                 self.targets = gui.add_text(
                     "targets p_s (m)",
@@ -190,6 +184,26 @@ class OperatePanel:
         self.ctrl.on_update(lambda _: self._presets_for(self.ctrl.value))
         for field in self.fields.values():
             field.on_update(lambda _: self._invalidate())
+
+    def _watch(self, service: Service) -> None:
+        """Lock the controls for good on a watcher (umm serve --read-only: another engine drives the robot)."""
+        self.watch_only = bool(getattr(service.config, "read_only", False))
+        if self.watch_only:
+            self.take.disabled = True
+            self.lock_note.content = (
+                f"**Watching only:** this engine follows robot "
+                f"*{service.config.robot}*, driven by another engine; no control here."
+            )
+
+    def rebind(self, service: Service, security: Security) -> None:
+        """Operate another robot of the fleet (the console's robot selector): its lease must be taken anew."""
+        self.session.rebind(security)
+        self.svc, self._sec = service, security
+        self._checked = self._shown_tuning = None
+        self.lock_note.content = f"*Robot {service.robot}: viewing only. Enter the token and take control.*"
+        self._watch(service)
+        self.refresh_lock()
+        self.sync_tuning(service.tuning())
 
     def _say(self, text: str) -> None:
         self.result.content = text

@@ -11,7 +11,7 @@ import math
 from fastapi import APIRouter, Depends, WebSocket, WebSocketDisconnect
 
 from server.errors import ServiceError
-from server.routes.deps import require_read
+from server.routes.deps import require_read, service
 from server.service import Service
 from umm_engine.sim.run import SIGNALS
 
@@ -22,7 +22,11 @@ router = APIRouter(dependencies=[Depends(require_read)], tags=["telemetry"])
 
 @router.websocket("/telemetry")
 async def telemetry(ws: WebSocket, rate: float = 20.0) -> None:
-    svc: Service = ws.app.state.service
+    try:
+        svc: Service = service(ws)
+    except ServiceError as exc:  # a fleet's one-robot path, or an unknown robot
+        await ws.close(code=1008, reason=exc.message[:120])
+        return
     if not (math.isfinite(rate) and 0.0 < rate <= MAX_TELEMETRY_HZ):
         await ws.close(code=1008, reason=f"rate = {rate!r} Hz: must be in (0, {MAX_TELEMETRY_HZ:g}]")
         return

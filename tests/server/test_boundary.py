@@ -13,7 +13,7 @@ from fastapi.routing import APIRoute
 
 from server.app import SafeJSONResponse, create_app
 from server.errors import ServiceError
-from server.routes import controller, jobs, lab, lease, runs, status
+from server.routes import controller, jobs, lab, lease, robots, runs, status
 from server.service import Service, ServiceConfig
 from umm_engine.control.presets import get_preset
 from umm_engine.control.tuning import apply_tuning
@@ -28,14 +28,21 @@ def app(tmp_path_factory: pytest.TempPathFactory):
 
 
 def test_every_route_answers_a_documented_model(app) -> None:
-    routes = [r for m in (controller, jobs, lab, lease, runs, status) for r in m.router.routes]
+    per_robot = [r for m in (controller, jobs, lease, runs, status) for r in m.router.routes]
+    routes = per_robot + [r for m in (lab, robots) for r in m.router.routes]
     assert all(isinstance(r, APIRoute) for r in routes)
     for r in routes:
         if r.response_class is FileResponse:  # the CSV downloads: text/csv, documented as such
             continue
         assert r.response_model is not None, f"{r.methods} {r.path} has no response model"
     doc = app.openapi()
-    assert len(routes) == sum(len(ops) for ops in doc["paths"].values())  # every route is in the OpenAPI
+    # every route is in the OpenAPI; a robot's routes twice: /api/v1/... and /api/v1/robots/{robot}/...
+    assert len(routes) + len(per_robot) == sum(len(ops) for ops in doc["paths"].values())
+    fleet_paths = [p for p in doc["paths"] if p.startswith("/api/v1/robots/{robot}/")]
+    assert len(fleet_paths) == len({r.path for r in per_robot})
+    for path in fleet_paths:
+        for op in doc["paths"][path].values():
+            assert any(p["name"] == "robot" and p["in"] == "path" for p in op.get("parameters", [])), path
     for path, ops in doc["paths"].items():
         for method, op in ops.items():
             ok = [c for c in op["responses"] if c.startswith("2")]
