@@ -59,6 +59,7 @@ class Fleet:
                         robots=(),
                         data_dir=robot_data_dir(config.data_dir, robot),
                         id_prefix=f"{robot}-",
+                        api_path=f"/api/v1/robots/{robot}",
                     )
                     self._add(robot, per)
         except BaseException:

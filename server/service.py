@@ -58,6 +58,7 @@ class ServiceConfig:
     backend: str = "sim"  #: "sim" (embedded simulator) or "zenoh" (the bridge, issue 6)
     robot: str | None = None  #: zenoh: the robot id (umm/<robot>/...)
     robots: tuple[str, ...] = ()  #: a fleet: one engine loop per robot id (server/fleet.py); () = one robot
+    api_path: str = "/api/v1"  #: where this robot's routes are (a fleet's member: /api/v1/robots/<robot>)
     id_prefix: str = ""  #: before job and run ids ("r1-": a fleet's member, so ids are unique across the fleet)
     connect: tuple[str, ...] = ()  #: zenoh: endpoints to connect to, e.g. tcp/127.0.0.1:7447
     listen: tuple[str, ...] = ()  #: zenoh: endpoints to listen on
@@ -340,7 +341,7 @@ class Service:
                 409,
                 "moves",
                 f"the rig is alarmed ({alarm}): no job is accepted until the cause "
-                "is gone and the alarm acknowledged (POST /api/v1/alarm/ack)",
+                f"is gone and the alarm acknowledged (POST {self.config.api_path}/alarm/ack)",
                 alarm=alarm,
             )
         parsed = []

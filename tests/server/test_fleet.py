@@ -137,7 +137,16 @@ def test_an_alarm_stays_on_its_robot(fleet) -> None:
     refused = httpx.post(
         f"{fleet.api}/robots/b/jobs", json={"moves": [{"p_s_target": 0.05}]}, headers=fleet.headers, timeout=5
     )
-    assert refused.status_code == 409 and "acknowledge" in refused.json()["detail"]["message"]
+    assert refused.status_code == 409 and "POST /api/v1/robots/b/alarm/ack" in refused.json()["detail"]["message"]
+    deadline = time.monotonic() + 15  # 409 while the cause lasts (the 5 s pulse)
+    while (ack := httpx.post(f"{fleet.api}/robots/b/alarm/ack", headers=fleet.headers, timeout=5)).status_code == 409:
+        assert time.monotonic() < deadline, ack.text
+        time.sleep(0.3)
+    assert ack.status_code == 200 and ack.json()["acknowledged"], ack.text
+    again = httpx.post(
+        f"{fleet.api}/robots/b/jobs", json={"moves": [{"p_s_target": 0.05}]}, headers=fleet.headers, timeout=5
+    )
+    assert again.status_code == 201 and _wait_job(fleet, "b", again.json()["id"])["status"] == "done"
 
 
 def test_telemetry_streams_the_named_robot(fleet) -> None:
