@@ -157,3 +157,30 @@ class BridgeProc(_Process):
                 stderr=subprocess.STDOUT,
             )
         return self
+
+
+class RouterProc(_Process):
+    """`umm router --listen tcp/127.0.0.1:PORT [extra]` as a subprocess; `.endpoint`; `start()` returns once it
+    listens (its start-up line is in the log)."""
+
+    def __init__(self, port: int, log: Path, *extra: str, scheme: str = "tcp") -> None:
+        self.port, self.log, self.extra = port, log, extra
+        self.endpoint = f"{scheme}/127.0.0.1:{port}"
+        self.proc: subprocess.Popen | None = None
+
+    def start(self, *extra: str) -> RouterProc:
+        args = extra or self.extra
+        offset = self.log.stat().st_size if self.log.exists() else 0
+        with self.log.open("ab") as log:
+            self.proc = subprocess.Popen(
+                [*umm_cmd(), "router", "--listen", self.endpoint, *args], stdout=log, stderr=subprocess.STDOUT
+            )
+        deadline = time.monotonic() + START_TIMEOUT_S
+        while time.monotonic() < deadline:
+            text = self.log.read_bytes()[offset:].decode(errors="replace")
+            if "umm router: Zenoh router" in text or '"mode": "router"' in text:
+                return self
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"umm router exited with {self.proc.returncode}: {text[-3000:]}")
+            time.sleep(0.05)
+        raise RuntimeError(f"umm router did not listen within {START_TIMEOUT_S} s: {self.log.read_text()[-3000:]}")

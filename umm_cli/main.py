@@ -384,6 +384,7 @@ def build_parser() -> argparse.ArgumentParser:
     from umm_cli.bridge import add_parser as add_bridge
     from umm_cli.certs import add_parser as add_certs
     from umm_cli.lab import add_parsers
+    from umm_cli.router import add_parser as add_router
     from umm_cli.scorecard import add_parser as add_scorecard
     from umm_cli.serve import add_parser as add_serve
 
@@ -391,6 +392,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_serve(sub)
     add_bridge(sub)
     add_certs(sub)
+    add_router(sub)
     add_scorecard(sub)
     return parser
 
