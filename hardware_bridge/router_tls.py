@@ -16,9 +16,12 @@ from pathlib import Path
 from typing import Any
 
 from hardware_bridge import protocol as P
+from hardware_bridge.discovery import BRIDGES_KEY
 from hardware_bridge.router import RouterError
 
 ROUTER_STEM = "router"
+#: What `discovery.discover_robots` asks for (a liveliness query): wider than one robot's umm/<robot>/**.
+DISCOVERY_KEY = BRIDGES_KEY
 
 
 def _write(path: Path, data: bytes, mode: int) -> None:
@@ -130,15 +133,18 @@ def router_access_control(robot: str, watchers: int = 1) -> dict:
         rule("watcher-token-in", ["liveliness_token"], ["ingress"], [P.key_alive(robot, "engine") + "/$*-ro"]),
         rule("to-bridge", ["put", "liveliness_token"], ["egress"], [c, engine_tokens]),
         rule("to-readers", ["put", "liveliness_token"], ["egress"], [s, st, tr, c, f"umm/{robot}/alive/**"]),
+        # discovery asks for every robot's bridge token at once: a wider key than umm/<robot>/** (its replies
+        # are this robot's tokens only: the bridge's, allowed above)
+        rule("discover", ["liveliness_query"], ["ingress", "egress"], [DISCOVERY_KEY]),
     ]
     subjects = [{"id": r, "cert_common_names": [i.cn for i in ids if i.role == r]} for r in ("bridge", "engine")]
     policies = [
         {"rules": ["read", "bridge-data-in", "bridge-token-in", "to-bridge"], "subjects": ["bridge"]},
-        {"rules": ["read", "engine-commands-in", "engine-token-in", "to-readers"], "subjects": ["engine"]},
+        {"rules": ["read", "discover", "engine-commands-in", "engine-token-in", "to-readers"], "subjects": ["engine"]},
     ]
     if watchers:
         subjects.append({"id": "watcher", "cert_common_names": [i.cn for i in ids if i.role == "watcher"]})
-        policies.append({"rules": ["read", "watcher-token-in", "to-readers"], "subjects": ["watcher"]})
+        policies.append({"rules": ["read", "discover", "watcher-token-in", "to-readers"], "subjects": ["watcher"]})
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
 
 
@@ -222,10 +228,28 @@ def via_router_json5(ident, robot: str, ids: list, directory: Path, endpoint: st
                 },
             }
         },
-        "access_control": C.access_control(ident.role, robot, seen),
+        "access_control": _with_discovery(C.access_control(ident.role, robot, seen), ident.role),
     }
     head = (
         f"// Zenoh config of {ident.cn} ({ident.role} of robot {robot}) through the router {rcn} at {endpoint},\n"
         "// written by `umm router --tls DIR --issue-cert` (hardware_bridge/PROTOCOL.md, Topologies).\n"
     )
     return head + json.dumps(doc, indent=2) + "\n"
+
+
+def _with_discovery(acl: dict, role: str) -> dict:
+    """An engine's or a watcher's access control plus the discovery query (`umm robots`) out to the router."""
+    if role == "bridge":
+        return acl
+    acl["rules"].append(
+        {
+            "id": "discover",
+            "messages": ["liveliness_query"],
+            "flows": ["egress"],
+            "permission": "allow",
+            "key_exprs": [DISCOVERY_KEY],
+        }
+    )
+    for policy in acl["policies"]:
+        policy["rules"].append("discover")
+    return acl
