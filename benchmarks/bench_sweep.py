@@ -25,13 +25,15 @@ import tempfile
 import time
 from pathlib import Path
 
+THREE = ("mpc-pi/ours", "lqr-i/ours", "open-loop/ours")
 
-def spec_doc(samples: int) -> dict:
-    """Three compiled controllers on paper-4.1 over drawn plants (every run on the compiled loop)."""
+
+def spec_doc(samples: int, controllers: tuple[str, ...] = THREE) -> dict:
+    """Compiled controllers on paper-4.1 over drawn plants (every run on the compiled loop)."""
     return {
         "samples": samples,
         "seed": 1,
-        "controllers": ["mpc-pi/ours", "lqr-i/ours", "open-loop/ours"],
+        "controllers": list(controllers),
         "scenarios": ["paper-4.1"],
         "params": {
             "stiffness_scale": {"dist": "uniform", "low": 0.8, "high": 1.2},
@@ -109,12 +111,13 @@ def throughput(workers: int, runs: int, repeat: int) -> dict:
 
 
 def big_sweep(n: int) -> dict:
-    """One `umm sweep` of about n runs, as a user runs it (subprocess, --workers 2): wall time and its summary."""
+    """One `umm sweep` of n runs (mpc-pi and lqr-i, n/2 plants each), as a user runs it (subprocess, --workers 2):
+    wall time and its summary."""
     exe = shutil.which("umm", path=str(Path(sys.executable).parent))
     umm = [exe] if exe else [sys.executable, "-m", "umm_cli.main"]
     with tempfile.TemporaryDirectory() as tmp:
         spec = Path(tmp) / "big.toml"
-        spec.write_text(_toml(spec_doc(max(1, n // 3))))
+        spec.write_text(_toml(spec_doc(max(1, n // 2), ("mpc-pi/ours", "lqr-i/ours"))))
         out = Path(tmp) / "big.parquet"
         t0 = time.perf_counter()
         res = subprocess.run(
@@ -133,6 +136,7 @@ def main() -> None:
     parser.add_argument("--runs", type=int, default=400, help="runs per timed sweep (a multiple of 3)")
     parser.add_argument("--repeat", type=int, default=3, help="timed sweeps per worker count (median reported)")
     parser.add_argument("--big", type=int, default=0, help="also time one whole `umm sweep` of this many runs")
+    parser.add_argument("--no-throughput", action="store_true", help="skip the 1- and 2-worker throughput part")
     parser.add_argument("--json", action="store_true", help="print the figures as JSON")
     args = parser.parse_args()
     machine = {
@@ -142,9 +146,10 @@ def main() -> None:
         "load_average_1_5_15": os.getloadavg(),
     }
     doc: dict = {"machine": machine, "design_vs_run": design_vs_run()}
-    doc["throughput"] = [throughput(w, args.runs, args.repeat) for w in (1, 2)]
-    one, two = (t["runs_per_s_median"] for t in doc["throughput"])
-    doc["scaling_efficiency"] = two / (2 * one)
+    doc["throughput"] = [] if args.no_throughput else [throughput(w, args.runs, args.repeat) for w in (1, 2)]
+    if doc["throughput"]:
+        one, two = (t["runs_per_s_median"] for t in doc["throughput"])
+        doc["scaling_efficiency"] = two / (2 * one)
     if args.big:
         doc["big"] = big_sweep(args.big)
     doc["machine"]["load_average_after"] = os.getloadavg()
@@ -167,7 +172,8 @@ def main() -> None:
             f"of {t['runs']} runs (max {t['runs_per_s_max']:.1f}); cluster start {t['cluster_start_s']:.1f} s, "
             f"warm-up {t['warm_up_s']:.1f} s"
         )
-    print(f"scaling efficiency 1 -> 2 workers: {100 * doc['scaling_efficiency']:.0f} %")
+    if doc["throughput"]:
+        print(f"scaling efficiency 1 -> 2 workers: {100 * doc['scaling_efficiency']:.0f} %")
     if args.big:
         b = doc["big"]
         print(

@@ -4,7 +4,9 @@ The embedded default is a `distributed.LocalCluster` of worker processes on loop
 off); `--scheduler tcp://HOST:8786` runs the same chunks on an existing cluster (its workers need this project
 installed). Cases are chunked so a task does many runs (about 4 tasks per worker thread); each worker process
 keeps its designs (`_DESIGNS`) between tasks. Tasks have stable keys and `retries=2`; rows are collected by case
-key, so a task re-run after a lost worker never counts twice; a task that fails outright becomes failed rows.
+key, so a task re-run after a lost worker never counts twice; a task that fails outright becomes failed rows. (Dask
+re-runs a task whose worker died without counting it against `retries`, which are for exceptions; a task that
+kills `distributed.scheduler.allowed-failures` (3) workers ends as KilledWorker: its runs are failed rows.)
 The engine half (spec, sampling, runs) is umm_engine.evaluate.sweep.
 """
 
