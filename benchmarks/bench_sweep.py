@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import os
 import platform
 import shutil
@@ -61,10 +62,13 @@ def design_vs_run() -> dict:
 
     cases = sample_cases(SweepSpec.from_dict(spec_doc(21) | {"controllers": ["mpc-pi/ours"]}))
     run_chunk(cases[:1], {})  # numba's cache loaded, not timed
-    designs: dict = {}
-    t0 = time.perf_counter()
-    run_chunk(cases[:1], designs)  # the first run of a fresh cache designs
-    first = time.perf_counter() - t0
+    firsts = []
+    for _ in range(3):  # a fresh cache designs on its first run (median of 3)
+        designs: dict = {}
+        t0 = time.perf_counter()
+        run_chunk(cases[:1], designs)
+        firsts.append(time.perf_counter() - t0)
+    first = statistics.median(firsts)
     times = []
     for c in cases[1:]:
         t = time.perf_counter()
@@ -84,7 +88,12 @@ def throughput(workers: int, runs: int, repeat: int) -> dict:
     t0 = time.perf_counter()
     with (
         LocalCluster(
-            n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1", dashboard_address=None
+            n_workers=workers,
+            threads_per_worker=1,
+            processes=True,
+            host="127.0.0.1",
+            dashboard_address=None,
+            silence_logs=logging.CRITICAL,
         ) as cluster,
         Client(cluster) as client,
     ):
