@@ -67,7 +67,8 @@ class Fleet:
             raise
 
     def _add(self, robot: str, config: ServiceConfig) -> None:
-        service = Service(config, self.params, designer=self._designer)
+        first = next(iter(self.members.values()), None)  # its start-up schedule serves every robot (same config)
+        service = Service(config, self.params, designer=self._designer, schedule=first and first.service.schedule)
         security = Security(self._token)
         service.loop.authorize = security.refusal  # the lease checked again when a change is applied
         self.members[robot] = Member(robot, service, security)

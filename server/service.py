@@ -79,8 +79,15 @@ class ServiceConfig:
 class Service:
     """Owns the loop, the recorder, the store and the controller configuration."""
 
-    def __init__(self, config: ServiceConfig, params: Params | None = None, designer: Designer | None = None) -> None:
-        """`designer`: a design worker shared with other robots of a fleet (closed by its owner, not here)."""
+    def __init__(
+        self,
+        config: ServiceConfig,
+        params: Params | None = None,
+        designer: Designer | None = None,
+        schedule: GainSchedule | None = None,
+    ) -> None:
+        """`designer`: a design worker shared with other robots of a fleet (closed by its owner, not here);
+        `schedule`: the start-up schedule another robot of the fleet built and checked for the same config."""
         self.config = config
         self.params = params or table1()
         self.model = Model(self.params)
@@ -88,16 +95,8 @@ class Service:
         self.recovered = self.store.recover()
         self._lock = threading.Lock()  # one controller change at a time
         self._pending = threading.BoundedSemaphore(MAX_PENDING_DESIGNS)  # changes waiting or designing
-        schedule = self._schedule(config.controller, get_preset(config.controller, config.preset), None)
-        if not schedule.stable:
-            raise ServiceError(
-                422, "controller", f"{config.controller}/{config.preset} is not stable across the travel"
-            )
-        if schedule.qp is not None and (problems := check_constrained(schedule, self.model, slider=self.slider_drive)):
-            raise ServiceError(
-                422, "controller", f"{config.controller}/{config.preset}: {problems[0]['message']} (closed-loop check)"
-            )
-        self.schedule = schedule
+        # a fleet's robots share one start-up schedule, built and checked once (immutable)
+        self.schedule = schedule = schedule or self._startup_schedule(config)
         x0 = schedule.law_at(HOME_P_S)["x_r"]
         self.rig = open_rig(config, self.model, x0, schedule.policy.value)
         #: the input shaper of the moves (None: plain minimum-jerk references)
@@ -110,6 +109,20 @@ class Service:
         self._own_designer = designer is None
         self.designer = designer or Designer(self.params, self.slider_drive)
         self.started_at = time.time()
+
+    def _startup_schedule(self, config: ServiceConfig) -> GainSchedule:
+        """The controller at start, built here (the loop is not running yet); refused unless stable and, for a
+        constrained law, unless its closed-loop check passes."""
+        schedule = self._schedule(config.controller, get_preset(config.controller, config.preset), None)
+        if not schedule.stable:
+            raise ServiceError(
+                422, "controller", f"{config.controller}/{config.preset} is not stable across the travel"
+            )
+        if schedule.qp is not None and (problems := check_constrained(schedule, self.model, slider=self.slider_drive)):
+            raise ServiceError(
+                422, "controller", f"{config.controller}/{config.preset}: {problems[0]['message']} (closed-loop check)"
+            )
+        return schedule
 
     def start(self) -> None:
         self.recorder.start()

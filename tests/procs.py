@@ -142,18 +142,20 @@ class LiveServer(_Process):
 
 
 class BridgeProc(_Process):
-    """`umm bridge --robot ROBOT --listen tcp/127.0.0.1:PORT [extra]` as a subprocess."""
+    """`umm bridge --robot ROBOT --listen tcp/127.0.0.1:PORT [extra]` as a subprocess; port None: no listener
+    (a bridge that only connects, e.g. `--connect ROUTER` in extra)."""
 
-    def __init__(self, robot: str, port: int, log: Path, *extra: str) -> None:
+    def __init__(self, robot: str, port: int | None, log: Path, *extra: str) -> None:
         self.robot, self.port, self.log, self.extra = robot, port, log, extra
-        self.endpoint = f"tcp/127.0.0.1:{port}"
+        self.endpoint = None if port is None else f"tcp/127.0.0.1:{port}"
         self.proc: subprocess.Popen | None = None
 
     def start(self, *extra: str) -> BridgeProc:
         args = extra or self.extra
+        listen = () if self.endpoint is None else ("--listen", self.endpoint)
         with self.log.open("ab") as log:
             self.proc = subprocess.Popen(
-                [*umm_cmd(), "bridge", "--robot", self.robot, "--listen", self.endpoint, *args],
+                [*umm_cmd(), "bridge", "--robot", self.robot, *listen, *args],
                 stdout=log,
                 stderr=subprocess.STDOUT,
             )

@@ -59,7 +59,8 @@ def rig(tmp_path_factory):
     root = tmp_path_factory.mktemp("fleet-zenoh")
     router = RouterProc(free_port(), root / "router.log").start()
     bridges = {
-        r: BridgeProc(r, free_port(), root / f"bridge-{r}.log", "--connect", router.endpoint, "--no-noise").start()
+        # connect only: a bridge that also listened was not reached through the router (zenoh 1.10.2; PROTOCOL.md)
+        r: BridgeProc(r, None, root / f"bridge-{r}.log", "--connect", router.endpoint, "--no-noise").start()
         for r in ROBOTS
     }
     zenoh = ("--backend", "zenoh", "--connect", router.endpoint, "--noise", "0")
