@@ -4,8 +4,10 @@
 A one-robot service (the embedded simulator, or `--robot r1`) is a fleet of one whose store stays in the data dir;
 `--robots r1,r2,r3` gives each robot its own loop thread, its own Zenoh session (a robot's link, loss or alarm is
 its own) and its store in DATA_DIR/robots/<robot> (`store.robot_data_dir`), its job and run ids prefixed with the
-robot ("r1-job-00001": unique across the fleet, and they say whose they are). The controller designs of all robots
-share one design worker process (they serialise there; each loop keeps running meanwhile).
+robot ("r1-job-00001": unique across the fleet, and they say whose they are). `--robots auto` takes the robots
+whose bridges are alive at start (their liveliness tokens umm/<robot>/alive/bridge); a bridge started later needs
+a restart of the service (or a second service: the command authority keeps each robot to one engine). The robots
+share one start-up schedule and one design worker process (changes serialise there; every loop keeps running).
 
 Routes reach a robot only through `member(robot)`: the path's `{robot}` under /api/v1/robots/{robot}/..., or none
 for the one-robot paths under /api/v1/..., which a fleet of several refuses (409 naming the robots), so a script
@@ -46,6 +48,11 @@ class Fleet:
         self.token = Security(token)  #: the token check of the routes that name no robot (the lab, /robots)
         self.members: dict[str, Member] = {}
         self._designer: Designer | None = None
+        if config.robots == ("auto",):  # umm serve --robots auto: the bridges alive now
+            from server.rigs.open import discover_fleet
+
+            config = replace(config, robots=discover_fleet(config))
+            self.config = config
         try:
             if not config.robots:
                 self._add(config.robot or "sim", config)

@@ -89,8 +89,12 @@ class ServeSettings(BaseSettings):
         from hardware_bridge.protocol import check_robot_id
         from server.fleet import MAX_ROBOTS
 
+        if v == ["auto"]:  # discovered at start (server/fleet.py)
+            return v
         for r in v:
             check_robot_id(r)
+            if r == "auto":
+                raise ValueError("auto: discovers the robots; give it alone (--robots auto), not among robot ids")
         if len(set(v)) != len(v):
             raise ValueError(f"{','.join(v)}: a robot is named twice")
         if len(v) > MAX_ROBOTS:
@@ -104,7 +108,9 @@ class ServeSettings(BaseSettings):
             raise ValueError("robots: give --robot ID (one robot) or --robots R1,R2,... (a fleet), not both")
         if self.backend == "zenoh" and not (self.robot or self.robots):
             raise ValueError("robot: backend 'zenoh' needs a robot id (--robot ID, or --robots R1,R2,... for a fleet)")
-        if len(self.robots) > 1 and self.listen:
+        if self.robots == ["auto"] and self.backend != "zenoh":
+            raise ValueError("robots: auto discovers the bridges on Zenoh: needs backend 'zenoh'")
+        if (len(self.robots) > 1 or self.robots == ["auto"]) and self.listen:
             raise ValueError(
                 "listen: a fleet's engines each open a Zenoh session and connect (--connect: a `umm router`, or the "
                 "bridges); only one could listen on an endpoint"

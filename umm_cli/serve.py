@@ -38,7 +38,8 @@ def add_parser(sub) -> None:
         metavar="R1,R2,...",
         help="a fleet: one engine loop per robot id, each with its own controller, lease, jobs, runs and alarm "
         "(API /api/v1/robots/{robot}/...; data DATA_DIR/robots/{robot}); with --backend zenoh each robot's bridge "
-        "is reached through --connect (a `umm router`, or the bridges); with the simulator, one simulated rig each",
+        "is reached through --connect (a `umm router`, or the bridges); with the simulator, one simulated rig each; "
+        "`--robots auto`: every robot whose bridge is alive at start (its token umm/ROBOT/alive/bridge)",
     )
     sv.add_argument(
         "--connect",
@@ -139,6 +140,13 @@ def run(settings) -> int:
     sched = service_priority()  # before any thread starts: they all inherit it (server/realtime.py says why)
     config = settings.service_config()
     try:
+        if config.robots == ("auto",):  # the bridges alive now, before anything starts
+            from dataclasses import replace
+
+            from server.rigs.open import discover_fleet
+
+            config = replace(config, robots=discover_fleet(config))
+            print(f"umm serve: robots found: {', '.join(config.robots)}", file=sys.stderr, flush=True)
         app = create_app(
             config, console=_console(settings.host, settings.console_port) if settings.console_port else None
         )

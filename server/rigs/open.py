@@ -17,6 +17,44 @@ if TYPE_CHECKING:
     from server.service import ServiceConfig
 
 
+#: `--robots auto`: how long the start-up waits for the bridges' liveliness tokens, s.
+DISCOVER_S = 2.0
+
+
+def discover_fleet(config: ServiceConfig) -> tuple[str, ...]:
+    """`umm serve --robots auto`: the robots whose bridge token umm/<robot>/alive/bridge is live now, found with
+    the service's own Zenoh config (its endpoints, file and certificates); 503 naming where it looked if none."""
+    from hardware_bridge.discovery import discover_robots
+    from hardware_bridge.zenoh_config import ZenohConfigError, merged_config, open_session
+
+    try:
+        merged = merged_config(
+            config.connect,
+            (),
+            config_file=config.zenoh_config,
+            source=config.zenoh_config_source,
+            mode="client",
+            default_endpoint=config.zenoh_default_endpoint,
+        )
+        session, _ = open_session(merged)
+    except ZenohConfigError as exc:
+        raise ServiceError(422, "zenoh_config", str(exc)) from None
+    except Exception as exc:
+        raise ServiceError(503, "zenoh", f"the Zenoh session did not open: {exc}") from None
+    try:
+        robots = discover_robots(session, DISCOVER_S)
+    finally:
+        session.close()
+    if not robots:
+        raise ServiceError(
+            503,
+            "robots",
+            f"robots = auto: no bridge token under umm/*/alive/bridge within {DISCOVER_S:g} s "
+            f"(connecting to {list(config.connect) or config.zenoh_default_endpoint}); start the bridges first",
+        )
+    return tuple(robots)
+
+
 def open_rig(config: ServiceConfig, model: Model, x0: np.ndarray, policy: str) -> Rig:
     """The rig of `config.backend`, started at `x0` (the simulator) or connected (Zenoh, the schedule's policy)."""
     if config.backend != "zenoh":

@@ -1,6 +1,7 @@
 """A fleet over Zenoh (issue 14, item 2), every part its own process on loopback: a `umm router`, three emulator
 bridges (r1, r2, r3) connected to it, one `umm serve --backend zenoh --robots r1,r2,r3` driving all three through
-the router, and a read-only watcher of r2 (`umm serve --read-only`) on the same router.
+the router, and a read-only watcher of the whole fleet on the same router (`umm serve --read-only --robots auto`:
+the robots whose bridges are alive at its start).
 
 In order: the fleet sees its three bridges; a job on each robot at once, every one done with no sensor frame lost
 and each robot where it was sent, the watcher following r2; kill -9 of r3's bridge mid-job alarms r3 only (its job
@@ -65,7 +66,7 @@ def rig(tmp_path_factory):
     }
     zenoh = ("--backend", "zenoh", "--connect", router.endpoint, "--noise", "0")
     fleet = LiveServer(root / "fleet", *zenoh, "--robots", ",".join(ROBOTS))
-    watcher = LiveServer(root / "watcher", *zenoh, "--robot", "r2", "--read-only")
+    watcher = LiveServer(root / "watcher", *zenoh, "--robots", "auto", "--read-only")
     try:
         fleet.start()
         watcher.start()
@@ -87,7 +88,13 @@ def test_the_fleet_reaches_three_bridges_through_the_router(rig) -> None:
     sts = rig.wait(connected, 30, "all three bridges connected")
     assert {s["bridge"]["robot"] for s in sts.values()} == set(ROBOTS)
     assert all(s["bridge"]["sensor_frames"]["accepted"] > 0 for s in sts.values())
-    assert rig.watcher.wait_status(lambda s: s["bridge"]["connected"], 30, "watcher connected")["read_only"]
+    # the watcher found the three bridges by their liveliness tokens and watches each, read-only
+    watched = httpx.get(f"{rig.watcher.api}/robots", timeout=5).json()
+    assert [w["robot"] for w in watched] == list(ROBOTS) and all(w["read_only"] for w in watched), watched
+    refused = httpx.post(
+        f"{rig.watcher.api}/robots/r1/jobs", json={"moves": [{"p_s_target": 0.1}]}, headers=rig.watcher.headers
+    )
+    assert refused.status_code == 409 and "only watches robot 'r1'" in refused.json()["detail"]["message"]
 
 
 def test_a_job_on_each_robot_at_once(rig) -> None:
@@ -106,9 +113,10 @@ def test_a_job_on_each_robot_at_once(rig) -> None:
         assert frames["lost"] == before[r]["lost"], (r, before[r], frames)  # no sensor frame lost in the fleet
         state = httpx.get(f"{rig.fleet.api}/robots/{r}/state", timeout=5).json()
         assert abs(state["p_s"] - TARGETS[r]) < 3e-3, (r, state["p_s"])  # each robot went where it was sent
-    # the watcher of r2 follows r2 (its estimate from r2's own sensor frames), not r1 or r3
-    watched = rig.wait(lambda: httpx.get(f"{rig.watcher.api}/state", timeout=5).json(), 5, "watcher state")
-    assert abs(watched["p_s"] - TARGETS["r2"]) < 5e-3, watched["p_s"]
+    # the watcher follows each robot (its estimate from that robot's own sensor frames)
+    for r in ROBOTS:
+        watched = httpx.get(f"{rig.watcher.api}/robots/{r}/state", timeout=5).json()
+        assert abs(watched["p_s"] - TARGETS[r]) < 5e-3, (r, watched["p_s"])
 
 
 def test_kill9_of_one_bridge_alarms_that_robot_only(rig) -> None:
@@ -137,3 +145,5 @@ def test_kill9_of_one_bridge_alarms_that_robot_only(rig) -> None:
     robots = rig.robots()
     assert robots["r1"]["alarm_unacknowledged"] is None and robots["r2"]["alarm_unacknowledged"] is None
     assert "bridge r3 lost" in robots["r3"]["alarm_unacknowledged"]
+    watched = {w["robot"]: w for w in httpx.get(f"{rig.watcher.api}/robots", timeout=5).json()}
+    assert watched["r3"]["alarm"] and watched["r1"]["alarm"] is None and watched["r2"]["alarm"] is None, watched
