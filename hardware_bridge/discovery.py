@@ -91,11 +91,11 @@ def robot_reports(session, timeout_s: float = 1.0, status_wait_s: float = 1.2) -
             with lock:
                 seen[parts[1]] = doc
 
-    sub = session.declare_subscriber("umm/*/status", on_status)
+    robots = discover_robots(session, timeout_s)
+    # one subscriber per robot found (not umm/*/status: an access control of one robot's keys would refuse it)
+    subs = [session.declare_subscriber(P.key_status(r), on_status) for r in robots]
     try:
-        t0 = time.monotonic()
-        robots = discover_robots(session, timeout_s)
-        deadline = t0 + max(wait, timeout_s)
+        deadline = time.monotonic() + wait
         while time.monotonic() < deadline:
             with lock:
                 if all(r in seen for r in robots):
@@ -104,4 +104,5 @@ def robot_reports(session, timeout_s: float = 1.0, status_wait_s: float = 1.2) -
         with lock:
             return [{"robot": r, "status": summarize_status(seen[r]) if r in seen else None} for r in robots]
     finally:
-        sub.undeclare()
+        for sub in subs:
+            sub.undeclare()

@@ -152,6 +152,8 @@ def test_a_job_runs_through_the_router_only_with_no_frame_lost(sites):
     assert c1["lost"] == c0["lost"] and c1["duplicated"] == c1["reordered"] == 0, (c0, c1)
     assert sum(c1["refused"].values()) == sum(c0["refused"].values()), (c0, c1)
     assert after["authority"]["bound"] == st["bridge"]["authority"]["engine"], after["authority"]
+    rtt = after["rtt_us"]
+    print(f"through router A: round trip p50 {rtt['p50'] / 1e3:.2f} ms, p99 {rtt['p99'] / 1e3:.2f} ms (n {rtt['n']})")
 
 
 def test_a_watcher_on_the_other_site_follows_the_job_the_engine_drives(sites, tmp_path):
