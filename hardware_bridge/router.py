@@ -29,7 +29,10 @@ from pathlib import Path
 from typing import Any
 
 from hardware_bridge import protocol as P
+from hardware_bridge.router_tls import RouterError, tls_settings
 from hardware_bridge.zenoh_config import LEASE_MS, MergedConfig, ZenohConfigError, merged_config
+
+__all__ = ["RouterError", "check_endpoint", "router_config", "router_merged", "run_router"]
 
 #: Where a router listens unless told: loopback (PROTOCOL.md's default endpoint); with TLS the same on tls/.
 DEFAULT_LISTEN = P.DEFAULT_ENDPOINT
@@ -37,10 +40,6 @@ DEFAULT_TLS_LISTEN = "tls/127.0.0.1:7447"
 #: Schemes whose address is HOST:PORT (checked here: Zenoh refuses a missing port only when the session opens).
 HOST_PORT_SCHEMES = ("tcp", "udp", "tls", "quic", "ws")
 SCHEMES = (*HOST_PORT_SCHEMES, "unixsock-stream", "vsock")
-
-
-class RouterError(ValueError):
-    """A refused router option: the message names the flag, the value and what is allowed."""
 
 
 def check_endpoint(flag: str, endpoint: str) -> str:
@@ -109,8 +108,6 @@ def router_merged(
     extra: dict[str, Any] = {"scouting/gossip/enabled": False}
     default = DEFAULT_LISTEN
     if tls_dir is not None:
-        from hardware_bridge.router_tls import tls_settings
-
         extra.update(tls_settings(Path(tls_dir)))
         default = DEFAULT_TLS_LISTEN
     m = merged_config(

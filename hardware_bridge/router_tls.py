@@ -17,9 +17,15 @@ from typing import Any
 
 from hardware_bridge import protocol as P
 from hardware_bridge.discovery import BRIDGES_KEY
-from hardware_bridge.router import RouterError
 
 ROUTER_STEM = "router"
+
+
+class RouterError(ValueError):
+    """A refused router option (`umm router`): the message names the flag, the value and what is allowed.
+    Defined here, the lower of the two router modules; `hardware_bridge.router` exports it."""
+
+
 #: What `discovery.discover_robots` asks for (a liveliness query): wider than one robot's umm/<robot>/**.
 DISCOVERY_KEY = BRIDGES_KEY
 

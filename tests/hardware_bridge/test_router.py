@@ -2,10 +2,11 @@
 other only through them, on loopback.
 
 One module fixture: router A; router B, which connects to A (a second site); bridge r1, a client of A (it only
-connects: no listener); `umm serve --backend zenoh --robot r1 --connect A` (a peer of A). In order: a job runs to
+connects: no listener); `umm serve --backend zenoh --robot r1 --connect A` (a peer of A); `umm serve --read-only
+--robot r1 --connect B` (a client of B). In order: a job runs to
 done through A with no frame lost either way; a read-only watcher on B follows the job the engine on A drives;
 discovery lists exactly the bridges alive (r1 on A, r2 on B; kill -9 of r2 -> only r1); `umm robots --json`;
-SIGTERM ends a router with exit 0.
+SIGTERM ends router B with exit 0.
 """
 
 from __future__ import annotations
@@ -95,16 +96,31 @@ def _wait_log(proc, text: str, timeout: float = 30.0) -> str:
 def sites(tmp_path_factory):
     root = tmp_path_factory.mktemp("router")
     a = RouterProc(free_port(), root / "router-a.log").start()
-    b = RouterProc(free_port(), root / "router-b.log", "--connect", a.endpoint).start()
+    b = RouterProc(free_port(), root / "router-b.log", "--connect", a.endpoint, "--json").start()
     bridge = ClientBridge("r1", a.endpoint, root / "bridge-r1.log").start()
     srv = LiveServer(
         root / "data", "--backend", "zenoh", "--robot", "r1", "--connect", a.endpoint, "--console-port", "0"
     )
-    procs = [bridge, b, a]
+    watcher = LiveServer(root / "watch", "--backend", "zenoh", "--robot", "r1", "--connect", b.endpoint, "--read-only")
+    procs = [srv, watcher, bridge, b, a]
     try:
-        srv.start()
-        procs.insert(0, srv)
-        yield SimpleNamespace(a=a, b=b, bridge=bridge, srv=srv, root=root)
+        # the engine on A and the watcher on B start together (each `umm serve` takes seconds to start)
+        errors: list[BaseException] = []
+
+        def start(s: LiveServer) -> None:
+            try:
+                s.start()
+            except BaseException as exc:  # re-raised below, in the fixture's thread
+                errors.append(exc)
+
+        threads = [threading.Thread(target=start, args=(s,)) for s in (srv, watcher)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        if errors:
+            raise errors[0]
+        yield SimpleNamespace(a=a, b=b, bridge=bridge, srv=srv, watcher=watcher, root=root)
     finally:
         for p in procs:
             if p.proc is not None and p.proc.poll() is None:
@@ -156,41 +172,35 @@ def test_a_job_runs_through_the_router_only_with_no_frame_lost(sites):
     print(f"through router A: round trip p50 {rtt['p50'] / 1e3:.2f} ms, p99 {rtt['p99'] / 1e3:.2f} ms (n {rtt['n']})")
 
 
-def test_a_watcher_on_the_other_site_follows_the_job_the_engine_drives(sites, tmp_path):
-    srv = sites.srv
+def test_a_watcher_on_the_other_site_follows_the_job_the_engine_drives(sites):
+    srv, watcher = sites.srv, sites.watcher
     srv.wait_status(lambda s: s["bridge"]["connected"] and s["alarm"] is None, 30, "connected")
-    watcher = LiveServer(
-        tmp_path / "watch", "--backend", "zenoh", "--robot", "r1", "--connect", sites.b.endpoint, "--read-only"
-    )
-    watcher.start()
-    try:
-        st = watcher.wait_status(lambda s: s["bridge"]["connected"], 30, "watcher connected through router B")
-        assert [link["dst"] for link in st["bridge"]["zenoh"]["links"]] == [sites.b.endpoint]
-        p0 = httpx.get(f"{srv.api}/state", timeout=5).json()["p_s"]
-        target = 0.12 if p0 < 0.0 else -0.12
-        job = httpx.post(
-            f"{srv.api}/jobs", json={"moves": [{"p_s_target": target, "dwell_s": 0.5}]}, headers=srv.headers, timeout=5
-        ).json()
-        seen, deadline = [], time.monotonic() + 30
-        while time.monotonic() < deadline:
-            seen.append(httpx.get(f"{watcher.api}/state", timeout=5).json())
-            if httpx.get(f"{srv.api}/jobs/{job['id']}", timeout=5).json()["status"] not in ("queued", "running"):
-                break
-            time.sleep(0.05)
-        mine = httpx.get(f"{srv.api}/state", timeout=5).json()
-        time.sleep(0.3)
-        theirs = httpx.get(f"{watcher.api}/state", timeout=5).json()
-        # two routers away, the watcher saw the slider travel and the engine's torques, and agrees where it ended
-        travelled = [s["p_s"] for s in seen]
-        assert max(travelled) - min(travelled) > 0.1, [round(p, 3) for p in travelled[::10]]
-        assert max(abs(s["tau_p1"]) for s in seen) > 1e-3
-        assert abs(theirs["p_s"] - mine["p_s"]) < 1e-3, (theirs["p_s"], mine["p_s"])
-        assert abs(theirs["p_mz"] - mine["p_mz"]) < 1e-3 and abs(theirs["alpha_m"] - mine["alpha_m"]) < 1e-3
-        b = watcher.status()["bridge"]
-        assert b["commands_sent"] == 0 and b["commands_seen"] > 100, b
-        assert srv.status()["bridge"]["connected"]
-    finally:
-        watcher.terminate()
+    st = watcher.wait_status(lambda s: s["bridge"]["connected"], 30, "watcher connected through router B")
+    assert [link["dst"] for link in st["bridge"]["zenoh"]["links"]] == [sites.b.endpoint]
+    p0 = httpx.get(f"{srv.api}/state", timeout=5).json()["p_s"]
+    target = 0.12 if p0 < 0.0 else -0.12
+    job = httpx.post(
+        f"{srv.api}/jobs", json={"moves": [{"p_s_target": target, "dwell_s": 0.5}]}, headers=srv.headers, timeout=5
+    ).json()
+    seen, deadline = [], time.monotonic() + 30
+    while time.monotonic() < deadline:
+        seen.append(httpx.get(f"{watcher.api}/state", timeout=5).json())
+        if httpx.get(f"{srv.api}/jobs/{job['id']}", timeout=5).json()["status"] not in ("queued", "running"):
+            break
+        time.sleep(0.05)
+    mine = httpx.get(f"{srv.api}/state", timeout=5).json()
+    time.sleep(0.3)
+    theirs = httpx.get(f"{watcher.api}/state", timeout=5).json()
+    # two routers away, the watcher saw the slider travel and the engine's torques, and agrees where it ended
+    travelled = [s["p_s"] for s in seen]
+    assert max(travelled) - min(travelled) > 0.1, [round(p, 3) for p in travelled[::10]]
+    assert max(abs(s["tau_p1"]) for s in seen) > 1e-3
+    assert abs(theirs["p_s"] - mine["p_s"]) < 1e-3, (theirs["p_s"], mine["p_s"])
+    assert abs(theirs["p_mz"] - mine["p_mz"]) < 1e-3 and abs(theirs["alpha_m"] - mine["alpha_m"]) < 1e-3
+    b = watcher.status()["bridge"]
+    assert b["commands_sent"] == 0 and b["commands_seen"] > 100, b
+    assert srv.status()["bridge"]["connected"]
+    assert watcher.terminate() < 10.0
 
 
 def test_discovery_lists_exactly_the_bridges_alive(sites):
@@ -226,9 +236,9 @@ def test_discovery_lists_exactly_the_bridges_alive(sites):
 
 
 def test_sigterm_ends_a_router_with_exit_0(sites):
-    r = RouterProc(free_port(), sites.root / "router-c.log", "--json").start()
-    line = json.loads(r.log.read_text().splitlines()[0])
-    assert line["mode"] == "router" and line["listening"] == [r.endpoint], line
-    assert {(x, p) for _, x, p in listening_sockets(r.proc.pid)} == {("127.0.0.1", r.port)}
-    took = r.terminate()
-    assert r.proc.returncode == 0 and took < 5.0, (r.proc.returncode, took, r.log.read_text())
+    b = sites.b  # the last test: site B's router goes
+    line = json.loads(b.log.read_text().splitlines()[0])
+    assert line["mode"] == "router" and line["listening"] == [b.endpoint] and line["connect"] == [sites.a.endpoint]
+    assert {(x, p) for _, x, p in listening_sockets(b.proc.pid)} == {("127.0.0.1", b.port)}
+    took = b.terminate()
+    assert b.proc.returncode == 0 and took < 5.0, (b.proc.returncode, took, b.log.read_text())
