@@ -57,6 +57,9 @@ class ServiceConfig:
     port: int = 8000
     backend: str = "sim"  #: "sim" (embedded simulator) or "zenoh" (the bridge, issue 6)
     robot: str | None = None  #: zenoh: the robot id (umm/<robot>/...)
+    robots: tuple[str, ...] = ()  #: a fleet: one engine loop per robot id (server/fleet.py); () = one robot
+    api_path: str = "/api/v1"  #: where this robot's routes are (a fleet's member: /api/v1/robots/<robot>)
+    id_prefix: str = ""  #: before job and run ids ("r1-": a fleet's member, so ids are unique across the fleet)
     connect: tuple[str, ...] = ()  #: zenoh: endpoints to connect to, e.g. tcp/127.0.0.1:7447
     listen: tuple[str, ...] = ()  #: zenoh: endpoints to listen on
     read_only: bool = False  #: zenoh: watch a robot another engine drives (estimate, record, never command)
@@ -76,24 +79,24 @@ class ServiceConfig:
 class Service:
     """Owns the loop, the recorder, the store and the controller configuration."""
 
-    def __init__(self, config: ServiceConfig, params: Params | None = None) -> None:
+    def __init__(
+        self,
+        config: ServiceConfig,
+        params: Params | None = None,
+        designer: Designer | None = None,
+        schedule: GainSchedule | None = None,
+    ) -> None:
+        """`designer`: a design worker shared with other robots of a fleet (closed by its owner, not here);
+        `schedule`: the start-up schedule another robot of the fleet built and checked for the same config."""
         self.config = config
         self.params = params or table1()
         self.model = Model(self.params)
-        self.store = Store(config.data_dir)
+        self.store = Store(config.data_dir, config.id_prefix)
         self.recovered = self.store.recover()
         self._lock = threading.Lock()  # one controller change at a time
         self._pending = threading.BoundedSemaphore(MAX_PENDING_DESIGNS)  # changes waiting or designing
-        schedule = self._schedule(config.controller, get_preset(config.controller, config.preset), None)
-        if not schedule.stable:
-            raise ServiceError(
-                422, "controller", f"{config.controller}/{config.preset} is not stable across the travel"
-            )
-        if schedule.qp is not None and (problems := check_constrained(schedule, self.model, slider=self.slider_drive)):
-            raise ServiceError(
-                422, "controller", f"{config.controller}/{config.preset}: {problems[0]['message']} (closed-loop check)"
-            )
-        self.schedule = schedule
+        # a fleet's robots share one start-up schedule, built and checked once (immutable)
+        self.schedule = schedule = schedule or self._startup_schedule(config)
         x0 = schedule.law_at(HOME_P_S)["x_r"]
         self.rig = open_rig(config, self.model, x0, schedule.policy.value)
         #: the input shaper of the moves (None: plain minimum-jerk references)
@@ -103,12 +106,32 @@ class Service:
         self.supervisor = Supervisor(schedule, self.model, HOME_P_S, shaper=self.shaper)
         self.loop = EngineLoop(self.rig, self.supervisor, self._info(schedule), Ts=config.Ts)
         self.recorder = Recorder(self.loop, self.store, self.params)
-        self.designer = Designer(self.params, self.slider_drive)
+        self._own_designer = designer is None
+        self.designer = designer or Designer(self.params, self.slider_drive)
         self.started_at = time.time()
+
+    def _startup_schedule(self, config: ServiceConfig) -> GainSchedule:
+        """The controller at start, built here (the loop is not running yet); refused unless stable and, for a
+        constrained law, unless its closed-loop check passes."""
+        schedule = self._schedule(config.controller, get_preset(config.controller, config.preset), None)
+        if not schedule.stable:
+            raise ServiceError(
+                422, "controller", f"{config.controller}/{config.preset} is not stable across the travel"
+            )
+        if schedule.qp is not None and (problems := check_constrained(schedule, self.model, slider=self.slider_drive)):
+            raise ServiceError(
+                422, "controller", f"{config.controller}/{config.preset}: {problems[0]['message']} (closed-loop check)"
+            )
+        return schedule
 
     def start(self) -> None:
         self.recorder.start()
         self.loop.start()
+        if self._own_designer:  # a fleet's shared worker is warmed once, by the fleet
+            self.warm_designer()
+
+    def warm_designer(self) -> None:
+        """Start the design worker in the background on the running controller (the first change is then fast)."""
         s = self.schedule
         threading.Thread(
             target=self._warm_designer, args=(s.name, s.preset, s.policy.value), daemon=True, name="umm-design-warmup"
@@ -121,7 +144,8 @@ class Service:
             pass
 
     def close(self) -> None:
-        self.designer.close()
+        if self._own_designer:
+            self.designer.close()
         self.loop.stop()
         self.recorder.stop()
         self.rig.close()  # every Rig has close() (server/rigs)
@@ -330,7 +354,7 @@ class Service:
                 409,
                 "moves",
                 f"the rig is alarmed ({alarm}): no job is accepted until the cause "
-                "is gone and the alarm acknowledged (POST /api/v1/alarm/ack)",
+                f"is gone and the alarm acknowledged (POST {self.config.api_path}/alarm/ack)",
                 alarm=alarm,
             )
         parsed = []
