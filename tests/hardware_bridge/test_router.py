@@ -29,23 +29,6 @@ from hardware_bridge.zenoh_config import listening_sockets, merged_config, open_
 pytestmark = [pytest.mark.two_process, pytest.mark.xdist_group("router")]
 
 
-class ClientBridge(BridgeProc):
-    """`umm bridge --robot ROBOT --connect ROUTER` (no listener: a Zenoh client of the router)."""
-
-    def __init__(self, robot: str, router: str, log) -> None:
-        super().__init__(robot, 0, log)
-        self.router = router
-
-    def start(self, *extra: str) -> ClientBridge:
-        with self.log.open("ab") as log:
-            self.proc = subprocess.Popen(
-                [*umm_cmd(), "bridge", "--robot", self.robot, "--connect", self.router, *extra],
-                stdout=log,
-                stderr=subprocess.STDOUT,
-            )
-        return self
-
-
 class Client:
     """A Zenoh client session of the test (no listener): the bridges' statuses by robot."""
 
@@ -97,29 +80,17 @@ def sites(tmp_path_factory):
     root = tmp_path_factory.mktemp("router")
     a = RouterProc(free_port(), root / "router-a.log").start()
     b = RouterProc(free_port(), root / "router-b.log", "--connect", a.endpoint, "--json").start()
-    bridge = ClientBridge("r1", a.endpoint, root / "bridge-r1.log").start()
+    bridge = BridgeProc("r1", None, root / "bridge-r1.log", "--connect", a.endpoint).start()  # a client
     srv = LiveServer(
         root / "data", "--backend", "zenoh", "--robot", "r1", "--connect", a.endpoint, "--console-port", "0"
     )
     watcher = LiveServer(root / "watch", "--backend", "zenoh", "--robot", "r1", "--connect", b.endpoint, "--read-only")
     procs = [srv, watcher, bridge, b, a]
     try:
-        # the engine on A and the watcher on B start together (each `umm serve` takes seconds to start)
-        errors: list[BaseException] = []
-
-        def start(s: LiveServer) -> None:
-            try:
-                s.start()
-            except BaseException as exc:  # re-raised below, in the fixture's thread
-                errors.append(exc)
-
-        threads = [threading.Thread(target=start, args=(s,)) for s in (srv, watcher)]
-        for t in threads:
-            t.start()
-        for t in threads:
-            t.join()
-        if errors:
-            raise errors[0]
+        # one after the other: each gets its whole start-up time (started together on a loaded machine, with
+        # other suites' SCHED_FIFO loops, both missed 60 s)
+        srv.start()
+        watcher.start()
         yield SimpleNamespace(a=a, b=b, bridge=bridge, srv=srv, watcher=watcher, root=root)
     finally:
         for p in procs:
@@ -204,7 +175,7 @@ def test_a_watcher_on_the_other_site_follows_the_job_the_engine_drives(sites):
 
 
 def test_discovery_lists_exactly_the_bridges_alive(sites):
-    r2 = ClientBridge("r2", sites.b.endpoint, sites.root / "bridge-r2.log").start()
+    r2 = BridgeProc("r2", None, sites.root / "bridge-r2.log", "--connect", sites.b.endpoint).start()
     c = Client(sites.b.endpoint)
     try:
         deadline = time.monotonic() + 30

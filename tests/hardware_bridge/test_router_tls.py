@@ -90,23 +90,6 @@ class Session:
         self.session.close()
 
 
-class ConfigBridge(BridgeProc):
-    """`umm bridge --robot r1 --zenoh-config FILE --no-noise`."""
-
-    def __init__(self, config, log) -> None:
-        super().__init__(ROBOT, 0, log)
-        self.config = config
-
-    def start(self, *extra: str) -> ConfigBridge:
-        with self.log.open("ab") as log:
-            self.proc = subprocess.Popen(
-                [*umm_cmd(), "bridge", "--robot", ROBOT, "--zenoh-config", str(self.config), "--no-noise"],
-                stdout=log,
-                stderr=subprocess.STDOUT,
-            )
-        return self
-
-
 class Engine(Session):
     """An engine's session from `engine-via-router.json5` (its certificate and access control): declares an engine
     token and answers every sensor frame with an enabled zero command, as `umm serve` does (without its 10 s start)."""
@@ -144,7 +127,8 @@ def tls_site(tmp_path_factory):
     )
     assert out.returncode == 0 and "engine-via-router.json5" in out.stderr, out.stderr
     router = RouterProc(port, root / "router.log", "--tls", str(certs), scheme="tls").start()
-    bridge = ConfigBridge(certs / "bridge-via-router.json5", root / "bridge.log").start()
+    via = certs / "bridge-via-router.json5"
+    bridge = BridgeProc(ROBOT, None, root / "bridge.log", "--zenoh-config", str(via), "--no-noise").start()
     engine = None
     try:
         engine = Engine(certs / "engine-via-router.json5")
