@@ -13,8 +13,9 @@ Storage: one SQLite file (standard library `sqlite3`), by default beside the dat
 - it stays one small file any SQLite tool can read; the structured parts are JSON text columns.
 The classic rollback journal (not WAL) is used so no -wal/-shm files linger beside the user's data.
 
-The records (versions, effects, evaluations, dataset keys) and the checks of what is recorded are
-`umm_engine.lab.ledger_records`; this module is the store.
+Schema 2 keys versions by robot (`versions.robot`, NULL: not from a robot's run); a schema-1 file is migrated in
+place on open (one transaction: the column is added, every version kept, robot NULL). The records (versions,
+effects, evaluations, dataset keys) and the checks of what is recorded are `umm_engine.lab.ledger_records`.
 """
 
 from __future__ import annotations
@@ -35,6 +36,7 @@ from umm_engine.lab.ledger_records import (
     LedgerError,
     Metrics,
     Version,
+    check_robot,
     dataset_key,
     effect_records,
     normalise_metrics,
@@ -45,7 +47,7 @@ from umm_engine.lab.ledger_records import (
 LEDGER_FILENAME = "umm-ledger.sqlite"
 BASE_ID = "base"
 _FORMAT = "umm-ledger"
-_SCHEMA_VERSION = 1
+_SCHEMA_VERSION = 2
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
@@ -56,7 +58,8 @@ CREATE TABLE IF NOT EXISTS versions (
     created TEXT NOT NULL,
     base_model TEXT NOT NULL,
     effects TEXT NOT NULL,
-    notes TEXT NOT NULL DEFAULT ''
+    notes TEXT NOT NULL DEFAULT '',
+    robot TEXT
 );
 CREATE TABLE IF NOT EXISTS evaluations (
     version TEXT NOT NULL REFERENCES versions(id),
@@ -108,11 +111,19 @@ class Ledger:
         with self._read() as con:
             return self._version(con, self._resolve(con, version_id))
 
-    def versions(self) -> list[Version]:
-        """All versions, in creation order ("base" first)."""
+    def versions(self, robot: str | None = None) -> list[Version]:
+        """All versions in creation order ("base" first); with `robot`, only those fitted on that robot's data."""
         with self._read() as con:
-            ids = [r[0] for r in con.execute("SELECT id FROM versions ORDER BY seq")]
-            return [self._version(con, i) for i in ids]
+            if robot is None:
+                rows = con.execute("SELECT id FROM versions ORDER BY seq")
+            else:
+                rows = con.execute("SELECT id FROM versions WHERE robot = ? ORDER BY seq", (check_robot(robot),))
+            return [self._version(con, r[0]) for r in rows.fetchall()]
+
+    def robots(self) -> list[str]:
+        """The robots some version was fitted for, sorted."""
+        with self._read() as con:
+            return [r[0] for r in con.execute("SELECT DISTINCT robot FROM versions WHERE robot IS NOT NULL ORDER BY 1")]
 
     def ids(self) -> list[str]:
         """All version ids, in creation order."""
@@ -169,6 +180,7 @@ class Ledger:
         evaluations: Mapping[DatasetLike, Metrics] | None = None,
         notes: str = "",
         base_model: Mapping[str, object] | None = None,
+        robot: str | None = None,
     ) -> Version:
         """Record a new version built on `parent` (None: "base") and return it.
 
@@ -176,10 +188,12 @@ class Ledger:
         params[name] and uncertainties[name]) or a mapping {"name", "params", "uncertainty"}.
         params / uncertainties: effect -> parameter -> value / standard deviation (effect units).
         evaluations: dataset -> metrics (see the module docstring). base_model: default the parent's.
+        robot: the robot whose data it was fitted on (None: none stated), what `versions(robot)` selects by.
         The version and its evaluations are written in one transaction: all of it or nothing.
         """
         records = effect_records(effects, params or {}, uncertainties or {})
         evs = [(dataset_key(d), normalise_metrics(m, d)) for d, m in (evaluations or {}).items()]
+        robot = None if robot is None else check_robot(robot)
         with self._write() as con:
             parent_id = self._resolve(con, parent if parent is not None else BASE_ID)
             seq = int(con.execute("SELECT MAX(seq) FROM versions").fetchone()[0]) + 1
@@ -189,7 +203,7 @@ class Ledger:
                 base = json.loads(row[0])
             else:
                 base = plain(dict(base_model))
-            _insert_version(con, seq, vid, parent_id, _now(), base, [r.as_dict() for r in records], notes)
+            _insert_version(con, seq, vid, parent_id, _now(), base, [r.as_dict() for r in records], notes, robot)
             for key, m in evs:
                 _insert_evaluation(con, vid, key, m)
             return self._version(con, vid)
@@ -280,8 +294,9 @@ class Ledger:
                 for statement in _SCHEMA.split(";"):
                     if statement.strip():
                         con.execute(statement)
+                _migrate(con)
                 con.execute("INSERT OR IGNORE INTO meta VALUES ('format', ?)", (_FORMAT,))
-                con.execute("INSERT OR IGNORE INTO meta VALUES ('schema_version', ?)", (str(_SCHEMA_VERSION),))
+                con.execute("INSERT OR REPLACE INTO meta VALUES ('schema_version', ?)", (str(_SCHEMA_VERSION),))
                 if con.execute("SELECT 1 FROM versions WHERE id = ?", (BASE_ID,)).fetchone() is None:
                     base = plain(self._base_model) if self._base_model is not None else default_base_model()
                     _insert_version(con, 0, BASE_ID, None, _now(), base, [], "the bare Table 1 model")
@@ -307,7 +322,7 @@ class Ledger:
 
     def _version(self, con: sqlite3.Connection, vid: str) -> Version:
         row = con.execute(
-            "SELECT id, parent, created, base_model, effects, notes FROM versions WHERE id = ?", (vid,)
+            "SELECT id, parent, created, base_model, effects, notes, robot FROM versions WHERE id = ?", (vid,)
         ).fetchone()
         evs = []
         for sha, path, created, metrics in con.execute(
@@ -329,10 +344,16 @@ class Ledger:
             EffectRecord(e["name"], dict(e["params"]), dict(e["uncertainty"]), tuple(e.get("terms", ())))
             for e in json.loads(row[4])
         )
-        return Version(row[0], row[1], row[2], json.loads(row[3]), effects, row[5], tuple(evs))
+        return Version(row[0], row[1], row[2], json.loads(row[3]), effects, row[5], tuple(evs), row[6])
 
 
 # ------------------------------------------------------------------------------------------- helpers
+
+
+def _migrate(con: sqlite3.Connection) -> None:
+    """Bring an older schema up to this one inside the open transaction: schema 1 -> 2 adds versions.robot."""
+    if "robot" not in {r[1] for r in con.execute("PRAGMA table_info(versions)")}:
+        con.execute("ALTER TABLE versions ADD COLUMN robot TEXT")
 
 
 def _insert_version(
@@ -344,10 +365,12 @@ def _insert_version(
     base_model: object,
     effects: list[dict[str, object]],
     notes: str,
+    robot: str | None = None,
 ) -> None:
     con.execute(
-        "INSERT INTO versions (seq, id, parent, created, base_model, effects, notes) VALUES (?, ?, ?, ?, ?, ?, ?)",
-        (seq, vid, parent, created, _json(base_model), _json(effects), str(notes)),
+        "INSERT INTO versions (seq, id, parent, created, base_model, effects, notes, robot) "
+        "VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+        (seq, vid, parent, created, _json(base_model), _json(effects), str(notes), robot),
     )
 
 

@@ -128,6 +128,7 @@ class Version:
     effects: tuple[EffectRecord, ...]
     notes: str = ""
     evaluations: tuple[Evaluation, ...] = ()
+    robot: str | None = None  #: the robot whose data it was fitted on (None: not stated)
 
     @property
     def effect_names(self) -> list[str]:
@@ -156,6 +157,7 @@ class Version:
             "base_model": self.base_model,
             "effects": [e.as_dict() for e in self.effects],
             "notes": self.notes,
+            "robot": self.robot,
             "evaluations": [ev.as_dict() for ev in self.evaluations],
         }
 
@@ -215,6 +217,14 @@ def same_dataset(a: DatasetKey, b: DatasetKey) -> bool:
     """Same content (a shortened hash matches its full form)."""
     n = min(len(a.sha256), len(b.sha256))
     return a.sha256[:n] == b.sha256[:n]
+
+
+def check_robot(robot: object, field: str = "robot") -> str:
+    """A robot id as the fleet names robots (hardware_bridge.protocol.check_robot_id's rule: 1-64 letters,
+    digits, '-' or '_'); LedgerError naming the field and the value otherwise."""
+    if not (isinstance(robot, str) and 0 < len(robot) <= 64 and all(c.isalnum() or c in "-_" for c in robot)):
+        raise LedgerError(f"{field} = {robot!r}: a robot id is 1-64 letters, digits, '-' or '_'")
+    return robot
 
 
 def _finite(x: object, label: str) -> float:
