@@ -2,7 +2,8 @@
 background tasks.
 
 Layout in the data dir: `datasets/<id>.csv` + `<id>.meta.json` (the engine's sidecar) + `<id>.record.json`
-(what the API lists; written last, atomically, so it is the commit point of an upload), `umm-ledger.sqlite`
+(what the API lists; written last, atomically, so it is the commit point of an upload; a dataset made from a
+robot's recorded run also names its robot and run, which a fit records in the ledger), `umm-ledger.sqlite`
 (umm_engine.lab.ledger: one transaction per write), `tasks/` (server.tasks). Every engine call runs in a worker
 process (a light one checks uploads, another runs the tasks), never in the server's process; what the
 tasks return mirrors the CLI's `--json` (umm_cli/lab.py), fit records its version in the ledger as `umm fit`.
@@ -52,6 +53,7 @@ class LabService:
         self._ds_dir = self.data_dir / "datasets"
         self._ds_dir.mkdir(parents=True, exist_ok=True)
         self._lock = threading.Lock()
+        self._run_lock = threading.Lock()
         self._datasets = self._load_datasets()
         self._ledger = Ledger(_ledger_file(self.data_dir))
         self._validator = WorkerProcess("umm-lab-check", nice=5)
@@ -72,6 +74,45 @@ class LabService:
         if not body or body.isspace():
             raise ServiceError(422, "body", "the body is empty; send the measurement CSV (Content-Type: text/csv)")
         side = {k: v for k, v in dict(meta or {}).items() if k in META_FIELDS and v is not None}
+        return self._store(bytes(body), name, side)
+
+    def add_run_dataset(self, path: Path, robot: str, run: Mapping[str, object]) -> tuple[dict, bool]:
+        """A robot's recorded run (its run CSV at `path`, its store record `run`) as a dataset, through the same
+        check as an upload: (record, created). The same run again gives the dataset it became (idempotent)."""
+        from umm_engine.lab.ledger_records import check_robot
+
+        rid = str(run["id"])
+        if run["status"] == "recording":
+            raise ServiceError(409, "run_id", f"run {rid} is still recording; make it a dataset once it has ended")
+        with self._run_lock:  # one conversion at a time: two requests for one run make one dataset
+            done = next((r for r in self.datasets() if (r.get("robot"), r.get("run_id")) == (robot, rid)), None)
+            if done is not None:
+                return done, False
+            size = path.stat().st_size if path.exists() else 0
+            if size > MAX_UPLOAD_BYTES:
+                raise ServiceError(
+                    413, "run_id", f"run {rid}: its CSV has {size} bytes; a dataset holds at most {MAX_UPLOAD_BYTES}"
+                )
+            body = lab_tasks.complete_lines(path.read_bytes() if path.exists() else b"")
+            if body.count(b"\n") < 2:
+                raise ServiceError(
+                    422, "run_id", f"run {rid} recorded no samples; there is nothing to make a dataset of"
+                )
+            extra = {
+                "robot": check_robot(robot),
+                "run_id": rid,
+                "controller": run.get("controller"),
+                "run_status": run["status"],
+                "run_started_at": _iso(run.get("created_at")),
+                "run_finished_at": _iso(run.get("finished_at")),
+            }
+            notes = f"run {rid} of robot {robot} ({run['status']})"
+            record = self._store(body, f"{robot}-{rid}.csv", {"robot": robot, "run_id": rid, "notes": notes}, extra)
+            return record, True
+
+    def _store(self, body: bytes, name: str | None, side: dict, extra: Mapping[str, object] | None = None) -> dict:
+        """Check a CSV (+ its sidecar fields `side`) in the light worker and store it as a dataset; `extra`: the
+        record fields of a run's dataset (its CSV is read as a recorded run, `lab_tasks.load_run`)."""
         ds_id = f"d{uuid.uuid4().hex[:12]}"
         label = name or "the uploaded CSV"
         staging = self._ds_dir / f".staging-{ds_id}"
@@ -80,14 +121,18 @@ class LabService:
             csv_tmp = staging / "upload.csv"
             write_synced(csv_tmp, body)
             write_synced(staging / "upload.meta.json", json.dumps(side).encode())
+            check = {"path": str(csv_tmp), "run": extra is not None}
             try:
-                summary = self._validator.call(lab_tasks.run_validate, {"path": str(csv_tmp)}, VALIDATE_TIMEOUT_S)
+                summary = self._validator.call(lab_tasks.run_validate, check, VALIDATE_TIMEOUT_S)
             except (WorkerError, TimeoutError) as exc:
                 raise ServiceError(422, "body", f"{label}: could not be checked ({exc})") from None
             assert isinstance(summary, dict)
             if "refused" in summary:
                 text = str(summary["message"]).replace(str(csv_tmp), label).replace("upload.meta.json", "query")
-                raise ServiceError(422, str(summary["refused"]), text)
+                raise ServiceError(422, "run_id" if extra else str(summary["refused"]), text)
+            if extra is not None:  # the slider mode read from the run's columns goes in its sidecar
+                side = {**side, "slider_mode": summary["slider_mode"]}
+                write_synced(staging / "upload.meta.json", json.dumps(side).encode())
             record = {
                 "id": ds_id,
                 "name": name or f"{ds_id}.csv",
@@ -95,6 +140,7 @@ class LabService:
                 "sha256": hashlib.sha256(body).hexdigest(),
                 "size_bytes": len(body),
                 **summary,
+                **(extra or {}),
             }
             os.replace(csv_tmp, self._ds_dir / f"{ds_id}.csv")
             os.replace(staging / "upload.meta.json", self._ds_dir / f"{ds_id}.meta.json")
@@ -206,12 +252,14 @@ class LabService:
                 payload["records"],
                 evaluations={key: payload["after"]},
                 notes=f"service fit on dataset {record['id']} ({record['name']}): {what}",
+                robot=record.get("robot"),
             )
             self._ledger.evaluate(vid, key, payload["before"])
             doc = {
                 "version": version.id,
                 "parent": vid,
                 "dataset": record["id"],
+                "robot": version.robot,
                 **{
                     k: payload[k]
                     for k in ("effects", "params", "uncertainty", "terms", "nrmse_before", "nrmse_after", "fit_percent")
@@ -338,6 +386,13 @@ class LabService:
             return self._tasks.submit(kind, record["id"], params, func, args, finish)
         except QueueFull as exc:
             raise ServiceError(429, "tasks", str(exc), headers={"Retry-After": "10"}) from None
+
+
+def _iso(epoch: object) -> str | None:
+    """An epoch time of the store as ISO 8601 UTC (None stays None)."""
+    import datetime as dt
+
+    return None if epoch is None else dt.datetime.fromtimestamp(float(epoch), dt.UTC).isoformat(timespec="milliseconds")
 
 
 def _check_effects(names: list[str], field: str, slider_mode: str) -> None:

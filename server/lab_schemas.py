@@ -46,6 +46,12 @@ class DatasetOut(BaseModel):
     output_channels: list[str] = Field(description="channels the model predicts")
     input_channels: list[str] = Field(description="channels that drive the model")
     gaps: list[GapOut] = Field(description="short runs of missing values, bridged")
+    robot: str | None = Field(None, description="made from a recorded run: the robot that ran it (null: uploaded)")
+    run_id: str | None = Field(None, description="made from a recorded run: its id on that robot")
+    controller: dict[str, Any] | None = Field(None, description="made from a recorded run: the controller it ran")
+    run_status: str | None = Field(None, description="made from a recorded run: how it ended")
+    run_started_at: str | None = Field(None, description="made from a recorded run: when it started, ISO 8601 UTC")
+    run_finished_at: str | None = Field(None, description="made from a recorded run: when it ended, ISO 8601 UTC")
 
 
 class CompareIn(BaseModel):

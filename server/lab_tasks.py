@@ -19,15 +19,42 @@ from server.worker import Progress
 SERIES_POINTS = 2000
 #: Sidecar fields an upload may set (query parameters of POST /datasets).
 META_FIELDS = ("slider_mode", "load_mass_kg", "p_mx", "p_my", "notes")
+#: Sidecar fields of a dataset made from a recorded run (POST /runs/{id}/dataset): where its data came from.
+RUN_FIELDS = ("robot", "run_id")
+
+
+def run_slider_mode(meas) -> str:
+    """How a recorded run's slider was driven, from its own columns: the stepper's velocity command v_s_cmd is
+    recorded when the stepper imposed p_s ("kinematic"), NaN with a force-driven slider ("force",
+    umm_engine.sim.run.Run.v_s_cmd)."""
+    v_s_cmd = meas.columns.get("v_s_cmd")
+    recorded = v_s_cmd is not None and v_s_cmd.dtype.kind == "f" and bool(np.isfinite(v_s_cmd).any())
+    return "kinematic" if recorded else "force"
+
+
+def complete_lines(body: bytes) -> bytes:
+    """A run CSV without a torn last line (a run interrupted by a kill keeps every complete sample)."""
+    return body if body.endswith(b"\n") else body[: body.rfind(b"\n") + 1]
+
+
+def load_run(path: str):
+    """A recorded run CSV (complete lines) as a lab measurement, read by the engine's reader, its slider mode
+    from its columns (`run_slider_mode`)."""
+    from umm_engine.lab.measurement import load_measurement
+
+    meas = load_measurement(path)
+    mode = run_slider_mode(meas)
+    return meas if mode == meas.slider_mode else load_measurement(path, slider_mode=mode)
 
 
 def run_validate(args: dict, progress: Progress) -> dict:
-    """Read a CSV (+ sidecar) with the engine's reader; summary, or {"refused": field, "message": ...}."""
+    """Read a CSV (+ sidecar) with the engine's reader; summary, or {"refused": field, "message": ...}.
+    With args["run"], the CSV is a recorded run: its slider mode comes from its columns (`load_run`)."""
     from umm_engine.lab.catalog import LabModel
     from umm_engine.lab.measurement import load_measurement
 
     try:
-        meas = load_measurement(args["path"])
+        meas = load_run(args["path"]) if args.get("run") else load_measurement(args["path"])
     except ValueError as exc:
         text = str(exc)
         field = next((k for k in META_FIELDS if re.search(rf"\b{k} = ", text)), "body")

@@ -114,8 +114,11 @@ def _inputs(args: argparse.Namespace) -> tuple:
 
     ValueError (the caller prints it) for an unreadable file, a bad --effects-module or an unknown version.
     """
+    from umm_cli import lab_fleet
+
+    lab_fleet.resolve_run(args)  # --run ID --data-dir DIR: the recorded run's CSV (a no-op for a data file)
     customs = _user_effects(args)
-    meas = _load(args.data)
+    meas = lab_fleet.load_input(args) if getattr(args, "run", None) else _load(args.data)
     model, vid = _model(args, meas, Path(args.data), customs)
     return customs, meas, model, vid
 
@@ -248,14 +251,16 @@ def _fit_targets(args: argparse.Namespace, meas, model) -> tuple[list, str]:
 
 
 def cmd_fit(args: argparse.Namespace) -> int:
+    from umm_cli.lab_fleet import fit_robot
     from umm_engine.lab.fitting import fit_effects
     from umm_engine.lab.replay import replay
     from umm_engine.lab.versions import record_dict
 
-    data = Path(args.data)
     try:
         customs, meas, model, vid = _inputs(args)
+        data = Path(args.data)
         ledger = _ledger(args, data)
+        robot = fit_robot(args, meas)
         targets, notes = _fit_targets(args, meas, model)
         result = fit_effects(meas, model, targets, progress=_progress(args), customs=customs)
     except ValueError as exc:
@@ -266,12 +271,14 @@ def cmd_fit(args: argparse.Namespace) -> int:
     params = {r["name"]: r["params"] for r in records}
     unc = {r["name"]: r["uncertainty"] for r in records}
     report = measurement_report(meas, replay(meas, result.model).outputs)
-    version = ledger.add_version(vid, records, evaluations={data: report}, notes=notes)
+    notes += f" (run {args.run} of {args.data_dir})" if getattr(args, "run", None) else ""
+    version = ledger.add_version(vid, records, evaluations={data: report}, notes=notes, robot=robot)
     before = measurement_report(meas, replay(meas, model).outputs)
     ledger.evaluate(vid, data, before)
     doc = {
         "version": version.id,
         "parent": vid,
+        "robot": version.robot,
         "effects": [e.name for e in result.model.effects],
         "params": params,
         "uncertainty": unc,
@@ -284,7 +291,10 @@ def cmd_fit(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(doc, indent=2))
     else:
-        print(f"{version.id} (from {vid}) in {ledger.path}: NRMSE {before.mean_nrmse:.4f} -> {report.mean_nrmse:.4f}")
+        print(
+            f"{version.id} (from {vid}{f', robot {robot}' if robot else ''}) in {ledger.path}: "
+            f"NRMSE {before.mean_nrmse:.4f} -> {report.mean_nrmse:.4f}"
+        )
         for r in records:
             terms = r.get("terms", [])
             for i, (p, v) in enumerate(r["params"].items()):
@@ -294,14 +304,20 @@ def cmd_fit(args: argparse.Namespace) -> int:
 
 
 def cmd_ledger(args: argparse.Namespace) -> int:
-    from umm_engine.lab.ledger import Ledger
+    from umm_engine.lab.ledger import LEDGER_FILENAME, Ledger
     from umm_engine.lab.ledger_records import LedgerError
 
+    if args.data_dir and not args.ledger:
+        args.ledger = str(Path(args.data_dir) / LEDGER_FILENAME)  # the service's lab, shared by its fleet
     if not args.ledger and not args.data:
-        return _fail("give the data file (the ledger lives beside it) or --ledger PATH")
+        return _fail("give the data file (the ledger lives beside it), --ledger PATH or --data-dir DIR")
     try:
         ledger = Ledger(Path(args.ledger)) if args.ledger else _ledger(args, Path(args.data))
         history = ledger.history(Path(args.data)) if args.data else []
+        if args.robot is not None:
+            from umm_cli.lab_fleet import ledger_robot
+
+            return ledger_robot(args, ledger, history)
     except (LedgerError, ValueError) as exc:
         return _fail(str(exc))
     if args.plot:
@@ -374,8 +390,14 @@ def cmd_synth(args: argparse.Namespace) -> int:
 
 
 def add_parsers(sub) -> None:
-    def common(p, model: bool = True) -> None:
-        p.add_argument("data", help="measurement CSV (a .meta.json sidecar beside it is read)")
+    from umm_cli.lab_fleet import add_run_arguments
+
+    def common(p, model: bool = True, run: bool = False) -> None:
+        if run:  # or --run ID --data-dir DIR: a run a service recorded
+            p.add_argument("data", nargs="?", help="measurement CSV (a .meta.json sidecar beside it is read)")
+            add_run_arguments(p)
+        else:
+            p.add_argument("data", help="measurement CSV (a .meta.json sidecar beside it is read)")
         if model:
             p.add_argument("--model", help="ledger version to start from (default: base, the Table 1 model)")
         p.add_argument("--ledger", help="ledger file (default: umm-ledger.sqlite beside the data)")
@@ -400,9 +422,10 @@ def add_parsers(sub) -> None:
     p = sub.add_parser(
         "diagnose",
         help="which physical effect is missing",
-        description="Fit every catalog effect, rank them on held-out data, give a verdict.",
+        description="Fit every catalog effect, rank them on held-out data, give a verdict. The data: a measurement "
+        "CSV, or a run a service recorded (--run ID --data-dir DIR [--robot R]).",
     )
-    common(p)
+    common(p, run=True)
     p.add_argument("--plot", help="PNG: what each candidate explains")
     p.add_argument("--workers", type=int, default=2, help="candidates fitted in parallel (default 2)")
     p.set_defaults(func=_guarded(cmd_diagnose))
@@ -421,9 +444,10 @@ def add_parsers(sub) -> None:
         "fit",
         help="fit effects and record a new model version in the ledger",
         description="Fit the named effects (catalog, user, or discovered terms) on top of --model and record the "
-        "result in the ledger.",
+        "result in the ledger (with the robot the data came from: --robot, or the dataset's own). The data: a "
+        "measurement CSV, or a run a service recorded (--run ID --data-dir DIR [--robot R]; ledger: DIR's).",
     )
-    common(p)
+    common(p, run=True)
     p.add_argument(
         "--effect",
         action="append",
@@ -446,11 +470,20 @@ def add_parsers(sub) -> None:
     p = sub.add_parser(
         "ledger",
         help="the model versions and how the error fell",
-        description="List the ledger's versions; with a data file, the error on it per version.",
+        description="List the ledger's versions; with a data file, the error on it per version; with --robot, that "
+        "robot's versions and how each fitted parameter drifted over them (+-1 sd, weighted trend).",
     )
     p.add_argument("data", nargs="?", help="measurement CSV whose history to show")
     p.add_argument("--ledger", help="ledger file (default: beside the data)")
-    p.add_argument("--plot", help="PNG: the error falling version by version")
+    p.add_argument("--data-dir", metavar="DIR", help="a service's data dir: its lab's ledger (DIR/umm-ledger.sqlite)")
+    p.add_argument("--robot", help="only this robot's versions, with the drift of each fitted parameter")
+    p.add_argument(
+        "--per",
+        choices=("version", "day"),
+        default="version",
+        help="--robot: the trend's slope per version (time order, default) or per day",
+    )
+    p.add_argument("--plot", help="PNG: the error falling version by version; with --robot, the drift")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_ledger)
 

@@ -1,6 +1,7 @@
-"""PNG figures of the model lab: model vs measurement, the ledger's falling error, the diagnosis, the discovery.
+"""PNG figures of the model lab: model vs measurement, the ledger's falling error, the diagnosis, the discovery,
+the drift of fitted parameters over a robot's versions.
 
-All three draw with matplotlib's Agg backend (no display needed), create the target's directory and
+All draw with matplotlib's Agg backend (no display needed), create the target's directory and
 return the path written. Lengths are drawn in mm and angles in degrees (the data are in m and rad).
 """
 
@@ -289,5 +290,45 @@ def plot_discovery(result: Any, path: str | Path, title: str = "") -> Path:
         ax.set_xlabel("t [s]")
     message = textwrap.fill(result.message, 170)
     fig.suptitle(f"{title}\n{message}" if title else message, fontsize=8)
+    fig.tight_layout()
+    return save_figure(fig, path, plt)
+
+
+def plot_drift(series: Sequence[Any], path: str | Path, title: str = "") -> Path:
+    """Each fitted parameter over a robot's versions in time order (`umm_engine.lab.drift.drift`): one panel per
+    parameter, +-1 sd error bars (the ledger's), the weighted trend line with its slope and significance."""
+    plt = _pyplot()
+    n = max(1, len(series))
+    cols = 1 if n == 1 else 2
+    rows = math.ceil(n / cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(6.4 * cols, 3.2 * rows + 0.6), squeeze=False)
+    if not series:
+        axes[0, 0].text(0.5, 0.5, "no fitted parameters for this robot yet", ha="center", va="center")
+        axes[0, 0].set_axis_off()
+    for ax, s in zip(axes.flat, series, strict=False):
+        x = np.array([p.x for p in s.points])
+        y = np.array([p.value for p in s.points])
+        sd = np.array([p.sd if p.sd is not None else np.nan for p in s.points])
+        ax.errorbar(x, y, yerr=np.nan_to_num(sd), fmt="o", color="C0", ms=5, capsize=4, lw=1.2, label="fit +-1 sd")
+        tr = s.trend
+        if tr is not None:
+            xs = np.linspace(x.min(), x.max(), 50)
+            per = "version" if tr.per == "version" else "day"
+            flag = "significant" if tr.significant else "not significant"
+            label = f"trend {tr.slope:+.3g} +- {tr.sd:.2g} /{per} ({tr.z:.1f} sd, {flag})"
+            ax.plot(xs, tr.intercept + tr.slope * xs, "-" if tr.significant else "--", color="C3", lw=1.4, label=label)
+        if s.trend is None or s.trend.per == "version":
+            ax.set_xticks(x, [p.version for p in s.points], fontsize=8)
+            ax.set_xlabel("version (time order)")
+        else:
+            ax.set_xlabel("days since the robot's first version")
+        ax.set_ylabel(f"{s.param} [{s.unit}]" if s.unit else s.param)
+        ax.set_title(s.label, fontsize=10)
+        ax.ticklabel_format(axis="y", useOffset=False)
+        ax.grid(alpha=0.3)
+        ax.legend(loc="best", fontsize=7)
+    for ax in list(axes.flat)[len(series) :]:
+        ax.set_axis_off()
+    fig.suptitle(title or "Drift of the fitted parameters")
     fig.tight_layout()
     return save_figure(fig, path, plt)

@@ -1,0 +1,145 @@
+"""The lab across a fleet and over time on the command line: `--run ID --data-dir DIR [--robot R]` (diagnose or
+fit a run a service recorded, straight from its data dir), the robot a fitted version records, and
+`umm ledger --robot R [--plot FILE] [--per version|day]` (each fitted parameter's drift over the robot's versions).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sqlite3
+import tempfile
+from pathlib import Path
+
+
+def add_run_arguments(p: argparse.ArgumentParser) -> None:
+    """--run / --data-dir / --robot of a lab command that may read a recorded run instead of a data file."""
+    p.add_argument("--run", metavar="ID", help="a run a service recorded (e.g. run-00003), read from --data-dir")
+    p.add_argument("--data-dir", metavar="DIR", help="the service's data dir (`umm serve --data-dir`)")
+    p.add_argument(
+        "--robot",
+        help="the robot: with --run, its store DIR/robots/ROBOT of a fleet (without: DIR, a one-robot service); "
+        "recorded with the fitted version (default: the robot the dataset came from, if it says)",
+    )
+
+
+def check_robot_arg(robot: str | None) -> str | None:
+    """--robot as a robot id (the fleet's rule, hardware_bridge.protocol.check_robot_id); ValueError naming it."""
+    if robot is None:
+        return None
+    from hardware_bridge.protocol import check_robot_id
+
+    try:
+        return check_robot_id(robot)
+    except ValueError as exc:
+        raise ValueError(f"--robot: {exc}") from None
+
+
+def resolve_run(args: argparse.Namespace) -> None:
+    """With --run: point args.data at the run's CSV in the robot's store (server.store.robot_data_dir) and the
+    default ledger at the service's lab (DIR/umm-ledger.sqlite); ValueError for an unknown or recording run."""
+    if args.data and getattr(args, "run", None):
+        raise ValueError(f"give a data file or --run, not both (got {args.data!r} and --run {args.run})")
+    if not getattr(args, "run", None):
+        if not args.data:
+            raise ValueError("give the measurement CSV, or --run ID --data-dir DIR for a recorded run")
+        return
+    if not args.data_dir:
+        raise ValueError(f"--run {args.run}: give --data-dir DIR, the data dir of the service that recorded it")
+    from server.store import robot_data_dir
+    from umm_engine.lab.ledger import LEDGER_FILENAME
+
+    robot = check_robot_arg(args.robot)
+    data_dir = Path(args.data_dir)
+    store = robot_data_dir(data_dir, robot)
+    status = _run_status(store, args.run)
+    if status == "recording":
+        raise ValueError(f"--run {args.run}: still recording in {store}; diagnose it once it has ended")
+    path = store / "runs" / f"{args.run}.csv"
+    body = path.read_bytes()
+    if not body.endswith(b"\n"):  # interrupted by a kill mid-line: every complete sample, in a private copy
+        from server.lab_tasks import complete_lines
+
+        args.tmp_dir = tempfile.TemporaryDirectory(prefix="umm-run-")
+        path = Path(args.tmp_dir.name) / path.name
+        path.write_bytes(complete_lines(body))
+    args.data = str(path)
+    args.ledger = args.ledger or str(data_dir / LEDGER_FILENAME)
+
+
+def _run_status(store: Path, run_id: str) -> str:
+    """The run's status in the store's SQLite file, opened read-only (the service may be running)."""
+    db = store / "umm.sqlite"
+    if not db.is_file():
+        raise ValueError(f"--data-dir: no service store in {store} (no umm.sqlite); give the dir of `umm serve`")
+    con = sqlite3.connect(f"file:{db}?mode=ro", uri=True, timeout=10.0)
+    try:
+        row = con.execute("SELECT status FROM runs WHERE id = ?", (run_id,)).fetchone()
+        known = [r[0] for r in con.execute("SELECT id FROM runs ORDER BY seq DESC LIMIT 5")] if row is None else []
+    finally:
+        con.close()
+    if row is None:
+        raise ValueError(f"--run {run_id}: no such run in {store}; the latest are {', '.join(known) or 'none'}")
+    return str(row[0])
+
+
+def load_input(args: argparse.Namespace):
+    """The measurement: a recorded run read as the service's lab reads one (server.lab_tasks.load_run: slider
+    mode from its columns), or the data file."""
+    from umm_engine.lab.measurement import load_measurement
+
+    if getattr(args, "run", None):
+        from server.lab_tasks import load_run
+
+        return load_run(args.data)
+    return load_measurement(args.data)
+
+
+def fit_robot(args: argparse.Namespace, meas) -> str | None:
+    """The robot a fitted version records: --robot, else the one the dataset's sidecar names (a dataset made from
+    a run); ValueError if they differ."""
+    robot = check_robot_arg(getattr(args, "robot", None))
+    said = meas.meta.get("robot")
+    if robot is not None and said is not None and said != robot:
+        raise ValueError(f"--robot {robot}: the dataset came from robot {said!r} (its sidecar); give that or none")
+    return robot if robot is not None else (str(said) if said is not None else None)
+
+
+def ledger_robot(args: argparse.Namespace, ledger, history: list) -> int:
+    """`umm ledger --robot R`: the robot's versions and each fitted parameter's drift (text, --json, --plot)."""
+    from umm_engine.jsonable import jsonable
+    from umm_engine.lab.drift import drift
+
+    robot = check_robot_arg(args.robot)
+    versions = ledger.versions(robot=robot)
+    series = drift(versions, per=args.per)
+    if args.plot:
+        from umm_cli.lab_plots import plot_drift
+
+        plot_drift(series, args.plot, title=f"robot {robot}: fitted parameters over its versions ({ledger.path.name})")
+    if args.json:
+        doc = {
+            "ledger": str(ledger.path),
+            "robot": robot,
+            "versions": [v.as_dict() for v in versions],
+            "history": [h.as_dict() for h in history],
+            "drift": {"per": args.per, "series": [s.as_dict() for s in series]},
+        }
+        print(json.dumps(jsonable(doc), indent=2, allow_nan=False))
+        return 0
+    if not versions:
+        known = ", ".join(ledger.robots()) or "none"
+        print(f"robot {robot}: no versions in {ledger.path} (robots with versions: {known})")
+    for v in versions:
+        print(f"{v.id:6s} parent {v.parent or '-':6s} {v.created}  {', '.join(v.effect_names) or '(Table 1)'}")
+    for s in series:
+        vals = "  ".join(f"{p.version} {p.value:.6g}" + (f"+-{p.sd:.2g}" if p.sd is not None else "") for p in s.points)
+        tr = s.trend
+        how = "no trend (too few points)"
+        if tr is not None:
+            flag = ", significant" if tr.significant else ""
+            how = f"trend {tr.slope:+.3g} +- {tr.sd:.2g} per {tr.per} ({tr.z:.1f} sd{flag})"
+        print(f"  {s.label} [{s.unit}]: {vals}\n    {how}")
+    if args.plot:
+        print(f"plot: {args.plot}")
+    return 0
