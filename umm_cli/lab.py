@@ -161,8 +161,11 @@ def cmd_diagnose(args: argparse.Namespace) -> int:
         _, meas, model, vid = _inputs(args)
     except ValueError as exc:
         return _fail(str(exc))
-    with ThreadPoolExecutor(max_workers=args.workers) as pool:
-        result = diagnose(meas, model, progress=_progress(args), map_fn=pool.map)
+    try:
+        with ThreadPoolExecutor(max_workers=args.workers) as pool:
+            result = diagnose(meas, model, candidates=args.candidate, progress=_progress(args), map_fn=pool.map)
+    except ValueError as exc:
+        return _fail(f"--candidate: {exc}")
     doc = {"data": args.data, "model": vid, **result.as_dict()}
     if args.plot:
         from umm_cli.lab_plots import plot_diagnosis
@@ -428,6 +431,7 @@ def add_parsers(sub) -> None:
     common(p, run=True)
     p.add_argument("--plot", help="PNG: what each candidate explains")
     p.add_argument("--workers", type=int, default=2, help="candidates fitted in parallel (default 2)")
+    p.add_argument("--candidate", action="append", help="catalog effect to try (repeatable; default: all of them)")
     p.set_defaults(func=_guarded(cmd_diagnose))
 
     p = sub.add_parser(

@@ -72,12 +72,15 @@ def _run_status(store: Path, run_id: str) -> str:
     db = store / "umm.sqlite"
     if not db.is_file():
         raise ValueError(f"--data-dir: no service store in {store} (no umm.sqlite); give the dir of `umm serve`")
-    con = sqlite3.connect(f"file:{db}?mode=ro", uri=True, timeout=10.0)
     try:
-        row = con.execute("SELECT status FROM runs WHERE id = ?", (run_id,)).fetchone()
-        known = [r[0] for r in con.execute("SELECT id FROM runs ORDER BY seq DESC LIMIT 5")] if row is None else []
-    finally:
-        con.close()
+        con = sqlite3.connect(f"file:{db}?mode=ro", uri=True, timeout=10.0)
+        try:
+            row = con.execute("SELECT status FROM runs WHERE id = ?", (run_id,)).fetchone()
+            known = [r[0] for r in con.execute("SELECT id FROM runs ORDER BY seq DESC LIMIT 5")] if row is None else []
+        finally:
+            con.close()
+    except sqlite3.Error as exc:
+        raise ValueError(f"--data-dir: {db} is not a readable service store ({exc})") from None
     if row is None:
         raise ValueError(f"--run {run_id}: no such run in {store}; the latest are {', '.join(known) or 'none'}")
     return str(row[0])
