@@ -1,4 +1,4 @@
-"""`umm compare | diagnose | discover | fit | ledger | synth`: the model lab on the command line."""
+"""`umm compare | diagnose | discover | fit | synth`: the model lab on the command line (`umm ledger`: lab_ledger)."""
 
 from __future__ import annotations
 
@@ -11,10 +11,7 @@ from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-
-def _fail(message: str) -> int:
-    print(f"umm: error: {message}", file=sys.stderr)
-    return 2
+from umm_cli.lab_fleet import fail as _fail
 
 
 def _guarded(cmd: Callable[[argparse.Namespace], int]) -> Callable[[argparse.Namespace], int]:
@@ -306,63 +303,6 @@ def cmd_fit(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_ledger(args: argparse.Namespace) -> int:
-    from umm_engine.lab.ledger import LEDGER_FILENAME, Ledger
-    from umm_engine.lab.ledger_records import LedgerError
-
-    if args.data_dir and not args.ledger:
-        args.ledger = str(Path(args.data_dir) / LEDGER_FILENAME)  # the service's lab, shared by its fleet
-    if not args.ledger and not args.data:
-        return _fail("give the data file (the ledger lives beside it), --ledger PATH or --data-dir DIR")
-    try:
-        ledger = Ledger(Path(args.ledger)) if args.ledger else _ledger(args, Path(args.data))
-        history = ledger.history(Path(args.data)) if args.data else []
-        if args.robot is not None:
-            from umm_cli.lab_fleet import ledger_robot
-
-            return ledger_robot(args, ledger, history)
-    except (LedgerError, ValueError) as exc:
-        return _fail(str(exc))
-    if args.plot:
-        from umm_cli.lab_plots import plot_ledger
-
-        labels = {  # a discovered effect is shown by its terms, e.g. "p_mz: dp_s"
-            e.name: "\n".join(f"{t['row']}: {t['expression']}" for t in e.terms)
-            for v in ledger.versions()
-            for e in v.effects
-            if e.terms
-        }
-        plot_ledger(
-            history,
-            args.plot,
-            title=f"model ledger {ledger.path.name}" + (f" on {Path(args.data).name}" if args.data else ""),
-            effect_labels=labels,
-        )
-    if args.json:
-        print(
-            json.dumps(
-                {
-                    "ledger": str(ledger.path),
-                    "versions": [v.as_dict() for v in ledger.versions()],
-                    "history": [h.as_dict() for h in history],
-                },
-                indent=2,
-            )
-        )
-        return 0
-    for v in ledger.versions():
-        names = [
-            e.name + (" [" + "; ".join(f"{t['row']}: {t['expression']}" for t in e.terms) + "]" if e.terms else "")
-            for e in v.effects
-        ]
-        print(f"{v.id:6s} parent {v.parent or '-':6s} {v.created}  {', '.join(names) or '(Table 1)'}")
-    for h in history:
-        print(f"  {h.as_dict()['version']:6s} NRMSE {h.nrmse:.4f}")
-    if args.plot:
-        print(f"plot: {args.plot}")
-    return 0
-
-
 def cmd_synth(args: argparse.Namespace) -> int:
     from umm_engine.lab.excitation import Excitation
     from umm_engine.lab.synth import parse_effect, sidecar, synthesize, to_csv
@@ -394,6 +334,7 @@ def cmd_synth(args: argparse.Namespace) -> int:
 
 def add_parsers(sub) -> None:
     from umm_cli.lab_fleet import add_run_arguments
+    from umm_cli.lab_ledger import add_ledger_parser
 
     def common(p, model: bool = True, run: bool = False) -> None:
         if run:  # or --run ID --data-dir DIR: a run a service recorded
@@ -471,25 +412,7 @@ def add_parsers(sub) -> None:
     )
     p.set_defaults(func=_guarded(cmd_fit))
 
-    p = sub.add_parser(
-        "ledger",
-        help="the model versions and how the error fell",
-        description="List the ledger's versions; with a data file, the error on it per version; with --robot, that "
-        "robot's versions and how each fitted parameter drifted over them (+-1 sd, weighted trend).",
-    )
-    p.add_argument("data", nargs="?", help="measurement CSV whose history to show")
-    p.add_argument("--ledger", help="ledger file (default: beside the data)")
-    p.add_argument("--data-dir", metavar="DIR", help="a service's data dir: its lab's ledger (DIR/umm-ledger.sqlite)")
-    p.add_argument("--robot", help="only this robot's versions, with the drift of each fitted parameter")
-    p.add_argument(
-        "--per",
-        choices=("version", "day"),
-        default="version",
-        help="--robot: the trend's slope per version (time order, default) or per day",
-    )
-    p.add_argument("--plot", help="PNG: the error falling version by version; with --robot, the drift")
-    p.add_argument("--json", action="store_true", help="print one JSON object")
-    p.set_defaults(func=cmd_ledger)
+    add_ledger_parser(sub)
 
     p = sub.add_parser(
         "synth",

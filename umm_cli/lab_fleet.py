@@ -1,15 +1,21 @@
 """The lab across a fleet and over time on the command line: `--run ID --data-dir DIR [--robot R]` (diagnose or
-fit a run a service recorded, straight from its data dir), the robot a fitted version records, and
-`umm ledger --robot R [--plot FILE] [--per version|day]` (each fitted parameter's drift over the robot's versions).
+fit a run a service recorded, straight from its data dir) and the robot a fitted version records (`umm ledger
+--robot`, the drift over a robot's versions: lab_ledger.py).
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import sqlite3
+import sys
 import tempfile
 from pathlib import Path
+
+
+def fail(message: str) -> int:
+    """Print a clear input error (no traceback) and give the exit code of one, 2."""
+    print(f"umm: error: {message}", file=sys.stderr)
+    return 2
 
 
 def add_run_arguments(p: argparse.ArgumentParser) -> None:
@@ -106,43 +112,3 @@ def fit_robot(args: argparse.Namespace, meas) -> str | None:
     if robot is not None and said is not None and said != robot:
         raise ValueError(f"--robot {robot}: the dataset came from robot {said!r} (its sidecar); give that or none")
     return robot if robot is not None else (str(said) if said is not None else None)
-
-
-def ledger_robot(args: argparse.Namespace, ledger, history: list) -> int:
-    """`umm ledger --robot R`: the robot's versions and each fitted parameter's drift (text, --json, --plot)."""
-    from umm_engine.jsonable import jsonable
-    from umm_engine.lab.drift import drift
-
-    robot = check_robot_arg(args.robot)
-    versions = ledger.versions(robot=robot)
-    series = drift(versions, per=args.per)
-    if args.plot:
-        from umm_cli.lab_plots import plot_drift
-
-        plot_drift(series, args.plot, title=f"robot {robot}: fitted parameters over its versions ({ledger.path.name})")
-    if args.json:
-        doc = {
-            "ledger": str(ledger.path),
-            "robot": robot,
-            "versions": [v.as_dict() for v in versions],
-            "history": [h.as_dict() for h in history],
-            "drift": {"per": args.per, "series": [s.as_dict() for s in series]},
-        }
-        print(json.dumps(jsonable(doc), indent=2, allow_nan=False))
-        return 0
-    if not versions:
-        known = ", ".join(ledger.robots()) or "none"
-        print(f"robot {robot}: no versions in {ledger.path} (robots with versions: {known})")
-    for v in versions:
-        print(f"{v.id:6s} parent {v.parent or '-':6s} {v.created}  {', '.join(v.effect_names) or '(Table 1)'}")
-    for s in series:
-        vals = "  ".join(f"{p.version} {p.value:.6g}" + (f"+-{p.sd:.2g}" if p.sd is not None else "") for p in s.points)
-        tr = s.trend
-        how = "no trend (too few points)"
-        if tr is not None:
-            flag = ", significant" if tr.significant else ""
-            how = f"trend {tr.slope:+.3g} +- {tr.sd:.2g} per {tr.per} ({tr.z:.1f} sd{flag})"
-        print(f"  {s.label} [{s.unit}]: {vals}\n    {how}")
-    if args.plot:
-        print(f"plot: {args.plot}")
-    return 0

@@ -43,7 +43,11 @@ async def get_run_csv(request: Request, run_id: str) -> FileResponse:
     status_code=201,
     response_model=DatasetOut,
     dependencies=[Depends(require_write)],
-    responses={**WRITE_ERRORS, **error_responses(404, 413)},
+    responses={
+        200: {"model": DatasetOut, "description": "the run already is a dataset: that one"},
+        **WRITE_ERRORS,
+        **error_responses(404, 413),
+    },
     summary="Make a recorded run a lab dataset (201; 200 if it already is one)",
 )
 async def post_run_dataset(request: Request, response: Response, run_id: str) -> DatasetOut:
