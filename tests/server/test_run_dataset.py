@@ -1,17 +1,15 @@
-"""A recorded run becomes a lab dataset with one call (POST /runs/{run_id}/dataset), against a real server (`umm serve`,
-real worker processes, real files): the same samples as the run CSV, the lab's replay of its recorded inputs
-reproduces it, a fit on it records the robot in the ledger; idempotent, 409 while recording, 404 unknown, 401
-without the token. Then `umm diagnose --run` / `umm fit --run` read the data dir that server recorded into.
+"""A recorded run becomes a lab dataset with one call (POST /runs/{run_id}/dataset), against a real server (`umm serve
+--robots r1`: a fleet of one simulated robot, so both mounts answer, /api/v1/... and /api/v1/robots/r1/..., and its
+store is DATA_DIR/robots/r1; real worker processes, real files): the same samples as the run CSV, the lab's replay
+of its recorded inputs reproduces it, a fit on it records the robot in the ledger; idempotent, 409 while
+recording, 404 unknown, 401 without the token. Then `umm diagnose --run` / `umm fit --run` read that data dir.
 """
 
 from __future__ import annotations
 
 import json
-import shutil
-import sqlite3
 import subprocess
 import time
-from pathlib import Path
 
 import httpx
 import numpy as np
@@ -43,7 +41,7 @@ def _until(fetch, done, timeout_s: float = WAIT_S, what: str = ""):
 @pytest.fixture(scope="module")
 def recorded(tmp_path_factory: pytest.TempPathFactory):
     """A server that has recorded one finished job (one slider move): (server, client, run record)."""
-    srv = LiveServer(tmp_path_factory.mktemp("run_dataset") / "data")
+    srv = LiveServer(tmp_path_factory.mktemp("run_dataset") / "data", "--robots", "r1")
     srv.start()
     client = httpx.Client(base_url=srv.api, headers=srv.headers, timeout=60.0)
     try:
@@ -77,7 +75,9 @@ def test_a_recorded_run_becomes_a_dataset_with_the_same_samples(recorded) -> Non
     ds = r.json()
     assert r.headers["location"].endswith(f"/datasets/{ds['id']}")
     status = client.get("/status").json()
-    assert ds["robot"] == status["robot"] == "sim" and ds["run_id"] == rid and ds["run_status"] == "done"
+    assert (
+        ds["robot"] == status["robot"] == "r1" and ds["run_id"] == rid == "r1-run-00001" and ds["run_status"] == "done"
+    )
     assert ds["controller"]["name"] == run["controller"]["name"] == "mpc-pi"
     assert ds["run_started_at"] < ds["run_finished_at"] and ds["run_started_at"].endswith("+00:00")
     assert status["slider"] == "force" and ds["slider_mode"] == "force"  # f_s drove the simulated slider
@@ -85,8 +85,9 @@ def test_a_recorded_run_becomes_a_dataset_with_the_same_samples(recorded) -> Non
     assert ds["duration_s"] == pytest.approx((run["samples"] - 1) * 0.01, abs=1e-6)
     run_csv = client.get(f"/runs/{rid}/data.csv").content
     assert client.get(f"/datasets/{ds['id']}/data.csv").content == run_csv  # every sample, byte for byte
-    again = client.post(f"/runs/{rid}/dataset")  # idempotent: the same dataset
+    again = client.post(f"/robots/r1/runs/{rid}/dataset")  # idempotent: the same dataset, by either mount
     assert again.status_code == 200 and again.json()["id"] == ds["id"], again.text
+    assert client.post(f"/robots/r2/runs/{rid}/dataset").status_code == 404  # no robot r2
     assert [d["id"] for d in client.get("/datasets").json()] == [ds["id"]]
 
     # The lab reads the same samples: compare's measured series is the run CSV, every sample (6 digits).
@@ -102,8 +103,8 @@ def test_a_recorded_run_becomes_a_dataset_with_the_same_samples(recorded) -> Non
     # Physics: the lab's replay of the recorded inputs (tau_p1, tau_p2, f_s; eq 10) reproduces the recorded run; from
     # the recorded initial state to 1e-5, from the lab's own estimate of it (outputs only) within a few percent.
     assert cmp["mean_nrmse"] < 0.05 and min(cmp["fit_percent"].values()) > 90.0, cmp["fit_percent"]
-    meas = load_measurement(srv.data_dir / "datasets" / f"{ds['id']}.csv")
-    assert meas.slider_mode == "force" and meas.meta["robot"] == "sim" and meas.meta["run_id"] == rid
+    meas = load_measurement(srv.data_dir / "datasets" / f"{ds['id']}.csv")  # the lab stays at DATA_DIR
+    assert meas.slider_mode == "force" and meas.meta["robot"] == "r1" and meas.meta["run_id"] == rid
     x0 = np.array([cols[c][0] for c in STATE_NAMES])
     exact = measurement_report(meas, replay(meas, LabModel.for_measurement(meas), x0=x0).outputs)
     assert exact.mean_nrmse < 1e-5, exact.fit_percent
@@ -113,12 +114,12 @@ def test_a_fit_on_a_run_dataset_records_the_robot_in_the_ledger(recorded) -> Non
     _, client, run = recorded
     ds = client.post(f"/runs/{run['id']}/dataset").json()
     fit = _task(client, f"/datasets/{ds['id']}/fit", {"effects": ["torque_gain_error"]})
-    assert fit["robot"] == "sim" and fit["dataset"] == ds["id"]
+    assert fit["robot"] == "r1" and fit["dataset"] == ds["id"]
     gain, sd = fit["params"]["torque_gain_error"]["gain"], fit["uncertainty"]["torque_gain_error"]["gain"]
     assert abs(gain - 1.0) < max(3 * sd, 1e-6)  # the torques acted as recorded (eq 10; the CSV keeps 10 digits)
     versions = client.get("/ledger").json()["versions"]
     by_id = {v["id"]: v for v in versions}
-    assert by_id[fit["version"]]["robot"] == "sim" and by_id["base"]["robot"] is None
+    assert by_id[fit["version"]]["robot"] == "r1" and by_id["base"]["robot"] is None
 
 
 def test_unknown_and_recording_runs_are_refused_naming_the_run(recorded) -> None:
@@ -143,46 +144,38 @@ def _umm(*args: str) -> subprocess.CompletedProcess:
     return subprocess.run([*umm_cmd(), *args], capture_output=True, text=True, timeout=600)
 
 
-def test_the_cli_diagnoses_and_fits_a_run_straight_from_the_data_dir(recorded, tmp_path: Path) -> None:
-    srv, _, run = recorded
-    rid = run["id"]
+def test_the_cli_diagnoses_and_fits_a_run_straight_from_the_data_dir(recorded) -> None:
+    srv, client, run = recorded
+    rid, where = run["id"], ("--data-dir", str(srv.data_dir), "--robot", "r1")  # the store: DATA_DIR/robots/r1
     two = ("--candidate", "torque_gain_error", "--candidate", "pendulum_coulomb_friction")  # a short diagnosis
-    res = _umm("diagnose", "--run", rid, "--data-dir", str(srv.data_dir), "--json", "--workers", "1", *two)
+    res = _umm("diagnose", "--run", rid, *where, "--json", "--workers", "1", *two)
     assert res.returncode == 0, res.stderr
     diag = json.loads(res.stdout)
-    assert diag["data"].endswith(f"runs/{rid}.csv") and diag["model"] == "base"
+    assert diag["data"] == str(srv.data_dir / "robots" / "r1" / "runs" / f"{rid}.csv") and diag["model"] == "base"
     assert diag["verdict"]["missing_effect"] is None, diag["verdict"]  # the simulator is the model: nothing missing
     assert [c["effect"] for c in diag["candidates"]] == ["torque_gain_error", "pendulum_coulomb_friction"]
     # the same samples as the service's dataset of that run: the same baseline error
-    ds = next(d for d in httpx.get(f"{srv.api}/datasets").json() if d["run_id"] == rid)
+    ds = next(d for d in client.get("/datasets").json() if d["run_id"] == rid)
     meas = load_measurement(srv.data_dir / "datasets" / f"{ds['id']}.csv")
     base = measurement_report(meas, replay(meas, LabModel.for_measurement(meas)).outputs)
     assert diag["baseline"]["nrmse"] == pytest.approx(base.mean_nrmse, rel=1e-6)
 
-    # A fleet keeps each robot's store in DATA_DIR/robots/<robot>: the same run there, named by --robot.
-    fleet = tmp_path / "fleet"
-    shutil.copytree(srv.data_dir / "runs", fleet / "robots" / "r1" / "runs")
-    src, dst = sqlite3.connect(srv.data_dir / "umm.sqlite"), sqlite3.connect(fleet / "robots" / "r1" / "umm.sqlite")
-    src.backup(dst)  # the live store (WAL) as one consistent file
-    src.close()
-    dst.close()
-    fit = _umm(
-        "fit", "--run", rid, "--data-dir", str(fleet), "--robot", "r1", "--effect", "torque_gain_error", "--json"
-    )
+    fit = _umm("fit", "--run", rid, *where, "--effect", "torque_gain_error", "--json")
     assert fit.returncode == 0, fit.stderr
     doc = json.loads(fit.stdout)
-    assert doc["robot"] == "r1" and doc["ledger"] == str(fleet / "umm-ledger.sqlite")
+    assert doc["robot"] == "r1" and doc["ledger"] == str(srv.data_dir / "umm-ledger.sqlite")  # the service's lab
     gain, sd = doc["params"]["torque_gain_error"]["gain"], doc["uncertainty"]["torque_gain_error"]["gain"]
     assert abs(gain - 1.0) < max(3 * sd, 1e-6)  # the same fit as the service's, on the same samples
-    res = _umm("ledger", "--data-dir", str(fleet), "--robot", "r1", "--json")
+    res = _umm("ledger", "--data-dir", str(srv.data_dir), "--robot", "r1", "--json")
     assert res.returncode == 0, res.stderr
-    assert [v["id"] for v in json.loads(res.stdout)["versions"]] == [doc["version"]]
+    assert doc["version"] in [v["id"] for v in json.loads(res.stdout)["versions"]]
+    assert doc["version"] in [v["id"] for v in client.get("/ledger").json()["versions"] if v["robot"] == "r1"]
 
     for args, needle in (
-        (["--run", "run-99999", "--data-dir", str(srv.data_dir)], "run-99999"),
-        (["--run", rid, "--data-dir", str(fleet)], "umm.sqlite"),  # no --robot: DIR itself has no store
+        (["--run", "r1-run-99999", *where], "r1-run-99999"),
+        (["--run", rid, "--data-dir", str(srv.data_dir)], "umm.sqlite"),  # no --robot: DATA_DIR holds no store
         (["--run", rid], "--data-dir"),
-        (["--run", rid, "--data-dir", str(fleet), "--robot", "r 1"], "--robot"),
+        (["--run", rid, "--data-dir", str(srv.data_dir), "--robot", "r 1"], "--robot"),
     ):
         res = _umm("diagnose", *args)
         assert res.returncode == 2 and needle in res.stderr and "Traceback" not in res.stderr, (args, res.stderr)
