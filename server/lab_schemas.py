@@ -131,7 +131,8 @@ class LedgerOut(BaseModel):
     """As `umm ledger --json`: versions (creation order) with their errors per dataset; history on one dataset."""
 
     versions: list[dict[str, Any]] = Field(
-        description="id, parent, created, base_model, effects [{name, params, uncertainty}], notes, evaluations "
+        description="id, parent, created, base_model, effects [{name, params, uncertainty}], notes, robot (the robot "
+        "whose run it was fitted on, null: none), evaluations "
         "[{dataset_id, sha256, nrmse, fit_percent {channel: %}, channel_nrmse, metrics, created}]"
     )
     history: list[dict[str, Any]] = Field(
