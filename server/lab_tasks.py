@@ -19,8 +19,6 @@ from server.worker import Progress
 SERIES_POINTS = 2000
 #: Sidecar fields an upload may set (query parameters of POST /datasets).
 META_FIELDS = ("slider_mode", "load_mass_kg", "p_mx", "p_my", "notes")
-#: Sidecar fields of a dataset made from a recorded run (POST /runs/{id}/dataset): where its data came from.
-RUN_FIELDS = ("robot", "run_id")
 
 
 def run_slider_mode(meas) -> str:

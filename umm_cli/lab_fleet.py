@@ -111,4 +111,8 @@ def fit_robot(args: argparse.Namespace, meas) -> str | None:
     said = meas.meta.get("robot")
     if robot is not None and said is not None and said != robot:
         raise ValueError(f"--robot {robot}: the dataset came from robot {said!r} (its sidecar); give that or none")
-    return robot if robot is not None else (str(said) if said is not None else None)
+    if robot is None and said is not None:
+        from umm_engine.lab.ledger_records import check_robot
+
+        robot = check_robot(said, f"{meas.name}'s sidecar: robot")  # a LedgerError is a ValueError
+    return robot

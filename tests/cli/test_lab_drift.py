@@ -100,5 +100,8 @@ def test_a_fit_records_the_robot_its_dataset_came_from(tmp_path: Path, capsys: p
     assert json.loads(out)["robot"] == "r7"  # from the dataset's sidecar (a dataset the service made from a run)
     code, _, err = _umm(capsys, "fit", str(data), "--effect", "pendulum_coulomb_friction", "--robot", "r1")
     assert code == 2 and "--robot r1" in err and "'r7'" in err
+    side.write_text(json.dumps({**json.loads(side.read_text()), "robot": "no/slash"}))
+    code, _, err = _umm(capsys, "fit", str(data), "--effect", "pendulum_coulomb_friction")
+    assert code == 2 and "sidecar: robot = 'no/slash'" in err, err
     code, _, err = _umm(capsys, "ledger", str(data), "--robot", "no/slash")
     assert code == 2 and "--robot" in err and "no/slash" in err
