@@ -142,19 +142,48 @@ class LiveServer(_Process):
 
 
 class BridgeProc(_Process):
-    """`umm bridge --robot ROBOT --listen tcp/127.0.0.1:PORT [extra]` as a subprocess."""
+    """`umm bridge --robot ROBOT --listen tcp/127.0.0.1:PORT [extra]` as a subprocess; port None: no listener
+    (a bridge that only connects, e.g. `--connect ROUTER` in extra)."""
 
-    def __init__(self, robot: str, port: int, log: Path, *extra: str) -> None:
+    def __init__(self, robot: str, port: int | None, log: Path, *extra: str) -> None:
         self.robot, self.port, self.log, self.extra = robot, port, log, extra
-        self.endpoint = f"tcp/127.0.0.1:{port}"
+        self.endpoint = None if port is None else f"tcp/127.0.0.1:{port}"
         self.proc: subprocess.Popen | None = None
 
     def start(self, *extra: str) -> BridgeProc:
         args = extra or self.extra
+        listen = () if self.endpoint is None else ("--listen", self.endpoint)
         with self.log.open("ab") as log:
             self.proc = subprocess.Popen(
-                [*umm_cmd(), "bridge", "--robot", self.robot, "--listen", self.endpoint, *args],
+                [*umm_cmd(), "bridge", "--robot", self.robot, *listen, *args],
                 stdout=log,
                 stderr=subprocess.STDOUT,
             )
         return self
+
+
+class RouterProc(_Process):
+    """`umm router --listen tcp/127.0.0.1:PORT [extra]` as a subprocess; `.endpoint`; `start()` returns once it
+    listens (its start-up line is in the log)."""
+
+    def __init__(self, port: int, log: Path, *extra: str, scheme: str = "tcp") -> None:
+        self.port, self.log, self.extra = port, log, extra
+        self.endpoint = f"{scheme}/127.0.0.1:{port}"
+        self.proc: subprocess.Popen | None = None
+
+    def start(self, *extra: str) -> RouterProc:
+        args = extra or self.extra
+        offset = self.log.stat().st_size if self.log.exists() else 0
+        with self.log.open("ab") as log:
+            self.proc = subprocess.Popen(
+                [*umm_cmd(), "router", "--listen", self.endpoint, *args], stdout=log, stderr=subprocess.STDOUT
+            )
+        deadline = time.monotonic() + START_TIMEOUT_S
+        while time.monotonic() < deadline:
+            text = self.log.read_bytes()[offset:].decode(errors="replace")
+            if "umm router: Zenoh router" in text or '"mode": "router"' in text:
+                return self
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"umm router exited with {self.proc.returncode}: {text[-3000:]}")
+            time.sleep(0.05)
+        raise RuntimeError(f"umm router did not listen within {START_TIMEOUT_S} s: {self.log.read_text()[-3000:]}")
