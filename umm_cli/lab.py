@@ -1,4 +1,4 @@
-"""`umm compare | diagnose | discover | fit | ledger | synth`: the model lab on the command line."""
+"""`umm compare | diagnose | discover | fit | synth`: the model lab on the command line (`umm ledger`: lab_ledger)."""
 
 from __future__ import annotations
 
@@ -11,10 +11,7 @@ from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-
-def _fail(message: str) -> int:
-    print(f"umm: error: {message}", file=sys.stderr)
-    return 2
+from umm_cli.lab_fleet import fail as _fail
 
 
 def _guarded(cmd: Callable[[argparse.Namespace], int]) -> Callable[[argparse.Namespace], int]:
@@ -114,8 +111,11 @@ def _inputs(args: argparse.Namespace) -> tuple:
 
     ValueError (the caller prints it) for an unreadable file, a bad --effects-module or an unknown version.
     """
+    from umm_cli import lab_fleet
+
+    lab_fleet.resolve_run(args)  # --run ID --data-dir DIR: the recorded run's CSV (a no-op for a data file)
     customs = _user_effects(args)
-    meas = _load(args.data)
+    meas = lab_fleet.load_input(args) if getattr(args, "run", None) else _load(args.data)
     model, vid = _model(args, meas, Path(args.data), customs)
     return customs, meas, model, vid
 
@@ -158,8 +158,11 @@ def cmd_diagnose(args: argparse.Namespace) -> int:
         _, meas, model, vid = _inputs(args)
     except ValueError as exc:
         return _fail(str(exc))
-    with ThreadPoolExecutor(max_workers=args.workers) as pool:
-        result = diagnose(meas, model, progress=_progress(args), map_fn=pool.map)
+    try:
+        with ThreadPoolExecutor(max_workers=args.workers) as pool:
+            result = diagnose(meas, model, candidates=args.candidate, progress=_progress(args), map_fn=pool.map)
+    except ValueError as exc:
+        return _fail(f"--candidate: {exc}")
     doc = {"data": args.data, "model": vid, **result.as_dict()}
     if args.plot:
         from umm_cli.lab_plots import plot_diagnosis
@@ -248,14 +251,16 @@ def _fit_targets(args: argparse.Namespace, meas, model) -> tuple[list, str]:
 
 
 def cmd_fit(args: argparse.Namespace) -> int:
+    from umm_cli.lab_fleet import fit_robot
     from umm_engine.lab.fitting import fit_effects
     from umm_engine.lab.replay import replay
     from umm_engine.lab.versions import record_dict
 
-    data = Path(args.data)
     try:
         customs, meas, model, vid = _inputs(args)
+        data = Path(args.data)
         ledger = _ledger(args, data)
+        robot = fit_robot(args, meas)
         targets, notes = _fit_targets(args, meas, model)
         result = fit_effects(meas, model, targets, progress=_progress(args), customs=customs)
     except ValueError as exc:
@@ -266,12 +271,14 @@ def cmd_fit(args: argparse.Namespace) -> int:
     params = {r["name"]: r["params"] for r in records}
     unc = {r["name"]: r["uncertainty"] for r in records}
     report = measurement_report(meas, replay(meas, result.model).outputs)
-    version = ledger.add_version(vid, records, evaluations={data: report}, notes=notes)
+    notes += f" (run {args.run} of {args.data_dir})" if getattr(args, "run", None) else ""
+    version = ledger.add_version(vid, records, evaluations={data: report}, notes=notes, robot=robot)
     before = measurement_report(meas, replay(meas, model).outputs)
     ledger.evaluate(vid, data, before)
     doc = {
         "version": version.id,
         "parent": vid,
+        "robot": version.robot,
         "effects": [e.name for e in result.model.effects],
         "params": params,
         "uncertainty": unc,
@@ -284,63 +291,15 @@ def cmd_fit(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(doc, indent=2))
     else:
-        print(f"{version.id} (from {vid}) in {ledger.path}: NRMSE {before.mean_nrmse:.4f} -> {report.mean_nrmse:.4f}")
+        print(
+            f"{version.id} (from {vid}{f', robot {robot}' if robot else ''}) in {ledger.path}: "
+            f"NRMSE {before.mean_nrmse:.4f} -> {report.mean_nrmse:.4f}"
+        )
         for r in records:
             terms = r.get("terms", [])
             for i, (p, v) in enumerate(r["params"].items()):
                 what = f"  ({terms[i]['row']}: {p}*{terms[i]['expression']})" if terms else ""
                 print(f"  {r['name']}.{p} = {v:.6g} +- {unc[r['name']].get(p, float('nan')):.2g}{what}")
-    return 0
-
-
-def cmd_ledger(args: argparse.Namespace) -> int:
-    from umm_engine.lab.ledger import Ledger
-    from umm_engine.lab.ledger_records import LedgerError
-
-    if not args.ledger and not args.data:
-        return _fail("give the data file (the ledger lives beside it) or --ledger PATH")
-    try:
-        ledger = Ledger(Path(args.ledger)) if args.ledger else _ledger(args, Path(args.data))
-        history = ledger.history(Path(args.data)) if args.data else []
-    except (LedgerError, ValueError) as exc:
-        return _fail(str(exc))
-    if args.plot:
-        from umm_cli.lab_plots import plot_ledger
-
-        labels = {  # a discovered effect is shown by its terms, e.g. "p_mz: dp_s"
-            e.name: "\n".join(f"{t['row']}: {t['expression']}" for t in e.terms)
-            for v in ledger.versions()
-            for e in v.effects
-            if e.terms
-        }
-        plot_ledger(
-            history,
-            args.plot,
-            title=f"model ledger {ledger.path.name}" + (f" on {Path(args.data).name}" if args.data else ""),
-            effect_labels=labels,
-        )
-    if args.json:
-        print(
-            json.dumps(
-                {
-                    "ledger": str(ledger.path),
-                    "versions": [v.as_dict() for v in ledger.versions()],
-                    "history": [h.as_dict() for h in history],
-                },
-                indent=2,
-            )
-        )
-        return 0
-    for v in ledger.versions():
-        names = [
-            e.name + (" [" + "; ".join(f"{t['row']}: {t['expression']}" for t in e.terms) + "]" if e.terms else "")
-            for e in v.effects
-        ]
-        print(f"{v.id:6s} parent {v.parent or '-':6s} {v.created}  {', '.join(names) or '(Table 1)'}")
-    for h in history:
-        print(f"  {h.as_dict()['version']:6s} NRMSE {h.nrmse:.4f}")
-    if args.plot:
-        print(f"plot: {args.plot}")
     return 0
 
 
@@ -374,8 +333,15 @@ def cmd_synth(args: argparse.Namespace) -> int:
 
 
 def add_parsers(sub) -> None:
-    def common(p, model: bool = True) -> None:
-        p.add_argument("data", help="measurement CSV (a .meta.json sidecar beside it is read)")
+    from umm_cli.lab_fleet import add_run_arguments
+    from umm_cli.lab_ledger import add_ledger_parser
+
+    def common(p, model: bool = True, run: bool = False) -> None:
+        if run:  # or --run ID --data-dir DIR: a run a service recorded
+            p.add_argument("data", nargs="?", help="measurement CSV (a .meta.json sidecar beside it is read)")
+            add_run_arguments(p)
+        else:
+            p.add_argument("data", help="measurement CSV (a .meta.json sidecar beside it is read)")
         if model:
             p.add_argument("--model", help="ledger version to start from (default: base, the Table 1 model)")
         p.add_argument("--ledger", help="ledger file (default: umm-ledger.sqlite beside the data)")
@@ -400,11 +366,13 @@ def add_parsers(sub) -> None:
     p = sub.add_parser(
         "diagnose",
         help="which physical effect is missing",
-        description="Fit every catalog effect, rank them on held-out data, give a verdict.",
+        description="Fit every catalog effect, rank them on held-out data, give a verdict. The data: a measurement "
+        "CSV, or a run a service recorded (--run ID --data-dir DIR [--robot R]).",
     )
-    common(p)
+    common(p, run=True)
     p.add_argument("--plot", help="PNG: what each candidate explains")
     p.add_argument("--workers", type=int, default=2, help="candidates fitted in parallel (default 2)")
+    p.add_argument("--candidate", action="append", help="catalog effect to try (repeatable; default: all of them)")
     p.set_defaults(func=_guarded(cmd_diagnose))
 
     p = sub.add_parser(
@@ -421,9 +389,10 @@ def add_parsers(sub) -> None:
         "fit",
         help="fit effects and record a new model version in the ledger",
         description="Fit the named effects (catalog, user, or discovered terms) on top of --model and record the "
-        "result in the ledger.",
+        "result in the ledger (with the robot the data came from: --robot, or the dataset's own). The data: a "
+        "measurement CSV, or a run a service recorded (--run ID --data-dir DIR [--robot R]; ledger: DIR's).",
     )
-    common(p)
+    common(p, run=True)
     p.add_argument(
         "--effect",
         action="append",
@@ -443,16 +412,7 @@ def add_parsers(sub) -> None:
     )
     p.set_defaults(func=_guarded(cmd_fit))
 
-    p = sub.add_parser(
-        "ledger",
-        help="the model versions and how the error fell",
-        description="List the ledger's versions; with a data file, the error on it per version.",
-    )
-    p.add_argument("data", nargs="?", help="measurement CSV whose history to show")
-    p.add_argument("--ledger", help="ledger file (default: beside the data)")
-    p.add_argument("--plot", help="PNG: the error falling version by version")
-    p.add_argument("--json", action="store_true", help="print one JSON object")
-    p.set_defaults(func=cmd_ledger)
+    add_ledger_parser(sub)
 
     p = sub.add_parser(
         "synth",
