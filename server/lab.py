@@ -293,14 +293,17 @@ class LabService:
             raise ServiceError(409, "task_id", str(exc)) from None
 
     # ------------------------------------------------------------------------------------------- ledger
-    def ledger(self, dataset_id: str | None = None) -> dict:
-        """Versions with their evaluations in creation order, and with a dataset how its error fell (`umm ledger`)."""
+    def ledger(self, dataset_id: str | None = None, robot: str | None = None) -> dict:
+        """Versions with their evaluations in creation order, and with a dataset how its error fell (`umm ledger`);
+        with a robot only its versions, and each fitted parameter's drift over them (`umm ledger --robot`)."""
+        from umm_engine.lab.drift import drift
         from umm_engine.lab.ledger_records import DatasetKey
 
         record = self.dataset(dataset_id) if dataset_id is not None else None
         by_sha = {r["sha256"]: r["id"] for r in self.datasets()}
         versions = []
-        for v in self._ledger.versions():
+        chosen = self._ledger.versions(robot=robot)
+        for v in chosen:
             doc = v.as_dict()
             for ev in doc["evaluations"]:
                 ev["dataset_id"] = by_sha.get(ev["sha256"])
@@ -309,7 +312,10 @@ class LabService:
         if record is not None:
             key = DatasetKey(str(self.dataset_file(record["id"]).resolve()), record["sha256"])
             history = [h.as_dict() for h in self._ledger.history(key)]
-        return {"versions": versions, "history": history}  # non-finite floats: null on the wire (LedgerOut)
+        out: dict = {"versions": versions, "history": history}  # non-finite floats: null on the wire (LedgerOut)
+        if robot is not None:
+            out["drift"] = {"per": "version", "series": [d.as_dict() for d in drift(chosen)]}
+        return out
 
     @staticmethod
     def effects() -> list[dict]:

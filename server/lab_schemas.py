@@ -138,6 +138,12 @@ class LedgerOut(BaseModel):
     history: list[dict[str, Any]] = Field(
         description="with ?dataset: per version evaluated on it, {version, parent, effects, nrmse, fit_percent}"
     )
+    drift: dict[str, Any] | None = Field(
+        None,
+        description="with ?robot: {per, series [{effect, param, unit, points [{version, created, x, value, sd}], "
+        "trend {slope, sd, z, significant, ...}}]}: each fitted parameter over the robot's versions "
+        "(umm ledger --robot)",
+    )
 
 
 class EffectOut(BaseModel):

@@ -197,9 +197,17 @@ def ledger(
         str | None,
         Query(max_length=64, description="dataset id: also give how the error on it fell, version by version"),
     ] = None,
+    robot: Annotated[
+        str | None,
+        Query(
+            pattern=r"^[A-Za-z0-9_-]{1,64}$",
+            description="only this robot's versions, with each fitted parameter's drift over them",
+        ),
+    ] = None,
 ) -> LedgerOut:
-    """The model versions with their evaluations, in creation order (as `umm ledger --json`)."""
-    return LedgerOut(**lab(request).ledger(dataset))
+    """The model versions with their evaluations, in creation order (as `umm ledger --json`; with a robot as
+    `umm ledger --robot R --json`)."""
+    return LedgerOut(**lab(request).ledger(dataset, robot))
 
 
 @router.get("/effects", response_model=list[EffectOut])

@@ -120,6 +120,14 @@ def test_a_fit_on_a_run_dataset_records_the_robot_in_the_ledger(recorded) -> Non
     versions = client.get("/ledger").json()["versions"]
     by_id = {v["id"]: v for v in versions}
     assert by_id[fit["version"]]["robot"] == "r1" and by_id["base"]["robot"] is None
+    mine = client.get("/ledger", params={"robot": "r1"}).json()  # the robot's versions and their drift
+    assert fit["version"] in [v["id"] for v in mine["versions"]] and all(v["robot"] == "r1" for v in mine["versions"])
+    series = {(d["effect"], d["param"]): d for d in mine["drift"]["series"]}
+    point = series[("torque_gain_error", "gain")]["points"][-1]
+    assert point["version"] == fit["version"]
+    assert point["value"] == pytest.approx(gain) and point["sd"] == pytest.approx(sd)
+    assert client.get("/ledger", params={"robot": "nobody"}).json()["versions"] == []
+    assert client.get("/ledger", params={"robot": "r 1"}).status_code == 422
 
 
 def test_unknown_and_recording_runs_are_refused_naming_the_run(recorded) -> None:
@@ -169,6 +177,7 @@ def test_the_cli_diagnoses_and_fits_a_run_straight_from_the_data_dir(recorded) -
     res = _umm("ledger", "--data-dir", str(srv.data_dir), "--robot", "r1", "--json")
     assert res.returncode == 0, res.stderr
     assert doc["version"] in [v["id"] for v in json.loads(res.stdout)["versions"]]
+    assert client.get("/ledger", params={"robot": "r1"}).json()["drift"] == json.loads(res.stdout)["drift"]
     assert doc["version"] in [v["id"] for v in client.get("/ledger").json()["versions"] if v["robot"] == "r1"]
 
     for args, needle in (
