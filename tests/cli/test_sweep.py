@@ -16,6 +16,8 @@ import pytest
 
 from umm_engine.evaluate.sweep import STATUSES, SweepSpec, sample_cases
 
+pytestmark = pytest.mark.xdist_group("sweep")  # one worker: the module shares one two-worker cluster (pytest -n)
+
 SPEC = """
 samples = 3
 seed = 7
