@@ -117,9 +117,11 @@ def one_run(n: int, duration: float, root: Path) -> dict:
         def snapshot() -> dict[str, dict]:
             return {r: httpx.get(f"{api}/robots/{r}/status", timeout=10).json() for r in robots}
 
+        s0 = time.monotonic()
         before = snapshot()
         cpu0 = _cpu_s(serve.pid), sum(_cpu_s(b.pid) for b in bridges)
         t0 = time.monotonic()
+        t_before = (s0 + t0) / 2  # the snapshot's middle: the tick counts' window is snapshot to snapshot
         sign = 1.0
         jobs = 0
         while time.monotonic() - t0 < duration:
@@ -131,9 +133,11 @@ def one_run(n: int, duration: float, root: Path) -> dict:
                     jobs += 1
             sign = -sign
             time.sleep(0.5)
-        wall = time.monotonic() - t0
+        t1 = time.monotonic()
         cpu1 = _cpu_s(serve.pid), sum(_cpu_s(b.pid) for b in bridges)
         after = snapshot()
+        wall = (t1 + time.monotonic()) / 2 - t_before
+        cpu_wall = t1 - t0
     finally:
         for p in reversed(procs):
             p.terminate()
@@ -170,9 +174,9 @@ def one_run(n: int, duration: float, root: Path) -> dict:
         "jobs": jobs,
         "worst_miss_ratio": max(ratios),
         "mean_tick_rate_hz": statistics.fmean(p["tick_rate_hz"] for p in per),
-        "serve_cpu_pct": 100 * (cpu1[0] - cpu0[0]) / wall,
-        "serve_cpu_pct_per_robot": 100 * (cpu1[0] - cpu0[0]) / wall / n,
-        "bridges_cpu_pct": 100 * (cpu1[1] - cpu0[1]) / wall,
+        "serve_cpu_pct": 100 * (cpu1[0] - cpu0[0]) / cpu_wall,
+        "serve_cpu_pct_per_robot": 100 * (cpu1[0] - cpu0[0]) / cpu_wall / n,
+        "bridges_cpu_pct": 100 * (cpu1[1] - cpu0[1]) / cpu_wall,
         "step_p50_us": statistics.median(p["step_p50_us"] or 0.0 for p in per),
         "step_p99_us_worst": max(p["step_p99_us"] or 0.0 for p in per),
         "frames_lost": sum(p["frames_lost"] for p in per),
