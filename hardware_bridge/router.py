@@ -150,7 +150,8 @@ def run_router(merged: MergedConfig, stop: threading.Event, on_open=None) -> dic
     from hardware_bridge.zenoh_config import open_session, session_report
 
     # Zenoh's runtime threads inherit SCHED_FIFO (as in the bridge and the engine): at normal priority, on a
-    # loaded 2-core machine, the relay added 2 ms to the median round trip and lost frames (measured)
+    # loaded 2-core machine, the bridge's round trip through the relay had a p99 of 9 ms (2.4 ms at SCHED_FIFO),
+    # the engine lost 17 frames in 5 s and a job tripped the guard (measured)
     with realtime_threads() as rt:
         session, bound = open_session(merged)
     try:
