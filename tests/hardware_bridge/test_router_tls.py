@@ -145,7 +145,9 @@ def test_the_engine_commands_the_bridge_through_the_tls_router(tls_site):
     e.wait(lambda s: len(s.frames) >= 50 and s.status is not None, 30, "frames at the engine through the router")
     (link,) = list(e.session.info.links())
     assert str(link.dst) == tls_site.router.endpoint and link.auth_identifier == f"umm-{ROBOT}-router"
-    st = e.next_status()
+    deadline = time.monotonic() + 20
+    while (st := e.next_status())["commands"]["accepted"] <= 20:  # the test's thread, on a loaded machine
+        assert time.monotonic() < deadline, st["commands"]
     # the bridge bound the engine's token and obeys its commands: the rig is driven, not safe
     assert st["authority"]["bound"] == f"{Engine.EPOCH:08x}", st["authority"]
     # (a test thread answers at normal priority: on a loaded machine a few answers come late, refused for "answers")
