@@ -46,6 +46,12 @@ class DatasetOut(BaseModel):
     output_channels: list[str] = Field(description="channels the model predicts")
     input_channels: list[str] = Field(description="channels that drive the model")
     gaps: list[GapOut] = Field(description="short runs of missing values, bridged")
+    robot: str | None = Field(None, description="made from a recorded run: the robot that ran it (null: uploaded)")
+    run_id: str | None = Field(None, description="made from a recorded run: its id on that robot")
+    controller: dict[str, Any] | None = Field(None, description="made from a recorded run: the controller it ran")
+    run_status: str | None = Field(None, description="made from a recorded run: how it ended")
+    run_started_at: str | None = Field(None, description="made from a recorded run: when it started, ISO 8601 UTC")
+    run_finished_at: str | None = Field(None, description="made from a recorded run: when it ended, ISO 8601 UTC")
 
 
 class CompareIn(BaseModel):
@@ -125,11 +131,18 @@ class LedgerOut(BaseModel):
     """As `umm ledger --json`: versions (creation order) with their errors per dataset; history on one dataset."""
 
     versions: list[dict[str, Any]] = Field(
-        description="id, parent, created, base_model, effects [{name, params, uncertainty}], notes, evaluations "
+        description="id, parent, created, base_model, effects [{name, params, uncertainty}], notes, robot (the robot "
+        "whose run it was fitted on, null: none), evaluations "
         "[{dataset_id, sha256, nrmse, fit_percent {channel: %}, channel_nrmse, metrics, created}]"
     )
     history: list[dict[str, Any]] = Field(
         description="with ?dataset: per version evaluated on it, {version, parent, effects, nrmse, fit_percent}"
+    )
+    drift: dict[str, Any] | None = Field(
+        None,
+        description="with ?robot: {per, series [{effect, param, unit, points [{version, created, x, value, sd}], "
+        "trend {slope, sd, z, significant, ...}}]}: each fitted parameter over the robot's versions "
+        "(umm ledger --robot)",
     )
 
 
