@@ -13,6 +13,9 @@ from pathlib import Path
 import pytest
 from procs import BridgeProc, LiveServer, free_port
 
+from hardware_bridge import protocol as P
+from hardware_bridge.zenoh_config import merged_config, open_session
+
 REPO = Path(__file__).resolve().parents[2]
 # the package is importable from the repository root whatever the install (pyproject lists hardware_bridge*)
 os.environ["PYTHONPATH"] = os.pathsep.join(p for p in (str(REPO), os.environ.get("PYTHONPATH", "")) if p)
@@ -84,3 +87,72 @@ def zenoh_pair_of(tmp_path_factory: pytest.TempPathFactory, *bridge_args: str, r
         if srv.proc is not None and srv.proc.poll() is None:
             srv.terminate()
         bridge.terminate()
+
+
+class Tap:
+    """A Zenoh session of a test (from a config file or endpoints): records one robot's sensor frames, counts its
+    commands, keeps its bridge's newest status."""
+
+    def __init__(self, config: Path | None = None, mode: str | None = None, robot: str = "r1", **kw) -> None:
+        self.merged = merged_config(config_file=config, mode=mode, **kw)
+        self.session, self.bound = open_session(self.merged)
+        self.frames: list[P.SensorFrame] = []
+        self.commands = 0
+        self.status: dict | None = None
+        self.lock = threading.Lock()
+        self.on_frame = None
+        self.ents = [
+            self.session.declare_subscriber(P.key_sensors(robot), self._on_sensors),
+            self.session.declare_subscriber(P.key_commands(robot), self._on_command),
+            self.session.declare_subscriber(P.key_status(robot), self._on_status),
+        ]
+
+    def _on_sensors(self, sample) -> None:
+        try:
+            f = P.decode_sensors(sample.payload.to_bytes())
+        except P.FrameError:
+            return
+        with self.lock:
+            self.frames.append(f)
+        if self.on_frame is not None:
+            self.on_frame(f)
+
+    def _on_command(self, sample) -> None:
+        with self.lock:
+            self.commands += 1
+
+    def _on_status(self, sample) -> None:
+        try:
+            doc = P.decode_status(sample.payload.to_bytes())
+        except P.FrameError:
+            return
+        with self.lock:
+            self.status = doc
+
+    def links(self) -> list:
+        return list(self.session.info.links())
+
+    def wait(self, pred, timeout: float, what: str) -> None:
+        """Until `pred(self)` (under the lock), else AssertionError naming `what`."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            with self.lock:
+                if pred(self):
+                    return
+            time.sleep(0.02)
+        raise AssertionError(
+            f"{what}: not within {timeout} s (frames {len(self.frames)}, commands "
+            f"{self.commands}, links {self.links()})"
+        )
+
+    def next_status(self, timeout: float = 3.0) -> dict:
+        """A bridge status published after this call (it comes twice a second)."""
+        with self.lock:
+            self.status = None
+        self.wait(lambda s: s.status is not None, timeout, "a bridge status")
+        return self.status
+
+    def close(self) -> None:
+        for e in self.ents:
+            e.undeclare()
+        self.session.close()

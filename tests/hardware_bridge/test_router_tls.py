@@ -13,17 +13,15 @@ from __future__ import annotations
 
 import json
 import subprocess
-import threading
 import time
 from types import SimpleNamespace
 
 import pytest
-from bridge_procs import REPO  # noqa: F401  (sets PYTHONPATH for the subprocesses)
+from bridge_procs import Tap  # (importing bridge_procs sets PYTHONPATH for the subprocesses)
 from procs import BridgeProc, RouterProc, free_port, umm_cmd
 
 from hardware_bridge import protocol as P
 from hardware_bridge.discovery import discover_robots
-from hardware_bridge.zenoh_config import merged_config, open_session
 
 pytestmark = [pytest.mark.two_process, pytest.mark.xdist_group("router")]
 
@@ -31,66 +29,7 @@ ROBOT = "r1"
 WATCHER_EPOCH = 0x0BAD0003
 
 
-class Session:
-    """A Zenoh session of the test: counts sensor frames and commands of r1, keeps the newest bridge status."""
-
-    def __init__(self, config=None, **kw) -> None:
-        self.session, _ = open_session(merged_config(config_file=config, **kw))
-        self.frames: list[P.SensorFrame] = []
-        self.commands = 0
-        self.status: dict | None = None
-        self.lock = threading.Lock()
-        self.on_frame = None
-        self.ents = [
-            self.session.declare_subscriber(P.key_sensors(ROBOT), self._on_sensors),
-            self.session.declare_subscriber(P.key_commands(ROBOT), self._on_command),
-            self.session.declare_subscriber(P.key_status(ROBOT), self._on_status),
-        ]
-
-    def _on_sensors(self, sample) -> None:
-        try:
-            f = P.decode_sensors(sample.payload.to_bytes())
-        except P.FrameError:
-            return
-        with self.lock:
-            self.frames.append(f)
-        if self.on_frame is not None:
-            self.on_frame(f)
-
-    def _on_command(self, sample) -> None:
-        with self.lock:
-            self.commands += 1
-
-    def _on_status(self, sample) -> None:
-        try:
-            doc = P.decode_status(sample.payload.to_bytes())
-        except P.FrameError:
-            return
-        with self.lock:
-            self.status = doc
-
-    def wait(self, pred, timeout: float, what: str) -> None:
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            with self.lock:
-                if pred(self):
-                    return
-            time.sleep(0.02)
-        raise AssertionError(f"{what}: not within {timeout} s (frames {len(self.frames)}, commands {self.commands})")
-
-    def next_status(self, timeout: float = 3.0) -> dict:
-        with self.lock:
-            self.status = None
-        self.wait(lambda s: s.status is not None, timeout, "a bridge status")
-        return self.status
-
-    def close(self) -> None:
-        for e in self.ents:
-            e.undeclare()
-        self.session.close()
-
-
-class Engine(Session):
+class Engine(Tap):
     """An engine's session from `engine-via-router.json5` (its certificate and access control): declares an engine
     token and answers every sensor frame with an enabled zero command, as `umm serve` does (without its 10 s start)."""
 
@@ -160,12 +99,12 @@ def test_the_engine_commands_the_bridge_through_the_tls_router(tls_site):
 def test_a_watcher_certificate_reads_and_discovers_but_cannot_command(tls_site, tmp_path):
     import json5
 
-    w = Session(tls_site.certs / "watcher-via-router.json5")
+    w = Tap(tls_site.certs / "watcher-via-router.json5")
     # a leaked watcher key in a session of its own, without our access control: only the router's judges it
     doc = json5.loads((tls_site.certs / "watcher-via-router.json5").read_text())
     del doc["access_control"]
     (tmp_path / "leaked.json5").write_text(json.dumps(doc))
-    x = Session(tmp_path / "leaked.json5")
+    x = Tap(tmp_path / "leaked.json5")
     try:
         w.wait(lambda s: len(s.frames) >= 20 and s.commands >= 20 and s.status is not None, 10, "frames at watcher")
         x.wait(lambda s: len(s.frames) >= 20, 10, "frames at the leaked key's session")
@@ -219,8 +158,8 @@ def test_without_a_certificate_nothing_gets_through(tls_site, tmp_path):
         )
     )
     strangers = [
-        Session(no_cert, mode="peer", connect=(tls_site.router.endpoint,)),  # a client would give up
-        Session(mode="peer", connect=(f"tcp/127.0.0.1:{tls_site.port}",)),  # plain TCP to the TLS port
+        Tap(no_cert, mode="peer", connect=(tls_site.router.endpoint,)),  # a client would give up
+        Tap(mode="peer", connect=(f"tcp/127.0.0.1:{tls_site.port}",)),  # plain TCP to the TLS port
     ]
     try:
         time.sleep(1.5)  # 150 frames pass meanwhile

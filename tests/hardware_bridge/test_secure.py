@@ -12,17 +12,17 @@ from __future__ import annotations
 
 import json
 import subprocess
-import threading
 import time
 from pathlib import Path
 from types import SimpleNamespace
 
 import httpx
 import pytest
+from bridge_procs import Tap
 from procs import BridgeProc, LiveServer, free_port, umm_cmd
 
 from hardware_bridge import protocol as P
-from hardware_bridge.zenoh_config import listening_sockets, merged_config, open_session
+from hardware_bridge.zenoh_config import listening_sockets
 
 pytestmark = [pytest.mark.two_process, pytest.mark.xdist_group("secure")]
 
@@ -47,74 +47,6 @@ class SecureBridge(BridgeProc):
                 stderr=subprocess.STDOUT,
             )
         return self
-
-
-class Session:
-    """A Zenoh session of the test from a config file: records sensor frames, commands and the bridge status."""
-
-    def __init__(self, config: Path | None = None, mode: str | None = None, **kw) -> None:
-        self.merged = merged_config(config_file=config, mode=mode, **kw)
-        self.session, self.bound = open_session(self.merged)
-        self.frames: list[P.SensorFrame] = []
-        self.commands = 0
-        self.status: dict | None = None
-        self.lock = threading.Lock()
-        self.on_frame = None
-        self.ents = [
-            self.session.declare_subscriber(P.key_sensors(ROBOT), self._on_sensors),
-            self.session.declare_subscriber(P.key_commands(ROBOT), self._on_command),
-            self.session.declare_subscriber(P.key_status(ROBOT), self._on_status),
-        ]
-
-    def _on_sensors(self, sample) -> None:
-        try:
-            f = P.decode_sensors(sample.payload.to_bytes())
-        except P.FrameError:
-            return
-        with self.lock:
-            self.frames.append(f)
-        if self.on_frame is not None:
-            self.on_frame(f)
-
-    def _on_command(self, sample) -> None:
-        with self.lock:
-            self.commands += 1
-
-    def _on_status(self, sample) -> None:
-        try:
-            doc = P.decode_status(sample.payload.to_bytes())
-        except P.FrameError:
-            return
-        with self.lock:
-            self.status = doc
-
-    def links(self) -> list:
-        return list(self.session.info.links())
-
-    def wait(self, pred, timeout: float, what: str) -> None:
-        """Until `pred(self)` (under the lock), else AssertionError naming `what`."""
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            with self.lock:
-                if pred(self):
-                    return
-            time.sleep(0.02)
-        raise AssertionError(
-            f"{what}: not within {timeout} s (frames {len(self.frames)}, commands "
-            f"{self.commands}, links {self.links()})"
-        )
-
-    def next_status(self, timeout: float = 3.0) -> dict:
-        """A bridge status published after this call (it comes twice a second)."""
-        with self.lock:
-            self.status = None
-        self.wait(lambda s: s.status is not None, timeout, "a bridge status")
-        return self.status
-
-    def close(self) -> None:
-        for e in self.ents:
-            e.undeclare()
-        self.session.close()
 
 
 @pytest.fixture(scope="module")
@@ -184,8 +116,8 @@ def test_a_session_without_a_client_certificate_gets_no_link_and_no_frame(secure
         )
     )
     strangers = [
-        Session(no_cert, mode="peer", connect=(f"tls/127.0.0.1:{secure.port}",)),
-        Session(mode="peer", connect=(f"tcp/127.0.0.1:{secure.port}",)),
+        Tap(no_cert, mode="peer", connect=(f"tls/127.0.0.1:{secure.port}",)),
+        Tap(mode="peer", connect=(f"tcp/127.0.0.1:{secure.port}",)),
     ]  # plain TCP to the TLS port
     try:
         time.sleep(1.5)  # the bridge publishes 150 frames meanwhile
@@ -199,7 +131,7 @@ def test_a_session_without_a_client_certificate_gets_no_link_and_no_frame(secure
 def test_a_watcher_certificate_reads_but_its_commands_never_reach_the_bridge(secure):
     srv = secure.srv
     srv.wait_status(lambda s: s["bridge"]["connected"] and s["alarm"] is None, 30, "connected")
-    w = Session(secure.certs / "watcher.json5")
+    w = Tap(secure.certs / "watcher.json5")
     try:
         assert w.merged.mode == "client" and w.bound == ()
         w.wait(
@@ -241,8 +173,8 @@ def test_a_watcher_certificate_reads_but_its_commands_never_reach_the_bridge(sec
 def test_an_engine_certificate_cannot_put_sensor_frames(secure):
     srv = secure.srv
     srv.wait_status(lambda s: s["bridge"]["connected"] and s["alarm"] is None, 30, "connected")
-    w = Session(secure.certs / "watcher.json5")
-    x = Session(secure.certs / "engine.json5")  # a second session holding the engine's certificate
+    w = Tap(secure.certs / "watcher.json5")
+    x = Tap(secure.certs / "engine.json5")  # a second session holding the engine's certificate
     try:
         w.wait(lambda s: len(s.frames) >= 10, 10, "sensor frames at the watcher")
         x.wait(lambda s: len(s.frames) >= 10, 10, "sensor frames at the engine-certificate session")
@@ -274,7 +206,7 @@ def test_an_engine_certificate_cannot_put_sensor_frames(secure):
 def test_umm_bridge_with_only_connect_listens_on_nothing(tmp_path):
     log = tmp_path / "bridge.log"
     ep = f"tcp/127.0.0.1:{free_port()}"
-    hub = Session(listen=(ep,))  # what it connects to (a router's place): a bridge that only connects is a client
+    hub = Tap(listen=(ep,))  # what it connects to (a router's place): a bridge that only connects is a client
     with log.open("ab") as f:
         proc = subprocess.Popen(
             [*umm_cmd(), "bridge", "--robot", ROBOT, "--connect", ep], stdout=f, stderr=subprocess.STDOUT
