@@ -58,7 +58,7 @@ def identities(robot: str, watchers: int = 1) -> list[Identity]:
 
 
 # ------------------------------------------------------------------------------------------------ certificates
-def _write(path: Path, data: bytes, mode: int) -> None:
+def write_private(path: Path, data: bytes, mode: int) -> None:
     """Write with `mode` from the first byte on (a key is never readable by others, not even briefly)."""
     fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, mode)
     try:
@@ -334,7 +334,7 @@ def init_certs(
     written = []
 
     def put(name: str, data: bytes, mode: int) -> None:
-        _write(directory / name, data, mode)
+        write_private(directory / name, data, mode)
         written.append(directory / name)
 
     put("ca.key", _key_pem(ca_key), 0o600)

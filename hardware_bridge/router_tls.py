@@ -11,11 +11,11 @@ of the engine's for the bridge).
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 from typing import Any
 
 from hardware_bridge import protocol as P
+from hardware_bridge.certs import write_private
 from hardware_bridge.discovery import BRIDGES_KEY
 
 ROUTER_STEM = "router"
@@ -28,16 +28,6 @@ class RouterError(ValueError):
 
 #: What `discovery.discover_robots` asks for (a liveliness query): wider than one robot's umm/<robot>/**.
 DISCOVERY_KEY = BRIDGES_KEY
-
-
-def _write(path: Path, data: bytes, mode: int) -> None:
-    """Write with `mode` from the first byte on (a key is never readable by others, not even briefly)."""
-    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, mode)
-    try:
-        os.write(fd, data)
-    finally:
-        os.close(fd)
-    os.chmod(path, mode)
 
 
 def tls_settings(directory: Path) -> dict[str, Any]:
@@ -189,16 +179,16 @@ def issue_router_certificate(directory: Path, endpoint: str, hosts: tuple[str, .
         ),
         (f"{ROUTER_STEM}.crt", cert.public_bytes(serialization.Encoding.PEM), 0o644),
     ):
-        _write(d / name, data, mode)
+        write_private(d / name, data, mode)
         written.append(d / name)
-    _write(d / f"{ROUTER_STEM}.json5", router_json5(d, endpoint).encode(), 0o644)
+    write_private(d / f"{ROUTER_STEM}.json5", router_json5(d, endpoint).encode(), 0o644)
     written.append(d / f"{ROUTER_STEM}.json5")
     connect_host = "127.0.0.1" if host in ("0.0.0.0", "::") else host
     ids = C.identities(robot, _watchers(d))
     for ident in ids:
         path = d / f"{ident.stem}-via-router.json5"
         text = via_router_json5(ident, robot, ids, d, f"tls/{connect_host}:{port}")
-        _write(path, text.encode(), 0o644)
+        write_private(path, text.encode(), 0o644)
         written.append(path)
     return written
 
