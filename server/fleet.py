@@ -21,7 +21,7 @@ from dataclasses import dataclass, replace
 from server.designs import Designer
 from server.errors import ServiceError
 from server.security import Security
-from server.service import Service, ServiceConfig
+from server.service import Service, ServiceConfig, slider_drive
 from server.store import robot_data_dir
 from umm_engine.model.params import Params, table1
 
@@ -57,8 +57,7 @@ class Fleet:
             if not config.robots:
                 self._add(config.robot or "sim", config)
             else:
-                slider = config.slider if config.backend == "sim" else "stepper"
-                self._designer = Designer(self.params, slider)
+                self._designer = Designer(self.params, slider_drive(config))
                 for robot in config.robots:
                     per = replace(
                         config,

@@ -76,6 +76,11 @@ class ServiceConfig:
     Ts: float = 0.01
 
 
+def slider_drive(config: ServiceConfig) -> str:
+    """How the rig's slider is driven: the embedded simulator's setting; the real rig's is a stepper."""
+    return config.slider if config.backend == "sim" else "stepper"
+
+
 class Service:
     """Owns the loop, the recorder, the store and the controller configuration."""
 
@@ -158,8 +163,7 @@ class Service:
 
     @property
     def slider_drive(self) -> str:
-        """How the rig's slider is driven: the embedded simulator's setting; the real rig's is a stepper."""
-        return self.config.slider if self.config.backend == "sim" else "stepper"
+        return slider_drive(self.config)
 
     def _shaper_for(self, kind: str | None) -> ShaperSchedule | None:
         """The shaper schedule of `kind` (built once in the design worker, then derived for the other kind)."""
