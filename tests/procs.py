@@ -129,6 +129,23 @@ class LiveServer(_Process):
     def status(self) -> dict:
         return httpx.get(f"{self.api}/status", headers=self.headers, timeout=5).json()  # --guard-reads too
 
+    def wait_job(self, job_id: str, timeout: float = 30.0, robot: str | None = None) -> dict:
+        """Poll the job (of `robot` in a fleet) until it ends; AssertionError naming it after `timeout` s."""
+        api = self.api if robot is None else f"{self.api}/robots/{robot}"
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            job = httpx.get(f"{api}/jobs/{job_id}", headers=self.headers, timeout=5).json()
+            if job["status"] not in ("queued", "running"):
+                return job
+            time.sleep(0.1)
+        raise AssertionError(f"job {job_id} not ended within {timeout} s")
+
+    def run_job(self, moves: list[dict], timeout: float = 30.0) -> dict:
+        """POST a job of `moves` and wait until it ends (the ended job)."""
+        r = httpx.post(f"{self.api}/jobs", json={"moves": moves}, headers=self.headers, timeout=5)
+        assert r.status_code == 201, r.text
+        return self.wait_job(r.json()["id"], timeout)
+
     def wait_status(self, pred, timeout: float, what: str) -> dict:
         """Poll GET /status until `pred(status)`; AssertionError naming `what` and the last status after `timeout` s."""
         deadline = time.monotonic() + timeout

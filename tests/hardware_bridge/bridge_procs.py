@@ -10,6 +10,7 @@ import threading
 import time
 from pathlib import Path
 
+import httpx
 import pytest
 from procs import BridgeProc, LiveServer, free_port
 
@@ -19,6 +20,22 @@ from hardware_bridge.zenoh_config import merged_config, open_session
 REPO = Path(__file__).resolve().parents[2]
 # the package is importable from the repository root whatever the install (pyproject lists hardware_bridge*)
 os.environ["PYTHONPATH"] = os.pathsep.join(p for p in (str(REPO), os.environ.get("PYTHONPATH", "")) if p)
+
+
+def follow_job(srv: LiveServer, watcher: LiveServer, target: float) -> tuple[list[dict], dict, dict]:
+    """A one-move job to `target` on the driving engine `srv` while a read-only `watcher` is sampled:
+    (the watcher's states during the job, the engine's final state, the watcher's final state 0.3 s later)."""
+    move = {"moves": [{"p_s_target": target, "dwell_s": 0.5}]}
+    job = httpx.post(f"{srv.api}/jobs", json=move, headers=srv.headers, timeout=5).json()
+    seen, deadline = [], time.monotonic() + 30
+    while time.monotonic() < deadline:
+        seen.append(httpx.get(f"{watcher.api}/state", timeout=5).json())
+        if httpx.get(f"{srv.api}/jobs/{job['id']}", timeout=5).json()["status"] not in ("queued", "running"):
+            break
+        time.sleep(0.05)
+    mine = httpx.get(f"{srv.api}/state", timeout=5).json()
+    time.sleep(0.3)
+    return seen, mine, httpx.get(f"{watcher.api}/state", timeout=5).json()
 
 
 class Watcher:

@@ -19,7 +19,7 @@ from types import SimpleNamespace
 
 import httpx
 import pytest
-from bridge_procs import REPO  # noqa: F401  (sets PYTHONPATH for the subprocesses)
+from bridge_procs import follow_job  # (importing bridge_procs sets PYTHONPATH for the subprocesses)
 from procs import BridgeProc, LiveServer, RouterProc, free_port, umm_cmd
 
 from hardware_bridge import protocol as P
@@ -98,19 +98,6 @@ def sites(tmp_path_factory):
                 p.terminate()
 
 
-def _job(srv, moves: list[dict], timeout: float = 30.0) -> dict:
-    r = httpx.post(f"{srv.api}/jobs", json={"moves": moves}, headers=srv.headers, timeout=5)
-    assert r.status_code in (200, 201), r.text
-    job = r.json()
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        j = httpx.get(f"{srv.api}/jobs/{job['id']}", timeout=5).json()
-        if j["status"] not in ("queued", "running"):
-            return j
-        time.sleep(0.1)
-    raise AssertionError(f"job {job['id']} not ended within {timeout} s")
-
-
 def test_a_job_runs_through_the_router_only_with_no_frame_lost(sites):
     srv, a = sites.srv, sites.a
     st = srv.wait_status(lambda s: s["bridge"]["connected"], 30, "bridge connected through router A")
@@ -122,7 +109,7 @@ def test_a_job_runs_through_the_router_only_with_no_frame_lost(sites):
     w = Client(sites.a.endpoint)
     try:
         before = w.next_status("r1")
-        job = _job(srv, [{"p_s_target": 0.15, "dwell_s": 0.3}, {"p_s_target": -0.1, "dwell_s": 0.3}])
+        job = srv.run_job([{"p_s_target": 0.15, "dwell_s": 0.3}, {"p_s_target": -0.1, "dwell_s": 0.3}])
         assert job["status"] == "done", (job.get("error"), [r.get("reason") for r in job["reports"]])
         assert all(r["final_error_mm"] < 2.0 for r in job["reports"]), [r["final_error_mm"] for r in job["reports"]]
         after = w.next_status("r1")
@@ -150,18 +137,7 @@ def test_a_watcher_on_the_other_site_follows_the_job_the_engine_drives(sites):
     assert [link["dst"] for link in st["bridge"]["zenoh"]["links"]] == [sites.b.endpoint]
     p0 = httpx.get(f"{srv.api}/state", timeout=5).json()["p_s"]
     target = 0.12 if p0 < 0.0 else -0.12
-    job = httpx.post(
-        f"{srv.api}/jobs", json={"moves": [{"p_s_target": target, "dwell_s": 0.5}]}, headers=srv.headers, timeout=5
-    ).json()
-    seen, deadline = [], time.monotonic() + 30
-    while time.monotonic() < deadline:
-        seen.append(httpx.get(f"{watcher.api}/state", timeout=5).json())
-        if httpx.get(f"{srv.api}/jobs/{job['id']}", timeout=5).json()["status"] not in ("queued", "running"):
-            break
-        time.sleep(0.05)
-    mine = httpx.get(f"{srv.api}/state", timeout=5).json()
-    time.sleep(0.3)
-    theirs = httpx.get(f"{watcher.api}/state", timeout=5).json()
+    seen, mine, theirs = follow_job(srv, watcher, target)
     # two routers away, the watcher saw the slider travel and the engine's torques, and agrees where it ended
     travelled = [s["p_s"] for s in seen]
     assert max(travelled) - min(travelled) > 0.1, [round(p, 3) for p in travelled[::10]]

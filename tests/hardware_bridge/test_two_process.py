@@ -13,7 +13,7 @@ import time
 
 import httpx
 import pytest
-from bridge_procs import Watcher, zenoh_pair_of
+from bridge_procs import Watcher, follow_job, zenoh_pair_of
 from procs import LiveServer
 
 #: In the default suite; `pytest -m two_process` selects just these (~1 min).
@@ -27,17 +27,6 @@ def zenoh_pair(tmp_path_factory):
 
 
 MOVES = [{"p_s_target": 0.15, "dwell_s": 0.3}, {"p_s_target": -0.1, "dwell_s": 0.3}]
-
-
-def _run_job(srv, timeout: float = 30.0) -> dict:
-    job = httpx.post(f"{srv.api}/jobs", json={"moves": MOVES}, headers=srv.headers, timeout=5).json()
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        j = httpx.get(f"{srv.api}/jobs/{job['id']}", timeout=5).json()
-        if j["status"] not in ("queued", "running"):
-            return j
-        time.sleep(0.25)
-    raise AssertionError(f"job {job['id']} not ended within {timeout} s")
 
 
 def _sim_reference() -> tuple[float, float]:
@@ -77,7 +66,7 @@ def test_pick_and_place_through_the_bridge_matches_the_simulator(zenoh_pair):
     _, srv = zenoh_pair
     st = srv.wait_status(lambda s: s["bridge"]["connected"], 20, "bridge connected")
     assert st["backend"] == "zenoh" and st["bridge"]["robot"] == "r1" and st["bridge"]["alarm"] is None
-    job = _run_job(srv)
+    job = srv.run_job(MOVES)
     assert job["status"] == "done", (job.get("error"), [r.get("reason") for r in job["reports"]])
     state = httpx.get(f"{srv.api}/state", timeout=5).json()
     p_s_ref, z_ref = _sim_reference()
@@ -112,18 +101,7 @@ def test_a_read_only_engine_watches_the_robot_another_engine_drives(zenoh_pair, 
         refused = httpx.post(f"{watcher.api}/jobs", json={"moves": MOVES}, headers=watcher.headers, timeout=5)
         assert refused.status_code == 409 and "only watches robot 'r1'" in refused.json()["detail"]["message"]
         assert httpx.post(f"{watcher.api}/stop", headers=watcher.headers, timeout=5).status_code == 409
-        job = httpx.post(
-            f"{srv.api}/jobs", json={"moves": [{"p_s_target": 0.12, "dwell_s": 0.5}]}, headers=srv.headers, timeout=5
-        ).json()
-        seen, deadline = [], time.monotonic() + 30
-        while time.monotonic() < deadline:
-            seen.append(httpx.get(f"{watcher.api}/state", timeout=5).json())
-            if httpx.get(f"{srv.api}/jobs/{job['id']}", timeout=5).json()["status"] not in ("queued", "running"):
-                break
-            time.sleep(0.05)
-        mine = httpx.get(f"{srv.api}/state", timeout=5).json()
-        time.sleep(0.3)
-        theirs = httpx.get(f"{watcher.api}/state", timeout=5).json()
+        seen, mine, theirs = follow_job(srv, watcher, 0.12)
         # the watcher saw the motion, with the driving engine's torques, and agrees on where the rig ended
         assert max(s["p_s"] for s in seen) > 0.11, [round(s["p_s"], 3) for s in seen[::10]]
         assert max(abs(s["tau_p1"]) for s in seen) > 1e-3
@@ -196,7 +174,7 @@ def test_kill9_of_the_bridge_alarms_and_stops_jobs_then_resumes(zenoh_pair):
     refused = httpx.post(f"{srv.api}/jobs", json={"moves": [{"p_s_target": 0.1}]}, headers=srv.headers, timeout=5)
     assert refused.status_code == 409 and "acknowledge" in refused.json()["detail"]["message"], refused.text
     _ack(srv)
-    job = _run_job(srv)
+    job = srv.run_job(MOVES)
     assert job["status"] == "done", (job.get("error"), [r.get("reason") for r in job["reports"]])
 
 
@@ -222,7 +200,7 @@ def test_five_percent_frame_loss_keeps_the_loop_stable(zenoh_pair):
     bridge.start("--drop-rate", "0.05", "--seed", "3")
     srv.wait_status(lambda s: s["bridge"]["connected"] and s["alarm"] is None, 20, "bridge with loss")
     _ack(srv)
-    job = _run_job(srv)
+    job = srv.run_job(MOVES)
     assert job["status"] == "done", (job.get("error"), [r.get("reason") for r in job["reports"]])
     st = srv.status()
     frames = st["bridge"]["sensor_frames"]

@@ -25,16 +25,6 @@ def fleet(tmp_path_factory):
     srv.terminate()
 
 
-def _wait_job(srv: LiveServer, robot: str, jid: str, timeout: float = 30.0) -> dict:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        j = httpx.get(f"{srv.api}/robots/{robot}/jobs/{jid}", timeout=5).json()
-        if j["status"] not in ("queued", "running"):
-            return j
-        time.sleep(0.1)
-    raise AssertionError(f"job {jid} on {robot} not ended within {timeout} s")
-
-
 def test_the_robots_are_listed_and_each_has_its_own_status(fleet) -> None:
     robots = httpx.get(f"{fleet.api}/robots", timeout=5).json()
     assert [r["robot"] for r in robots] == ["a", "b"]
@@ -80,7 +70,7 @@ def test_jobs_on_both_robots_at_once_each_in_its_own_store(fleet) -> None:
         )
         assert r.status_code == 201, r.text
         jobs[robot] = r.json()["id"]
-    done = {robot: _wait_job(fleet, robot, jid) for robot, jid in jobs.items()}
+    done = {robot: fleet.wait_job(jid, robot=robot) for robot, jid in jobs.items()}
     assert all(j["status"] == "done" for j in done.values()), done
     for robot, target in (("a", 0.15), ("b", -0.12)):
         st = httpx.get(f"{fleet.api}/robots/{robot}/state", timeout=5).json()
@@ -105,7 +95,7 @@ def test_a_lease_holds_one_robot_only(fleet) -> None:
         assert blocked.status_code == 409 and "ann" in blocked.json()["detail"]["message"]
         free = httpx.post(f"{fleet.api}/robots/b/jobs", json=move, headers=fleet.headers, timeout=5)
         assert free.status_code == 201, free.text  # b is not held
-        assert _wait_job(fleet, "b", free.json()["id"])["status"] == "done"
+        assert fleet.wait_job(free.json()["id"], robot="b")["status"] == "done"
         robots = {r["robot"]: r for r in httpx.get(f"{fleet.api}/robots", timeout=5).json()}
         assert robots["a"]["lease"]["holder"] == "ann" and robots["b"]["lease"] is None
     finally:
@@ -133,7 +123,7 @@ def test_an_alarm_stays_on_its_robot(fleet) -> None:
     ok = httpx.post(
         f"{fleet.api}/robots/a/jobs", json={"moves": [{"p_s_target": 0.05}]}, headers=fleet.headers, timeout=5
     )
-    assert ok.status_code == 201 and _wait_job(fleet, "a", ok.json()["id"])["status"] == "done"
+    assert ok.status_code == 201 and fleet.wait_job(ok.json()["id"], robot="a")["status"] == "done"
     refused = httpx.post(
         f"{fleet.api}/robots/b/jobs", json={"moves": [{"p_s_target": 0.05}]}, headers=fleet.headers, timeout=5
     )
@@ -146,7 +136,7 @@ def test_an_alarm_stays_on_its_robot(fleet) -> None:
     again = httpx.post(
         f"{fleet.api}/robots/b/jobs", json={"moves": [{"p_s_target": 0.05}]}, headers=fleet.headers, timeout=5
     )
-    assert again.status_code == 201 and _wait_job(fleet, "b", again.json()["id"])["status"] == "done"
+    assert again.status_code == 201 and fleet.wait_job(again.json()["id"], robot="b")["status"] == "done"
 
 
 def test_telemetry_streams_the_named_robot(fleet) -> None:
